@@ -1,0 +1,10 @@
+"""Control-affine systems, safety constraints and HOCBF QP rows built by autodiff."""
+
+from ._class_k import CUBIC as CUBIC
+from ._class_k import LINEAR as LINEAR
+from ._class_k import ClassK as ClassK
+from ._hocbf import HOCBF as HOCBF
+from ._hocbf import HOCBFTerms as HOCBFTerms
+from ._hocbf import detect_relative_degree as detect_relative_degree
+from ._system import ControlAffineSystem as ControlAffineSystem
+from ._system import SafetyConstraint as SafetyConstraint
