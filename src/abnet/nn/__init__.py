@@ -1,0 +1,9 @@
+"""Neural layers: stacked MLP heads, ABNet / BarrierNet, merging and certification."""
+
+from ._abnet import ABNet as ABNet
+from ._abnet import ABNetInfo as ABNetInfo
+from ._abnet import BarrierNet as BarrierNet
+from ._certify import certify as certify
+from ._merge import merge as merge
+from ._merge import tie_lower as tie_lower
+from ._stacked import StackedMLP as StackedMLP

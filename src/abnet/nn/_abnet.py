@@ -1,0 +1,415 @@
+"""Multi-head BarrierNet (ABNet, paper Sec. 3) and the single-head BarrierNet.
+
+Equation numbers follow the published paper (system eq. 2, head QP eq. 7, its HOCBF constraints
+and cross connection eq. 8, fusion eq. 9, loss-based weights eq. 10).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ..qp import QPInfo, solve_qp
+from ._stacked import StackedMLP
+
+__all__ = ["ABNet", "ABNetInfo", "BarrierNet"]
+
+_LOWER_CHOICES = ("shared", "per_head")
+_PENALTY_CHOICES = ("sigmoid", "softplus")
+
+
+@dataclass(frozen=True)
+class ABNetInfo:
+    """What one ABNet forward pass computed, besides the fused control.
+
+    Attributes:
+        u_heads: ``(h, B, q)`` each head's QP solution ``u_k`` (eq. 7).
+        u_ref: ``(h, B, q)`` each head's reference control ``-H_k^{-1} F_k`` (the network
+            output before the QP).
+        top: ``(h, B, J)`` top-order penalties ``p_{m,k}`` per head and constraint (eq. 8).
+        lower: lower-order penalties ``p_1..p_{m-1}`` (eq. 8, the cross connection):
+            ``(B, J, M_low)`` when shared by the heads, ``(h, B, J, M_low)`` for
+            ``lower="per_head"``, ``None`` when every constraint has relative degree 1.
+        weights: ``(h,)`` fusion weights ``w = softmax(theta)`` (eq. 9).
+        H: ``(h, B, q, q)`` learned QP cost matrices, or ``None`` for ``H = I``.
+        qp: the ``QPInfo`` of the single batched solve, leading shape ``(h, B)``.
+        certified: ``True`` iff Theorem 3.1 applies to this output: the heads share one
+            lower-order branch (so every ``psi_{j, m-1}`` is the same for all heads) and every
+            head's QP was reported feasible by ``solve_qp``. Then ``certify(hocbf, x, u,
+            lower, fused_top)`` is ``>= 0`` up to solver tolerance.
+    """
+
+    u_heads: Tensor
+    u_ref: Tensor
+    top: Tensor
+    lower: Tensor | None
+    weights: Tensor
+    H: Tensor | None
+    qp: QPInfo
+    certified: bool
+
+    @property
+    def fused_top(self) -> Tensor:
+        """``(B, J)`` top penalty of the fused control, ``sum_k w_k p_{m,k}``.
+
+        This is the class-K coefficient of the new HOCBF constraint in the proof of
+        Theorem 3.1 (Appendix A) that the fused control ``u`` satisfies.
+        """
+        return torch.einsum("h,hbj->bj", self.weights, self.top)
+
+
+def _control_dim(hocbf: Any) -> int:
+    system = getattr(hocbf, "system", None)
+    q = getattr(system, "control_dim", None)
+    if not isinstance(q, int):
+        raise TypeError(
+            "hocbf must be an abnet.cbf.HOCBF (with .system.control_dim), got "
+            f"{type(hocbf).__name__}"
+        )
+    return q
+
+
+class ABNet(nn.Module):
+    """Attention BarrierNet: ``h`` BarrierNet heads fused by convex weights (eqs. 7-9).
+
+    Head ``k`` maps its observation ``z_k`` to a reference control ``u_ref,k`` and top-order
+    penalties ``p_{m,k} >= 0`` (one per safety constraint), then solves the HOCBF-QP (eq. 7)
+
+        ``u_k = argmin_u 1/2 u^T H_k u + F_k^T u``  s.t. ``A u <= b_k``  (rows of eq. 8)
+
+    with ``F_k = -H_k u_ref,k``, so the network output is the reference control the QP
+    filters (``H = I`` unless ``learn_H``). The lower-order penalties ``p_1..p_{m-1}``
+    enter every head's ``psi_{j, i}`` and come from one branch shared by all heads
+    (``lower="shared"``, the cross connection of eq. 8 that Theorem 3.1 needs), or from one
+    branch per head (``lower="per_head"``, only for head-by-head "scalable" training,
+    Algorithm 1; its fused output is not certified, see :func:`tie_lower`). The fused
+    control is ``u = sum_k w_k u_k`` with ``w = softmax(theta)`` (eq. 9).
+
+    Penalties are ``penalty_scale * sigmoid(raw)`` (``penalty="sigmoid"``, the default,
+    with scale 4 as in the authors' models) or ``penalty_scale * softplus(raw)``.
+
+    All heads are evaluated by one :class:`StackedMLP` and all ``h * B`` QPs by one
+    ``solve_qp`` call; the HOCBF terms are computed once per batch.
+
+    Args:
+        hocbf: an ``abnet.cbf.HOCBF`` (system, constraints, class-K functions, bounds).
+        in_features: observation size.
+        hidden: hidden sizes of each head's MLP (the paper's 2D robot: ``(128, 32, 32)``).
+        heads: number of heads ``h``.
+        learn_H: learn ``H_k = L_k L_k^T + h_eps I`` per head, ``L_k`` lower-triangular with a
+            softplus diagonal, from ``q (q + 1) / 2`` extra head outputs. ``False``: ``H = I``.
+        lower: ``"shared"`` or ``"per_head"`` lower-order penalty branch(es).
+        lower_hidden: hidden sizes of the lower branch (default: ``hidden``).
+        lower_branches: number of stored lower branches. ``lower="per_head"``: must be
+            ``heads`` (the default). ``lower="shared"``: default 1; ``n > 1`` averages the
+            penalties of ``n`` branches (what :func:`merge` / :func:`tie_lower` with
+            ``tie="mean"`` build; pass it to rebuild such a model from a ``state_dict``).
+        penalty: ``"sigmoid"`` or ``"softplus"`` map from raw outputs to penalties ``>= 0``.
+        penalty_scale: positive factor of the penalty map.
+        h_eps: the ``eps`` added to ``L L^T`` when ``learn_H``.
+        activation: activation module class of the MLPs.
+        dropout: dropout after hidden activations.
+        qp_method: ``method`` passed to ``solve_qp``.
+        on_infeasible: ``on_infeasible`` passed to ``solve_qp``.
+        dtype: parameter dtype.
+        device: parameter device.
+    """
+
+    def __init__(
+        self,
+        hocbf: Any,
+        in_features: int,
+        *,
+        hidden: Sequence[int] = (128, 32, 32),
+        heads: int = 1,
+        learn_H: bool = False,
+        lower: str = "shared",
+        lower_hidden: Sequence[int] | None = None,
+        lower_branches: int | None = None,
+        penalty: str = "sigmoid",
+        penalty_scale: float = 4.0,
+        h_eps: float = 1e-3,
+        activation: Callable[[], nn.Module] = nn.ReLU,
+        dropout: float = 0.0,
+        qp_method: str = "auto",
+        on_infeasible: str = "relax",
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        q = _control_dim(hocbf)
+        if isinstance(heads, bool) or not isinstance(heads, int) or heads < 1:
+            raise ValueError(f"heads must be a positive int, got {heads!r}")
+        if lower not in _LOWER_CHOICES:
+            raise ValueError(f"lower must be one of {_LOWER_CHOICES}, got {lower!r}")
+        branches = lower_branches
+        if branches is None:
+            branches = heads if lower == "per_head" else 1
+        if isinstance(branches, bool) or not isinstance(branches, int) or branches < 1 or (
+            lower == "per_head" and branches != heads
+        ):
+            expected = f"{heads} (= heads)" if lower == "per_head" else "a positive int"
+            raise ValueError(
+                f"lower_branches must be {expected} for lower={lower!r}, got {lower_branches!r}"
+            )
+        if penalty not in _PENALTY_CHOICES:
+            raise ValueError(f"penalty must be one of {_PENALTY_CHOICES}, got {penalty!r}")
+        if not (isinstance(penalty_scale, (int, float)) and penalty_scale > 0):
+            raise ValueError(f"penalty_scale must be a positive number, got {penalty_scale!r}")
+        if not (isinstance(h_eps, (int, float)) and h_eps > 0):
+            raise ValueError(f"h_eps must be a positive number, got {h_eps!r}")
+        self.hocbf = hocbf
+        self.in_features = in_features
+        self.control_dim = q
+        self.num_constraints = int(hocbf.num_constraints)
+        self.num_lower = int(hocbf.num_lower)
+        self.learn_H = bool(learn_H)
+        self.lower = lower
+        self.penalty = penalty
+        self.penalty_scale = float(penalty_scale)
+        self.h_eps = float(h_eps)
+        self.qp_method = qp_method
+        self.on_infeasible = on_infeasible
+        # Everything needed to rebuild a model of the same kind with other head counts.
+        self._config = {
+            "hidden": tuple(hidden), "learn_H": self.learn_H,
+            "lower_hidden": tuple(hidden if lower_hidden is None else lower_hidden),
+            "penalty": penalty, "penalty_scale": self.penalty_scale, "h_eps": self.h_eps,
+            "activation": activation, "dropout": dropout, "qp_method": qp_method,
+            "on_infeasible": on_infeasible,
+        }
+        n_tril = q * (q + 1) // 2 if self.learn_H else 0
+        # eq. (7)-(8) per head: [u_ref (q) | raw p_{m,k} (J) | raw L_k (q(q+1)/2 if learn_H)]
+        self.trunk = StackedMLP(
+            in_features, hidden, q + self.num_constraints + n_tril, heads=heads,
+            activation=activation, dropout=dropout, dtype=dtype, device=device,
+        )
+        n_low = self.num_constraints * self.num_lower
+        if n_low > 0:
+            # eq. (8) cross connection: p_1..p_{m-1} per constraint, from z (not z_k).
+            self.lower_branch: StackedMLP | None = StackedMLP(
+                in_features, self._config["lower_hidden"], n_low,
+                heads=branches,
+                activation=activation, dropout=dropout, dtype=dtype, device=device,
+            )
+        else:
+            self.lower_branch = None
+        # eq. (9): w = softmax(theta); zeros give uniform weights.
+        self.theta = nn.Parameter(torch.zeros(heads, dtype=dtype, device=device))
+
+    # ----------------------------------------------------------------------------- properties
+    @property
+    def heads(self) -> int:
+        """Number of BarrierNet heads ``h``."""
+        return self.trunk.heads
+
+    @property
+    def weights(self) -> Tensor:
+        """``(h,)`` fusion weights ``softmax(theta)`` (eq. 9), differentiable."""
+        return torch.softmax(self.theta, dim=0)
+
+    @property
+    def certifiable(self) -> bool:
+        """Whether the architecture satisfies Theorem 3.1's shared cross connection."""
+        return self.lower_branch is None or self.lower == "shared"
+
+    def extra_repr(self) -> str:
+        return (
+            f"heads={self.heads}, in_features={self.in_features}, q={self.control_dim}, "
+            f"J={self.num_constraints}, M_low={self.num_lower}, lower={self.lower!r}, "
+            f"learn_H={self.learn_H}"
+        )
+
+    # -------------------------------------------------------------------------------- forward
+    def _penalty_map(self, raw: Tensor) -> Tensor:
+        if self.penalty == "sigmoid":
+            return self.penalty_scale * torch.sigmoid(raw)
+        return self.penalty_scale * nn.functional.softplus(raw)
+
+    def _check_inputs(self, x: Tensor, z: Tensor, z_lower: Tensor | None) -> int:
+        p = self.theta
+        for name, t in (("x", x), ("z", z), ("z_lower", z_lower)):
+            if t is None:
+                continue
+            if not isinstance(t, Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+            if t.dtype != p.dtype or t.device != p.device:
+                raise TypeError(
+                    f"{name} must have the model's dtype {p.dtype} and device {p.device}, got "
+                    f"dtype {t.dtype} on {t.device}"
+                )
+        n = self.hocbf.system.state_dim
+        if x.dim() != 2 or x.shape[-1] != n:
+            raise ValueError(f"x must have shape (B, {n}), got {tuple(x.shape)}")
+        batch = x.shape[0]
+        h, m = self.heads, self.in_features
+        if not (z.shape == (batch, m) or z.shape == (h, batch, m)):
+            raise ValueError(
+                f"z must have shape (B, {m}) or ({h}, B, {m}) with B={batch} from x, "
+                f"got {tuple(z.shape)}"
+            )
+        if z_lower is not None and z_lower.shape != (batch, m):
+            raise ValueError(
+                f"z_lower must have shape (B, {m}) with B={batch} from x, got "
+                f"{tuple(z_lower.shape)}"
+            )
+        return batch
+
+    def lower_penalties(self, z: Tensor) -> Tensor | None:
+        """Lower-order penalties ``p_1..p_{m-1}`` per constraint (eq. 8).
+
+        Args:
+            z: ``(B, in)`` observation (``(h, B, in)`` allowed for ``lower="per_head"``).
+
+        Returns:
+            ``(B, J, M_low)`` when shared (the mean over the stored branches' penalties,
+            see :func:`merge` with ``tie="mean"``), ``(h, B, J, M_low)`` per head, or
+            ``None`` without lower-order terms.
+        """
+        if self.lower_branch is None:
+            return None
+        if self.lower == "shared" and z.dim() != 2:
+            raise ValueError(
+                "the shared lower-order branch needs one observation (B, in) for all heads; "
+                f"got z of shape {tuple(z.shape)} -- pass z_lower=... with per-head z"
+            )
+        pen = self._penalty_map(self.lower_branch(z))  # (branches, B, J * M_low)
+        pen = pen.unflatten(-1, (self.num_constraints, self.num_lower))
+        if self.lower == "shared":
+            return pen.mean(dim=0)  # one branch, or tie="mean" of several (Algorithm 1)
+        return pen
+
+    def forward(
+        self,
+        x: Tensor,
+        z: Tensor,
+        *,
+        z_lower: Tensor | None = None,
+        return_info: bool = False,
+    ) -> Tensor | tuple[Tensor, ABNetInfo]:
+        """Fused safe control for a batch of states.
+
+        Args:
+            x: ``(B, n)`` true states, used by the HOCBF constraints.
+            z: ``(B, in)`` observation shared by all heads or ``(h, B, in)`` one per head
+                (attention on different features).
+            z_lower: ``(B, in)`` observation of the lower-order branch; defaults to ``z``.
+                Required when ``z`` is per head and the lower branch is shared.
+            return_info: also return an :class:`ABNetInfo`.
+
+        Returns:
+            ``u`` of shape ``(B, q)``, or ``(u, info)``.
+        """
+        self._check_inputs(x, z, z_lower)
+        q, nc = self.control_dim, self.num_constraints
+        out = self.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
+        u_ref = out[..., :q]
+        top = self._penalty_map(out[..., q:q + nc])  # eq. (8): p_{m,k} >= 0
+        if self.learn_H:
+            ltri = _tril_from_vector(out[..., q + nc:], q)
+            eye = torch.eye(q, dtype=out.dtype, device=out.device)
+            H = ltri @ ltri.transpose(-1, -2) + self.h_eps * eye
+            F = -(H @ u_ref.unsqueeze(-1)).squeeze(-1)  # reference control -H^{-1}F = u_ref
+        else:
+            H, F = None, -u_ref
+        lower = self.lower_penalties(z if z_lower is None else z_lower)
+        # One set of Lie-derivative terms for the batch serves every head (shared lower).
+        x_terms = x if lower is None or lower.dim() == 3 else x.expand(self.heads, -1, -1)
+        terms = self.hocbf.terms(x_terms, lower)
+        A, b = self.hocbf.rows(terms, top)  # b: (h, B, m), A broadcasts over heads
+        # eq. (7) for all heads and the whole batch in one solve.
+        u_heads, qp = solve_qp(
+            H, F, A, b, method=self.qp_method, on_infeasible=self.on_infeasible,
+            return_info=True,
+        )
+        w = self.weights
+        u = torch.einsum("h,hbq->bq", w, u_heads)  # eq. (9)
+        if not return_info:
+            return u
+        certified = self.certifiable and bool(torch.all(qp.feasible))
+        info = ABNetInfo(
+            u_heads=u_heads, u_ref=u_ref, top=top, lower=lower, weights=w, H=H, qp=qp,
+            certified=certified,
+        )
+        return u, info
+
+    # ------------------------------------------------------------------ fusion-weight helpers
+    def set_weights_from_losses(self, losses: Tensor | Sequence[float]) -> Tensor:
+        """Set the fusion weights from per-head test losses, eq. (10): ``w_k ∝ 1 / l_k``.
+
+        Sets ``theta = log(w)`` in place (softmax is shift-invariant, so this is eq. 10
+        exactly) and returns the new weights.
+
+        Args:
+            losses: ``(h,)`` positive, finite losses, one per head.
+
+        Returns:
+            ``(h,)`` the new weights (detached).
+        """
+        losses_t = torch.as_tensor(losses, dtype=self.theta.dtype, device=self.theta.device)
+        if losses_t.shape != (self.heads,):
+            raise ValueError(
+                f"losses must have shape ({self.heads},), one per head, got "
+                f"{tuple(losses_t.shape)}"
+            )
+        if not bool(torch.all(torch.isfinite(losses_t) & (losses_t > 0))):
+            raise ValueError(f"losses must be positive and finite, got {losses_t.tolist()}")
+        inv = 1.0 / losses_t
+        w = inv / inv.sum()  # eq. (10)
+        with torch.no_grad():
+            self.theta.copy_(torch.log(w))
+        return w.detach()
+
+    def add_heads(self, other: ABNet, *, tie: str | None = None) -> ABNet:
+        """Return ``merge(self, other, tie=tie)``: a NEW model; ``self`` is not modified."""
+        from ._merge import merge
+
+        return merge(self, other, tie=tie)
+
+    def _rebuild(self, heads: int, trunk: StackedMLP, lower_branch: StackedMLP | None,
+                 lower: str, theta: Tensor) -> ABNet:
+        """A new ABNet of this configuration around the given (already copied) parts."""
+        # The throw-away initialisation must not advance the caller's RNG.
+        with torch.random.fork_rng(devices=[]):
+            new = ABNet(
+                self.hocbf, self.in_features, heads=heads, lower=lower,
+                lower_branches=None if lower_branch is None else lower_branch.heads,
+                dtype=self.theta.dtype, device=self.theta.device, **self._config,
+            )
+        new.load_state_dict({
+            **{f"trunk.{k}": v for k, v in trunk.state_dict().items()},
+            **({} if lower_branch is None else
+               {f"lower_branch.{k}": v for k, v in lower_branch.state_dict().items()}),
+            "theta": theta.detach(),
+        })
+        new.train(self.training)
+        return new
+
+
+class BarrierNet(ABNet):
+    """A single BarrierNet head (Xiao et al.): an :class:`ABNet` with ``heads=1``.
+
+    Takes every keyword argument of :class:`ABNet` except ``heads`` and ``lower``. Several
+    independently trained BarrierNets can be fused into an ABNet with :func:`merge`
+    (Algorithm 1, scalable training).
+    """
+
+    def __init__(self, hocbf: Any, in_features: int, **kwargs: Any) -> None:
+        for name in ("heads", "lower"):
+            if name in kwargs:
+                raise TypeError(f"BarrierNet has one head and no '{name}' argument; use ABNet")
+        super().__init__(hocbf, in_features, heads=1, lower="shared", **kwargs)
+
+
+def _tril_from_vector(vec: Tensor, q: int) -> Tensor:
+    """``(..., q(q+1)/2)`` -> ``(..., q, q)`` lower-triangular, softplus on the diagonal."""
+    rows, cols = torch.tril_indices(q, q, device=vec.device)
+    flat = vec.new_zeros(*vec.shape[:-1], q * q).index_copy(-1, rows * q + cols, vec)
+    ltri = flat.unflatten(-1, (q, q))
+    diag = torch.diagonal(ltri, dim1=-2, dim2=-1)
+    # A positive diagonal keeps L nonsingular, so L L^T is positive definite on its own.
+    return ltri - torch.diag_embed(diag) + torch.diag_embed(nn.functional.softplus(diag))
