@@ -1,0 +1,9 @@
+"""Expert-trajectory datasets: container, normalisation, splits and the .mat loader."""
+
+from ._dataset import NormStats as NormStats
+from ._dataset import ReferenceTrajectory as ReferenceTrajectory
+from ._dataset import TrajectoryDataset as TrajectoryDataset
+from ._dataset import select_test_trajectory as select_test_trajectory
+from ._mat import load_mat as load_mat
+from ._split import split_every as split_every
+from ._split import split_trajectories as split_trajectories

@@ -1,0 +1,320 @@
+"""Labelled expert trajectories, their normalisation statistics and (de)serialisation."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["NormStats", "ReferenceTrajectory", "TrajectoryDataset", "select_test_trajectory"]
+
+_FORMAT = "abnet.TrajectoryDataset/1"
+
+
+@dataclass(frozen=True)
+class NormStats:
+    """Per-feature mean and standard deviation used to normalise model inputs.
+
+    The paper normalises the model input by the training set's mean and std (Appendix B.1);
+    compute these once on the training split and apply them to every split and at test time.
+
+    Attributes:
+        mean: (d,) feature means.
+        std: (d,) feature standard deviations (population, ddof = 0, like ``numpy.std``);
+            features with zero spread get std 1 so that they are only centred.
+    """
+
+    mean: Tensor
+    std: Tensor
+
+    @classmethod
+    def from_inputs(cls, inputs: Tensor) -> NormStats:
+        """Statistics of inputs (N, d) over the rows."""
+        if not isinstance(inputs, Tensor) or inputs.ndim != 2 or inputs.shape[0] < 1:
+            raise ValueError(
+                "inputs must be a tensor of shape (N, d) with N >= 1, received "
+                f"{tuple(inputs.shape) if isinstance(inputs, Tensor) else type(inputs).__name__}"
+            )
+        mean = inputs.mean(0)
+        std = inputs.std(0, correction=0)
+        std = torch.where(std > 0, std, torch.ones_like(std))
+        return cls(mean=mean, std=std)
+
+    def normalize(self, z: Tensor) -> Tensor:
+        """(z - mean) / std; z (..., d) -> (..., d)."""
+        return (z - self.mean.to(z)) / self.std.to(z)
+
+    def denormalize(self, z: Tensor) -> Tensor:
+        """Inverse of :meth:`normalize`; z (..., d) -> (..., d)."""
+        return z * self.std.to(z) + self.mean.to(z)
+
+
+@dataclass(frozen=True)
+class ReferenceTrajectory:
+    """One expert trajectory used as the reference of a closed-loop test.
+
+    Attributes:
+        trajectory_id: its id in the dataset.
+        x0: start state (n,).
+        goal: its goal (goal_dim,), e.g. ``dst`` of the 2D robot.
+        states: expert states (T, n).
+        inputs: model inputs (T, d_in).
+        labels: expert controls (T, q), the labels the closed-loop controls are compared with.
+    """
+
+    trajectory_id: int
+    x0: Tensor
+    goal: Tensor
+    states: Tensor
+    inputs: Tensor
+    labels: Tensor
+
+
+def _as_2d(name: str, value: object, rows: int | None) -> Tensor:
+    if not isinstance(value, Tensor) or not value.is_floating_point() or value.ndim != 2:
+        raise ValueError(
+            f"{name} must be a floating-point tensor of shape (N, d), received "
+            f"{tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__}"
+        )
+    if rows is not None and value.shape[0] != rows:
+        raise ValueError(f"{name} must have {rows} rows (like inputs), received {value.shape[0]}")
+    return value
+
+
+@dataclass(frozen=True)
+class TrajectoryDataset:
+    """Rows of expert trajectories stacked one after another.
+
+    Attributes:
+        inputs: model inputs z, (N, d_in) (e.g. robot: px, py, θ, v, dst).
+        labels: expert controls u, (N, q).
+        states: simulator states x, (N, n), the state the HOCBF layer of a model uses.
+        trajectory_ids: (N,) int64 id of the trajectory of each row.
+        time_index: (N,) int64 step of each row within its trajectory.
+        metadata: JSON-serialisable dict; always holds ``"env"`` (env name) and
+            ``"goal_columns"`` (which input columns hold the goal), plus e.g. the env
+            settings, the expert settings and the source.
+        stats: normalisation statistics to use with this data (set by :meth:`with_stats`,
+            e.g. the training split's on the validation split); ``None`` until set.
+    """
+
+    inputs: Tensor
+    labels: Tensor
+    states: Tensor
+    trajectory_ids: Tensor
+    time_index: Tensor
+    metadata: dict[str, Any] = field(default_factory=dict)
+    stats: NormStats | None = None
+
+    def __post_init__(self) -> None:
+        n = _as_2d("inputs", self.inputs, None).shape[0]
+        _as_2d("labels", self.labels, n)
+        _as_2d("states", self.states, n)
+        for name in ("trajectory_ids", "time_index"):
+            v = getattr(self, name)
+            if not isinstance(v, Tensor) or v.dtype != torch.int64 or tuple(v.shape) != (n,):
+                raise ValueError(
+                    f"{name} must be an int64 tensor of shape ({n},), received "
+                    f"{(v.dtype, tuple(v.shape)) if isinstance(v, Tensor) else type(v).__name__}"
+                )
+        if not isinstance(self.metadata, dict) or "env" not in self.metadata:
+            raise ValueError(
+                f"metadata must be a dict with an 'env' entry, received {self.metadata!r}"
+            )
+        cols = self.metadata.get("goal_columns", [])
+        if any(not 0 <= int(c) < self.inputs.shape[1] for c in cols):
+            raise ValueError(
+                f"metadata['goal_columns'] {cols} out of range for {self.inputs.shape[1]} inputs"
+            )
+
+    # ------------------------------------------------------------------ views
+    def __len__(self) -> int:
+        return self.inputs.shape[0]
+
+    @property
+    def env(self) -> str:
+        """Name of the env the data belongs to."""
+        return str(self.metadata["env"])
+
+    @property
+    def goals(self) -> Tensor:
+        """The goal part of every input row, (N, goal_dim)."""
+        return self.inputs[:, list(self.metadata.get("goal_columns", []))]
+
+    @property
+    def trajectories(self) -> Tensor:
+        """Sorted unique trajectory ids, (K,)."""
+        return torch.unique(self.trajectory_ids)
+
+    @property
+    def num_trajectories(self) -> int:
+        """K, the number of trajectories."""
+        return int(self.trajectories.numel())
+
+    def select(self, rows: Tensor) -> TrajectoryDataset:
+        """A dataset of the given rows (bool mask (N,) or int64 indices), same metadata/stats."""
+        return TrajectoryDataset(
+            inputs=self.inputs[rows],
+            labels=self.labels[rows],
+            states=self.states[rows],
+            trajectory_ids=self.trajectory_ids[rows],
+            time_index=self.time_index[rows],
+            metadata=dict(self.metadata),
+            stats=self.stats,
+        )
+
+    def trajectory(self, trajectory_id: int) -> TrajectoryDataset:
+        """The rows of one trajectory in time order."""
+        mask = self.trajectory_ids == int(trajectory_id)
+        if not bool(mask.any()):
+            raise ValueError(
+                f"trajectory_id {trajectory_id} not in the dataset (ids "
+                f"{int(self.trajectories.min())}..{int(self.trajectories.max())})"
+            )
+        rows = torch.nonzero(mask).squeeze(-1)
+        return self.select(rows[torch.argsort(self.time_index[rows])])
+
+    def input_stats(self) -> NormStats:
+        """Mean/std of this dataset's inputs (call it on the training split)."""
+        return NormStats.from_inputs(self.inputs)
+
+    def with_stats(self, stats: NormStats | None = None) -> TrajectoryDataset:
+        """A copy carrying ``stats`` (default: this dataset's own input statistics)."""
+        stats = self.input_stats() if stats is None else stats
+        if not isinstance(stats, NormStats) or stats.mean.shape != (self.inputs.shape[1],):
+            raise ValueError(
+                f"stats must be NormStats over {self.inputs.shape[1]} input features, "
+                f"received {stats!r}"
+            )
+        return TrajectoryDataset(
+            self.inputs,
+            self.labels,
+            self.states,
+            self.trajectory_ids,
+            self.time_index,
+            dict(self.metadata),
+            stats,
+        )
+
+    def normalized_inputs(self) -> Tensor:
+        """Inputs normalised by :attr:`stats` (which must be set), (N, d_in)."""
+        if self.stats is None:
+            raise ValueError("stats is None: call with_stats(train.input_stats()) first")
+        return self.stats.normalize(self.inputs)
+
+    # ------------------------------------------------------------- persistence
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the dataset to a ``.npz`` file atomically (temp file, then ``os.replace``).
+
+        Args:
+            path: destination; ``.npz`` is appended when missing.
+
+        Returns:
+            The path written.
+        """
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_name(path.name + ".npz")
+        try:
+            meta = json.dumps(self.metadata)
+        except TypeError as err:
+            raise ValueError(f"metadata must be JSON-serialisable: {err}") from err
+        arrays = {
+            "format": np.array(_FORMAT),
+            "metadata": np.array(meta),
+            "inputs": self.inputs.detach().cpu().numpy(),
+            "labels": self.labels.detach().cpu().numpy(),
+            "states": self.states.detach().cpu().numpy(),
+            "trajectory_ids": self.trajectory_ids.cpu().numpy(),
+            "time_index": self.time_index.cpu().numpy(),
+        }
+        if self.stats is not None:
+            arrays["stats_mean"] = self.stats.mean.detach().cpu().numpy()
+            arrays["stats_std"] = self.stats.std.detach().cpu().numpy()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> TrajectoryDataset:
+        """Read a dataset written by :meth:`save`."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no dataset file at {str(path)!r}")
+        with np.load(path, allow_pickle=False) as z:
+            if "format" not in z.files or str(z["format"]) != _FORMAT:
+                raise ValueError(
+                    f"{str(path)!r} is not a TrajectoryDataset file (expected format "
+                    f"{_FORMAT!r}, found {str(z['format']) if 'format' in z.files else None!r})"
+                )
+            stats = None
+            if "stats_mean" in z.files:
+                stats = NormStats(
+                    torch.from_numpy(z["stats_mean"]), torch.from_numpy(z["stats_std"])
+                )
+            return cls(
+                inputs=torch.from_numpy(z["inputs"]),
+                labels=torch.from_numpy(z["labels"]),
+                states=torch.from_numpy(z["states"]),
+                trajectory_ids=torch.from_numpy(z["trajectory_ids"]).long(),
+                time_index=torch.from_numpy(z["time_index"]).long(),
+                metadata=json.loads(str(z["metadata"])),
+                stats=stats,
+            )
+
+
+def select_test_trajectory(dataset: TrajectoryDataset, goal: object = None) -> ReferenceTrajectory:
+    """Pick the reference trajectory of a closed-loop test.
+
+    The authors evaluate a model from the standard initial state toward one destination and
+    compare its controls with that trajectory's labels step by step. This returns the
+    trajectory whose goal is nearest to ``goal`` (ties: the lowest id).
+
+    Args:
+        dataset: expert trajectories (``metadata["goal_columns"]`` must name the goal inputs).
+        goal: requested goal, a float or (goal_dim,) sequence/tensor; default the mean goal
+            of the dataset (for the 2D robot: dst ≈ 0, the head-on case).
+
+    Returns:
+        A :class:`ReferenceTrajectory`.
+    """
+    cols = list(dataset.metadata.get("goal_columns", []))
+    if not cols:
+        raise ValueError("dataset.metadata['goal_columns'] is empty: the goal inputs are unknown")
+    first = dataset.select(dataset.time_index == dataset.time_index.min())
+    goals = first.goals
+    if goal is None:
+        target = goals.mean(0)
+    else:
+        target = torch.as_tensor(goal, dtype=goals.dtype).reshape(-1)
+        if target.shape[0] != len(cols):
+            raise ValueError(
+                f"goal must have {len(cols)} entries (goal columns {cols}), received "
+                f"{target.shape[0]}"
+            )
+    dist = torch.linalg.vector_norm(goals - target, dim=-1)
+    best = int(first.trajectory_ids[int(torch.argmin(dist))])
+    traj = dataset.trajectory(best)
+    return ReferenceTrajectory(
+        trajectory_id=best,
+        x0=traj.states[0],
+        goal=traj.goals[0],
+        states=traj.states,
+        inputs=traj.inputs,
+        labels=traj.labels,
+    )

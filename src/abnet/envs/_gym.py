@@ -1,0 +1,182 @@
+"""Gymnasium wrappers of the batched simulators (one run per Gymnasium env)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ._base import BatchedEnv
+from .manipulator import Manipulator
+from .robot2d import Robot2D
+
+__all__ = ["GymEnv", "ManipulatorGymEnv", "Robot2DGymEnv"]
+
+
+class GymEnv(gym.Env):
+    """A :class:`gymnasium.Env` around one run of a :class:`~abnet.envs.BatchedEnv`.
+
+    ``reset`` draws a goal from the env's goal range (or takes ``options={"goal": ...}``) and
+    a start state; observations are the model inputs of :meth:`BatchedEnv.observation` as
+    float64 arrays. Actions are clipped to the env's control box. The reward is the decrease
+    of the goal distance during the step. An episode terminates when a safety constraint is
+    violated at a sub-step (``min_barrier < 0``) or the goal is within ``goal_tolerance``, and
+    is truncated after ``max_episode_steps``. ``info`` holds ``"barrier"`` (J,) at the new
+    state, ``"min_barrier"`` (J,) over the sub-steps, ``"state"`` (n,), ``"goal"`` and
+    ``"goal_distance"``.
+
+    Args:
+        env: the batched simulator (its dtype is used for the internal state).
+        max_episode_steps: truncation horizon.
+        substeps: RK4 sub-steps per ``dt`` (see :meth:`BatchedEnv.step`).
+        goal_tolerance: distance at which the goal counts as reached.
+        random_start: draw start states with the reset generator (environments whose
+            :meth:`~BatchedEnv.initial_state` supports it); otherwise the standard start.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(
+        self,
+        env: BatchedEnv,
+        *,
+        max_episode_steps: int = 200,
+        substeps: int = 1,
+        goal_tolerance: float = 0.5,
+        random_start: bool = False,
+    ) -> None:
+        if not isinstance(env, BatchedEnv):
+            raise TypeError(f"env must be a BatchedEnv, received {type(env).__name__}")
+        if (
+            isinstance(max_episode_steps, bool)
+            or not isinstance(max_episode_steps, int)
+            or (max_episode_steps < 1)
+        ):
+            raise ValueError(
+                f"max_episode_steps must be a positive int, received {max_episode_steps!r}"
+            )
+        if not goal_tolerance > 0:
+            raise ValueError(f"goal_tolerance must be positive, received {goal_tolerance!r}")
+        self.env = env
+        self.max_episode_steps = max_episode_steps
+        self.substeps = substeps
+        self.goal_tolerance = float(goal_tolerance)
+        self.random_start = bool(random_start)
+        lo, hi = (b.cpu().numpy().astype(np.float64) for b in env.control_bounds)
+        self.action_space = gym.spaces.Box(low=lo, high=hi, dtype=np.float64)
+        self.observation_space = gym.spaces.Box(
+            low=-np.inf, high=np.inf, shape=(env.obs_dim,), dtype=np.float64
+        )
+        self._x: torch.Tensor | None = None
+        self._goal: torch.Tensor | None = None
+        self._t = 0
+
+    def _torch_generator(self) -> torch.Generator:
+        seed = int(self.np_random.integers(0, 2**63 - 1))
+        return torch.Generator().manual_seed(seed)
+
+    def _obs(self) -> np.ndarray:
+        z = self.env.observation(self._x, self._goal)[0]
+        return z.detach().cpu().numpy().astype(np.float64, copy=True)
+
+    def _info(self, barrier: torch.Tensor, low: torch.Tensor) -> dict[str, Any]:
+        return {
+            "barrier": barrier[0].cpu().numpy().copy(),
+            "min_barrier": low[0].cpu().numpy().copy(),
+            "state": self._x[0].cpu().numpy().copy(),
+            "goal": self._goal[0].cpu().numpy().copy(),
+            "goal_distance": float(self.env.goal_distance(self._x, self._goal)[0]),
+        }
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode; ``options`` may hold ``"goal"`` (goal_dim,) to fix the goal."""
+        super().reset(seed=seed)
+        gen = self._torch_generator()
+        env = self.env
+        goal = None if options is None else options.get("goal")
+        if goal is None:
+            self._goal = env.sample_goals(1, generator=gen)
+        else:
+            g = torch.as_tensor(np.asarray(goal, dtype=np.float64), device=env.device)
+            self._goal = env.check_goal(g.to(env.dtype).reshape(1, -1), "options['goal']")
+        self._x = env.initial_state(1, generator=gen if self.random_start else None)
+        self._t = 0
+        b = env.barrier(self._x)
+        return self._obs(), self._info(b, b)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply one (clipped) action for ``dt``; returns the Gymnasium 5-tuple."""
+        if self._x is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != self.action_space.shape:
+            raise ValueError(
+                f"action must have shape {self.action_space.shape}, received {a.shape}"
+            )
+        a = np.clip(a, self.action_space.low, self.action_space.high)
+        u = torch.as_tensor(a, dtype=self.env.dtype, device=self.env.device).unsqueeze(0)
+        before = float(self.env.goal_distance(self._x, self._goal)[0])
+        self._x, info = self.env.step(self._x, u, substeps=self.substeps)
+        self._t += 1
+        out = self._info(info.barrier, info.min_barrier)
+        unsafe = bool((info.min_barrier < 0).any())
+        reached = out["goal_distance"] <= self.goal_tolerance
+        out["collision"] = unsafe
+        out["goal_reached"] = reached
+        reward = before - out["goal_distance"]
+        truncated = self._t >= self.max_episode_steps and not (unsafe or reached)
+        return self._obs(), float(reward), unsafe or reached, truncated, out
+
+
+class Robot2DGymEnv(GymEnv):
+    """:class:`GymEnv` of :class:`~abnet.envs.Robot2D`; keyword arguments go to Robot2D.
+
+    Example:
+        >>> env = Robot2DGymEnv()
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, info["barrier"].shape
+        ((5,), (1,))
+    """
+
+    def __init__(
+        self,
+        *,
+        max_episode_steps: int = 200,
+        substeps: int = 1,
+        goal_tolerance: float = 0.5,
+        **robot_kwargs: Any,
+    ) -> None:
+        super().__init__(
+            Robot2D(**robot_kwargs),
+            max_episode_steps=max_episode_steps,
+            substeps=substeps,
+            goal_tolerance=goal_tolerance,
+        )
+
+
+class ManipulatorGymEnv(GymEnv):
+    """:class:`GymEnv` of :class:`~abnet.envs.Manipulator` with random start states.
+
+    Keyword arguments other than the :class:`GymEnv` ones go to Manipulator.
+    """
+
+    def __init__(
+        self,
+        *,
+        max_episode_steps: int = 400,
+        substeps: int = 1,
+        goal_tolerance: float = 0.2,
+        random_start: bool = True,
+        **manipulator_kwargs: Any,
+    ) -> None:
+        super().__init__(
+            Manipulator(**manipulator_kwargs),
+            max_episode_steps=max_episode_steps,
+            substeps=substeps,
+            goal_tolerance=goal_tolerance,
+            random_start=random_start,
+        )

@@ -1,0 +1,260 @@
+"""Safe two-link planar manipulation (paper Sec. 4.2 and Appendix B.2).
+
+State ``x = (θ1, ω1, θ2, ω2)`` with absolute link angles θ1, θ2 (both measured from the x
+axis, as in the paper's end-effector formula) and controls ``u = (u1, u2)``, the joint angular
+accelerations, eq. (robot_mani): θ̇1 = ω1, ω̇1 = u1, θ̇2 = ω2, ω̇2 = u2. The end effector is at
+p(x) = (l1 cos θ1 + l2 cos θ2, l1 sin θ1 + l2 sin θ2) and each circular obstacle j gives
+b_j(x) = |p(x) - c_j|² - R_j² >= 0 (relative degree 2). The goal is an end-effector target
+(goal_x, goal_y) and the model input is (θ1, ω1, θ2, ω2, goal_x, goal_y).
+
+Defaults (the paper gives no numbers): l1 = l2 = 3 and one obstacle at (0, 7) with R = 4, which
+covers the top of the reachable disk (|p| <= 6) for y > 3. Runs start at rest with the end
+effector on the right, in the box x ∈ [3.5, 5], y ∈ [0.5, 2], and goals lie on the left, in
+x ∈ [-5, -3.5], y ∈ [0.5, 2]; a goal-reaching joint-space motion sweeps θ1 through π/2,
+i.e. over the top, so the obstacle is in the way of every run and the safe motion slides the
+end effector under it. (With y up to 2.5 a few runs toward the top-left corner end in the
+usual CBF-QP deadlock against the obstacle; l1 = l2 makes the two elbow branches mirror
+images, θ1 <-> θ2, with identical end-effector motion.)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ..cbf import SafetyConstraint
+from ._base import BatchedEnv
+from .robot2d import _obstacle_table
+
+__all__ = ["Manipulator"]
+
+
+def _box(value: object, name: str) -> tuple[tuple[float, float], tuple[float, float]]:
+    try:
+        (x0, x1), (y0, y1) = ((float(a), float(b)) for a, b in value)  # type: ignore[union-attr]
+    except (TypeError, ValueError) as err:
+        raise TypeError(
+            f"{name} must be ((x_low, x_high), (y_low, y_high)), received {value!r}"
+        ) from err
+    if not (x0 <= x1 and y0 <= y1):
+        raise ValueError(f"{name} must have low <= high on both axes, received {value!r}")
+    return (x0, x1), (y0, y1)
+
+
+class Manipulator(BatchedEnv):
+    """Batched two-link planar manipulator with circular obstacles (Appendix B.2).
+
+    Args:
+        l1: length of the first link.
+        l2: length of the second link.
+        obstacles: (x, y, R) of each circular obstacle; default (0, 7, 4).
+        start_box: ((x_low, x_high), (y_low, y_high)) of the end-effector start positions.
+        goal_box: ((x_low, x_high), (y_low, y_high)) of the end-effector goals.
+        elbow: +1 or -1, the inverse-kinematics branch (sign of θ2 - θ1) used for starts and
+            by the nominal controller of the expert.
+        u_max: symmetric bounds (|u1|, |u2|) of the Gymnasium action box.
+        dt: sampling time [s].
+        dtype: dtype of created tensors (float64 by default).
+        device: device of created tensors.
+
+    Example:
+        >>> env = Manipulator()
+        >>> x = env.initial_state(2)
+        >>> [round(v, 9) for v in env.end_effector(x)[0].tolist()]  # centre of the start box
+        [4.25, 1.25]
+    """
+
+    name = "manipulator"
+    state_dim = 4
+    control_dim = 2
+    goal_dim = 2
+    obs_dim = 6
+
+    def __init__(
+        self,
+        *,
+        l1: float = 3.0,
+        l2: float = 3.0,
+        obstacles: Sequence[Sequence[float]] = ((0.0, 7.0, 4.0),),
+        start_box: Sequence[Sequence[float]] = ((3.5, 5.0), (0.5, 2.0)),
+        goal_box: Sequence[Sequence[float]] = ((-5.0, -3.5), (0.5, 2.0)),
+        elbow: int = 1,
+        u_max: tuple[float, float] = (3.0, 3.0),
+        dt: float = 0.1,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if not (float(l1) > 0 and float(l2) > 0):
+            raise ValueError(f"l1 and l2 must be positive, received l1={l1!r}, l2={l2!r}")
+        if elbow not in (1, -1):
+            raise ValueError(f"elbow must be 1 or -1, received {elbow!r}")
+        if len(u_max) != 2 or any(not float(b) > 0 for b in u_max):
+            raise ValueError(f"u_max must be two positive floats, received {u_max!r}")
+        self.l1, self.l2 = float(l1), float(l2)
+        self.obstacles = _obstacle_table(obstacles)
+        self.start_box = _box(start_box, "start_box")
+        self.goal_box = _box(goal_box, "goal_box")
+        for name, box in (("start_box", self.start_box), ("goal_box", self.goal_box)):
+            self._check_reachable(box, name)
+        self.elbow = int(elbow)
+        self.u_max = (float(u_max[0]), float(u_max[1]))
+        super().__init__(dt=dt, dtype=dtype, device=device)
+        self._centres = self._tensor([o[:2] for o in self.obstacles])
+        self._radii = self._tensor([o[2] for o in self.obstacles])
+        self._constraints = [
+            SafetyConstraint(self._single(j), relative_degree=2, name=f"obstacle{j}")
+            for j in range(len(self.obstacles))
+        ]
+
+    def _check_reachable(self, box: tuple[tuple[float, float], ...], name: str) -> None:
+        (x0, x1), (y0, y1) = box
+        far = max(math.hypot(x, y) for x in (x0, x1) for y in (y0, y1))
+        near_x = 0.0 if x0 <= 0 <= x1 else min(abs(x0), abs(x1))
+        near_y = 0.0 if y0 <= 0 <= y1 else min(abs(y0), abs(y1))
+        near = math.hypot(near_x, near_y)
+        if far > self.l1 + self.l2 or near < abs(self.l1 - self.l2):
+            raise ValueError(
+                f"{name} {box} is not inside the reachable annulus "
+                f"{abs(self.l1 - self.l2)} <= |p| <= {self.l1 + self.l2}"
+            )
+
+    def __repr__(self) -> str:
+        return (
+            f"Manipulator(l1={self.l1}, l2={self.l2}, obstacles={self.obstacles}, "
+            f"start_box={self.start_box}, goal_box={self.goal_box}, elbow={self.elbow}, "
+            f"dt={self.dt})"
+        )
+
+    def settings(self) -> dict[str, object]:
+        """The constructor arguments as plain Python values (for dataset metadata)."""
+        return {
+            "l1": self.l1,
+            "l2": self.l2,
+            "obstacles": [list(o) for o in self.obstacles],
+            "start_box": [list(b) for b in self.start_box],
+            "goal_box": [list(b) for b in self.goal_box],
+            "elbow": self.elbow,
+            "u_max": list(self.u_max),
+            "dt": self.dt,
+        }
+
+    # --------------------------------------------------------------------- model
+    def drift(self, x: Tensor) -> Tensor:
+        """f(x) = (ω1, 0, ω2, 0); x (..., 4) -> (..., 4)."""
+        zero = torch.zeros_like(x[..., 1])
+        return torch.stack([x[..., 1], zero, x[..., 3], zero], dim=-1)
+
+    def input_matrix(self, x: Tensor) -> Tensor:
+        """g(x): u1 drives ω1, u2 drives ω2; x (..., 4) -> (..., 4, 2)."""
+        g = torch.zeros(4, 2, dtype=x.dtype, device=x.device)
+        g[1, 0] = 1.0
+        g[3, 1] = 1.0
+        return g.expand(*x.shape[:-1], 4, 2)
+
+    def end_effector(self, x: Tensor) -> Tensor:
+        """End-effector position p(x); x (..., 4) -> (..., 2)."""
+        x = self.check_state(x)
+        t1, t2 = x[..., 0], x[..., 2]
+        px = self.l1 * torch.cos(t1) + self.l2 * torch.cos(t2)
+        py = self.l1 * torch.sin(t1) + self.l2 * torch.sin(t2)
+        return torch.stack([px, py], dim=-1)
+
+    def inverse_kinematics(self, p: Tensor, elbow: int | None = None) -> Tensor:
+        """Absolute joint angles (θ1, θ2) that put the end effector at p.
+
+        Args:
+            p: targets (..., 2); points outside the reachable annulus are projected onto it.
+            elbow: branch, sign of θ2 - θ1 (default the env's ``elbow``).
+
+        Returns:
+            Angles (..., 2); θ1 in (-2π, 2π), θ2 = θ1 + q with q in [-π, π].
+        """
+        elbow = self.elbow if elbow is None else elbow
+        if elbow not in (1, -1):
+            raise ValueError(f"elbow must be 1 or -1, received {elbow!r}")
+        p = self._check(p, 2, "p", "a 2D point")
+        l1, l2 = self.l1, self.l2
+        r2 = (p * p).sum(-1)
+        c = ((r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)).clamp(-1.0, 1.0)
+        q = elbow * torch.acos(c)
+        t1 = torch.atan2(p[..., 1], p[..., 0]) - torch.atan2(
+            l2 * torch.sin(q), l1 + l2 * torch.cos(q)
+        )
+        return torch.stack([t1, t1 + q], dim=-1)
+
+    def barrier(self, x: Tensor) -> Tensor:
+        """b_j = |p(x) - c_j|² - R_j² for every obstacle; x (..., 4) -> (..., J)."""
+        d = self.end_effector(x)[..., None, :] - self._centres.to(x.dtype)
+        return (d * d).sum(-1) - self._radii.to(x.dtype) ** 2
+
+    def _single(self, j: int):
+        cx, cy, r = self.obstacles[j]
+        l1, l2 = self.l1, self.l2
+
+        def b(x: Tensor) -> Tensor:
+            px = l1 * torch.cos(x[..., 0]) + l2 * torch.cos(x[..., 2])
+            py = l1 * torch.sin(x[..., 0]) + l2 * torch.sin(x[..., 2])
+            return (px - cx) ** 2 + (py - cy) ** 2 - r * r
+
+        return b
+
+    @property
+    def constraints(self) -> list[SafetyConstraint]:
+        """One relative-degree-2 :class:`~abnet.cbf.SafetyConstraint` per obstacle."""
+        return list(self._constraints)
+
+    def _control_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return (-self.u_max[0], -self.u_max[1]), self.u_max
+
+    # ---------------------------------------------------------------------- task
+    def observation(self, x: Tensor, goal: Tensor) -> Tensor:
+        """Model input (θ1, ω1, θ2, ω2, goal_x, goal_y); -> (..., 6)."""
+        x = self.check_state(x)
+        goal = self.check_goal(goal)
+        batch = torch.broadcast_shapes(x.shape[:-1], goal.shape[:-1])
+        return torch.cat([x.expand(*batch, 4), goal.to(x.dtype).expand(*batch, 2)], dim=-1)
+
+    def goal_distance(self, x: Tensor, goal: Tensor) -> Tensor:
+        """Distance of the end effector to the goal; -> (...)."""
+        goal = self.check_goal(goal)
+        return torch.linalg.vector_norm(self.end_effector(x) - goal.to(x.dtype), dim=-1)
+
+    def _uniform_in(self, box, n: int, generator: torch.Generator | None) -> Tensor:
+        lo = self._tensor([box[0][0], box[1][0]])
+        hi = self._tensor([box[0][1], box[1][1]])
+        r = torch.rand(n, 2, generator=generator, dtype=self.dtype).to(self.device)
+        return lo + (hi - lo) * r
+
+    def initial_state(self, n: int = 1, *, generator: torch.Generator | None = None) -> Tensor:
+        """Start states at rest, (n, 4).
+
+        Without a generator every run starts with the end effector at the centre of
+        ``start_box``; with one, each start point is drawn uniformly from the box.
+        """
+        n = self._check_count(n)
+        if generator is None:
+            (x0, x1), (y0, y1) = self.start_box
+            p = self._tensor([[(x0 + x1) / 2, (y0 + y1) / 2]]).expand(n, 2)
+        else:
+            p = self._uniform_in(self.start_box, n, generator)
+        angles = self.inverse_kinematics(p)
+        zero = torch.zeros_like(angles[..., 0])
+        return torch.stack([angles[..., 0], zero, angles[..., 1], zero], dim=-1)
+
+    def sample_goals(self, n: int, *, generator: torch.Generator | None = None) -> Tensor:
+        """End-effector goals drawn uniformly from ``goal_box``, (n, 2)."""
+        n = self._check_count(n)
+        return self._uniform_in(self.goal_box, n, generator)
+
+    def goal_grid(self, n: int) -> Tensor:
+        """N goals on a row-major k x k grid of ``goal_box`` (k = ceil(sqrt(n))), (n, 2)."""
+        n = self._check_count(n)
+        k = math.ceil(math.sqrt(n))
+        (x0, x1), (y0, y1) = self.goal_box
+        gx = torch.linspace(x0, x1, k, dtype=self.dtype, device=self.device)
+        gy = torch.linspace(y0, y1, k, dtype=self.dtype, device=self.device)
+        grid = torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1).reshape(-1, 2)
+        return grid[:n]

@@ -1,0 +1,397 @@
+"""HOCBF-QP expert: a nominal goal-reaching controller filtered by the HOCBF QP.
+
+The paper's labels for the 2D robot and the manipulator "are obtained via solving HOCBF-based
+QPs" (Appendix B.1-B.2): at every state the expert solves
+
+    u* = argmin_u ½ (u - u_ref)ᵀ W (u - u_ref)
+         s.t. L_f ψ_{m-1} + L_g ψ_{m-1} u + p_m α_m(ψ_{m-1}) >= 0 for every obstacle (eq. 8),
+
+with fixed penalties p_1..p_m and u_ref from a nominal controller. The HOCBF rows are built by
+:class:`abnet.cbf.HOCBF` from the env's system and constraints, and all trajectories of a
+dataset are simulated and solved as one batch with :func:`abnet.qp.solve_qp`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+from ..cbf import HOCBF
+from ..data import TrajectoryDataset
+from ..envs import BatchedEnv, Manipulator, Robot2D
+from ..qp import solve_qp
+
+__all__ = [
+    "CBFQPExpert",
+    "ExpertInfo",
+    "ExpertRollout",
+    "JointGoalController",
+    "UnicycleGoalController",
+    "generate_dataset",
+]
+
+Nominal = Callable[[BatchedEnv, Tensor, Tensor], Tensor]
+
+# env name -> (trajectories, steps per trajectory), Appendix B.1 / B.2
+DEFAULT_SIZES = {"robot2d": (100, 137), "manipulator": (1000, 350)}
+
+
+@dataclass(frozen=True)
+class UnicycleGoalController:
+    """Nominal controller of the 2D robot: heading and speed P-control toward the destination.
+
+    u1 = k_heading · wrap(atan2(y_g - py, x_a - px) - θ) with the aim point
+    x_a = max(goal_x, px + lookahead), and u2 = k_speed · (cruise_speed - v). The robot
+    cruises at 5 m/s (the speed the authors' trajectories settle at) toward the destination
+    (goal_x, y_ref + dst) and, once there, keeps following the line y = y_ref + dst, so the
+    labels have no singularity at the goal.
+
+    The authors' labels are of a richer kind (fitted on their data): off the obstacle their
+    u2 obeys u2_k = 0.8 u2_{k-1} + 0.1 (5 - v_k) (a second-order speed law with memory) and
+    their u1 is rate limited (|Δu1| <= 0.1 π/9 per step), so their labels depend on the
+    previous control, not on the model input alone. This controller is static, so its
+    labels are a function of (px, py, θ, v, dst), which a BarrierNet can represent.
+
+    With a single obstacle centred on the start line and dst exactly 0, the filtered
+    controller decelerates and stops in front of the obstacle (the usual CBF-QP deadlock: L_g
+    of the steering vanishes by symmetry); any offset breaks the tie (the authors' grid
+    avoids 0 with dst = -10.01 + 0.2 k).
+    """
+
+    k_heading: float = 1.0
+    k_speed: float = 0.5
+    cruise_speed: float = 5.0
+    lookahead: float = 10.0
+
+    def __call__(self, env: BatchedEnv, x: Tensor, goal: Tensor) -> Tensor:
+        """u_ref (..., 2) at states x (..., 4) for goals dst (..., 1)."""
+        if not isinstance(env, Robot2D):
+            raise TypeError(f"UnicycleGoalController needs a Robot2D env, received {env!r}")
+        target = env.goal_point(goal).to(x.dtype)
+        aim_x = torch.maximum(target[..., 0], x[..., 0] + self.lookahead)
+        bearing = torch.atan2(target[..., 1] - x[..., 1], aim_x - x[..., 0])
+        err = torch.atan2(torch.sin(bearing - x[..., 2]), torch.cos(bearing - x[..., 2]))
+        return torch.stack(
+            [self.k_heading * err, self.k_speed * (self.cruise_speed - x[..., 3])], dim=-1
+        )
+
+
+@dataclass(frozen=True)
+class JointGoalController:
+    """Nominal controller of the manipulator: joint-space PD toward the inverse kinematics.
+
+    u = k_p (θ* - θ) - k_d ω with θ* = ``env.inverse_kinematics(goal)`` (the env's elbow
+    branch); k_p = 0.25, k_d = 1 is critically damped with natural frequency 0.5 rad/s.
+    """
+
+    k_p: float = 0.25
+    k_d: float = 1.0
+
+    def __call__(self, env: BatchedEnv, x: Tensor, goal: Tensor) -> Tensor:
+        """u_ref (..., 2) at states x (..., 4) for end-effector goals (..., 2)."""
+        if not isinstance(env, Manipulator):
+            raise TypeError(f"JointGoalController needs a Manipulator env, received {env!r}")
+        target = env.inverse_kinematics(goal.to(x.dtype))
+        angles = x[..., [0, 2]]
+        rates = x[..., [1, 3]]
+        return self.k_p * (target - angles) - self.k_d * rates
+
+
+# env name -> (nominal controller, penalties p_1, p_2 of the relative-degree-2 HOCBF)
+_DEFAULTS: dict[str, tuple[Nominal, tuple[float, ...]]] = {
+    "robot2d": (UnicycleGoalController(), (1.0, 1.0)),
+    "manipulator": (JointGoalController(), (1.0, 1.0)),
+}
+
+
+@dataclass(frozen=True)
+class ExpertInfo:
+    """Diagnostics of one batched expert solve.
+
+    Attributes:
+        u_ref: nominal controls (..., q).
+        margin: HOCBF margins L_f ψ + L_g ψ u* + p_m α (..., J); >= 0 where eq. (8) holds.
+        active: (..., J) bool, HOCBF rows binding at u* (the filter changed the nominal).
+        feasible: (...) bool from the QP solver.
+    """
+
+    u_ref: Tensor
+    margin: Tensor
+    active: Tensor
+    feasible: Tensor
+
+
+class CBFQPExpert:
+    """Label generator: nominal goal-reaching control filtered by a fixed-penalty HOCBF QP.
+
+    Args:
+        env: the simulator (its ``system`` and ``constraints`` define the HOCBF).
+        nominal: ``(env, x, goal) -> u_ref``; default :class:`UnicycleGoalController` for
+            ``Robot2D`` and :class:`JointGoalController` for ``Manipulator``.
+        penalties: p_1..p_M (M = highest relative degree), (M,) shared by all constraints or
+            (J, M); default (1, 1) for both the robot and the manipulator.
+        weights: diagonal W of the QP cost (q,); default ones (the paper's H = I).
+        class_k: class-K function(s) α of the HOCBF (see :class:`abnet.cbf.HOCBF`).
+        use_bounds: add the env's control box to the QP (the authors' training QPs have no
+            bounds; with bounds the QP may need the solver's least-violation relaxation).
+        method: :func:`abnet.qp.solve_qp` method.
+
+    Example:
+        >>> from abnet.envs import Robot2D
+        >>> env = Robot2D()
+        >>> expert = CBFQPExpert(env)
+        >>> u = expert(env.initial_state(2), torch.tensor([[-3.0], [3.0]], dtype=torch.float64))
+        >>> u.shape
+        torch.Size([2, 2])
+    """
+
+    def __init__(
+        self,
+        env: BatchedEnv,
+        *,
+        nominal: Nominal | None = None,
+        penalties: Sequence[float] | Tensor | None = None,
+        weights: Sequence[float] | Tensor | None = None,
+        class_k: object = "linear",
+        use_bounds: bool = False,
+        method: str = "auto",
+    ) -> None:
+        if not isinstance(env, BatchedEnv):
+            raise TypeError(f"env must be a BatchedEnv, received {type(env).__name__}")
+        default_nominal, default_pen = _DEFAULTS.get(env.name, (None, None))
+        if nominal is None:
+            if default_nominal is None:
+                raise ValueError(
+                    f"no default nominal controller for env {env.name!r} (defaults exist for "
+                    f"{sorted(_DEFAULTS)}); pass nominal="
+                )
+            nominal = default_nominal
+        if not callable(nominal):
+            raise TypeError(f"nominal must be callable, received {type(nominal).__name__}")
+        u_min, u_max = env.control_bounds if use_bounds else (None, None)
+        self.env = env
+        self.nominal = nominal
+        self.hocbf = HOCBF(env.system, env.constraints, class_k=class_k, u_min=u_min, u_max=u_max)
+        m = self.hocbf.num_lower + 1
+        J = self.hocbf.num_constraints
+        if penalties is None:
+            if default_pen is None or len(default_pen) != m:
+                raise ValueError(
+                    f"penalties must be given for env {env.name!r}: {m} values p_1..p_{m}"
+                )
+            penalties = default_pen
+        pen = torch.as_tensor(penalties, dtype=env.dtype, device=env.device)
+        if pen.ndim == 1 and pen.shape[0] == m:
+            pen = pen.expand(J, m)
+        if tuple(pen.shape) != (J, m):
+            raise ValueError(
+                f"penalties must have shape ({m},) or ({J}, {m}) (constraints, orders 1..{m}), "
+                f"received {tuple(pen.shape)}"
+            )
+        if bool((pen < 0).any()) or not bool(pen.isfinite().all()):
+            raise ValueError(f"penalties must be finite and >= 0, received {pen.tolist()}")
+        q = env.control_dim
+        w = torch.ones(q) if weights is None else torch.as_tensor(weights)
+        w = w.to(env.dtype).to(env.device)
+        if tuple(w.shape) != (q,) or not bool((w > 0).all()):
+            raise ValueError(f"weights must be {q} positive values, received {w.tolist()}")
+        self.penalties = pen.contiguous()
+        self.weights = w
+        self.use_bounds = bool(use_bounds)
+        self.method = method
+        degrees = torch.tensor(self.hocbf.relative_degrees, device=env.device) - 1
+        self._top = pen.gather(1, degrees.view(J, 1)).squeeze(1)  # p_{m_j} per constraint
+        self._lower = pen[:, : m - 1] if m > 1 else None
+
+    def settings(self) -> dict[str, object]:
+        """Expert settings as JSON-serialisable values (stored in dataset metadata)."""
+        nominal = asdict(self.nominal) if hasattr(self.nominal, "__dataclass_fields__") else {}
+        return {
+            "expert": "CBFQPExpert",
+            "nominal": type(self.nominal).__name__,
+            "nominal_settings": nominal,
+            "penalties": self.penalties.tolist(),
+            "weights": self.weights.tolist(),
+            "class_k": [k.name for k in self.hocbf.class_k],
+            "use_bounds": self.use_bounds,
+        }
+
+    def __call__(
+        self, x: Tensor, goal: Tensor, *, return_info: bool = False
+    ) -> Tensor | tuple[Tensor, ExpertInfo]:
+        """Safe expert controls.
+
+        Args:
+            x: states (N, n) (any leading shape).
+            goal: goals (N, goal_dim), broadcast against x.
+            return_info: also return an :class:`ExpertInfo`.
+
+        Returns:
+            u* of shape (N, q), and the info when requested.
+        """
+        env = self.env
+        x = env.check_state(x)
+        goal = env.check_goal(goal)
+        with torch.no_grad():
+            u_ref = self.nominal(env, x, goal)
+            lower = None
+            if self._lower is not None:
+                lower = self._lower.to(x.dtype).expand(*x.shape[:-1], *self._lower.shape)
+            terms = self.hocbf.terms(x, lower)
+            top = self._top.to(x.dtype)
+            a, b = self.hocbf.rows(terms, top)
+            w = self.weights.to(x.dtype)
+            H = torch.diag_embed(w.expand(*u_ref.shape))
+            u, info = solve_qp(H, -w * u_ref, a, b, method=self.method, return_info=True)
+        if not return_info:
+            return u
+        J = self.hocbf.num_constraints
+        return u, ExpertInfo(
+            u_ref=u_ref,
+            margin=terms.margin(u, top),
+            active=info.active[..., :J],
+            feasible=info.feasible,
+        )
+
+
+@dataclass(frozen=True)
+class ExpertRollout:
+    """The simulated batch behind a generated dataset.
+
+    Attributes:
+        states: (T + 1, N, n) states including the start and the state after the last label.
+        controls: (T, N, q) expert controls (the labels).
+        goals: (N, goal_dim).
+        min_barrier: (T, N, J) min of b_j over the RK4 sub-steps of each interval.
+        margin: (T, N, J) HOCBF margins of the expert controls.
+        active: (T, N, J) bool, where the HOCBF filter was binding.
+    """
+
+    states: Tensor
+    controls: Tensor
+    goals: Tensor
+    min_barrier: Tensor
+    margin: Tensor
+    active: Tensor
+
+
+def generate_dataset(
+    env: BatchedEnv,
+    expert: CBFQPExpert | None = None,
+    *,
+    n_trajectories: int | None = None,
+    steps: int | None = None,
+    goals: Tensor | None = None,
+    x0: Tensor | None = None,
+    seed: int = 0,
+    substeps: int = 4,
+    return_rollout: bool = False,
+) -> TrajectoryDataset | tuple[TrajectoryDataset, ExpertRollout]:
+    """Simulate labelled expert trajectories toward randomised goals, all in one batch.
+
+    Row t of trajectory i is (observation(x_t, goal_i), u_t = expert(x_t, goal_i), x_t);
+    rows are stacked trajectory after trajectory, like the authors' files.
+
+    Args:
+        env: the simulator.
+        expert: default ``CBFQPExpert(env)``.
+        n_trajectories: N; default 100 (robot) / 1000 (manipulator), or ``goals.shape[0]``.
+        steps: labelled points per trajectory T; default 137 (robot) / 350 (manipulator).
+        goals: (N, goal_dim) goals; default drawn with ``env.sample_goals`` from ``seed``.
+        x0: (N, n) start states; default ``env.initial_state(N, generator=...)`` (the
+            robot's fixed start; random starts in the manipulator's start box).
+        seed: seed of the goal and start draws.
+        substeps: RK4 sub-steps per interval (the min barrier over them is recorded).
+        return_rollout: also return the :class:`ExpertRollout`.
+
+    Returns:
+        The :class:`TrajectoryDataset` (and the rollout when requested).
+    """
+    if not isinstance(env, BatchedEnv):
+        raise TypeError(f"env must be a BatchedEnv, received {type(env).__name__}")
+    expert = CBFQPExpert(env) if expert is None else expert
+    if not isinstance(expert, CBFQPExpert) or expert.env is not env:
+        raise ValueError("expert must be a CBFQPExpert built for the same env")
+    sizes = DEFAULT_SIZES.get(env.name)
+    if goals is not None:
+        goals = env.check_goal(goals, "goals")
+        if goals.ndim != 2 or (n_trajectories is not None and goals.shape[0] != n_trajectories):
+            raise ValueError(
+                f"goals must have shape ({n_trajectories or 'N'}, {env.goal_dim}), received "
+                f"{tuple(goals.shape)}"
+            )
+        n_trajectories = goals.shape[0]
+    if n_trajectories is None or steps is None:
+        if sizes is None:
+            raise ValueError(
+                f"n_trajectories and steps must be given for env {env.name!r} (defaults exist "
+                f"for {sorted(DEFAULT_SIZES)})"
+            )
+        n_trajectories = sizes[0] if n_trajectories is None else n_trajectories
+        steps = sizes[1] if steps is None else steps
+    n = env._check_count(n_trajectories, "n_trajectories")
+    steps = env._check_count(steps, "steps")
+    gen = torch.Generator().manual_seed(int(seed))
+    if goals is None:
+        goals = env.sample_goals(n, generator=gen)
+    goals = goals.to(env.dtype)
+    if x0 is None:
+        x = env.initial_state(n, generator=gen)
+    else:
+        x = env.check_state(x0, "x0")
+        if tuple(x.shape) != (n, env.state_dim):
+            raise ValueError(
+                f"x0 must have shape ({n}, {env.state_dim}), received {tuple(x.shape)}"
+            )
+    states, controls, lows, margins, actives = [x], [], [], [], []
+    for _ in range(steps):
+        u, info = expert(x, goals, return_info=True)
+        x, step = env.step(x, u, substeps=substeps)
+        states.append(x)
+        controls.append(u)
+        lows.append(step.min_barrier)
+        margins.append(info.margin)
+        actives.append(info.active)
+    s = torch.stack(states)  # (T + 1, N, n)
+    u = torch.stack(controls)  # (T, N, q)
+    low = torch.stack(lows)
+    x_rows = s[:-1].transpose(0, 1)  # (N, T, n)
+    z = env.observation(x_rows, goals.unsqueeze(1))
+    ids = torch.arange(n).repeat_interleave(steps)
+    tidx = torch.arange(steps).repeat(n)
+    final = env.goal_distance(s[-1], goals)
+    metadata = {
+        "env": env.name,
+        "env_settings": env.settings(),
+        "expert_settings": expert.settings(),
+        "goal_columns": env.goal_columns,
+        "n_trajectories": n,
+        "steps": steps,
+        "substeps": substeps,
+        "seed": int(seed),
+        "dt": env.dt,
+        "min_barrier": float(low.min()),
+        "final_goal_distance_max": float(final.max()),
+        "source": "generate_dataset",
+    }
+    data = TrajectoryDataset(
+        inputs=z.reshape(n * steps, -1),
+        labels=u.transpose(0, 1).reshape(n * steps, -1),
+        states=x_rows.reshape(n * steps, -1),
+        trajectory_ids=ids,
+        time_index=tidx,
+        metadata=metadata,
+    )
+    if not return_rollout:
+        return data
+    return data, ExpertRollout(
+        states=s,
+        controls=u,
+        goals=goals,
+        min_barrier=low,
+        margin=torch.stack(margins),
+        active=torch.stack(actives),
+    )
