@@ -1,0 +1,269 @@
+"""Driving dataset (Sec. 4.3, Appendix B.3): NMPC episodes saved one file each, frames on load.
+
+Generation runs the NMPC expert in closed loop on random scenarios of
+:class:`abnet.envs.driving.DrivingEnv`, in worker processes. Each episode is written to its
+own file through a temporary file and ``os.replace``, so a killed generation leaves only
+complete episodes and a rerun skips them. Episode ``i`` is seeded by ``(seed, i)`` alone, so a
+regenerated episode is identical to the lost one.
+
+Only states, controls and the scenario are stored; :class:`DrivingDataset` renders the camera
+frames when they are read (the renderer is deterministic and runs at thousands of frames per
+second, while 20k RGB frames of 3 x 45 x 155 floats would take 1.7 GB). The paper's dataset
+has 0.4M image-control pairs from VISTA; ``full=True`` asks for the same count here
+(4000 episodes x 100 steps).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from ..envs.driving import Camera, DrivingConfig, DrivingEnv, Scenario, render_frames
+
+__all__ = [
+    "DEFAULT_EPISODES",
+    "FULL_EPISODES",
+    "DrivingDataset",
+    "GenerationReport",
+    "generate_driving_dataset",
+    "episode_path",
+]
+
+DEFAULT_EPISODES = 200  # x 100 steps = 20k frames
+FULL_EPISODES = 4000  # x 100 steps = 0.4M frames, the size of the paper's VISTA dataset
+_FORMAT = "abnet.driving_episode/1"
+
+
+@dataclass(frozen=True)
+class GenerationReport:
+    """What :func:`generate_driving_dataset` did.
+
+    Attributes:
+        root: output folder.
+        generated: indices of the episodes written by this call.
+        skipped: indices already present (resumed).
+    """
+
+    root: Path
+    generated: tuple[int, ...]
+    skipped: tuple[int, ...]
+
+
+def episode_path(root: str | os.PathLike, index: int) -> Path:
+    """File of episode ``index`` in ``root``."""
+    return Path(root) / f"episode_{index:05d}.pt"
+
+
+def _episode_seed(seed: int, index: int) -> int:
+    return (int(seed) * 1_000_003 + int(index)) % (2**62)
+
+
+# Per-process env and expert, built once by the pool initializer (or lazily in-process).
+_WORKER: dict[str, object] = {}
+
+
+def _init_worker(env_config: DrivingConfig, nmpc_config) -> None:
+    from ..experts._nmpc import NMPCExpert
+
+    torch.set_num_threads(1)
+    _WORKER["env"] = DrivingEnv(env_config)
+    _WORKER["expert"] = NMPCExpert(env_config, nmpc_config)
+    _WORKER["key"] = (env_config, nmpc_config)
+
+
+def _run_episode(job: tuple[str, int, int, int]) -> int:
+    root, index, seed, steps = job
+    env: DrivingEnv = _WORKER["env"]  # type: ignore[assignment]
+    expert = _WORKER["expert"]
+    x, scenario = env.reset(1, seed=_episode_seed(seed, index))
+    expert.reset(1)
+    states, controls, lows, success = [x[0]], [], [], []
+    for _ in range(steps):
+        u, info = expert(x, scenario)
+        x, step = env.step(x, u)
+        states.append(x[0])
+        controls.append(u[0])
+        lows.append(step.min_barrier[0, 0])
+        success.append(bool(info.success[0]))
+    record = {
+        "format": _FORMAT,
+        "index": index,
+        "seed": seed,
+        "dt": env.config.dt,
+        "states": torch.stack(states),  # (T+1, 5)
+        "controls": torch.stack(controls),  # (T, 2)
+        "min_barrier": torch.stack(lows),  # (T,)
+        "solver_success": torch.tensor(success),  # (T,)
+        "scenario": scenario.to_dict(),  # one run
+    }
+    target = episode_path(root, index)
+    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=root)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(record, fh)
+        os.replace(tmp, target)  # atomic: the episode file is either absent or complete
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return index
+
+
+def generate_driving_dataset(
+    root: str | os.PathLike,
+    *,
+    episodes: int | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    workers: int = 2,
+    full: bool = False,
+    env_config: DrivingConfig | None = None,
+    nmpc_config=None,
+    progress: bool = False,
+) -> GenerationReport:
+    """Generate (or resume) NMPC driving episodes in ``root``, one file per episode.
+
+    Args:
+        root: output folder (created).
+        episodes: number of episodes; default 200 (20k frames), or 4000 with ``full``.
+        steps: control periods per episode; default ``env_config.steps`` (100).
+        seed: dataset seed; episode ``i`` uses a seed derived from ``(seed, i)``.
+        workers: processes; 1 runs in this process.
+        full: the paper-scale dataset (0.4M frames) when ``episodes`` is not given.
+        env_config: scenario distribution; default :class:`DrivingConfig`.
+        nmpc_config: :class:`abnet.experts.NMPCConfig`; default settings.
+        progress: show a tqdm bar.
+
+    Returns:
+        A :class:`GenerationReport` listing generated and skipped episode indices.
+    """
+    env_config = env_config if env_config is not None else DrivingConfig()
+    episodes = episodes if episodes is not None else (FULL_EPISODES if full else DEFAULT_EPISODES)
+    steps = steps if steps is not None else env_config.steps
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob("episode_*.tmp"):  # left by a killed run
+        stale.unlink()
+    done = [i for i in range(episodes) if episode_path(root, i).exists()]
+    todo = [i for i in range(episodes) if not episode_path(root, i).exists()]
+    jobs = [(str(root), i, seed, steps) for i in todo]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="driving episodes")
+    if jobs and workers == 1:
+        if _WORKER.get("key") != (env_config, nmpc_config):
+            threads = torch.get_num_threads()
+            _init_worker(env_config, nmpc_config)
+            torch.set_num_threads(threads)
+        for job in jobs:
+            _run_episode(job)
+            if bar is not None:
+                bar.update()
+    elif jobs:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # fork + torch threads can deadlock
+        with ctx.Pool(min(workers, len(jobs)), _init_worker, (env_config, nmpc_config)) as pool:
+            for _ in pool.imap_unordered(_run_episode, jobs):
+                if bar is not None:
+                    bar.update()
+    if bar is not None:
+        bar.close()
+    return GenerationReport(root, tuple(todo), tuple(done))
+
+
+class DrivingDataset(torch.utils.data.Dataset):
+    """Frames of saved driving episodes as (image, state, control) samples.
+
+    Sample ``k`` is the state before control ``k`` of its episode, its rendered camera
+    frame and the NMPC control. ``__getitems__`` renders a whole batch at once, which
+    :class:`torch.utils.data.DataLoader` uses automatically.
+
+    Args:
+        root: folder written by :func:`generate_driving_dataset`.
+        camera: camera for rendering; default :class:`~abnet.envs.driving.Camera`.
+        episodes: indices to load; default every episode file in ``root``.
+
+    Attributes:
+        states: (F, 5) states of all F frames.
+        controls: (F, 2) NMPC controls (labels).
+        episode_of: (F,) episode position (into :attr:`episode_ids`) of each frame.
+        step_of: (F,) time step of each frame within its episode.
+        scenario: the scenarios of the loaded episodes, one run per episode.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        camera: Camera | None = None,
+        episodes: Sequence[int] | None = None,
+    ) -> None:
+        root = Path(root)
+        if episodes is None:
+            files = sorted(root.glob("episode_*.pt"))
+        else:
+            files = [episode_path(root, i) for i in episodes]
+        if not files:
+            raise ValueError(f"no episode files in {str(root)!r}")
+        self.camera = camera if camera is not None else Camera()
+        records = [torch.load(f, weights_only=True) for f in files]
+        for f, r in zip(files, records, strict=True):
+            if r.get("format") != _FORMAT:
+                raise ValueError(f"{f} is not a driving episode (format {r.get('format')!r})")
+        self.episode_ids = tuple(int(r["index"]) for r in records)
+        self.scenario = Scenario.concat([Scenario.from_dict(r["scenario"]) for r in records])
+        self.states = torch.cat([r["states"][:-1] for r in records])
+        self.controls = torch.cat([r["controls"] for r in records])
+        lengths = [r["controls"].shape[0] for r in records]
+        self.episode_of = torch.repeat_interleave(torch.arange(len(records)), torch.tensor(lengths))
+        self.step_of = torch.cat([torch.arange(n) for n in lengths])
+        self._records = records
+
+    def __len__(self) -> int:
+        return self.states.shape[0]
+
+    def render(self, indices: torch.Tensor) -> torch.Tensor:
+        """Camera frames (B, 3, H, W) of the frames ``indices`` (B,)."""
+        sc = self.scenario.index(self.episode_of[indices])
+        return render_frames(self.states[indices], sc.road, sc.obstacle, sc.appearance, self.camera)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return self.__getitems__([index])[0]
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
+        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        images = self.render(idx)
+        return [
+            {"image": images[k], "state": self.states[i], "control": self.controls[i]}
+            for k, i in enumerate(idx.tolist())
+        ]
+
+    def episode(self, position: int) -> dict[str, torch.Tensor]:
+        """Whole episode ``position`` (0-based among the loaded ones) with its frames.
+
+        Returns:
+            dict with ``images`` (T, 3, H, W), ``states`` (T+1, 5), ``controls`` (T, 2),
+            ``min_barrier`` (T,).
+        """
+        r = self._records[position]
+        idx = torch.nonzero(self.episode_of == position).squeeze(1)
+        return {
+            "images": self.render(idx),
+            "states": r["states"],
+            "controls": r["controls"],
+            "min_barrier": r["min_barrier"],
+        }
