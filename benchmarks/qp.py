@@ -1,0 +1,179 @@
+"""Benchmark ``abnet.qp.solve_qp`` against qpth (and proxsuite) on CBF-shaped QPs.
+
+Usage::
+
+    .venv/bin/python benchmarks/qp.py            # full run, writes benchmarks/results/qp.md
+    .venv/bin/python benchmarks/qp.py --quick    # small run (printed only unless --out given)
+
+QPs have q = 2 controls and m CBF-like rows with a nonempty feasible set that is often active
+(the same construction as tests/qp/qp_problems.py). Everything runs on CPU in float64 (qpth's
+default). Times are medians over repeats, in milliseconds; "fwd+bwd" backpropagates a random
+linear loss of u to F, A and b. Errors are max |u - u_quadprog| over the batch.
+cvxpylayers is not benchmarked: it cannot be installed alongside qpth in this environment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+import warnings
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from abnet.qp import solve_qp
+
+f64 = torch.float64
+
+
+def cbf_batch(n: int, m: int, seed: int, q: int = 2):
+    g = torch.Generator().manual_seed(seed)
+    Q, _ = torch.linalg.qr(torch.randn(n, q, q, generator=g, dtype=f64))
+    eig = torch.exp(torch.rand(n, q, generator=g, dtype=f64) * np.log(10.0))
+    H = Q @ torch.diag_embed(eig) @ Q.mT
+    A = torch.randn(n, m, q, generator=g, dtype=f64)
+    u_f = torch.randn(n, q, generator=g, dtype=f64)
+    b = (A @ u_f[..., None])[..., 0] + torch.rand(n, m, generator=g, dtype=f64)
+    F = -(H @ (3 * torch.randn(n, q, generator=g, dtype=f64))[..., None])[..., 0]
+    return H, F, A, b
+
+
+def reference(H, F, A, b) -> np.ndarray:
+    import quadprog
+
+    rows = zip(H.numpy(), F.numpy(), A.numpy(), b.numpy(), strict=True)
+    return np.stack([quadprog.solve_qp(h, -f, -a.T, -bb)[0] for h, f, a, bb in rows])
+
+
+def solvers():
+    out = {
+        "explicit": lambda H, F, A, b: solve_qp(H, F, A, b, method="explicit"),
+        "general": lambda H, F, A, b: solve_qp(H, F, A, b, method="general"),
+    }
+    try:
+        from qpth.qp import QPFunction
+
+        empty = torch.empty(0, dtype=f64)
+        out["qpth"] = lambda H, F, A, b: QPFunction(verbose=-1)(H, F, A, b, empty, empty)
+    except ImportError:
+        print("qpth not importable: pip install qpth")
+    try:
+        from proxsuite.torch.qplayer import QPFunction as ProxQP
+
+        empty = torch.empty(0, dtype=f64)
+
+        def prox(H, F, A, b):
+            lower = torch.full_like(b, -1e20)
+            return ProxQP()(H, F, empty, empty, A, lower, b)[0]
+
+        out["proxsuite"] = prox
+    except ImportError:
+        print("proxsuite.torch.qplayer not importable: pip install proxsuite")
+    return out
+
+
+def timed(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def forward(solve, H, F, A, b):
+    with torch.no_grad():
+        solve(H, F, A, b)
+
+
+def forward_backward(solve, H, F, A, b, c):
+    leaves = [t.clone().requires_grad_() for t in (F, A, b)]
+    u = solve(H, *leaves)
+    (u * c).sum().backward()
+
+
+def run(ms, batches, repeats):
+    methods = solvers()
+    names = list(methods)
+    time_rows, err_rows = [], []
+    for m in ms:
+        for n in batches:
+            H, F, A, b = cbf_batch(n, m, seed=1000 * m + n)
+            c = torch.randn(n, 2, generator=torch.Generator().manual_seed(0), dtype=f64)
+            ref = reference(H, F, A, b)
+            times = {"fwd": {}, "fwd+bwd": {}}
+            errs, far = {}, {}
+            for name, solve in methods.items():
+                with torch.no_grad():
+                    u = solve(H, F, A, b)
+                dev = np.abs(u.numpy() - ref).max(-1)
+                errs[name], far[name] = float(dev.max()), int((dev > 1e-3).sum())
+                times["fwd"][name] = timed(partial(forward, solve, H, F, A, b), repeats)
+                fb = partial(forward_backward, solve, H, F, A, b, c)
+                times["fwd+bwd"][name] = timed(fb, repeats)
+            for mode, t in times.items():
+                time_rows.append((m, n, mode, t))
+            err_rows.append((m, n, errs, far))
+            print(
+                f"m={m} batch={n}: "
+                + ", ".join(f"{k} {v:.2f} ms" for k, v in times["fwd+bwd"].items())
+            )
+    return names, time_rows, err_rows
+
+
+def table(names, time_rows, err_rows) -> str:
+    others = [n for n in names if n not in ("explicit", "general")]
+    head = ["m", "batch", "mode"] + [f"{n} [ms]" for n in names] + [f"{n}/explicit" for n in others]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m, n, mode, t in time_rows:
+        cells = [str(m), str(n), mode] + [f"{t[k]:.2f}" for k in names]
+        cells += [f"{t[k] / t['explicit']:.1f}x" for k in others]
+        lines.append("| " + " | ".join(cells) + " |")
+    head = ["m", "batch"] + [f"{n} max err" for n in names] + [f"{n} #>1e-3" for n in names]
+    lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m, n, errs, far in err_rows:
+        cells = [str(m), str(n)] + [f"{errs[k]:.1e}" for k in names] + [str(far[k]) for k in names]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="m in {2, 4}, batch in {1, 64, 1024}")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--out", type=Path, default=None, help="markdown file for the table")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore")
+    if args.quick:
+        ms, batches, repeats = (2, 4), (1, 64, 1024), args.repeats or 3
+    else:
+        ms, batches, repeats = (1, 2, 4, 8), (1, 64, 1024, 6400), args.repeats or 5
+    out = args.out or (None if args.quick else Path(__file__).parent / "results" / "qp.md")
+    names, time_rows, err_rows = run(ms, batches, repeats)
+    text = table(names, time_rows, err_rows)
+    header = (
+        f"# abnet.qp benchmark (CBF-shaped QPs, q = 2, CPU float64)\n\n"
+        f"`{' '.join(['benchmarks/qp.py'] + (['--quick'] if args.quick else []))}` — "
+        f"{time.strftime('%Y-%m-%d %H:%M')}, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}, {args.threads} thread(s), "
+        f"median of {repeats} repeats. The machine was shared with other jobs, so absolute "
+        f"times are noisy; ratios from the same row are more meaningful.\n"
+        f"Errors: max |u - u_quadprog| over the batch; #>1e-3 counts solutions farther than "
+        f"1e-3 from quadprog. cvxpylayers is not installable alongside qpth here.\n\n"
+    )
+    print(text)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(header + text + "\n")
+        print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

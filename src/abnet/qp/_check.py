@@ -1,0 +1,228 @@
+"""Validation and normalisation of ``solve_qp`` inputs (one place, torchdiffeq style).
+
+Every argument is checked once here; the numerical code then sees one standard form: tensors
+flattened over the broadcast leading shape to a batch of ``N`` problems, ``H`` symmetrised (or
+``None`` for the identity) together with its inverse, and a resolved method string.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ._linalg import spd_inverse
+
+METHODS = ("auto", "explicit", "general")
+ON_INFEASIBLE = ("relax", "raise")
+
+# ``method="auto"`` uses the explicit method while the number of candidate active sets
+# sum_{k<=min(q,m)} C(m, k) is at most this (q = 2: m <= 10; q = 3: m <= 7).
+AUTO_MAX_CANDIDATES = 64
+# ``method="explicit"`` refuses problems with more candidates than this (memory grows with it).
+EXPLICIT_MAX_CANDIDATES = 20_000
+
+# |H - H^T| <= SYMMETRY_TOL * max|H| is accepted (H is symmetrised afterwards); the slack lets
+# finite-difference checks perturb single entries.
+SYMMETRY_TOL = {torch.float32: 1e-4, torch.float64: 1e-5}
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A batch of ``N`` QPs in standard form.
+
+    Attributes:
+        H: ``(N, q, q)`` symmetric positive definite, or ``None`` for the identity.
+        H_inv: ``(N, q, q)`` inverse of ``H`` (differentiable), or ``None`` for the identity.
+        F: ``(N, q)``.
+        A: ``(N, m, q)``.
+        b: ``(N, m)``.
+        batch_shape: broadcast leading shape; ``N = prod(batch_shape)``.
+        method: ``"explicit"`` or ``"general"`` (``"auto"`` already resolved).
+        on_infeasible: ``"relax"`` or ``"raise"``.
+    """
+
+    H: torch.Tensor | None
+    H_inv: torch.Tensor | None
+    F: torch.Tensor
+    A: torch.Tensor
+    b: torch.Tensor
+    batch_shape: torch.Size
+    method: str
+    on_infeasible: str
+
+    @property
+    def q(self) -> int:
+        """Number of decision variables."""
+        return self.F.shape[-1]
+
+    @property
+    def m(self) -> int:
+        """Number of inequality constraints."""
+        return self.A.shape[-2]
+
+
+def num_candidates(m: int, q: int) -> int:
+    """Number of active sets of size ``<= min(q, m)`` drawn from ``m`` rows."""
+    return sum(math.comb(m, k) for k in range(min(q, m) + 1))
+
+
+def _choice(name: str, value: object, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        listed = ", ".join(repr(c) for c in choices)
+        raise ValueError(f"{name} must be one of {listed}, received {value!r}")
+    return value
+
+
+def _tensor(name: str, value: object, min_dim: int, layout: str) -> torch.Tensor:
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, received {type(value).__name__}")
+    if value.dtype not in (torch.float32, torch.float64):
+        raise TypeError(
+            f"{name} must have dtype torch.float32 or torch.float64, received {value.dtype}"
+        )
+    if value.dim() < min_dim:
+        raise ValueError(
+            f"{name} must have shape {layout} (at least {min_dim} dimensions), "
+            f"received shape {tuple(value.shape)}"
+        )
+    return value
+
+
+def check_inputs(
+    H: torch.Tensor | None,
+    F: torch.Tensor,
+    A: torch.Tensor,
+    b: torch.Tensor,
+    method: str,
+    on_infeasible: str,
+) -> Problem:
+    """Validate the arguments of ``solve_qp`` and bring them to standard form.
+
+    Args:
+        H: ``(..., q, q)`` symmetric positive definite, or ``None`` (identity).
+        F: ``(..., q)``.
+        A: ``(..., m, q)``.
+        b: ``(..., m)``.
+        method: ``"auto"``, ``"explicit"`` or ``"general"``.
+        on_infeasible: ``"relax"`` or ``"raise"``.
+
+    Returns:
+        The standard-form :class:`Problem`.
+
+    Raises:
+        TypeError: non-tensor arguments, non-floating or mixed dtypes.
+        ValueError: bad shapes, leading dimensions that do not broadcast, mixed devices,
+            NaN/Inf entries, ``H`` not symmetric positive definite, unknown option strings.
+    """
+    method = _choice("method", method, METHODS)
+    on_infeasible = _choice("on_infeasible", on_infeasible, ON_INFEASIBLE)
+    F = _tensor("F", F, 1, "(..., q)")
+    A = _tensor("A", A, 2, "(..., m, q)")
+    b = _tensor("b", b, 1, "(..., m)")
+    named = {"F": F, "A": A, "b": b}
+    if H is not None:
+        H = _tensor("H", H, 2, "(..., q, q)")
+        named = {"H": H, **named}
+
+    dtypes = {t.dtype for t in named.values()}
+    if len(dtypes) > 1:
+        got = ", ".join(f"{k}: {t.dtype}" for k, t in named.items())
+        raise TypeError(f"H, F, A, b must share one dtype, received {got}")
+    devices = {t.device for t in named.values()}
+    if len(devices) > 1:
+        got = ", ".join(f"{k}: {t.device}" for k, t in named.items())
+        raise ValueError(f"H, F, A, b must be on one device, received {got}")
+
+    q = F.shape[-1]
+    if q < 1:
+        raise ValueError(f"F must have shape (..., q) with q >= 1, received {tuple(F.shape)}")
+    m = A.shape[-2]
+    if A.shape[-1] != q:
+        raise ValueError(
+            f"A must have shape (..., m, q) with q = F.shape[-1] = {q}, "
+            f"received A.shape = {tuple(A.shape)}"
+        )
+    if b.shape[-1] != m:
+        raise ValueError(
+            f"b must have shape (..., m) with m = A.shape[-2] = {m}, "
+            f"received b.shape = {tuple(b.shape)}"
+        )
+    if H is not None and H.shape[-2:] != (q, q):
+        raise ValueError(
+            f"H must have shape (..., q, q) with q = F.shape[-1] = {q}, "
+            f"received H.shape = {tuple(H.shape)}"
+        )
+
+    leading = {"F": F.shape[:-1], "A": A.shape[:-2], "b": b.shape[:-1]}
+    if H is not None:
+        leading["H"] = H.shape[:-2]
+    try:
+        batch_shape = torch.broadcast_shapes(*leading.values())
+    except RuntimeError as err:
+        got = ", ".join(f"{k}: {tuple(s)}" for k, s in leading.items())
+        raise ValueError(
+            f"leading dimensions of H, F, A, b do not broadcast, received {got}"
+        ) from err
+    n = math.prod(batch_shape)
+
+    if method == "auto":
+        method = "explicit" if num_candidates(m, q) <= AUTO_MAX_CANDIDATES else "general"
+    elif method == "explicit" and num_candidates(m, q) > EXPLICIT_MAX_CANDIDATES:
+        raise ValueError(
+            f"method='explicit' enumerates {num_candidates(m, q)} active sets for m = {m}, "
+            f"q = {q} (at most {EXPLICIT_MAX_CANDIDATES} allowed); use method='general'"
+        )
+
+    # One host synchronisation for all value checks (this runs on the training hot path).
+    flags = [torch.isfinite(t).all() for t in named.values()]
+    H_inv = None
+    if H is not None:
+        scale = H.detach().abs().amax()
+        asym = (H.detach() - H.detach().mT).abs().amax()
+        flags.append(asym <= SYMMETRY_TOL[H.dtype] * scale)
+        H = 0.5 * (H + H.mT)
+        # The SPD test also yields H⁻¹, which the solvers reuse.
+        H_inv, spd = spd_inverse(H)
+        flags.append(spd.all())
+    ok = torch.stack(flags).tolist()
+    for name, good in zip(named, ok[: len(named)], strict=True):
+        if not good:
+            raise ValueError(f"{name} must be finite, received a tensor containing NaN or Inf")
+    if H is not None:
+        if not ok[-2]:
+            raise ValueError(
+                f"H must be symmetric: received max|H - H^T| = {asym.item():.3g} > "
+                f"{SYMMETRY_TOL[H.dtype]:g} * max|H| = {SYMMETRY_TOL[H.dtype] * scale.item():.3g}"
+            )
+        if not ok[-1]:
+            bad = torch.nonzero(~spd.reshape(-1))[0, 0].item()
+            where = _unravel(bad, H.shape[:-2])
+            raise ValueError(
+                f"H must be positive definite, received a matrix that is not at leading index "
+                f"{where}"
+            )
+
+    def flat(t: torch.Tensor, tail: tuple[int, ...]) -> torch.Tensor:
+        return t.expand(*batch_shape, *tail).reshape(n, *tail)
+
+    return Problem(
+        H=None if H is None else flat(H, (q, q)),
+        H_inv=None if H_inv is None else flat(H_inv, (q, q)),
+        F=flat(F, (q,)),
+        A=flat(A, (m, q)),
+        b=flat(b, (m,)),
+        batch_shape=batch_shape,
+        method=method,
+        on_infeasible=on_infeasible,
+    )
+
+
+def _unravel(flat_index: int, shape: tuple[int, ...]) -> tuple[int, ...]:
+    """Multi-dimensional index of ``flat_index`` in a C-ordered array of ``shape``."""
+    out = []
+    for size in reversed(shape):
+        out.append(flat_index % size)
+        flat_index //= size
+    return tuple(reversed(out))

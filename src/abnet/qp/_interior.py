@@ -1,0 +1,310 @@
+"""Batched primal-dual interior point (Mehrotra predictor-corrector) with an implicit backward.
+
+Solves ``min ½xᵀQx + pᵀx  s.t.  Gx <= h`` for a batch with slacks ``s = h - Gx >= 0`` and
+multipliers ``λ >= 0``. Each Newton step eliminates ``s`` and ``λ`` and factors the ``n x n``
+matrix ``Q + Gᵀ diag(λ/s) G`` (one batched Cholesky per iteration, reused by the corrector).
+The final iterate is polished by solving the KKT system of its active set exactly. The backward
+pass differentiates the KKT conditions at the solution (as in OptNet, Amos & Kolter 2017)
+instead of the iterations; it supports first derivatives only. Iterates run in float64 whatever
+the input dtype.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from ._linalg import norm
+
+# Relative tolerance on the KKT residuals at which a sample stops iterating (in practice the
+# round-off floor below ends most solves).
+IP_TOL = 1e-15
+# A sample whose residuals are below this also stops once they no longer halve per iteration
+# (round-off floor), and after the last iteration it counts as solved.
+IP_ACCEPT_TOL = 1e-8
+IP_MAX_ITER = 50
+# Weight of the elastic slack in the least-violation problem, times the problem scale
+# 1 + |H|_F + |F| (see ``solve_relaxed``).
+RELAX_WEIGHT = 1e6
+
+
+def _spd_solver(K: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``r (N, n) -> K⁻¹ r`` for a batch of SPD matrices ``K (N, n, n)``.
+
+    Newton matrices of late iterations are very ill-conditioned, so this uses a (backward
+    stable) Cholesky factorisation rather than the closed-form inverse of ``_linalg``.
+    """
+    try:
+        chol = torch.linalg.cholesky(K)
+    except torch.linalg.LinAlgError:  # lost definiteness to round-off: those samples stall
+        chol, _ = torch.linalg.cholesky_ex(K)
+    return lambda r: torch.cholesky_solve(r[..., None], chol)[..., 0]
+
+
+def _normal_equations(Q, G, s, lam):
+    """Newton solver eliminating ``ds`` and ``dλ``: factors ``Q + Gᵀ diag(λ/s) G`` (``n x n``).
+
+    Fast (one Cholesky of the small ``n x n`` matrix), but forming ``GᵀWG`` loses precision when
+    ``λ/s`` spans many orders of magnitude and ``Q`` is badly scaled (elastic problems).
+    """
+    w = lam / s
+    solve = _spd_solver(Q + G.mT @ (w[..., None] * G))
+
+    def direction(rd, rp, rc):
+        dx = solve(-rd - (G.mT @ (w * rp - rc / s)[..., None])[..., 0])
+        Gdx = (G @ dx[..., None])[..., 0]
+        return dx, -rp - Gdx, w * (Gdx + rp) - rc / s
+
+    return direction
+
+
+def _augmented_system(Q, G, s, lam):
+    """Newton solver on the ``(n + m)`` augmented system ``[[Q, Gᵀ], [G, -diag(s/λ)]]`` (LU).
+
+    Slower than the normal equations but free of their cancellation; used for the elastic
+    least-violation problem, whose Hessian mixes ``H`` and ``ρI`` with ``ρ ~ 1e6``.
+    """
+    n = Q.shape[-1]
+    K = torch.cat((torch.cat((Q, G.mT), -1), torch.cat((G, torch.diag_embed(-s / lam)), -1)), -2)
+    lu, pivots, _ = torch.linalg.lu_factor_ex(K)
+
+    def direction(rd, rp, rc):
+        rhs = torch.cat((-rd, rc / lam - rp), -1)
+        sol = torch.linalg.lu_solve(lu, pivots, rhs[..., None])[..., 0]
+        dx, dl = sol[:, :n], sol[:, n:]
+        return dx, -rp - (G @ dx[..., None])[..., 0], dl
+
+    return direction
+
+
+def _max_step(v: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
+    """Largest ``α`` with ``v + α dv >= 0`` (``inf`` when ``dv >= 0``), per sample."""
+    ratio = torch.where(dv < 0, -v / dv.clamp(max=-torch.finfo(v.dtype).tiny), torch.inf)
+    return ratio.amin(-1)
+
+
+def _residuals(Q, p, G, h, x, lam, s):
+    """Scaled dual, primal and complementarity residuals, each ``(N,)``."""
+    Qx = (Q @ x[..., None])[..., 0]
+    Gtl = (G.mT @ lam[..., None])[..., 0]
+    Gx = (G @ x[..., None])[..., 0]
+    rd = Qx + p + Gtl
+    rp = Gx + s - h
+    inf_norm = lambda t: t.abs().amax(-1)  # noqa: E731
+    obj = 0.5 * (x * Qx).sum(-1) + (p * x).sum(-1)
+    err_d = inf_norm(rd) / (1 + inf_norm(p) + inf_norm(Qx) + inf_norm(Gtl))
+    err_p = inf_norm(rp) / (1 + inf_norm(h) + inf_norm(Gx))
+    err_c = (s * lam).sum(-1) / (1 + obj.abs())
+    return rd, rp, torch.maximum(torch.maximum(err_d, err_p), err_c)
+
+
+@torch.no_grad()
+def interior_point(
+    Q: torch.Tensor,
+    p: torch.Tensor,
+    G: torch.Tensor,
+    h: torch.Tensor,
+    augmented: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Solve a batch of convex QPs by Mehrotra's predictor-corrector method.
+
+    Args:
+        Q: ``(N, n, n)`` symmetric positive definite.
+        p: ``(N, n)``.
+        G: ``(N, m, n)``.
+        h: ``(N, m)``.
+        augmented: solve each Newton step on the augmented system (LU) instead of the normal
+            equations (Cholesky); slower, robust to badly scaled problems.
+
+    Returns:
+        ``(x (N, n), λ (N, m), s (N, m), iterations (N,) long, solved (N,) bool)``; ``solved``
+        is False where the residuals stayed above ``IP_ACCEPT_TOL`` (e.g. infeasible QPs).
+    """
+    n_batch, m, n = G.shape
+    iters = torch.zeros(n_batch, dtype=torch.long, device=G.device)
+    if m == 0:
+        x = -_spd_solver(Q)(p)
+        return x, h.clone(), h.clone(), iters, torch.ones_like(iters, dtype=torch.bool)
+    Gt = G.mT
+    step_solver = _augmented_system if augmented else _normal_equations
+    # Start from the least-squares point of the KKT system with unit scaling, shifted into the
+    # interior (the CVXOPT initialisation).
+    x = _spd_solver(Q + Gt @ G)(-p + (Gt @ h[..., None])[..., 0])
+    z = (G @ x[..., None])[..., 0] - h
+    s, lam = -z, z.clone()
+    s = s + (1 - s.amin(-1, keepdim=True)).clamp(min=0)
+    lam = lam + (1 - lam.amin(-1, keepdim=True)).clamp(min=0)
+
+    done = torch.zeros(n_batch, dtype=torch.bool, device=G.device)
+    prev_err = torch.full((n_batch,), torch.inf, dtype=G.dtype, device=G.device)
+    for it in range(IP_MAX_ITER + 1):
+        rd, rp, err = _residuals(Q, p, G, h, x, lam, s)
+        floor = (err <= IP_ACCEPT_TOL) & (err > 0.5 * prev_err)
+        newly = ((err <= IP_TOL) | floor) & ~done
+        prev_err = err
+        iters = torch.where(newly, it, iters)
+        done = done | newly
+        if it == IP_MAX_ITER or bool(done.all()):
+            break
+        direction = step_solver(Q, G, s, lam)
+        mu = (s * lam).sum(-1, keepdim=True) / m
+        dx, ds, dl = direction(rd, rp, s * lam)  # affine (predictor) step
+        alpha = torch.minimum(_max_step(s, ds), _max_step(lam, dl)).clamp(max=1)[:, None]
+        mu_aff = ((s + alpha * ds) * (lam + alpha * dl)).sum(-1, keepdim=True) / m
+        sigma = (mu_aff / mu).clamp(0, 1) ** 3
+        rc = s * lam + ds * dl - sigma * mu
+        dx, ds, dl = direction(rd, rp, rc)  # corrector
+        alpha = (0.99 * torch.minimum(_max_step(s, ds), _max_step(lam, dl))).clamp(max=1)
+        alpha = alpha[:, None]
+        x_new, s_new, lam_new = x + alpha * dx, s + alpha * ds, lam + alpha * dl
+        finite = (
+            torch.isfinite(x_new).all(-1)
+            & torch.isfinite(s_new).all(-1)
+            & torch.isfinite(lam_new).all(-1)
+            & (s_new > 0).all(-1)
+            & (lam_new > 0).all(-1)
+        )
+        # Converged or numerically stalled samples keep their iterate.
+        move = (~done & finite)[:, None]
+        x = torch.where(move, x_new, x)
+        s = torch.where(move, s_new, s)
+        lam = torch.where(move, lam_new, lam)
+        stalled = ~done & ~finite
+        iters = torch.where(stalled, it + 1, iters)
+        done = done | stalled
+    iters = torch.where(done, iters, IP_MAX_ITER)
+    x, lam, s, err = _polish(Q, p, G, h, x, lam, s)
+    return x, lam, s, iters, err <= IP_ACCEPT_TOL
+
+
+def _polish(Q, p, G, h, x, lam, s):
+    """Refine an interior-point solution by solving the KKT system of its active set exactly.
+
+    Rows with ``λ_i > s_i`` are taken as equalities and the others dropped; the resulting
+    ``(n + m)`` linear system is solved by LU. The polished point replaces the iterate where its
+    KKT residual is no worse or within ``10 * IP_TOL`` (it fails, and is discarded, e.g. for
+    dependent active rows).
+    This brings non-degenerate solutions to round-off accuracy, which interior points alone
+    reach slowly on badly scaled problems (the least-violation problem).
+
+    Returns:
+        ``(x, λ, s, err)`` with ``err`` the scaled KKT residual of the returned point.
+    """
+    n = Q.shape[-1]
+    _, _, err = _residuals(Q, p, G, h, x, lam, s)
+    active = (lam > s).to(Q.dtype)
+    K = torch.cat(
+        (
+            torch.cat((Q, G.mT * active[:, None, :]), -1),
+            torch.cat((G * active[..., None], torch.diag_embed(1 - active)), -1),
+        ),
+        -2,
+    )
+    rhs = torch.cat((-p, h * active), -1)
+    sol, _ = torch.linalg.solve_ex(K, rhs[..., None])
+    x_new, lam_new = sol[:, :n, 0], sol[:, n:, 0].clamp(min=0)
+    s_new = (h - (G @ x_new[..., None])[..., 0]).clamp(min=0)
+    _, _, err_new = _residuals(Q, p, G, h, x_new, lam_new, s_new)
+    # ``err`` is scaled by the largest terms, so it barely separates a near-solution from the
+    # exact one; any polished point within the tolerance is preferred.
+    better = torch.isfinite(err_new) & (err_new <= torch.clamp(err, min=10 * IP_TOL))
+    keep = better[:, None]
+    return (
+        torch.where(keep, x_new, x),
+        torch.where(keep, lam_new, lam),
+        torch.where(keep, s_new, s),
+        torch.where(better, err_new, err),
+    )
+
+
+class _InteriorPointQP(torch.autograd.Function):
+    """``x*(Q, p, G, h)`` with the backward pass of the differentiated KKT conditions."""
+
+    @staticmethod
+    def forward(ctx, Q, p, G, h, augmented=False):  # noqa: D102
+        x, lam, s, iters, solved = interior_point(Q, p, G, h, augmented)
+        ctx.save_for_backward(Q, G, x, lam, s)
+        ctx.mark_non_differentiable(lam, s, iters, solved)
+        return x, lam, s, iters, solved
+
+    @staticmethod
+    def backward(ctx, grad_x, *_):  # noqa: D102
+        Q, G, x, lam, s = ctx.saved_tensors
+        n_batch, m, n = G.shape
+        # Differentiating Qx + p + Gᵀλ = 0 and λ ⊙ (Gx - h) = 0 gives a linear system in
+        # (dx, dλ); its adjoint, with w = λ ⊙ (adjoint of λ) and each complementarity row
+        # divided by λ_i + s_i, reads
+        #   Q a + Gᵀ w = -grad_x,   θ ⊙ (G a) - (1 - θ) ⊙ w = 0,   θ = λ / (λ + s),
+        # which stays well conditioned at strictly complementary solutions (θ -> 0 or 1).
+        total = lam + s
+        theta = torch.where(total > 0, lam / total.clamp(min=torch.finfo(lam.dtype).tiny), 0)
+        top = torch.cat((Q, G.mT), -1)
+        bottom = torch.cat((theta[..., None] * G, torch.diag_embed(theta - 1)), -1)
+        rhs = torch.cat((-grad_x, grad_x.new_zeros(n_batch, m)), -1)
+        sol = torch.linalg.solve(torch.cat((top, bottom), -2), rhs)
+        a, w = sol[:, :n], sol[:, n:]
+        grad_Q = 0.5 * (a[:, :, None] * x[:, None, :] + x[:, :, None] * a[:, None, :])
+        grad_G = lam[:, :, None] * a[:, None, :] + w[:, :, None] * x[:, None, :]
+        return grad_Q, a, grad_G, -w, None
+
+
+def solve_interior(
+    Q: torch.Tensor, p: torch.Tensor, G: torch.Tensor, h: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Differentiable interior-point solution, computed in float64 and cast back.
+
+    Args:
+        Q: ``(N, n, n)``.
+        p: ``(N, n)``.
+        G: ``(N, m, n)``.
+        h: ``(N, m)``.
+
+    Returns:
+        ``(x (N, n), iterations (N,), solved (N,))``.
+    """
+    f64 = torch.float64
+    x, _, _, iters, solved = _InteriorPointQP.apply(Q.to(f64), p.to(f64), G.to(f64), h.to(f64))
+    return x.to(p.dtype), iters, solved
+
+
+def solve_relaxed(
+    H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-violation control of a batch of (possibly infeasible) QPs.
+
+    Solves, over ``(u, s)``,
+    ``min ½uᵀHu + Fᵀu + ρ(1ᵀs + ½|s|²)  s.t.  Au <= b + s,  s >= 0``
+    with ``ρ = RELAX_WEIGHT * (1 + |H|_F + |F|)`` per sample (treated as a constant by autograd).
+    The penalty is exact (``s = 0``) for feasible QPs whose multipliers are below ``ρ``.
+
+    Args:
+        H: ``(N, q, q)`` or ``None`` (identity).
+        F: ``(N, q)``.
+        A: ``(N, m, q)``.
+        b: ``(N, m)``.
+
+    Returns:
+        ``(u (N, q), iterations (N,))``.
+    """
+    n_batch, m, q = A.shape
+    f64 = torch.float64
+    F64, A64, b64 = F.to(f64), A.to(f64), b.to(f64)
+    eye_q = torch.eye(q, dtype=f64, device=A.device).expand(n_batch, q, q)
+    H64 = eye_q if H is None else H.to(f64)
+    rho = RELAX_WEIGHT * (1 + norm(H64.detach().flatten(-2)) + norm(F64.detach()))
+    # The objective is divided by ρ so that the elastic part is O(1) (same minimiser).
+    eye_m = torch.eye(m, dtype=f64, device=A.device).expand(n_batch, m, m)
+    zeros_qm = A64.new_zeros(n_batch, q, m)
+    Q = torch.cat(
+        (torch.cat((H64 / rho[:, None, None], zeros_qm), -1), torch.cat((zeros_qm.mT, eye_m), -1)),
+        -2,
+    )
+    p = torch.cat((F64 / rho[:, None], F64.new_ones(n_batch, m)), -1)
+    G = torch.cat(
+        (torch.cat((A64, -eye_m), -1), torch.cat((zeros_qm.mT, -eye_m), -1)),
+        -2,
+    )
+    h = torch.cat((b64, b64.new_zeros(n_batch, m)), -1)
+    x, _, _, iters, _ = _InteriorPointQP.apply(Q, p, G, h, True)
+    return x[:, :q].to(F.dtype), iters

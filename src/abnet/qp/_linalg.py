@@ -1,0 +1,90 @@
+"""Small batched linear algebra in closed form.
+
+Batched LAPACK calls on CPU cost microseconds *per matrix* for 2x2 systems (cholesky and solve
+loop over the batch), which dominates CBF-QP layers. For sizes ``<= 3`` these helpers use
+closed forms built from elementwise tensor ops (fast, and differentiable by autograd); larger
+sizes fall back to ``torch.linalg``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+CLOSED_FORM_MAX = 3
+
+
+def sum_last(x: torch.Tensor) -> torch.Tensor:
+    """Sum over the last dimension; unrolled for sizes <= 4, where CPU reductions are slow."""
+    if 0 < x.shape[-1] <= 4:
+        parts = x.unbind(-1)
+        out = parts[0]
+        for part in parts[1:]:
+            out = out + part
+        return out
+    return x.sum(-1)
+
+
+def norm(x: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last dimension (cheaper than ``vector_norm`` for tiny sizes)."""
+    return sum_last(x * x).sqrt()
+
+
+def _adjugate(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Adjugate ``(..., k, k)`` and determinant ``(...)`` of ``M`` for ``k <= 3``."""
+    k = M.shape[-1]
+    if k == 1:
+        return torch.ones_like(M), M[..., 0, 0]
+    if k == 2:
+        a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+        adj = torch.stack((torch.stack((d, -b), -1), torch.stack((-c, a), -1)), -2)
+        return adj, a * d - b * c
+    # Rows of the adjugate are cross products of the columns.
+    c0, c1, c2 = M[..., 0], M[..., 1], M[..., 2]
+    adj = torch.stack(
+        (torch.linalg.cross(c1, c2), torch.linalg.cross(c2, c0), torch.linalg.cross(c0, c1)), -2
+    )
+    return adj, sum_last(c0 * adj[..., 0, :])
+
+
+def solve_small(M: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Solve ``M x = r`` for a batch of small matrices and measure how close to singular they are.
+
+    Args:
+        M: ``(..., k, k)`` with positive diagonal (Gram matrices).
+        r: ``(..., k)``.
+
+    Returns:
+        ``(x (..., k), ratio (...))`` with the Hadamard ratio
+        ``det(M) / prod(diag(M))`` (in ``[0, 1]`` for positive semidefinite ``M``; 0 when
+        singular). Entries with ``ratio`` near 0 are meaningless and must be discarded.
+    """
+    k = M.shape[-1]
+    diag_prod = torch.diagonal(M, dim1=-2, dim2=-1).prod(-1)
+    if k <= CLOSED_FORM_MAX:
+        adj, det = _adjugate(M)
+        return sum_last(adj * r[..., None, :]) / det[..., None], det / diag_prod
+    x, _ = torch.linalg.solve_ex(M, r[..., None])
+    return x[..., 0], torch.linalg.det(M) / diag_prod
+
+
+def spd_inverse(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of a batch of symmetric matrices and whether each is positive definite.
+
+    Args:
+        H: ``(..., q, q)`` symmetric.
+
+    Returns:
+        ``(H⁻¹ (..., q, q), spd (...) bool)``; ``H⁻¹`` is meaningless where ``spd`` is False.
+    """
+    q = H.shape[-1]
+    if q <= CLOSED_FORM_MAX:
+        adj, det = _adjugate(H)
+        # Sylvester's criterion: all leading principal minors positive.
+        spd = (H[..., 0, 0] > 0) & (det > 0)
+        if q == 3:
+            spd = spd & (H[..., 0, 0] * H[..., 1, 1] - H[..., 0, 1] * H[..., 1, 0] > 0)
+        return adj / det[..., None, None], spd
+    chol, status = torch.linalg.cholesky_ex(H)
+    spd = status == 0
+    eye = torch.eye(q, dtype=H.dtype, device=H.device)
+    return torch.cholesky_inverse(torch.where(spd[..., None, None], chol, eye)), spd
