@@ -1,0 +1,230 @@
+"""Command line: ``abnet train | eval | reproduce``.
+
+Examples::
+
+    abnet train robot2d --model abnet --heads 10 --data dataM_train.mat --epochs 20 --out runs/ab10
+    abnet eval robot2d --checkpoint runs/ab10 --test-data test.npz --runs 100 --json ab10.json
+    abnet reproduce robot2d --quick --out runs/repro
+    torchrun --nproc_per_node 2 -m abnet train robot2d --model bnet --out runs/ddp
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["build_parser", "main"]
+
+_TASKS = ("robot2d", "manipulator")
+
+
+def _option(text: str) -> tuple[str, Any]:
+    """``key=value`` with the value parsed as JSON when it can be (numbers, booleans)."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"options are key=value, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``abnet`` argument parser."""
+    from .train import model_names
+
+    parser = argparse.ArgumentParser(
+        prog="abnet", description="Attention BarrierNet: train, evaluate and reproduce the "
+        "paper's robot benchmarks.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    tr = sub.add_parser("train", help="train one model (data parallel under torchrun)")
+    tr.add_argument("task", choices=_TASKS)
+    tr.add_argument("--model", required=True, choices=model_names())
+    tr.add_argument("--heads", type=_positive, default=None,
+                    help="heads / ensemble members / dropout samples (default: the model's)")
+    tr.add_argument("--data", type=Path, default=None,
+                    help="the authors' .mat file or a generated .npz dataset; default: "
+                    "generate --trajectories expert trajectories into --out")
+    tr.add_argument("--valid", type=Path, default=None,
+                    help="validation data (default: dataM_valid.mat beside dataM_train.mat, "
+                    "else 10%% of the trajectories)")
+    tr.add_argument("--trajectories", type=_positive, default=20,
+                    help="expert trajectories generated when --data is not given")
+    tr.add_argument("--epochs", type=int, default=20)
+    tr.add_argument("--batch-size", type=_positive, default=64)
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--option", type=_option, action="append", default=[], metavar="KEY=VALUE",
+                    help="model option, e.g. dropout=0.2 (e2e-mcd), aux=0.5 (abnet)")
+    tr.add_argument("--no-progress", action="store_true")
+
+    ev = sub.add_parser("eval", help="closed-loop test of a checkpoint under input noise")
+    ev.add_argument("task", choices=_TASKS)
+    ev.add_argument("--checkpoint", type=Path, required=True)
+    ev.add_argument("--test-data", type=Path, default=None,
+                    help=".mat or .npz with the test trajectory (default: the data generated "
+                    "next to the checkpoint)")
+    ev.add_argument("--trajectory", type=int, default=None,
+                    help="id of the test trajectory (default: the one whose goal is nearest "
+                    "to the mean goal)")
+    ev.add_argument("--runs", type=_positive, default=100)
+    ev.add_argument("--noise", type=float, default=0.1)
+    ev.add_argument("--noise-mode", choices=("uniform", "gaussian"), default="uniform",
+                    help="uniform: ±noise·|input| on the raw input (the paper's text); "
+                    "gaussian: std noise on the normalised input (the authors' code)")
+    ev.add_argument("--shared-noise", action="store_true",
+                    help="one noise draw per step for all heads (one sensor)")
+    ev.add_argument("--steps", type=_positive, default=None)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--json", type=Path, default=None, help="write the metrics here")
+
+    rp = sub.add_parser("reproduce", help="train and evaluate the nine models of Table 1 / 2")
+    rp.add_argument("task", choices=_TASKS)
+    rp.add_argument("--quick", action="store_true",
+                    help="reduced run that ends within about 10 minutes on 2 CPU cores")
+    rp.add_argument("--data", type=Path, default=None,
+                    help="training data (.mat or .npz); default: generate with the expert")
+    rp.add_argument("--out", type=Path, default=None, help="output folder (default runs/<task>)")
+    rp.add_argument("--epochs", type=_positive, default=None)
+    rp.add_argument("--runs", type=_positive, default=None)
+    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--models", default=None,
+                    help="comma-separated subset of the table rows, e.g. BNet,ABNet-10")
+    return parser
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .train import train
+
+    trained = train(
+        args.task, args.model, heads=args.heads, data=args.data, valid=args.valid,
+        epochs=args.epochs, seed=args.seed, out=args.out, resume=args.resume,
+        batch_size=args.batch_size, lr=args.lr, options=dict(args.option),
+        generate_trajectories=args.trajectories, progress=not args.no_progress,
+    )
+    result = trained.result
+    assert result is not None
+    rank = int(os.environ.get("RANK", "0"))
+    if rank == 0:
+        last = result.history[-1] if result.history else {}
+        summary = {
+            "task": args.task, "model": args.model, "heads": trained.policy.heads,
+            "epochs": len(result.history), "val_loss": last.get("val_loss"),
+            "train_loss": last.get("train_loss"), "world_size": result.world_size,
+            "ranks_agree": result.ranks_agree, "resumed_from": result.resumed_from,
+            "seconds": result.seconds, "checkpoint": str(result.checkpoint),
+            "finalize": result.finalize,
+        }
+        (args.out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        print(json.dumps(summary))
+    _shutdown_distributed()
+    if result.ranks_agree is False:
+        print("error: the data-parallel ranks ended with different parameters", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _shutdown_distributed() -> None:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def _test_trajectory(args: argparse.Namespace, task: str) -> Any:
+    from .data import select_test_trajectory
+    from .train import load_dataset
+    from .train._api import DATA_NAME
+
+    path = args.test_data
+    if path is None:
+        path = (args.checkpoint if args.checkpoint.is_dir() else args.checkpoint.parent) / DATA_NAME
+        if not path.is_file():
+            raise ValueError(f"--test-data is required (no generated {path} to use)")
+    data = load_dataset(path, task)
+    if args.trajectory is not None:
+        ids = data.trajectories.tolist()
+        if args.trajectory not in ids:
+            raise ValueError(f"--trajectory {args.trajectory} not in {path} "
+                             f"(ids {ids[0]}..{ids[-1]})")
+        data = data.trajectory(args.trajectory)
+    return select_test_trajectory(data), str(path)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .eval import InputNoise, evaluate
+    from .train import MODELS, load_policy
+
+    trained = load_policy(args.checkpoint)
+    if trained.task.name != args.task:
+        raise ValueError(f"{args.checkpoint} is a {trained.task.name!r} model, "
+                         f"not {args.task!r}")
+    test, source = _test_trajectory(args, args.task)
+    noise = InputNoise(args.noise, args.noise_mode, shared=args.shared_noise)
+    env = trained.task.make_env()
+    result = evaluate(trained.policy, env, test, trained.stats, runs=args.runs, noise=noise,
+                      seed=args.seed, steps=args.steps, goal_tol=trained.task.goal_tol)
+    gap = result.settings["reference_step_error"]
+    if gap is not None and gap > 1e-3:
+        print(f"warning: the test trajectory is not a rollout of this simulator at dt (median "
+              f"one-step state gap {gap:.3g}); the MSE compares controls with labels of the same "
+              "row index, which is only approximately time aligned", file=sys.stderr)
+    name = trained.policy.name
+    report = {
+        "model": name, "label": MODELS[name].label, "heads": trained.policy.heads,
+        "task": args.task, "checkpoint": str(args.checkpoint), "test_data": source,
+        **result.to_dict(),
+    }
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    m = result.metrics
+    print(f"{report['label']} ({trained.policy.heads} heads), {args.runs} runs, noise "
+          f"{args.noise} {args.noise_mode}{' shared' if args.shared_noise else ''}:")
+    print(f"  MSE {m.mse:.4g} ± {m.mse_std:.3g} | SAFETY {m.safety:.3f} | CONSER. "
+          f"{m.conservativeness_mean:.3f} ± {m.conservativeness_std:.3f} | "
+          + " | ".join(f"u{i + 1} unc. {v:.4f}" for i, v in enumerate(m.uncertainty))
+          + f" | crash {m.crash_rate:.0%} | goal {m.goal_rate:.0%}")
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from .eval._reproduce import reproduce
+
+    models = None if args.models is None else [s.strip() for s in args.models.split(",")]
+    reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
+              runs=args.runs, seed=args.seed, models=models)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``abnet`` command; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce}
+    try:
+        return handlers[args.command](args)
+    except (ValueError, FileNotFoundError) as err:
+        if os.environ.get("ABNET_DEBUG"):
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,14 @@
+"""Closed-loop evaluation under input noise and the paper's metrics (Appendix B)."""
+
+from ._closed_loop import ClosedLoopResult as ClosedLoopResult
+from ._closed_loop import evaluate as evaluate
+from ._metrics import ClosedLoopMetrics as ClosedLoopMetrics
+from ._metrics import closed_loop_metrics as closed_loop_metrics
+from ._metrics import control_mse as control_mse
+from ._metrics import control_uncertainty as control_uncertainty
+from ._metrics import crash_rate as crash_rate
+from ._metrics import min_barrier as min_barrier
+from ._noise import InputNoise as InputNoise
+from ._noise import NoiseMode as NoiseMode
+from ._paper import PAPER_TABLES as PAPER_TABLES
+from ._paper import TABLE_ROWS as TABLE_ROWS

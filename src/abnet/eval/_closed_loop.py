@@ -1,0 +1,164 @@
+"""Closed-loop tests under input noise (Sec. 4.1-4.2): N runs simulated as one batch."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..data import NormStats, ReferenceTrajectory
+from ..envs import BatchedEnv
+from ._metrics import ClosedLoopMetrics, closed_loop_metrics
+from ._noise import InputNoise
+
+__all__ = ["ClosedLoopResult", "evaluate"]
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """Trajectories and metrics of a batch of closed-loop runs.
+
+    Attributes:
+        metrics: the Appendix B metrics.
+        states: ``(T + 1, N, n)`` states, initial state included.
+        controls: ``(T, N, q)`` applied controls.
+        barrier: ``(T + 1, N, J)`` ``b_j(x(t))`` at the control steps.
+        substep_barrier: ``(T, N, J)`` min of ``b_j`` over each step's integrator sub-steps.
+        labels: ``(T, q)`` the test trajectory's labels.
+        reference_states: ``(T, n)`` the test trajectory's expert states.
+        goal_distance: ``(N,)`` closest approach of each run to its goal.
+        seconds: wall time of the simulation.
+        settings: JSON-ready description of the test (noise, runs, steps, trajectory,
+            ``reference_step_error``: median gap between the expert's next state and one
+            simulator step from its state with its label; near 0 means time-aligned labels).
+    """
+
+    metrics: ClosedLoopMetrics
+    states: Tensor
+    controls: Tensor
+    barrier: Tensor
+    substep_barrier: Tensor
+    labels: Tensor
+    reference_states: Tensor
+    goal_distance: Tensor
+    seconds: float
+    settings: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Metrics and settings as a flat JSON-ready dictionary."""
+        return {**self.metrics.to_dict(), **self.settings, "seconds": self.seconds}
+
+
+def _reference_step_error(
+    env: BatchedEnv, test: ReferenceTrajectory, substeps: int
+) -> float | None:
+    """Median one-step gap between the expert states and this simulator driven by the labels.
+
+    About 0 when the test trajectory is a zero-order-hold rollout of ``env`` at its ``dt``
+    (then the closed-loop steps are time aligned with the labels); large for subsampled
+    files (e.g. the authors' train/valid split, which removed every tenth row).
+    """
+    states = test.states.to(env.dtype)
+    if states.shape[0] < 2:
+        return None
+    nxt, _ = env.step(states[:-1], test.labels[:-1].to(env.dtype), substeps=substeps)
+    gap = torch.linalg.vector_norm(nxt - states[1:], dim=-1)
+    return float(gap.median())
+
+
+def evaluate(
+    policy: Any,
+    env: BatchedEnv,
+    test: ReferenceTrajectory,
+    stats: NormStats,
+    *,
+    runs: int = 100,
+    noise: InputNoise | None = None,
+    seed: int = 0,
+    steps: int | None = None,
+    substeps: int = 4,
+    goal_tol: float = 1.0,
+) -> ClosedLoopResult:
+    """Run a model in closed loop from the test trajectory's start, ``runs`` times at once.
+
+    At every step each run's observation ``env.observation(x, goal)`` is normalised with
+    ``stats`` and perturbed by ``noise``; every member of the model (head, ensemble member,
+    dropout sample; ``policy.input_copies`` of them) gets its own noisy copy unless
+    ``noise.shared``. The model's HOCBF sees the true state. The controls are compared with
+    the test trajectory's labels at the same step (as in the authors' evaluation).
+
+    Args:
+        policy: an :class:`abnet.train.Policy` (``policy(x, z)`` with ``z`` of shape
+            ``(input_copies, N, d)``).
+        env: the task's simulator.
+        test: the reference trajectory (start state, goal, labels).
+        stats: the normalisation statistics of the model's training data.
+        runs: number of runs ``N`` (100 in the paper).
+        noise: input noise; default ``InputNoise()`` (uniform, 10% of the input magnitude).
+        seed: seed of the noise (and of MC-dropout masks).
+        steps: closed-loop steps; default the length of the test trajectory.
+        substeps: integrator sub-steps per step (the crash rate checks ``b`` at each).
+        goal_tol: a run reached its goal if it came within this distance of it.
+
+    Returns:
+        A :class:`ClosedLoopResult`.
+    """
+    noise = InputNoise() if noise is None else noise
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ValueError(f"runs must be a positive int, got {runs!r}")
+    labels = test.labels.to(env.dtype)
+    horizon = labels.shape[0] if steps is None else steps
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= len(labels):
+        raise ValueError(f"steps must be an int in [1, {len(labels)}] (the test trajectory's "
+                         f"length), got {steps!r}")
+    labels = labels[:horizon]
+    param = next(policy.parameters())
+    dtype, device = param.dtype, param.device
+    copies = int(getattr(policy, "input_copies", 1))
+    generator = torch.Generator().manual_seed(seed)
+    mean, std = stats.mean.to(env.dtype), stats.std.to(env.dtype)
+    x0 = test.x0.to(env.dtype).expand(runs, -1).clone()
+    goal = test.goal.to(env.dtype).expand(runs, -1)
+
+    def control(x: Tensor, t: int) -> Tensor:
+        z = noise.apply(env.observation(x, goal), mean, std, copies, generator)
+        with torch.no_grad():
+            u = policy(x.to(dtype=dtype, device=device), z.to(dtype=dtype, device=device))
+        return u.to(env.dtype)
+
+    was_training = policy.training
+    policy.eval()
+    started = time.perf_counter()
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            states, controls, low = env.rollout(x0, control, horizon, substeps=substeps)
+    finally:
+        policy.train(was_training)
+    seconds = time.perf_counter() - started
+    barrier = env.barrier(states)
+    distance = env.goal_distance(states, goal.unsqueeze(0)).amin(dim=0)
+    metrics = closed_loop_metrics(
+        controls, labels, barrier, substep_barrier=low, reached=distance <= goal_tol
+    )
+    settings = {
+        **noise.describe(),
+        "reference_step_error": _reference_step_error(env, test, substeps),
+        "noise_members": "shared" if noise.shared else "per member",
+        "input_copies": copies,
+        "runs": runs,
+        "steps": horizon,
+        "substeps": substeps,
+        "seed": seed,
+        "goal_tol": goal_tol,
+        "test_trajectory": int(test.trajectory_id),
+        "test_goal": test.goal.tolist(),
+    }
+    return ClosedLoopResult(
+        metrics=metrics, states=states, controls=controls, barrier=barrier,
+        substep_barrier=low, labels=labels, reference_states=test.states[:horizon],
+        goal_distance=distance, seconds=seconds, settings=settings,
+    )

@@ -1,0 +1,179 @@
+"""Closed-loop metrics of the paper (Appendix B, "Metrics used in all the tables").
+
+All functions take tensors whose first dimension is time ``T`` and second the run index ``N``
+(``N = 100`` in the paper), and reduce over runs with the population standard deviation
+(``ddof = 0``, as ``numpy.std``), which is what the tables report.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "ClosedLoopMetrics",
+    "closed_loop_metrics",
+    "control_mse",
+    "control_uncertainty",
+    "crash_rate",
+    "min_barrier",
+]
+
+
+def _check(name: str, value: Tensor, ndim: int, what: str) -> None:
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if value.ndim != ndim:
+        raise ValueError(f"{name} must have shape {what}, got shape {tuple(value.shape)}")
+
+
+def min_barrier(barrier: Tensor) -> Tensor:
+    """Per-run minimum of the safety function over time, ``min_t b(x(t))``.
+
+    Args:
+        barrier: ``(T, N)`` values ``b(x(t))`` of run ``k`` at time ``t``; with several
+            constraints pass ``(T, N, J)`` and the minimum is also taken over ``j``.
+
+    Returns:
+        ``(N,)`` the minimum of each run.
+    """
+    if not isinstance(barrier, Tensor):
+        raise TypeError(f"barrier must be a torch.Tensor, got {type(barrier).__name__}")
+    if barrier.ndim not in (2, 3):
+        raise ValueError(f"barrier must have shape (T, N) or (T, N, J), got {tuple(barrier.shape)}")
+    if barrier.ndim == 3:
+        barrier = barrier.amin(dim=-1)
+    return barrier.amin(dim=0)
+
+
+def control_mse(controls: Tensor, labels: Tensor) -> Tensor:
+    """Mean squared error of closed-loop controls against the time-aligned test labels.
+
+    The controls of run ``k`` at step ``t`` are compared with the expert label of the
+    test trajectory at the same step ``t`` (as the authors' evaluation does); the error is
+    averaged over time and control components.
+
+    Args:
+        controls: ``(T, N, q)`` closed-loop controls of ``N`` runs.
+        labels: ``(T, q)`` labels of the test trajectory (or ``(T, N, q)``).
+
+    Returns:
+        ``(N,)`` the MSE of each run.
+    """
+    _check("controls", controls, 3, "(T, N, q)")
+    if labels.ndim == 2:
+        labels = labels.unsqueeze(1)
+    t, q = controls.shape[0], controls.shape[-1]
+    if labels.ndim != 3 or labels.shape[0] != t or labels.shape[-1] != q:
+        raise ValueError(
+            f"labels must have shape (T, q) = ({t}, {q}) "
+            f"or (T, N, q), got {tuple(labels.shape)}"
+        )
+    return (controls - labels.to(controls)).square().mean(dim=(0, 2))
+
+
+def control_uncertainty(controls: Tensor) -> Tensor:
+    """``u_i`` UNCERTAINTY: the mean over time of the standard deviation over runs.
+
+    Args:
+        controls: ``(T, N, q)`` closed-loop controls of ``N`` runs.
+
+    Returns:
+        ``(q,)`` one value per control component ``u_i``.
+    """
+    _check("controls", controls, 3, "(T, N, q)")
+    return controls.std(dim=1, correction=0).mean(dim=0)
+
+
+def crash_rate(run_min_barrier: Tensor) -> float:
+    """Fraction of runs whose safety function went negative at any time.
+
+    Args:
+        run_min_barrier: ``(N,)`` per-run minimum of ``b`` (sub-steps of the integrator
+            included, so that a crash between two control steps counts).
+
+    Returns:
+        The fraction in ``[0, 1]``.
+    """
+    _check("run_min_barrier", run_min_barrier, 1, "(N,)")
+    return float((run_min_barrier < 0).double().mean())
+
+
+@dataclass(frozen=True)
+class ClosedLoopMetrics:
+    """The metrics of Tables 1 and 2 (plus crash and goal rates).
+
+    Attributes:
+        mse: mean over runs of the per-run control MSE.
+        mse_std: standard deviation over runs of the per-run control MSE.
+        safety: SAFETY, ``min_k min_t b(x(t))``; non-negative means no run was unsafe.
+        conservativeness_mean: CONSER. mean, ``mean_k min_t b(x(t))``.
+        conservativeness_std: CONSER. std, ``std_k min_t b(x(t))``.
+        uncertainty: ``u_i`` UNCERTAINTY for each control, ``mean_t std_k u_i(t)``.
+        crash_rate: fraction of runs with some ``b < 0`` (sub-steps included).
+        goal_rate: fraction of runs that reached the goal, or ``None`` when not measured.
+        runs: number of runs ``N``.
+    """
+
+    mse: float
+    mse_std: float
+    safety: float
+    conservativeness_mean: float
+    conservativeness_std: float
+    uncertainty: tuple[float, ...]
+    crash_rate: float
+    goal_rate: float | None
+    runs: int
+
+    def to_dict(self) -> dict[str, object]:
+        """Flat dictionary with ``u1_uncertainty``, ``u2_uncertainty``, ... keys (for JSON)."""
+        out = asdict(self)
+        for i, value in enumerate(out.pop("uncertainty"), start=1):
+            out[f"u{i}_uncertainty"] = value
+        return out
+
+
+def closed_loop_metrics(
+    controls: Tensor,
+    labels: Tensor,
+    barrier: Tensor,
+    *,
+    substep_barrier: Tensor | None = None,
+    reached: Tensor | None = None,
+) -> ClosedLoopMetrics:
+    """Compute all metrics of Appendix B from a batch of closed-loop runs.
+
+    Args:
+        controls: ``(T, N, q)`` applied controls.
+        labels: ``(T, q)`` labels of the test trajectory, time aligned with ``controls``.
+        barrier: ``(T + 1, N)`` (or ``(T + 1, N, J)``) ``b(x(t))`` at the control steps,
+            initial state included; SAFETY and CONSER. use these, as the paper does.
+        substep_barrier: optional ``(T, N)`` minimum of ``b`` over the integrator sub-steps
+            of each control step; when given, ``crash_rate`` also counts crashes between steps.
+        reached: optional ``(N,)`` bool, whether each run reached its goal.
+
+    Returns:
+        A :class:`ClosedLoopMetrics`.
+    """
+    mse = control_mse(controls, labels)
+    run_min = min_barrier(barrier)
+    crash_min = run_min
+    if substep_barrier is not None:
+        crash_min = torch.minimum(run_min, min_barrier(substep_barrier))
+    if reached is not None and reached.shape != run_min.shape:
+        raise ValueError(
+            f"reached must have shape {tuple(run_min.shape)}, got {tuple(reached.shape)}"
+        )
+    return ClosedLoopMetrics(
+        mse=float(mse.mean()),
+        mse_std=float(mse.std(correction=0)),
+        safety=float(run_min.min()),
+        conservativeness_mean=float(run_min.mean()),
+        conservativeness_std=float(run_min.std(correction=0)),
+        uncertainty=tuple(float(v) for v in control_uncertainty(controls)),
+        crash_rate=crash_rate(crash_min),
+        goal_rate=None if reached is None else float(reached.double().mean()),
+        runs=int(controls.shape[1]),
+    )

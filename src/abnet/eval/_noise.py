@@ -1,0 +1,100 @@
+"""Input noise of the closed-loop tests.
+
+Sec. 4.1: "uniformly distributed noise, 10% of the input magnitude".
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["InputNoise", "NoiseMode"]
+
+
+class NoiseMode(str, enum.Enum):
+    """How the model input is perturbed.
+
+    ``UNIFORM``: ``obs * (1 + level * U(-1, 1))`` on the raw observation, i.e. uniform
+    noise of ``level`` times the input magnitude (the paper's text). ``GAUSSIAN``:
+    ``z + level * N(0, 1)`` on the normalised input (what the authors' code does).
+    """
+
+    UNIFORM = "uniform"
+    GAUSSIAN = "gaussian"
+
+    @classmethod
+    def resolve(cls, value: NoiseMode | str) -> NoiseMode:
+        """Accept a member or its name; the error lists the valid choices."""
+        if isinstance(value, cls):
+            return value
+        try:
+            return cls(str(value).lower())
+        except ValueError:
+            choices = ", ".join(repr(m.value) for m in cls)
+            raise ValueError(f"noise mode must be one of {choices}, got {value!r}") from None
+
+
+@dataclass(frozen=True)
+class InputNoise:
+    """Noise applied to the model input at every closed-loop step.
+
+    Attributes:
+        level: noise magnitude (0.1 in the paper); 0 disables noise.
+        mode: a :class:`NoiseMode` (or its name).
+        shared: one draw per step shared by all heads / ensemble members of a run (a robot
+            has one sensor); otherwise every head receives its own noisy copy.
+    """
+
+    level: float = 0.1
+    mode: NoiseMode | str = NoiseMode.UNIFORM
+    shared: bool = False
+
+    def __post_init__(self) -> None:
+        level = self.level
+        if not isinstance(level, (int, float)) or isinstance(level, bool) or level < 0:
+            raise ValueError(f"level must be a non-negative number, got {self.level!r}")
+        object.__setattr__(self, "mode", NoiseMode.resolve(self.mode))
+
+    def apply(
+        self,
+        obs: Tensor,
+        mean: Tensor,
+        std: Tensor,
+        copies: int,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Normalise and perturb a batch of observations for ``copies`` model members.
+
+        Args:
+            obs: ``(N, d)`` raw observations of ``N`` runs.
+            mean: ``(d,)`` normalisation mean.
+            std: ``(d,)`` normalisation std.
+            copies: number of model members (heads, ensemble members, dropout samples).
+            generator: random generator for the draws.
+
+        Returns:
+            ``(copies, N, d)`` normalised noisy inputs (identical along dim 0 when
+            ``shared`` or ``level == 0``).
+        """
+        draws = 1 if self.shared else copies
+        shape = (draws, *obs.shape)
+        if self.level == 0:
+            z = ((obs - mean) / std).unsqueeze(0)
+        elif self.mode is NoiseMode.UNIFORM:
+            u = torch.rand(shape, generator=generator, dtype=obs.dtype, device=obs.device)
+            noisy = obs * (1.0 + self.level * (2.0 * u - 1.0))
+            z = (noisy - mean) / std
+        else:
+            eps = torch.randn(shape, generator=generator, dtype=obs.dtype, device=obs.device)
+            z = (obs - mean) / std + self.level * eps
+        return z.expand(copies, *obs.shape) if z.shape[0] != copies else z
+
+    def describe(self) -> dict[str, object]:
+        """JSON-ready description of the settings."""
+        return {
+            "noise": float(self.level), "noise_mode": self.mode.value,
+            "shared_noise": bool(self.shared),
+        }

@@ -1,0 +1,427 @@
+"""``abnet reproduce``: train and test the nine models of Tables 1 and 2, print the table.
+
+The output folder holds the generated data, one folder per model (checkpoint, metrics and
+the closed-loop rollout), ``results.json``, ``table.md`` and ``figures/``. Rerunning with the
+same folder skips every finished model (and resumes an interrupted training).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data import TrajectoryDataset, select_test_trajectory
+from ..train import MODELS, TrainedPolicy, get_task, load_policy, train
+from ..train._api import DATA_NAME
+from ..train._checkpoint import CHECKPOINT_NAME, load_checkpoint
+from ._closed_loop import ClosedLoopResult, evaluate
+from ._noise import InputNoise
+from ._paper import PAPER_TABLES, TABLE_ROWS
+
+__all__ = ["ReproducePlan", "plan_for", "reproduce"]
+
+TEST_NAME = "test.npz"
+
+
+@dataclass(frozen=True)
+class ReproducePlan:
+    """Sizes of a reproduction run.
+
+    Attributes:
+        trajectories: expert trajectories generated for training (when no data is given).
+        test_trajectories: trajectories generated for the test set (one is the reference).
+        epochs: training epochs of every model.
+        runs: closed-loop runs per model.
+        heads: ``{table label: heads}``.
+        scalable_heads: head counts of the scalable-training curve (prefixes of ABNet-10-sc).
+        noise: input noise of the tests.
+    """
+
+    trajectories: int
+    test_trajectories: int
+    epochs: int
+    runs: int
+    heads: dict[str, int]
+    scalable_heads: tuple[int, ...]
+    noise: float = 0.1
+
+
+_PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
+_PAPER_TRAJ = {"robot2d": 100, "manipulator": 1000}
+
+
+def plan_for(task: str, quick: bool) -> ReproducePlan:
+    """The paper's sizes, or the reduced ``--quick`` ones (about 10 min on 2 CPU cores)."""
+    heads = {label: h for label, _, h in TABLE_ROWS}
+    full = ReproducePlan(
+        trajectories=_PAPER_TRAJ[task], test_trajectories=5, epochs=_PAPER_EPOCHS[task],
+        runs=100, heads=heads, scalable_heads=(1, 2, 5, 10),
+    )
+    if not quick:
+        return full
+    if task == "robot2d":
+        return replace(full, trajectories=50, test_trajectories=3, epochs=10)
+    return replace(full, trajectories=30, test_trajectories=3, epochs=5)
+
+
+def _reductions(full: ReproducePlan, plan: ReproducePlan) -> list[str]:
+    notes = []
+    for key in ("trajectories", "epochs", "runs"):
+        a, b = getattr(full, key), getattr(plan, key)
+        if a != b:
+            notes.append(f"{key} {a} -> {b}")
+    for label, h in full.heads.items():
+        if plan.heads[label] != h:
+            notes.append(f"{label} heads {h} -> {plan.heads[label]}")
+    if full.scalable_heads != plan.scalable_heads:
+        notes.append(f"scalable curve heads {full.scalable_heads} -> {plan.scalable_heads}")
+    return notes
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _slug(label: str) -> str:
+    return label.lower().replace(" ", "_")
+
+
+def _save_rollout(path: Path, result: ClosedLoopResult) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(
+        tmp, states=result.states.numpy(), controls=result.controls.numpy(),
+        barrier=result.barrier.numpy(), substep_barrier=result.substep_barrier.numpy(),
+        labels=result.labels.numpy(), reference_states=result.reference_states.numpy(),
+    )
+    tmp.replace(path)
+
+
+def _finished(folder: Path) -> bool:
+    ckpt = folder / CHECKPOINT_NAME
+    return ckpt.is_file() and bool(load_checkpoint(ckpt).get("finalized"))
+
+
+def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
+    """The first ``k`` heads of a tied ABNet-sc, fused by eq. (10) from validation losses."""
+    from ..train import build_policy
+
+    full = trained.policy
+    cfg = full.config()
+    small = build_policy(cfg["name"], full.hocbf, full.in_features, hidden=full.hidden,
+                         heads=k, options=cfg["options"], finalized=True)
+    state = {}
+    for key, value in full.state_dict().items():
+        state[key] = value[:k] if key.startswith("net.trunk.") or key == "net.theta" else value
+    small.load_state_dict(state)
+    losses = trained.metadata.get("finalize", {}).get("head_losses")
+    if losses and k > 1:
+        small.net.set_weights_from_losses(torch.tensor(losses[:k]).clamp_min(1e-12))
+    small.eval()
+    return small
+
+
+def reproduce(
+    task: str,
+    *,
+    quick: bool = False,
+    data: str | Path | None = None,
+    out: str | Path | None = None,
+    epochs: int | None = None,
+    runs: int | None = None,
+    seed: int = 0,
+    models: list[str] | None = None,
+) -> dict[str, Any]:
+    """Train, test and tabulate the benchmark models of one task (Tables 1 and 2).
+
+    Args:
+        task: ``"robot2d"`` or ``"manipulator"``.
+        quick: reduced sizes (printed) that end within about 10 minutes on 2 CPU cores.
+        data: training data (.mat or .npz); default: generated with the expert.
+        out: output folder (default ``runs/<task>``).
+        epochs: override the plan's epochs.
+        runs: override the plan's closed-loop runs.
+        seed: seed of data generation, training and test noise.
+        models: subset of table labels to run (default all nine).
+
+    Returns:
+        The content of ``results.json``.
+    """
+    started = time.perf_counter()
+    spec = get_task(task)
+    out = Path("runs") / task if out is None else Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    full = plan_for(task, quick=False)
+    plan = plan_for(task, quick)
+    if epochs is not None:
+        plan = replace(plan, epochs=epochs)
+    if runs is not None:
+        plan = replace(plan, runs=runs)
+    rows = [r for r in TABLE_ROWS if models is None or r[0] in models]
+    if models is not None:
+        unknown = sorted(set(models) - {r[0] for r in TABLE_ROWS})
+        if unknown:
+            raise ValueError(f"unknown model label(s) {unknown}; choose from "
+                             f"{', '.join(r[0] for r in TABLE_ROWS)}")
+    notes = _reductions(full, plan)
+    _say(f"abnet reproduce {task}{' --quick' if quick else ''} -> {out}")
+    if notes:
+        _say("reduced from the paper's setting: " + "; ".join(notes))
+
+    # ---------------------------------------------------------------- data
+    env = spec.make_env()
+    if data is not None:
+        train_data: Any = Path(data)
+        data_desc = str(data)
+    else:
+        cached = out / DATA_NAME
+        if cached.is_file():
+            train_data = TrajectoryDataset.load(cached)
+        else:
+            _say(f"generating {plan.trajectories} expert trajectories ...")
+            t0 = time.perf_counter()
+            from ..experts import generate_dataset
+
+            train_data = generate_dataset(env, n_trajectories=plan.trajectories, seed=seed)
+            train_data.save(cached)
+            _say(f"  {len(train_data)} samples in {time.perf_counter() - t0:.1f} s -> {cached}")
+        data_desc = str(cached)
+    test_path = out / TEST_NAME
+    if test_path.is_file():
+        test_set = TrajectoryDataset.load(test_path)
+    else:
+        from ..experts import generate_dataset
+
+        test_set = generate_dataset(env, n_trajectories=plan.test_trajectories,
+                                    seed=seed + 1000)
+        test_set.save(test_path)
+    test = select_test_trajectory(test_set)
+    _say(f"test trajectory {test.trajectory_id} of {test_path} (goal {test.goal.tolist()}, "
+         f"{len(test.labels)} steps)")
+    noise = InputNoise(plan.noise)
+
+    # ------------------------------------------------------------- models
+    results: dict[str, dict[str, Any]] = {}
+    rollouts: dict[str, Path] = {}
+    for i, (label, name, _) in enumerate(rows, start=1):
+        heads = plan.heads[label]
+        folder = out / "models" / _slug(label)
+        metrics_path, rollout_path = folder / "eval.json", folder / "rollout.npz"
+        want = {"epochs": plan.epochs, "runs": plan.runs, "heads": heads, "seed": seed,
+                "data": data_desc}
+        if metrics_path.is_file() and rollout_path.is_file():
+            saved = json.loads(metrics_path.read_text())
+            if saved.get("plan") == want:
+                _say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
+                results[label], rollouts[label] = saved, rollout_path
+                continue
+        _say(f"[{i}/{len(rows)}] {label}: {name}, {heads} head(s), {plan.epochs} epochs")
+        plan_file = folder / "plan.json"
+        same_plan = plan_file.is_file() and json.loads(plan_file.read_text()) == want
+        if not (same_plan and _finished(folder)):
+            resume = same_plan and (folder / CHECKPOINT_NAME).is_file()
+            folder.mkdir(parents=True, exist_ok=True)
+            plan_file.write_text(json.dumps(want) + "\n")
+            train(task, name, heads=heads, data=train_data, epochs=plan.epochs, seed=seed,
+                  out=folder, resume=resume)
+        trained = load_policy(folder)
+        train_seconds = sum(h["seconds"] for h in trained.metadata["history"])
+        t1 = time.perf_counter()
+        result = evaluate(trained.policy, env, test, trained.stats, runs=plan.runs,
+                          noise=noise, seed=seed, goal_tol=spec.goal_tol)
+        entry = {
+            "label": label, "model": name, "heads": heads,
+            **result.to_dict(),
+            "train_seconds": train_seconds, "eval_seconds": time.perf_counter() - t1,
+            "val_loss": trained.metadata["history"][-1]["val_loss"]
+            if trained.metadata["history"] else None,
+            "certified_model": MODELS[name].certified,
+            "plan": want,
+        }
+        _save_rollout(rollout_path, result)
+        metrics_path.write_text(json.dumps(entry, indent=2) + "\n")
+        results[label], rollouts[label] = entry, rollout_path
+        m = result.metrics
+        _say(f"  MSE {m.mse:.4g}, SAFETY {m.safety:.3f}, CONSER. {m.conservativeness_mean:.3f}, "
+             f"crash {m.crash_rate:.0%} (train {train_seconds:.0f} s, "
+             f"eval {entry['eval_seconds']:.0f} s)")
+
+    # -------------------------------------------------- scalable training curve
+    scalable: list[dict[str, Any]] = []
+    sc_folder = out / "models" / _slug("ABNet-10-sc")
+    if "ABNet-10-sc" in results and _finished(sc_folder):
+        curve_path = out / "scalable.json"
+        want_curve = {"heads": list(plan.scalable_heads), "plan": results["ABNet-10-sc"]["plan"]}
+        if curve_path.is_file() and json.loads(curve_path.read_text()).get("key") == want_curve:
+            scalable = json.loads(curve_path.read_text())["points"]
+            _say("scalable-training curve: done earlier, skipped")
+        else:
+            _say(f"scalable-training curve: ABNet-sc with {list(plan.scalable_heads)} heads")
+            trained = load_policy(sc_folder)
+            for k in plan.scalable_heads:
+                if k > trained.policy.heads:
+                    continue
+                res = evaluate(_slice_heads(trained, k), env, test, trained.stats,
+                               runs=plan.runs, noise=noise, seed=seed, goal_tol=spec.goal_tol)
+                point = {"heads": k, **res.metrics.to_dict()}
+                scalable.append(point)
+                _say(f"  {k} heads: MSE {point['mse']:.4g}, u1 unc. "
+                     f"{point['u1_uncertainty']:.4f}, u2 unc. {point['u2_uncertainty']:.4f}")
+            curve_path.write_text(json.dumps({"key": want_curve, "points": scalable}, indent=2))
+
+    # ------------------------------------------------------------ outputs
+    table = format_table(task, results)
+    print(table)
+    (out / "table.md").write_text(table + "\n")
+    figures = _figures(task, env, out, results, rollouts, scalable, test_set)
+    summary = {
+        "task": task, "quick": quick, "plan": asdict(plan), "reductions": notes,
+        "data": data_desc, "test_data": str(test_path),
+        "test_trajectory": int(test.trajectory_id), "results": results,
+        "paper": PAPER_TABLES[task], "scalable": scalable, "figures": figures,
+        "seconds": time.perf_counter() - started,
+    }
+    (out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _say(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(figures)} figures "
+         f"({summary['seconds']:.0f} s)")
+    return summary
+
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if value != 0 and (abs(value) < 10 ** -(digits - 1) or abs(value) >= 1e4):
+        return f"{value:.1e}"
+    return f"{value:.{digits}f}"
+
+
+def format_table(task: str, results: dict[str, dict[str, Any]]) -> str:
+    """Markdown table in the paper's layout: ours, with the paper's value in brackets."""
+    paper = PAPER_TABLES[task]
+    head = ("| Model | MSE | Safety (>=0) | Conser. | u1 unc. | u2 unc. | crash | goal | "
+            "guar. | train s | eval s |")
+    lines = [f"{'Table 1' if task == 'robot2d' else 'Table 2'} ({task}): ours [paper]", "",
+             head, "|" + "---|" * 11]
+    for label, _, _ in TABLE_ROWS:
+        if label not in results:
+            continue
+        r, p = results[label], paper[label]
+        lines.append(
+            f"| {label} "
+            f"| {_fmt(r['mse'], 4)} ± {_fmt(r['mse_std'], 4)} [{_fmt(p['mse'], 4)} ± "
+            f"{_fmt(p['mse_std'], 4)}] "
+            f"| {_fmt(r['safety'])} [{_fmt(p['safety'])}] "
+            f"| {_fmt(r['conservativeness_mean'])} ± {_fmt(r['conservativeness_std'])} "
+            f"[{_fmt(p['conservativeness_mean'])} ± {_fmt(p['conservativeness_std'])}] "
+            f"| {_fmt(r['u1_uncertainty'], 4)} [{_fmt(p['u1_uncertainty'], 4)}] "
+            f"| {_fmt(r['u2_uncertainty'], 4)} [{_fmt(p['u2_uncertainty'], 4)}] "
+            f"| {r['crash_rate']:.0%} | {r['goal_rate']:.0%} "
+            f"| {'yes' if r['certified_model'] else 'no'} "
+            f"| {r['train_seconds']:.0f} | {r['eval_seconds']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def _figures(
+    task: str,
+    env: Any,
+    out: Path,
+    results: dict[str, dict[str, Any]],
+    rollouts: dict[str, Path],
+    scalable: list[dict[str, Any]],
+    test_set: TrajectoryDataset,
+) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = out / "figures"
+    folder.mkdir(exist_ok=True)
+    written: list[str] = []
+    data = {label: dict(np.load(path)) for label, path in rollouts.items()}
+    dt = env.dt
+    pair = [m for m in ("BNet", "ABNet-100") if m in data]
+    colors = {"BNet": "tab:red", "ABNet-100": "tab:blue"}
+
+    def save(fig: Any, name: str) -> None:
+        path = folder / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(str(path))
+
+    if pair:  # control profiles with their spread over runs (Figs. 2, 5, 6)
+        first = data[pair[0]]
+        q = first["controls"].shape[-1]
+        fig, axes = plt.subplots(1, q, figsize=(5 * q, 3.5))
+        for i, ax in enumerate(np.atleast_1d(axes)):
+            t = np.arange(first["labels"].shape[0]) * dt
+            ax.plot(t, first["labels"][:, i], "k--", lw=1, label="expert label")
+            for label in pair:
+                u = data[label]["controls"][:, :, i]
+                ax.fill_between(t, u.min(1), u.max(1), color=colors[label], alpha=0.25)
+                ax.plot(t, u.mean(1), color=colors[label], lw=1.2,
+                        label=f"{label} (mean, min-max over runs)")
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel(f"u{i + 1}")
+            ax.legend(fontsize=7)
+        save(fig, "controls.png")
+
+    if data:  # closed-loop trajectories around the obstacle (Figs. 3, 4)
+        fig, ax = plt.subplots(figsize=(6, 5))
+
+        def points(states: np.ndarray) -> np.ndarray:
+            if task == "manipulator":
+                return env.end_effector(torch.from_numpy(states)).numpy()
+            return states[..., :2]
+
+        for cx, cy, r in env.obstacles:
+            ax.add_patch(plt.Circle((cx, cy), r, color="grey", alpha=0.4))
+        shown = [m for m in ("E2E", "BNet", "ABNet-100") if m in data] or list(data)[:1]
+        style = {"E2E": "tab:purple", "BNet": "tab:red", "ABNet-100": "tab:blue"}
+        for label in shown:
+            p = points(data[label]["states"])
+            for k in range(p.shape[1]):
+                ax.plot(p[:, k, 0], p[:, k, 1], color=style.get(label, "tab:green"),
+                        alpha=0.15, lw=0.8, label=label if k == 0 else None)
+        ref = points(next(iter(data.values()))["reference_states"])
+        ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="expert")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=8)
+        ax.set_title("closed-loop trajectories under input noise")
+        save(fig, "trajectories.png")
+
+        fig, ax = plt.subplots(figsize=(7, 4))  # b(x(t)) over time
+        for label, d in data.items():
+            b = d["barrier"].min(-1)  # (T + 1, N)
+            t = np.arange(b.shape[0]) * dt
+            line = ax.plot(t, b.mean(1), lw=1.2, label=label)[0]
+            ax.fill_between(t, b.min(1), b.max(1), color=line.get_color(), alpha=0.15)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("b(x(t))")
+        ax.set_title("safety function over time (mean, min-max over runs)")
+        ax.legend(fontsize=7, ncol=3)
+        save(fig, "barrier.png")
+
+    if scalable:  # scalable training (Figs. 2 and 3, right)
+        k = [p["heads"] for p in scalable]
+        fig, ax = plt.subplots(figsize=(5.5, 3.5))
+        ax.plot(k, [p["mse"] for p in scalable], "o-", color="tab:blue", label="MSE")
+        ax.set_xlabel("number of heads (scalable training)")
+        ax.set_ylabel("MSE", color="tab:blue")
+        ax2 = ax.twinx()
+        for i, style in ((1, "s--"), (2, "^--")):
+            ax2.plot(k, [p[f"u{i}_uncertainty"] for p in scalable], style,
+                     label=f"u{i} uncertainty")
+        ax2.set_ylabel("uncertainty")
+        ax2.legend(fontsize=8, loc="upper right")
+        save(fig, "scalable.png")
+    return written

@@ -1,0 +1,252 @@
+"""``train``: data, normalisation, seeding, model building and :func:`fit` in one call."""
+
+from __future__ import annotations
+
+import os
+import random
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data import NormStats, TrajectoryDataset, load_mat, split_every, split_trajectories
+from ._checkpoint import CHECKPOINT_NAME, load_checkpoint
+from ._loop import Split, TrainConfig, TrainResult, fit
+from ._models import MODELS, Policy, build_policy
+from ._tasks import Task, get_task
+
+__all__ = [
+    "DATA_NAME",
+    "TrainedPolicy",
+    "generate_data",
+    "load_dataset",
+    "load_policy",
+    "seed_everything",
+    "to_split",
+    "train",
+]
+
+DATA_NAME = "data.npz"  # generated data kept next to the checkpoint (resume uses it)
+MODEL_DTYPE = torch.float32
+
+
+@dataclass
+class TrainedPolicy:
+    """A trained model with what is needed to run it.
+
+    Attributes:
+        policy: the :class:`Policy` (in eval mode).
+        task: its :class:`Task`.
+        stats: input normalisation statistics of its training data.
+        metadata: the checkpoint's metadata (data source, seed, ...).
+        result: the :class:`TrainResult` when it comes from :func:`train`, else ``None``.
+    """
+
+    policy: Policy
+    task: Task
+    stats: NormStats
+    metadata: dict[str, Any]
+    result: TrainResult | None = None
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's, NumPy's and torch's global generators."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def load_dataset(path: str | os.PathLike[str], task: Task | str) -> TrajectoryDataset:
+    """Read the authors' ``.mat`` file or a dataset saved by ``TrajectoryDataset.save``.
+
+    Raises:
+        ValueError: when the file is of another task or of an unknown type.
+    """
+    task = get_task(task) if isinstance(task, str) else task
+    path = Path(path)
+    if path.suffix == ".mat":
+        return load_mat(path, env=task.name)
+    if path.suffix == ".npz":
+        data = TrajectoryDataset.load(path)
+        if data.env != task.name:
+            raise ValueError(f"{path} holds {data.env!r} data, not {task.name!r}")
+        return data
+    raise ValueError(f"data must be a .mat or .npz file, got {str(path)!r}")
+
+
+def generate_data(
+    task: Task | str, *, n_trajectories: int, steps: int | None = None, seed: int = 0
+) -> TrajectoryDataset:
+    """Label ``n_trajectories`` expert runs (``abnet.experts.CBFQPExpert``) of the task."""
+    from ..experts import generate_dataset
+
+    task = get_task(task) if isinstance(task, str) else task
+    return generate_dataset(task.make_env(), n_trajectories=n_trajectories, steps=steps,
+                            seed=seed)
+
+
+def _sibling_valid(path: Path) -> Path | None:
+    """``dataM_train.mat`` -> ``dataM_valid.mat`` when that file exists."""
+    if "train" not in path.name:
+        return None
+    other = path.with_name(path.name.replace("train", "valid"))
+    return other if other.is_file() else None
+
+
+def _splits(
+    dataset: TrajectoryDataset, valid: TrajectoryDataset | None, seed: int
+) -> tuple[TrajectoryDataset, TrajectoryDataset]:
+    if valid is not None:
+        train = dataset.with_stats()
+        return train, valid.with_stats(train.stats)
+    if dataset.num_trajectories >= 2:
+        return split_trajectories(dataset, 0.1, seed=seed)
+    return split_every(dataset, 10)
+
+
+def to_split(data: TrajectoryDataset, stats: NormStats, dtype: torch.dtype = MODEL_DTYPE) -> Split:
+    """Model tensors of a dataset: true states, normalised inputs, labels."""
+    return Split(
+        x=data.states.to(dtype), z=stats.normalize(data.inputs).to(dtype),
+        u=data.labels.to(dtype),
+    )
+
+
+def _say(message: str, show: bool) -> None:
+    if show:
+        print(message, file=sys.stderr, flush=True)
+
+
+def train(
+    task: Task | str,
+    model: str,
+    *,
+    heads: int | None = None,
+    data: str | os.PathLike[str] | TrajectoryDataset | None = None,
+    valid: str | os.PathLike[str] | TrajectoryDataset | None = None,
+    epochs: int = 20,
+    seed: int = 0,
+    out: str | os.PathLike[str] | None = None,
+    resume: bool = False,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    options: dict[str, Any] | None = None,
+    generate_trajectories: int = 20,
+    progress: bool = True,
+) -> TrainedPolicy:
+    """Train a registry model on a task (Appendix B: Adam, lr 1e-3, MSE, batch 64).
+
+    The model sees the observation normalised by the training split's mean and std; its
+    HOCBF uses the true state.
+
+    Args:
+        task: ``"robot2d"``, ``"manipulator"`` or a :class:`Task`.
+        model: registry name (see :func:`abnet.train.model_names`).
+        heads: heads / members (default: the model's).
+        data: the authors' ``.mat`` file, a saved ``.npz`` dataset, a dataset, or ``None``
+            to generate ``generate_trajectories`` expert trajectories (kept in ``out``).
+        valid: validation data; default: ``dataM_valid.mat`` beside a ``dataM_train.mat``,
+            else 10% of the trajectories (seeded by ``seed``).
+        epochs: epochs (a resumed run continues up to this number).
+        seed: seeds the initialisation, the shuffling and the data split.
+        out: checkpoint folder (``checkpoint.pt`` after every epoch).
+        resume: continue the run in ``out``.
+        batch_size: mini-batch size.
+        lr: Adam learning rate.
+        options: model options (see :mod:`abnet.train`).
+        generate_trajectories: trajectories generated when ``data`` is ``None``.
+        progress: progress bar and messages on stderr.
+
+    Returns:
+        A :class:`TrainedPolicy`.
+    """
+    task = get_task(task) if isinstance(task, str) else task
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
+    rank0 = int(os.environ.get("RANK", "0")) == 0
+    show = progress and rank0
+    out_path = None if out is None else Path(out)
+    if resume and (out_path is None or not (out_path / CHECKPOINT_NAME).is_file()):
+        raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
+
+    source: str
+    if isinstance(data, TrajectoryDataset):
+        dataset, source = data, str(data.metadata.get("source", "in-memory dataset"))
+    elif data is not None:
+        dataset, source = load_dataset(data, task), str(data)
+        if valid is None:
+            sibling = _sibling_valid(Path(data))
+            if sibling is not None:
+                valid = sibling
+                _say(f"validation data: {sibling}", show)
+    else:
+        cached = None if out_path is None else out_path / DATA_NAME
+        if cached is not None and cached.is_file():
+            dataset = TrajectoryDataset.load(cached)
+            _say(f"using the generated data in {cached}", show)
+        else:
+            _say(f"no data given: generating {generate_trajectories} expert trajectories "
+                 f"(seed {seed})", show)
+            dataset = generate_data(task, n_trajectories=generate_trajectories, seed=seed)
+            if cached is not None and rank0:
+                dataset.save(cached)
+        source = str(cached) if cached is not None else "generated"
+    if isinstance(valid, (str, os.PathLike)):
+        valid = load_dataset(valid, task)
+    train_ds, valid_ds = _splits(dataset, valid, seed)
+    stats = train_ds.stats
+    assert stats is not None
+
+    env = task.make_env()
+    hocbf = task.hocbf(env)
+    seed_everything(seed)
+    policy = build_policy(model, hocbf, env.obs_dim, hidden=task.hidden, heads=heads,
+                          options=options)
+    _say(f"{task.name}: training {model} ({policy.heads} head(s)) on {len(train_ds)} samples "
+         f"/ {train_ds.num_trajectories} trajectories, validating on {len(valid_ds)}", show)
+    metadata = {
+        "task": task.name,
+        "data_source": source,
+        "train_samples": len(train_ds),
+        "valid_samples": len(valid_ds),
+        "stats_mean": stats.mean.tolist(),
+        "stats_std": stats.std.tolist(),
+        "seed": seed,
+        "label": MODELS[model].label,
+    }
+    config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                         progress=progress)
+    result = fit(policy, to_split(train_ds, stats), to_split(valid_ds, stats), config=config,
+                 out=out_path, resume=resume, metadata=metadata)
+    policy.eval()
+    return TrainedPolicy(policy, task, stats, metadata, result)
+
+
+def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
+    """Rebuild a trained model from a checkpoint file or folder written by :func:`train`."""
+    state = load_checkpoint(path)
+    meta = dict(state.get("metadata", {}))
+    if "task" not in meta:
+        raise ValueError(f"the checkpoint at {path} has no task metadata (not written by train)")
+    task = get_task(meta["task"])
+    env = task.make_env()
+    cfg = state["model"]
+    policy = build_policy(
+        cfg["name"], task.hocbf(env), int(cfg["in_features"]), hidden=tuple(cfg["hidden"]),
+        heads=int(cfg["heads"]), options=dict(cfg["options"]),
+        finalized=bool(state["finalized"]),
+    )
+    policy.load_state_dict(state["model_state"])
+    policy.eval()
+    stats = NormStats(
+        torch.tensor(meta["stats_mean"], dtype=torch.float64),
+        torch.tensor(meta["stats_std"], dtype=torch.float64),
+    )
+    meta["epoch"] = int(state["epoch"])
+    meta["finalized"] = bool(state["finalized"])
+    meta["history"] = list(state.get("history", []))
+    meta["finalize"] = dict(state.get("finalize_info", {}))
+    return TrainedPolicy(policy, task, stats, meta)

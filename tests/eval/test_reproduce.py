@@ -1,0 +1,56 @@
+import json
+
+import pytest
+
+from abnet.envs import Robot2D
+from abnet.eval._paper import PAPER_TABLES, TABLE_ROWS
+from abnet.eval._reproduce import format_table, plan_for, reproduce
+from abnet.experts import generate_dataset
+
+
+def test_plans():
+    full, quick = plan_for("robot2d", False), plan_for("robot2d", True)
+    assert full.trajectories == 100 and full.epochs == 20 and full.runs == 100
+    assert full.heads["ABNet-100"] == 100 and full.heads["BNet"] == 1
+    assert quick.epochs < full.epochs and quick.trajectories < full.trajectories
+    assert plan_for("manipulator", False).trajectories == 1000
+    assert [r[0] for r in TABLE_ROWS] == list(PAPER_TABLES["robot2d"])
+
+
+def test_reproduce_subset_then_rerun_skips(tmp_path, capsys):
+    data = tmp_path / "train.npz"
+    generate_dataset(Robot2D(), n_trajectories=3, steps=137, seed=0).save(data)
+    out = tmp_path / "repro"
+    kw = dict(quick=True, data=data, out=out, epochs=1, runs=3, models=["BNet", "ABNet-10-sc"])
+    summary = reproduce("robot2d", **kw)
+    assert set(summary["results"]) == {"BNet", "ABNet-10-sc"}
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["results"]["BNet"]["runs"] == 3
+    assert saved["paper"]["BNet"]["safety"] == pytest.approx(5.045)
+    for r in saved["results"].values():
+        assert r["train_seconds"] > 0 and r["eval_seconds"] > 0
+        assert r["safety"] <= r["conservativeness_mean"]
+    assert [p["heads"] for p in saved["scalable"]] == [1, 2, 5, 10]
+    names = sorted(p.split("/")[-1] for p in saved["figures"])
+    assert names == ["barrier.png", "controls.png", "scalable.png", "trajectories.png"]
+    err = capsys.readouterr()
+    assert "reduced from the paper's setting" in err.err
+    assert "| BNet |" in err.out and "[5.045]" in err.out
+    # second run: nothing is trained or evaluated again
+    again = reproduce("robot2d", **kw)
+    err = capsys.readouterr().err
+    assert err.count("done earlier, skipped") == 3  # two models and the scalable curve
+    assert again["results"]["BNet"]["mse"] == summary["results"]["BNet"]["mse"]
+    with pytest.raises(ValueError, match=r"unknown model label\(s\) \['ABNet-7'\]"):
+        reproduce("robot2d", **{**kw, "models": ["ABNet-7"]})
+
+
+def test_format_table_layout():
+    row = {"mse": 0.01, "mse_std": 0.002, "safety": 3.0, "conservativeness_mean": 4.0,
+           "conservativeness_std": 0.5, "u1_uncertainty": 0.05, "u2_uncertainty": 0.02,
+           "crash_rate": 0.0, "goal_rate": 1.0, "certified_model": True,
+           "train_seconds": 12.0, "eval_seconds": 3.0}
+    text = format_table("manipulator", {"ABNet-100": row})
+    assert text.startswith("Table 2 (manipulator)")
+    line = [ln for ln in text.splitlines() if ln.startswith("| ABNet-100")][0]
+    assert "0.0100 ± 0.0020 [1.1e-04 ± 4.4e-05]" in line and "| yes |" in line
