@@ -3,6 +3,14 @@
 from importlib.metadata import PackageNotFoundError, version
 
 from ._errors import InfeasibleQPError as InfeasibleQPError
+from .cbf import HOCBF as HOCBF
+from .cbf import ControlAffineSystem as ControlAffineSystem
+from .cbf import SafetyConstraint as SafetyConstraint
+from .nn import ABNet as ABNet
+from .nn import BarrierNet as BarrierNet
+from .nn import certify as certify
+from .nn import merge as merge
+from .qp import solve_qp as solve_qp
 
 try:
     __version__ = version("abnet")

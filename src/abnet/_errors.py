@@ -17,6 +17,7 @@ class InfeasibleQPError(RuntimeError):
     def __init__(self, indices: tuple[tuple[int, ...], ...], max_violation: tuple[float, ...]):
         self.indices = indices
         self.max_violation = max_violation
-        shown = ", ".join(f"{i} (violation {v:.3g})" for i, v in zip(indices[:10], max_violation))
+        pairs = zip(indices[:10], max_violation[:10], strict=False)
+        shown = ", ".join(f"{i} (violation {v:.3g})" for i, v in pairs)
         more = f" and {len(indices) - 10} more" if len(indices) > 10 else ""
         super().__init__(f"{len(indices)} infeasible QP(s) at batch indices {shown}{more}")
