@@ -7,6 +7,7 @@ flattened over the broadcast leading shape to a batch of ``N`` problems, ``H`` s
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -34,7 +35,7 @@ class Problem:
 
     Attributes:
         H: ``(N, q, q)`` symmetric positive definite, or ``None`` for the identity.
-        H_inv: ``(N, q, q)`` inverse of ``H`` (differentiable), or ``None`` for the identity.
+        H_inv: ``(N, q, q)`` inverse of ``H`` (detached), or ``None`` for the identity.
         F: ``(N, q)``.
         A: ``(N, m, q)``.
         b: ``(N, m)``.
@@ -176,17 +177,22 @@ def check_inputs(
         )
 
     # One host synchronisation for all value checks (this runs on the training hot path).
-    flags = [torch.isfinite(t).all() for t in named.values()]
+    # sum(0 * t) is NaN exactly when t holds a NaN or an infinity (and cannot overflow).
+    flags = [torch.stack([(t.detach() * 0).sum() for t in named.values()]).isfinite()]
     H_inv = None
     if H is not None:
+        # H^T through a flat gather: a strided transpose of (N, q, q) is slow on CPU.
+        H_t = H.flatten(-2).index_select(-1, _transpose_index(q, H.device)).view(H.shape)
         scale = H.detach().abs().amax()
-        asym = (H.detach() - H.detach().mT).abs().amax()
-        flags.append(asym <= SYMMETRY_TOL[H.dtype] * scale)
-        H = 0.5 * (H + H.mT)
-        # The SPD test also yields H⁻¹, which the solvers reuse.
-        H_inv, spd = spd_inverse(H)
-        flags.append(spd.all())
-    ok = torch.stack(flags).tolist()
+        asym = (H.detach() - H_t.detach()).abs().amax()
+        flags.append((asym <= SYMMETRY_TOL[H.dtype] * scale)[None])
+        H = 0.5 * (H + H_t)
+        # The SPD test also yields H⁻¹, which the explicit method reuses (as a constant: its
+        # backward pass differentiates with respect to H directly).
+        with torch.no_grad():
+            H_inv, spd = spd_inverse(H)
+        flags.append(spd.all()[None])
+    ok = torch.cat(flags).tolist()
     for name, good in zip(named, ok[: len(named)], strict=True):
         if not good:
             raise ValueError(f"{name} must be finite, received a tensor containing NaN or Inf")
@@ -217,6 +223,12 @@ def check_inputs(
         method=method,
         on_infeasible=on_infeasible,
     )
+
+
+@functools.cache
+def _transpose_index(q: int, device: torch.device) -> torch.Tensor:
+    """Flat indices ``(q * q,)`` that transpose a row-major ``q x q`` matrix."""
+    return torch.arange(q * q, device=device).view(q, q).mT.flatten()
 
 
 def _unravel(flat_index: int, shape: tuple[int, ...]) -> tuple[int, ...]:

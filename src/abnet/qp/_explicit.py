@@ -7,19 +7,23 @@ active rows. For each candidate ``S`` the equality-constrained KKT system has th
     u0 = -H⁻¹F,   λ_S = (A_S H⁻¹ A_Sᵀ)⁻¹ (A_S u0 - b_S),   u = u0 - H⁻¹ A_Sᵀ λ_S,
 
 and ``S`` is optimal iff ``u`` is primal feasible (``Au <= b``) and dual feasible (``λ_S >= 0``).
-Every candidate is evaluated for the whole batch with tensor ops (one loop over the candidate
-*size*), under ``no_grad``; the selected set is then recomputed with autograd enabled, padded to
-``q`` rows so that the backward pass is one small batched solve.
+Every candidate is scored for the whole batch with tensor ops (one step per candidate *size*);
+the selected set, padded to ``q`` rows, gives ``u``. :class:`ExplicitQP` does both in one
+autograd node whose backward pass differentiates the KKT system of the selected set in closed
+form. Internally the batch is the last (contiguous) dimension, so every op runs over long
+contiguous rows instead of ``q``- or ``m``-sized inner loops.
 """
 
 from __future__ import annotations
 
 import functools
 import itertools
+from typing import Any
 
 import torch
+from torch.autograd.function import once_differentiable
 
-from ._linalg import norm, solve_small, sum_last
+from ._linalg import dot, solve_leading
 
 # Relative KKT tolerance for accepting a candidate (primal and dual feasibility).
 KKT_TOL = {torch.float32: 1e-4, torch.float64: 1e-9}
@@ -30,137 +34,274 @@ HADAMARD_TOL = {torch.float32: 1e-6, torch.float64: 1e-12}
 
 
 @functools.cache
-def candidate_sets(
-    m: int, q: int, device: torch.device
-) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
-    """All row subsets of size ``<= min(q, m)``, in order of size.
+def candidate_table(m: int, q: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The candidate active sets in the order :func:`select_active_set` scores them.
+
+    Order: the empty set, then the subsets of size ``1 ... min(q, m)``, each size in
+    lexicographic order.
 
     Args:
         m: number of constraint rows.
         q: number of decision variables.
-        device: where the index tensors live.
+        device: where the tensors live.
 
     Returns:
-        ``(by_size, index, mask)``: ``by_size[k]`` is a ``(C_k, k)`` long tensor of the subsets of
-        size ``k``; ``index`` ``(C, q)`` and ``mask`` ``(C, q)`` list all ``C = sum_k C_k``
-        subsets padded to ``q`` entries (padding index 0, mask False), in the same order.
+        ``(index (C, k), mask (C, k))`` with ``k = min(q, m)``: the rows of each candidate
+        padded to ``k`` entries (padding index 0, mask False).
     """
-    by_size, rows = [], []
-    for k in range(min(q, m) + 1):
-        sets = list(itertools.combinations(range(m), k))
-        by_size.append(torch.tensor(sets, dtype=torch.long, device=device).reshape(len(sets), k))
-        rows.extend(s + (-1,) * (q - k) for s in sets)
-    padded = torch.tensor(rows, dtype=torch.long, device=device).reshape(len(rows), q)
-    mask = padded >= 0
-    return tuple(by_size), padded.clamp(min=0), mask
+    k = min(q, m)
+    rows: list[tuple[int, ...]] = []
+    for size in range(k + 1):
+        rows += list(itertools.combinations(range(m), size))
+    padded = torch.tensor([s + (-1,) * (k - len(s)) for s in rows], dtype=torch.long)
+    padded = padded.reshape(len(rows), k).to(device)
+    return padded.clamp(min=0), padded >= 0
 
 
-@torch.no_grad()
+@functools.cache
+def _subsets(m: int, k: int, device: torch.device) -> torch.Tensor:
+    """``(C(m, k), k)`` long tensor of the row subsets of size ``k``, lexicographic."""
+    sets = list(itertools.combinations(range(m), k))
+    return torch.tensor(sets, dtype=torch.long, device=device).reshape(len(sets), k)
+
+
 def select_active_set(
-    H_inv: torch.Tensor | None,
-    F: torch.Tensor,
     A: torch.Tensor,
+    AH: torch.Tensor,
+    F: torch.Tensor,
+    u0: torch.Tensor,
     b: torch.Tensor,
-    H_norm: torch.Tensor,
+    q: int,
+    check_primal: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Find the optimal active set of each QP in a batch by enumeration.
+    """Find the optimal active set of each QP in a batch by enumeration (batch last).
+
+    The problem is scored in the metric of ``H`` (``v = Lᵀu`` with ``H = LLᵀ``, where the QP is
+    the projection of ``v0 = -L⁻¹F`` onto ``{Ãv <= b̃}`` with unit rows ``ã_j``). Only the Gram
+    matrix ``M = ÃÃᵀ`` (unit diagonal) and the residuals ``r = Ãv0 - b̃`` are needed:
+
+        λ_S = M_SS⁻¹ r_S,   slack = Ãv_S - b̃ = r - M_{:,S} λ_S,   obj = ½ λ_S·r_S = ½|v_S - v0|².
+
+    ``obj`` is also the dual function at ``λ_S`` (``g(λ) = λ·r - ½λᵀMλ``), so by weak duality
+    every dual feasible set (``λ_S >= 0``) has ``obj <= obj*`` and every primal feasible one
+    ``obj >= obj*``. With ``check_primal=False`` the set of largest ``obj`` among the dual feasible
+    ones is returned (no slacks needed; the optimum when the QP is feasible, which the caller
+    must verify on ``u``); with ``check_primal=True`` the set of smallest ``obj`` among the KKT
+    points (primal and dual feasible), which is robust to near-ties and detects infeasibility.
+    Sets of size 1 and 2 use closed forms over all rows / pairs at once; larger sets
+    (``q >= 3``) are gathered.
 
     Args:
-        H_inv: ``(N, q, q)`` inverse Hessian, or ``None`` for the identity.
-        F: ``(N, q)``.
-        A: ``(N, m, q)``.
-        b: ``(N, m)``.
-        H_norm: ``(N,)`` a norm of ``H`` (scales the dual tolerance).
+        A: ``(m, q, N)`` constraint rows.
+        AH: ``(m, q, N)`` rows ``H⁻¹a_j``.
+        F: ``(q, N)``.
+        u0: ``(q, N)`` unconstrained optimum ``-H⁻¹F``.
+        b: ``(m, N)``.
+        q: number of decision variables.
+        check_primal: also require primal feasibility (see above).
 
     Returns:
-        ``(choice (N,), found (N,))``: index of the chosen set in ``candidate_sets(m, q)`` and
-        whether a KKT point was found (False: infeasible or numerically unresolved; ``choice``
-        is then 0, the empty set).
+        ``(choice (N,), found (N,))``: index of the chosen set in :func:`candidate_table` and,
+        with ``check_primal``, whether a KKT point was found (False: infeasible or numerically
+        unresolved; ``choice`` is then 0, the empty set); without it ``found`` is all True.
     """
-    n, m, q = A.shape
+    m, n = b.shape
     if m == 0:
-        return A.new_zeros(n, dtype=torch.long), A.new_ones(n, dtype=torch.bool)
-    tol = KKT_TOL[A.dtype]
+        return b.new_zeros(n, dtype=torch.long), b.new_ones(n, dtype=torch.bool)
     tiny = torch.finfo(A.dtype).tiny
+    d = dot(A, AH, 1)  # |a_j|² in the H⁻¹ metric, (m, N)
+    zero = d <= tiny
+    s = d.clamp(min=tiny).rsqrt_().masked_fill_(zero, 0.0)
+    M = dot(AH[:, None], A, 2).mul_(s[:, None] * s)  # (m, m, N), unit diagonal
+    r = dot(A, u0, 1).sub_(b).mul_(s)
+    if check_primal:
+        return _select_kkt(F, u0, b, q, zero, s, M, r)
+    return _select_dual(q, zero, M, r), torch.ones_like(zero[0])
 
-    # Unit-norm rows make every tolerance below relative; zero rows (0 <= b) are kept out of
-    # all candidate sets and checked on their own.
-    norms = norm(A)
-    zero = norms <= tiny
-    inv = torch.where(zero, torch.zeros_like(norms), 1.0 / norms.clamp(min=tiny))
-    A_hat, b_hat = A * inv[..., None], b * inv
-    b_scale = b.abs().amax(-1, keepdim=True)
-    zero_ok = (~zero | (b >= -tol * b_scale)).all(-1)
 
-    if H_inv is None:
-        G, u0 = A_hat.mT, -F
-    else:
-        G = H_inv @ A_hat.mT
-        u0 = -(H_inv @ F[..., None])[..., 0]
-    M = A_hat @ G  # (N, m, m)
-    r = (A_hat @ u0[..., None])[..., 0] - b_hat  # Â u0 - b̂
+def _pairs(m: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs ``j < k``: flat indices ``j * m + k`` ``(P,)`` and ``cat(j, k)`` ``(2P,)``."""
+    j, k = _subsets(m, 2, device).unbind(-1)
+    return j * m + k, torch.cat((j, k))
 
-    # All candidate sets at once, padded to k = min(q, m) rows: padding rows get λ = 0 through
-    # a unit diagonal in M_S (the Hadamard ratio is unaffected).
-    _, index, mask = candidate_sets(m, q, A.device)
-    k = min(q, m)
-    index, w = index[:, :k], mask[:, :k].to(A.dtype)  # (C, k)
-    c = index.shape[0]
-    pairs = (index[:, :, None] * m + index[:, None, :]).flatten()
-    M_s = M.reshape(n, m * m).index_select(1, pairs).view(n, c, k, k)
-    M_s = M_s * (w[:, :, None] * w[:, None, :]) + torch.diag_embed(1 - w)
-    r_s = r.index_select(1, index.flatten()).view(n, c, k) * w
-    lam, ratio = solve_small(M_s, r_s)  # (N, C, k)
-    Gt = G.mT  # (N, m, q): row j is H⁻¹ â_j
-    u, slack = u0[:, None, :], r[:, None, :]  # (N, C, q), (N, C, m)
-    for t in range(k):  # u = u0 - H⁻¹Â_Sᵀλ, slack = Âu - b̂ = r - M_{:,S} λ
-        lam_t = lam[..., t, None]
-        u = u - Gt.index_select(1, index[:, t]) * lam_t
-        slack = slack - M.index_select(1, index[:, t]) * lam_t
-    obj = 0.5 * sum_last(lam * r_s)  # objective minus its unconstrained value
-    has_zero = (zero.index_select(1, index.flatten()).view(n, c, k) & (w > 0)).any(-1)
-    u_norm = norm(u)  # (N, C)
-    primal = (slack.clamp(min=0) / (b_hat.abs()[:, None, :] + u_norm[..., None] + tiny)).amax(-1)
-    dual_scale = norm(F)[:, None] + H_norm[:, None] * u_norm + tiny
-    dual = (-lam).clamp(min=0).amax(-1) / dual_scale
-    # NaN errors (singular sets) compare False
-    good = (ratio >= HADAMARD_TOL[A.dtype]) & ~has_zero & (torch.maximum(primal, dual) <= tol)
-    best_obj, choice = torch.where(good, obj, torch.inf).min(-1)
-    found = torch.isfinite(best_obj) & zero_ok
+
+def _select_dual(q: int, zero: torch.Tensor, M: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """Set of largest ``obj`` among the dual feasible ones, ``(N,)`` (scores are ``2 obj``)."""
+    m, n = r.shape
+    # Zero tolerance would do (the caller verifies u); this one avoids spurious rejections.
+    neg_tol = r.abs().amax(0).mul_(-KKT_TOL[r.dtype])
+    r = r.masked_fill(zero, -torch.inf)  # a zero row is never in the chosen set
+    scores = [r.new_zeros(1, n), torch.where(r >= neg_tol, r * r, -torch.inf)]  # λ_j = r_j
+    if min(q, m) >= 2:
+        # Pairs by Cramer's rule: λ_j = (r_j - c r_k) / det, det = 1 - c² with c = M_jk the
+        # Hadamard ratio of M_SS (sin² of the angle between the rows); 2 obj = λ·r_S.
+        flat, both = _pairs(m, r.device)
+        c = M.flatten(0, 1).index_select(0, flat)  # (P, N)
+        r_j, r_k = r.index_select(0, both).chunk(2)
+        det = 1 - c * c
+        n_j = torch.addcmul(r_j, c, r_k, value=-1)
+        n_k = torch.addcmul(r_k, c, r_j, value=-1)
+        good = (torch.minimum(n_j, n_k) >= neg_tol) & (det >= HADAMARD_TOL[r.dtype])
+        obj = torch.addcmul(n_j * r_j, n_k, r_k).div_(det)
+        scores.append(torch.where(good, obj, -torch.inf))
+    for size in range(3, min(q, m) + 1):
+        lam, ratio, r_s = _solve_sets(M, r, _subsets(m, size, r.device))
+        good = ((lam >= neg_tol).all(0)) & (ratio >= HADAMARD_TOL[r.dtype])
+        scores.append(torch.where(good, (lam * r_s).sum(0), -torch.inf))
+    return torch.cat(scores).max(0).indices  # (max(0) is much faster than argmax(0) on CPU)
+
+
+def _select_kkt(
+    F: torch.Tensor,
+    u0: torch.Tensor,
+    b: torch.Tensor,
+    q: int,
+    zero: torch.Tensor,
+    s: torch.Tensor,
+    M: torch.Tensor,
+    r: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Set of smallest ``obj`` among the KKT points and whether there is one, ``(N,)`` each."""
+    m, n = r.shape
+    tol = KKT_TOL[r.dtype]
+    tiny = torch.finfo(r.dtype).tiny
+    # Scale of the rounding errors of r, slack and λ: |v0| + max|b̃| (+ Σ|λ_S| per set below),
+    # with |v0|² = u0ᵀHu0 = -F·u0.
+    scale = dot(F, u0, 0).neg_().clamp_(min=0).sqrt_()
+    scale = scale.add_((b * s).abs_().amax(0)).add_(tiny)
+    # A zero row (0 <= b, checked separately) gets r_j = -(2 scale + 1): deep inside for every
+    # other candidate, and any set containing it has λ_j << 0, so it is never selected.
+    r = torch.where(zero, -(2 * scale + 1), r)
+
+    scores = [torch.where(r.amax(0, keepdim=True) <= tol * scale, 0.0, torch.inf)]
+    # Size 1: λ_j = r_j, slack[j, i] = r_i - M_ji r_j.
+    err = torch.maximum(torch.addcmul(r, M, r[:, None], value=-1).amax(1), -r)
+    good = err <= (r.abs() + scale).mul_(tol)
+    scores.append(torch.where(good, 0.5 * r * r, torch.inf))
+    if min(q, m) >= 2:
+        j, k = _subsets(m, 2, r.device).unbind(-1)
+        c = M.flatten(0, 1).index_select(0, j * m + k)  # (P, N)
+        r_j, r_k = r.index_select(0, j), r.index_select(0, k)
+        det = 1 - c * c
+        lam_j = torch.addcmul(r_j, c, r_k, value=-1).div_(det)
+        lam_k = torch.addcmul(r_k, c, r_j, value=-1).div_(det)
+        slack = torch.addcmul(r, M.index_select(0, j), lam_j[:, None], value=-1)  # (P, m, N)
+        slack.addcmul_(M.index_select(0, k), lam_k[:, None], value=-1)
+        err = torch.maximum(slack.amax(1), torch.minimum(lam_j, lam_k).neg_())
+        bound = (lam_j.abs() + lam_k.abs()).add_(scale).mul_(tol)
+        good = (err <= bound) & (det >= HADAMARD_TOL[r.dtype])
+        obj = torch.addcmul(lam_j * r_j, lam_k, r_k).mul_(0.5)
+        scores.append(torch.where(good, obj, torch.inf))
+    for size in range(3, min(q, m) + 1):
+        sets = _subsets(m, size, r.device)
+        lam, ratio, r_s = _solve_sets(M, r, sets)
+        slack = r
+        for t in range(size):
+            slack = slack - M[sets[:, t]] * lam[t, :, None]  # (C, m, N)
+        err = torch.maximum(slack.amax(1), (-lam).amax(0))
+        good = (err <= tol * (scale + lam.abs().sum(0))) & (ratio >= HADAMARD_TOL[r.dtype])
+        scores.append(torch.where(good, 0.5 * (lam * r_s).sum(0), torch.inf))
+    best, choice = torch.cat(scores).min(0)
+    zero_ok = (~zero | (b >= -tol * b.abs().amax(0))).all(0)
+    found = torch.isfinite(best) & zero_ok
     return torch.where(found, choice, 0), found
 
 
-def solve_active_set(
-    H_inv: torch.Tensor | None,
-    F: torch.Tensor,
-    A: torch.Tensor,
-    b: torch.Tensor,
-    index: torch.Tensor,
-    mask: torch.Tensor,
-) -> torch.Tensor:
-    """Differentiable closed-form solution of the equality-constrained QP ``A_S u = b_S``.
+def _solve_sets(
+    M: torch.Tensor, r: torch.Tensor, sets: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``λ (k, C, N)``, Hadamard ratio ``(C, N)`` and ``r_S (k, C, N)`` of ``sets (C, k)``."""
+    M_s = M[sets[:, :, None], sets[:, None, :]].movedim(0, 2)  # (k, k, C, N)
+    r_s = r[sets].movedim(0, 1)  # (k, C, N)
+    lam, ratio = solve_leading(M_s, r_s)
+    return lam, ratio, r_s
 
-    Args:
-        H_inv: ``(N, q, q)`` inverse Hessian or ``None`` (identity).
-        F: ``(N, q)``.
-        A: ``(N, m, q)``.
-        b: ``(N, m)``.
-        index: ``(N, q)`` active rows, padded.
-        mask: ``(N, q)`` which entries of ``index`` are real.
 
-    Returns:
-        ``u`` ``(N, q)``.
+def _primal_ok(A: torch.Tensor, b: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """``(N,)``: ``(Au - b)_j <= tol (|b_j| + |a_j| |u|)`` for all rows (batch last)."""
+    slack = dot(A, u, 1).sub_(b)
+    scale = dot(A, A, 1).sqrt_().mul_(dot(u, u, 0).sqrt_()).add_(b.abs())
+    return (slack <= scale.add_(torch.finfo(u.dtype).tiny).mul_(KKT_TOL[u.dtype])).all(0)
+
+
+class ExplicitQP(torch.autograd.Function):
+    """Selection and closed-form solve of the QPs, as one autograd node.
+
+    ``forward(H, F, A, b, H_inv, check_primal) -> (u (N, q), found (N,))`` with batch-first
+    inputs ``H (N, q, q)`` or ``None``, ``F (N, q)``, ``A (N, m, q)``, ``b (N, m)`` and the
+    detached ``H_inv`` (or ``None``). Without ``check_primal``, ``found`` says whether the
+    dual selection gave a primal feasible ``u`` (see :func:`select_active_set`).
+
+    Backward differentiates the KKT system of the selected set ``S`` (as OptNet): with
+    ``g = ∂L/∂u``, solve ``[[H, A_Sᵀ], [A_S, 0]] [a; w] = [g; 0]``, i.e.
+    ``w = M_S⁻¹ A_S H⁻¹ g``, ``a = H⁻¹(g - A_Sᵀ w)``; then ``∂L/∂F = -a``, ``∂L/∂b_S = w``,
+    ``∂L/∂A_S = -λ aᵀ - w uᵀ`` and ``∂L/∂H = -½(a uᵀ + u aᵀ)``. First derivatives only.
     """
-    n, m, q = A.shape
-    u0 = -F if H_inv is None else -(H_inv @ F[..., None])[..., 0]
-    if m == 0:
-        return u0
-    w = mask.to(A.dtype)
-    A_s = A.gather(1, index[..., None].expand(n, q, q)) * w[..., None]  # (N, q, q), rows of S
-    b_s = b.gather(1, index) * w
-    G_s = A_s.mT if H_inv is None else H_inv @ A_s.mT  # H⁻¹ A_Sᵀ
-    # Padding rows are zero; a unit diagonal there keeps M_S invertible and λ_pad = 0.
-    M_s = A_s @ G_s + torch.diag_embed(1.0 - w)
-    r_s = (A_s @ u0[..., None])[..., 0] - b_s
-    lam, _ = solve_small(M_s, r_s)
-    return u0 - (G_s @ lam[..., None])[..., 0]
+
+    @staticmethod
+    def forward(  # noqa: D102
+        ctx: Any,
+        H: torch.Tensor | None,
+        F: torch.Tensor,
+        A: torch.Tensor,
+        b: torch.Tensor,
+        H_inv: torch.Tensor | None,
+        check_primal: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        n, m, q = A.shape
+        A_t, F_t, b_t = A.permute(1, 2, 0).contiguous(), F.mT.contiguous(), b.mT.contiguous()
+        if H_inv is None:
+            H_t, AH, u0 = None, A_t, -F_t
+        else:
+            H_t = H_inv.permute(1, 2, 0).contiguous()
+            AH = dot(A_t[:, :, None], H_t, 1)  # rows H⁻¹a_j (H symmetric), (m, q, N)
+            u0 = dot(H_t, F_t, 1).neg_()
+        choice, found = select_active_set(A_t, AH, F_t, u0, b_t, q, check_primal)
+
+        index, mask = candidate_table(m, q, A.device)
+        idx = index.index_select(0, choice).mT  # (k, N)
+        w = mask.index_select(0, choice).mT.to(A.dtype)
+        k = idx.shape[0]
+        rows = idx[:, None].expand(k, q, n)
+        A_s = A_t.gather(0, rows).mul_(w[:, None])  # (k, q, N), padding rows 0
+        G_s = AH.gather(0, rows).mul_(w[:, None])  # H⁻¹ A_Sᵀ
+        # A unit diagonal on padding rows keeps M_S invertible with λ_pad = 0.
+        M_s = dot(A_s[:, None], G_s, 2)  # (k, k, N)
+        M_s.diagonal(0, 0, 1).add_(1 - w.mT)
+        b_s = b_t.gather(0, idx).mul_(w)
+        lam, _ = solve_leading(M_s, dot(A_s, u0, 1).sub_(b_s))
+        u = u0 - dot(G_s, lam[:, None], 0)  # (q, N)
+        # One step of iterative refinement on the active rows: with nearly parallel rows in
+        # the H⁻¹ metric (ill-conditioned M_S) the closed form loses digits; the residual
+        # A_S u - b_S is computed accurately, so one correction restores them.
+        step, _ = solve_leading(M_s, dot(A_s, u, 1).sub_(b_s))
+        u = u.sub_(dot(G_s, step[:, None], 0))
+        lam = lam.add_(step)
+        if not check_primal:
+            found = _primal_ok(A_t, b_t, u)
+        ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
+        ctx.m = m
+        ctx.mark_non_differentiable(found)
+        return u.mT.contiguous(), found
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad_u: torch.Tensor, _: Any) -> tuple[Any, ...]:  # noqa: D102
+        H_t, A_s, G_s, M_s, lam, u, idx = ctx.saved_tensors
+        k, q, n = A_s.shape
+        g = grad_u.mT  # (q, N)
+        w, _ = solve_leading(M_s, dot(G_s, g, 1))  # (k, N); 0 on padding rows
+        Hg = g if H_t is None else dot(H_t, g, 1)
+        a = Hg - dot(G_s, w[:, None], 0)  # (q, N)
+        grads: list[torch.Tensor | None] = [None] * 6
+        if ctx.needs_input_grad[0]:
+            grads[0] = (a[:, None] * u).add_(u[:, None] * a).mul_(-0.5).permute(2, 0, 1)
+        if ctx.needs_input_grad[1]:
+            grads[1] = -a.mT
+        if ctx.needs_input_grad[2]:
+            g_As = torch.addcmul(lam[:, None] * a, w[:, None], u).neg_()  # (k, q, N)
+            g_A = g_As.new_zeros(ctx.m, q, n).scatter_add_(0, idx[:, None].expand(k, q, n), g_As)
+            grads[2] = g_A.permute(2, 0, 1)
+        if ctx.needs_input_grad[3]:
+            grads[3] = w.new_zeros(ctx.m, n).scatter_add_(0, idx, w).mT
+        return tuple(grads)

@@ -46,25 +46,67 @@ def _adjugate(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return adj, sum_last(c0 * adj[..., 0, :])
 
 
-def solve_small(M: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Solve ``M x = r`` for a batch of small matrices and measure how close to singular they are.
+def dot(x: torch.Tensor, y: torch.Tensor, dim: int) -> torch.Tensor:
+    """``(x * y).sum(dim)`` (broadcasting), unrolled: short non-inner reductions are slow.
+
+    ``dim`` indexes the broadcast shape; both tensors must have that dimension.
+    """
+    dim = dim - max(x.dim(), y.dim()) if dim >= 0 else dim
+    if x.shape[dim] == 0 or y.shape[dim] == 0:
+        return (x * y).sum(dim)
+    xs, ys = x.unbind(dim), y.unbind(dim)
+    out = xs[0] * ys[0]
+    for xp, yp in zip(xs[1:], ys[1:], strict=True):
+        out.addcmul_(xp, yp)
+    return out
+
+
+def solve_leading(M: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Solve ``M x = r`` for small systems indexed by the *leading* dimensions.
+
+    The batch sits in the trailing dimensions, so the closed forms (Cramer's rule, ``k <= 3``)
+    are elementwise ops over contiguous batch rows; larger ``k`` falls back to
+    ``torch.linalg.solve_ex``.
 
     Args:
-        M: ``(..., k, k)`` with positive diagonal (Gram matrices).
-        r: ``(..., k)``.
+        M: ``(k, k, ...)`` with positive diagonal (Gram matrices).
+        r: ``(k, ...)``.
 
     Returns:
-        ``(x (..., k), ratio (...))`` with the Hadamard ratio
-        ``det(M) / prod(diag(M))`` (in ``[0, 1]`` for positive semidefinite ``M``; 0 when
-        singular). Entries with ``ratio`` near 0 are meaningless and must be discarded.
+        ``(x (k, ...), ratio (...))`` with the Hadamard ratio ``det(M) / prod(diag(M))`` (in
+        ``[0, 1]`` for positive semidefinite ``M``; 0 when singular). Entries with ``ratio``
+        near 0 are meaningless and must be discarded.
     """
-    k = M.shape[-1]
-    diag_prod = torch.diagonal(M, dim1=-2, dim2=-1).prod(-1)
-    if k <= CLOSED_FORM_MAX:
-        adj, det = _adjugate(M)
-        return sum_last(adj * r[..., None, :]) / det[..., None], det / diag_prod
-    x, _ = torch.linalg.solve_ex(M, r[..., None])
-    return x[..., 0], torch.linalg.det(M) / diag_prod
+    k = M.shape[0]
+    if k == 0:
+        return r.clone(), r.new_ones(r.shape[1:])
+    if k == 1:
+        return r / M[0], torch.ones_like(r[0])
+    if k == 2:
+        (a, b), (c, d) = M
+        det = a * d - b * c
+        x = torch.stack((d * r[0] - b * r[1], a * r[1] - c * r[0])) / det
+        return x, det / (a * d)
+    if k == 3:
+        c0, c1, c2 = M[:, 0], M[:, 1], M[:, 2]  # columns, (3, ...)
+        # Rows of the adjugate are cross products of the columns.
+        adj = torch.stack((_cross(c1, c2), _cross(c2, c0), _cross(c0, c1)))  # (3, 3, ...)
+        det = (c0 * adj[0]).sum(0)
+        diag = M[0, 0] * M[1, 1] * M[2, 2]
+        return (adj * r).sum(1) / det, det / diag
+    batch = M.shape[2:]
+    Mb = M.reshape(k, k, -1).permute(2, 0, 1)
+    x, _ = torch.linalg.solve_ex(Mb, r.reshape(k, -1).mT[..., None])
+    diag = torch.diagonal(Mb, dim1=-2, dim2=-1).prod(-1)
+    ratio = torch.linalg.det(Mb) / diag
+    return x[..., 0].mT.reshape(k, *batch), ratio.reshape(batch)
+
+
+def _cross(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Cross product over the leading dimension of ``(3, ...)`` tensors."""
+    x0, x1, x2 = x
+    y0, y1, y2 = y
+    return torch.stack((x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0))
 
 
 def spd_inverse(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -8,7 +8,7 @@ import torch
 
 from .._errors import InfeasibleQPError
 from ._check import Problem, _unravel, check_inputs
-from ._explicit import candidate_sets, select_active_set, solve_active_set
+from ._explicit import ExplicitQP
 from ._info import QPInfo
 from ._interior import solve_interior, solve_relaxed
 from ._linalg import norm
@@ -66,8 +66,8 @@ def solve_qp(
     Methods:
         ``"explicit"``: exact solution by enumerating every active set of at most ``q`` rows and
         solving its KKT system in closed form for the whole batch; the backward pass is one
-        small batched solve on the selected active set. Exact for any ``m`` (cost grows with
-        ``sum_{k<=q} C(m, k)``).
+        small batched solve on the selected active set (first derivatives only). Exact for
+        any ``m`` (cost grows with ``sum_{k<=q} C(m, k)``).
         ``"general"``: batched primal-dual interior point (Mehrotra predictor-corrector, in
         float64, finished by an exact solve on the identified active set) with an implicit-KKT
         backward pass; tested to 1e-6 against quadprog (typically ~1e-12; degenerate problems
@@ -158,18 +158,19 @@ def solve_qp(
 
 
 def _solve_explicit(prob: Problem) -> tuple[torch.Tensor, torch.Tensor]:
-    """Active-set enumeration; returns ``u (N, q)`` and ``found (N,)``."""
-    if prob.H is None:
-        H_inv = None
-        H_norm = prob.F.new_full(prob.F.shape[:1], prob.q**0.5)
-    else:
-        H_inv = prob.H_inv.detach()
-        H_norm = norm(prob.H.detach().flatten(-2))
-    choice, found = select_active_set(
-        H_inv, prob.F.detach(), prob.A.detach(), prob.b.detach(), H_norm
-    )
-    _, index, mask = candidate_sets(prob.m, prob.q, prob.F.device)
-    u = solve_active_set(prob.H_inv, prob.F, prob.A, prob.b, index[choice], mask[choice])
+    """Active-set enumeration; returns ``u (N, q)`` and ``found (N,)``.
+
+    The fast dual selection is verified on ``u``: samples whose ``u`` is not primal feasible
+    (the QP is infeasible, or a near-tie among nearly dual feasible sets) are selected again
+    among the KKT points, which also decides feasibility.
+    """
+    u, found = ExplicitQP.apply(prob.H, prob.F, prob.A, prob.b, prob.H_inv, False)
+    if not bool(found.all()):
+        idx = torch.nonzero(~found)[:, 0]
+        H, H_inv = (None if t is None else t[idx] for t in (prob.H, prob.H_inv))
+        u_r, found_r = ExplicitQP.apply(H, prob.F[idx], prob.A[idx], prob.b[idx], H_inv, True)
+        u = u.index_copy(0, idx, u_r)
+        found = found.index_copy(0, idx, found_r)
     return u, found
 
 
