@@ -96,3 +96,30 @@ def test_ddp_two_cpu_processes(tmp_path):
     policy = load_policy(out).policy
     assert policy.net.lower == "shared"
     assert torch.isfinite(torch.cat([p.flatten() for p in policy.parameters()])).all()
+
+
+def test_driving_train_eval_via_cli(tmp_path, capsys):
+    pytest.importorskip("casadi")
+    from abnet.data import generate_driving_dataset
+
+    data = tmp_path / "data"
+    generate_driving_dataset(data, episodes=2, steps=10, seed=0, workers=1)
+    out = tmp_path / "att"
+    assert main(["train", "driving", "--model", "abnet-att", "--heads", "2", "--data", str(data),
+                 "--epochs", "1", "--batch-size", "2", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["model"] == "abnet-att" and summary["heads"] == 2 and summary["epochs"] == 1
+    js = tmp_path / "att.json"
+    assert main(["eval", "driving", "--checkpoint", str(out), "--runs", "3", "--steps", "6",
+                 "--noise", "0.5", "--json", str(js)]) == 0
+    rep = json.loads(js.read_text())
+    for key in ("crash_rate", "pass_rate", "safety", "conservativeness_mean",
+                "conservativeness_std", "u1_uncertainty", "u2_uncertainty"):
+        assert isinstance(rep[key], float), key
+    assert rep["runs"] == 3 and rep["noise"] == 0.5
+    assert "PASS" in capsys.readouterr().out
+    # a robot-only model name or robot-only option is refused with a message, not a traceback
+    assert main(["train", "driving", "--model", "e2e", "--out", str(tmp_path / "x"),
+                 "--data", str(data), "--no-progress"]) == 2
+    assert main(["eval", "driving", "--checkpoint", str(out), "--test-data", "t.mat"]) == 2
+    assert main(["train", "robot2d", "--model", "abnet-att", "--out", str(tmp_path / "y")]) == 2

@@ -5,6 +5,9 @@ Examples::
     abnet train robot2d --model abnet --heads 10 --data dataM_train.mat --epochs 20 --out runs/ab10
     abnet eval robot2d --checkpoint runs/ab10 --test-data test.npz --runs 100 --json ab10.json
     abnet reproduce robot2d --quick --out runs/repro
+    abnet train driving --model abnet-att --heads 10 --out runs/att
+    abnet eval driving --checkpoint runs/att --runs 100 --noise 0.5 --json att.json
+    abnet reproduce driving --quick
     torchrun --nproc_per_node 2 -m abnet train robot2d --model bnet --out runs/ddp
 """
 
@@ -20,7 +23,8 @@ from typing import Any
 
 __all__ = ["build_parser", "main"]
 
-_TASKS = ("robot2d", "manipulator")
+_TASKS = ("robot2d", "manipulator", "driving")
+_ROBOTS = ("robot2d", "manipulator")
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -44,28 +48,36 @@ def _positive(text: str) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The ``abnet`` argument parser."""
     from .train import model_names
+    from .train._driving_models import DRIVING_MODELS
 
+    models = sorted(set(model_names()) | set(DRIVING_MODELS))
     parser = argparse.ArgumentParser(
         prog="abnet", description="Attention BarrierNet: train, evaluate and reproduce the "
-        "paper's robot benchmarks.",
+        "paper's benchmarks (robot2d, manipulator, driving).",
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
     tr = sub.add_parser("train", help="train one model (data parallel under torchrun)")
     tr.add_argument("task", choices=_TASKS)
-    tr.add_argument("--model", required=True, choices=model_names())
+    tr.add_argument("--model", required=True, choices=models,
+                    help=f"robots: {', '.join(model_names())}; driving: "
+                    f"{', '.join(k for k, v in DRIVING_MODELS.items() if v[2])}")
     tr.add_argument("--heads", type=_positive, default=None,
                     help="heads / ensemble members / dropout samples (default: the model's)")
     tr.add_argument("--data", type=Path, default=None,
-                    help="the authors' .mat file or a generated .npz dataset; default: "
-                    "generate --trajectories expert trajectories into --out")
+                    help="the authors' .mat file or a generated .npz dataset (driving: an "
+                    "episode folder); default: generate expert data into --out")
     tr.add_argument("--valid", type=Path, default=None,
                     help="validation data (default: dataM_valid.mat beside dataM_train.mat, "
                     "else 10%% of the trajectories)")
     tr.add_argument("--trajectories", type=_positive, default=20,
                     help="expert trajectories generated when --data is not given")
-    tr.add_argument("--epochs", type=int, default=20)
-    tr.add_argument("--batch-size", type=_positive, default=64)
+    tr.add_argument("--episodes", type=_positive, default=200,
+                    help="driving: NMPC episodes generated when --data is not given")
+    tr.add_argument("--epochs", type=_positive, default=None,
+                    help="default 20 (robots), 5 (driving)")
+    tr.add_argument("--batch-size", type=_positive, default=None,
+                    help="default 64 samples (robots), 8 episodes (driving)")
     tr.add_argument("--lr", type=float, default=1e-3)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
@@ -84,7 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="id of the test trajectory (default: the one whose goal is nearest "
                     "to the mean goal)")
     ev.add_argument("--runs", type=_positive, default=100)
-    ev.add_argument("--noise", type=float, default=0.1)
+    ev.add_argument("--noise", type=float, default=None,
+                    help="input noise level (default 0.1); driving: image noise as a fraction "
+                    "of the value range (default 0)")
     ev.add_argument("--noise-mode", choices=("uniform", "gaussian"), default="uniform",
                     help="uniform: ±noise·|input| on the raw input (the paper's text); "
                     "gaussian: std noise on the normalised input (the authors' code)")
@@ -94,10 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--json", type=Path, default=None, help="write the metrics here")
 
-    rp = sub.add_parser("reproduce", help="train and evaluate the nine models of Table 1 / 2")
+    rp = sub.add_parser("reproduce",
+                        help="train and evaluate the models of Table 1 / 2 / 3 and 4")
     rp.add_argument("task", choices=_TASKS)
     rp.add_argument("--quick", action="store_true",
-                    help="reduced run that ends within about 10 minutes on 2 CPU cores")
+                    help="reduced run that ends within about 10 minutes (driving: 20) on 2 "
+                    "CPU cores")
     rp.add_argument("--data", type=Path, default=None,
                     help="training data (.mat or .npz); default: generate with the expert")
     rp.add_argument("--out", type=Path, default=None, help="output folder (default runs/<task>)")
@@ -105,17 +121,24 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--runs", type=_positive, default=None)
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--models", default=None,
-                    help="comma-separated subset of the table rows, e.g. BNet,ABNet-10")
+                    help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
+                    "(driving: kinds or labels, e.g. bnet,ABNet-att)")
     return parser
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .train import train
+    from .train import model_names, train
 
+    if args.task == "driving":
+        return _train_driving(args)
+    if args.model not in model_names():
+        raise ValueError(f"--model must be one of {', '.join(model_names())} for {args.task}, "
+                         f"got {args.model!r}")
     trained = train(
         args.task, args.model, heads=args.heads, data=args.data, valid=args.valid,
-        epochs=args.epochs, seed=args.seed, out=args.out, resume=args.resume,
-        batch_size=args.batch_size, lr=args.lr, options=dict(args.option),
+        epochs=20 if args.epochs is None else args.epochs, seed=args.seed, out=args.out,
+        resume=args.resume, batch_size=64 if args.batch_size is None else args.batch_size,
+        lr=args.lr, options=dict(args.option),
         generate_trajectories=args.trajectories, progress=not args.no_progress,
     )
     result = trained.result
@@ -137,6 +160,26 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if result.ranks_agree is False:
         print("error: the data-parallel ranks ended with different parameters", file=sys.stderr)
         return 1
+    return 0
+
+
+def _train_driving(args: argparse.Namespace) -> int:
+    from .train._driving import train_driving
+
+    if os.environ.get("WORLD_SIZE", "1") != "1":
+        raise ValueError("driving training runs in one process (no torchrun)")
+    res = train_driving(
+        args.model, out=args.out, heads=args.heads, data=args.data, episodes=args.episodes,
+        epochs=5 if args.epochs is None else args.epochs,
+        batch_size=8 if args.batch_size is None else args.batch_size, lr=args.lr,
+        seed=args.seed, options=dict(args.option), progress=not args.no_progress,
+    )
+    last = res.history[-1] if res.history else {}
+    summary = {"task": "driving", "model": args.model, "heads": res.model.members,
+               "epochs": len(res.history), "train_loss": last.get("train_loss"),
+               "seconds": res.seconds, "checkpoint": str(res.checkpoint), "data": str(res.data)}
+    (args.out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
     return 0
 
 
@@ -167,10 +210,34 @@ def _test_trajectory(args: argparse.Namespace, task: str) -> Any:
     return select_test_trajectory(data), str(path)
 
 
+def _eval_driving(args: argparse.Namespace) -> int:
+    from .eval._driving import evaluate_driving
+
+    if args.test_data is not None or args.trajectory is not None:
+        raise ValueError("driving tests on random scenarios: --test-data / --trajectory do "
+                         "not apply")
+    noise = 0.0 if args.noise is None else args.noise
+    result = evaluate_driving(args.checkpoint, runs=args.runs, noise=noise, seed=args.seed,
+                              steps=args.steps, shared_noise=args.shared_noise,
+                              json_path=args.json)
+    m = result.metrics
+    print(f"{m['label']} ({m['members']} members), {args.runs} runs, image noise {noise:g}"
+          f"{' shared' if args.shared_noise else ''}:")
+    print(f"  CRASH {m['crash_rate']:.0%} | PASS {m['pass_rate']:.0%} | SAFETY "
+          f"{m['safety']:.3f} | CONSER. {m['conservativeness_mean']:.3f} ± "
+          f"{m['conservativeness_std']:.3f} | u1 unc. {m['u1_uncertainty']:.4f} | u2 unc. "
+          f"{m['u2_uncertainty']:.4f}")
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from .eval import InputNoise, evaluate
     from .train import MODELS, load_policy
 
+    if args.task == "driving":
+        return _eval_driving(args)
+    if args.noise is None:
+        args.noise = 0.1
     trained = load_policy(args.checkpoint)
     if trained.task.name != args.task:
         raise ValueError(f"{args.checkpoint} is a {trained.task.name!r} model, "
@@ -208,6 +275,16 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .eval._reproduce import reproduce
 
     models = None if args.models is None else [s.strip() for s in args.models.split(",")]
+    if args.task == "driving":
+        from .eval._reproduce_driving import reproduce_driving
+        from .train._driving_models import DRIVING_MODELS
+
+        by_label = {v[0].lower(): k for k, v in DRIVING_MODELS.items()}
+        if models is not None:
+            models = [by_label.get(name.lower(), name.lower()) for name in models]
+        reproduce_driving(quick=args.quick, out=args.out, data=args.data, epochs=args.epochs,
+                          runs=args.runs, seed=args.seed, models=models)
+        return 0
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
               runs=args.runs, seed=args.seed, models=models)
     return 0

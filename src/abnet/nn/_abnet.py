@@ -283,12 +283,33 @@ class ABNet(nn.Module):
             return pen.mean(dim=0)  # one branch, or tie="mean" of several (Algorithm 1)
         return pen
 
+    def _batch_hocbf(self, hocbf: Any | None) -> Any:
+        """``self.hocbf``, or a per-batch replacement after checking it is compatible."""
+        if hocbf is None or hocbf is self.hocbf:
+            return self.hocbf
+        ref = self.hocbf
+
+        def layout(h: Any) -> tuple[object, ...]:
+            system = getattr(h, "system", None)
+            return (
+                getattr(system, "state_dim", None), getattr(system, "control_dim", None),
+                getattr(h, "num_constraints", None), tuple(getattr(h, "relative_degrees", ())),
+            )
+
+        if layout(hocbf) != layout(ref):
+            raise ValueError(
+                "hocbf must match the model's HOCBF (state_dim, control_dim, num_constraints, "
+                f"relative_degrees) = {layout(ref)}, got {layout(hocbf)}"
+            )
+        return hocbf
+
     def forward(
         self,
         x: Tensor,
         z: Tensor,
         *,
         z_lower: Tensor | None = None,
+        hocbf: Any | None = None,
         return_info: bool = False,
     ) -> Tensor | tuple[Tensor, ABNetInfo]:
         """Fused safe control for a batch of states.
@@ -299,12 +320,17 @@ class ABNet(nn.Module):
                 (attention on different features).
             z_lower: ``(B, in)`` observation of the lower-order branch; defaults to ``z``.
                 Required when ``z`` is per head and the lower branch is shared.
+            hocbf: an HOCBF to use for this batch instead of ``self.hocbf``, e.g. one built
+                from per-run scenario tensors (driving: each run has its own road and
+                obstacle). It must have the same state / control sizes, constraint count
+                and relative degrees as ``self.hocbf``.
             return_info: also return an :class:`ABNetInfo`.
 
         Returns:
             ``u`` of shape ``(B, q)``, or ``(u, info)``.
         """
         self._check_inputs(x, z, z_lower)
+        hocbf = self._batch_hocbf(hocbf)
         q, nc = self.control_dim, self.num_constraints
         out = self.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
         u_ref = out[..., :q]
@@ -319,8 +345,8 @@ class ABNet(nn.Module):
         lower = self.lower_penalties(z if z_lower is None else z_lower)
         # One set of Lie-derivative terms for the batch serves every head (shared lower).
         x_terms = x if lower is None or lower.dim() == 3 else x.expand(self.heads, -1, -1)
-        terms = self.hocbf.terms(x_terms, lower)
-        A, b = self.hocbf.rows(terms, top)  # b: (h, B, m), A broadcasts over heads
+        terms = hocbf.terms(x_terms, lower)
+        A, b = hocbf.rows(terms, top)  # b: (h, B, m), A broadcasts over heads
         # eq. (7) for all heads and the whole batch in one solve.
         u_heads, qp = solve_qp(
             H, F, A, b, method=self.qp_method, on_infeasible=self.on_infeasible,

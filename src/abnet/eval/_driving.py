@@ -1,0 +1,200 @@
+"""Closed-loop tests of the driving models (Appendix B.3, Tables 3 and 4).
+
+All ``N`` runs are simulated as one batch: at every step the camera frames are rendered,
+each model member gets its own noisy copy, the model (LSTM state carried over the steps)
+gives the controls, and the simulator advances. Metrics: CRASH, PASS
+(:func:`abnet.envs.driving.driving_metrics`), SAFETY, CONSER. and the ``u_i`` UNCERTAINTY
+(:mod:`abnet.eval` metric helpers).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..envs.driving import DrivingConfig, DrivingEnv, driving_metrics, obstacle_barrier
+from ..train._driving import load_driving_model
+from ..train._driving_models import DRIVING_MODELS, DrivingModel
+from ._metrics import control_uncertainty, crash_rate
+
+__all__ = ["DrivingEvalResult", "closed_loop_driving", "evaluate_driving", "image_noise"]
+
+
+def image_noise(frames: Tensor, level: float, copies: int,
+                generator: torch.Generator | None = None, *, shared: bool = False) -> Tensor:
+    """Noisy copies of camera frames: uniform ``±level`` of the value range, clamped to [0, 1].
+
+    Appendix B.3 ablation: "random noise (50% magnitude of the image values)"; frames are in
+    ``[0, 1]``, so ``level = 0.5`` adds ``U(-0.5, 0.5)`` to every pixel.
+
+    Args:
+        frames: ``(N, 3, H, W)`` in ``[0, 1]``.
+        level: noise magnitude as a fraction of the value range (``>= 0``).
+        copies: members that each receive a copy.
+        generator: random generator.
+        shared: one draw for all copies (one camera) instead of one per copy.
+
+    Returns:
+        ``(copies, N, 3, H, W)``.
+    """
+    if not isinstance(level, (int, float)) or isinstance(level, bool) or level < 0:
+        raise ValueError(f"level must be a non-negative number, got {level!r}")
+    if level == 0:
+        return frames.unsqueeze(0).expand(copies, *frames.shape)
+    draws = 1 if shared else copies
+    u = torch.rand((draws, *frames.shape), generator=generator, dtype=frames.dtype)
+    noisy = (frames.unsqueeze(0) + level * (2.0 * u - 1.0)).clamp(0.0, 1.0)
+    return noisy.expand(copies, *frames.shape) if draws != copies else noisy
+
+
+@dataclass
+class DrivingEvalResult:
+    """Closed-loop runs of one model and their metrics.
+
+    Attributes:
+        metrics: JSON-ready metrics (``crash_rate``, ``pass_rate``, ``safety``,
+            ``conservativeness_mean``, ``conservativeness_std``, ``u1_uncertainty``,
+            ``u2_uncertainty``, ``runs``, ``steps``, ``noise``, ``seconds``, ...).
+        states: ``(T + 1, N, 5)`` trajectories.
+        controls: ``(T, N, 2)`` applied controls.
+        min_barrier: ``(T, N)`` obstacle barrier minimum over each step's substeps.
+        obstacle: ``(N, 2)`` obstacle ``(s0, d0)`` of each run.
+        frames: ``(T, 3, H, W)`` clean frames of run 0 (when recorded), else ``None``.
+    """
+
+    metrics: dict[str, Any]
+    states: Tensor
+    controls: Tensor
+    min_barrier: Tensor
+    obstacle: Tensor
+    frames: Tensor | None = None
+
+
+def closed_loop_driving(
+    model: DrivingModel,
+    *,
+    runs: int = 100,
+    noise: float = 0.0,
+    seed: int = 0,
+    steps: int | None = None,
+    env_config: DrivingConfig | None = None,
+    shared_noise: bool = False,
+    record_frames: bool = False,
+    progress: bool = False,
+) -> DrivingEvalResult:
+    """Run ``runs`` closed-loop episodes of ``model`` as one batch.
+
+    Args:
+        model: a :class:`DrivingModel`.
+        runs: number of runs ``N`` (the paper: 100).
+        noise: image noise level (fraction of the value range; Table 4 uses 0.5).
+        seed: seed of the scenarios and of the noise.
+        steps: control steps per run (default: the env's ``steps``).
+        env_config: scenario distribution (default :class:`DrivingConfig`).
+        shared_noise: one noise draw for all members (default: one per member).
+        record_frames: keep run 0's clean frames (for the GIF).
+        progress: tqdm bar.
+
+    Returns:
+        A :class:`DrivingEvalResult`.
+    """
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ValueError(f"runs must be a positive int, got {runs!r}")
+    env = DrivingEnv(env_config)
+    steps = env.config.steps if steps is None else steps
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    x, scenario = env.reset(runs, seed=seed)
+    generator = torch.Generator().manual_seed(seed + 7919)
+    model.eval()
+    t0 = time.perf_counter()
+    states, controls, lows, frames_rec = [x], [], [], []
+    state = None
+    loop = range(steps)
+    if progress:
+        from tqdm import tqdm
+
+        loop = tqdm(loop, desc=f"closed loop {model.kind}", leave=False)
+    with torch.no_grad():
+        for _ in loop:
+            frames = env.render(x)  # (N, 3, H, W)
+            if record_frames:
+                frames_rec.append(frames[0])
+            copies = image_noise(frames, noise, model.input_copies, generator,
+                                 shared=shared_noise)
+            out = model(copies.unsqueeze(2), x.unsqueeze(1), scenario, state)
+            state = out.state
+            u = out.u[:, 0]
+            x, info = env.step(x, u)
+            states.append(x)
+            controls.append(u)
+            lows.append(info.min_barrier[:, 0])
+    seconds = time.perf_counter() - t0
+    states_t, controls_t, lows_t = torch.stack(states), torch.stack(controls), torch.stack(lows)
+    outcome = driving_metrics(states_t, lows_t, scenario.obstacle, margin=env.config.pass_margin)
+    run_min = outcome.min_barrier  # min_t b over steps and substeps, initial state included
+    unc = control_uncertainty(controls_t)
+    step_b = obstacle_barrier(states_t.transpose(0, 1), scenario.obstacle).transpose(0, 1)
+    metrics = {
+        "model": model.kind, "label": DRIVING_MODELS[model.kind][0], "members": model.members,
+        "crash_rate": crash_rate(run_min), "pass_rate": outcome.pass_rate,
+        "safety": float(run_min.min()),
+        "conservativeness_mean": float(run_min.mean()),
+        "conservativeness_std": float(run_min.std(correction=0)),
+        "u1_uncertainty": float(unc[0]), "u2_uncertainty": float(unc[1]),
+        "safety_at_steps": float(step_b.amin()),
+        "runs": runs, "steps": steps, "noise": float(noise), "shared_noise": bool(shared_noise),
+        "seed": seed, "seconds": seconds,
+    }
+    obstacle = torch.stack([scenario.obstacle.s0, scenario.obstacle.d0], -1)
+    return DrivingEvalResult(metrics, states_t, controls_t, lows_t, obstacle,
+                             torch.stack(frames_rec) if record_frames else None)
+
+
+def evaluate_driving(
+    checkpoint: str | os.PathLike[str] | DrivingModel,
+    *,
+    runs: int = 100,
+    noise: float = 0.0,
+    seed: int = 0,
+    steps: int | None = None,
+    shared_noise: bool = False,
+    json_path: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> DrivingEvalResult:
+    """``abnet eval driving --checkpoint DIR --runs 100 --noise 0.5 --json OUT.json``.
+
+    Args:
+        checkpoint: a checkpoint folder / file of :func:`abnet.train.train_driving`, or a
+            model.
+        runs: closed-loop runs.
+        noise: image noise level (fraction of the value range).
+        seed: scenario and noise seed.
+        steps: steps per run (default 100).
+        shared_noise: one noise draw for all members.
+        json_path: write the metrics here as JSON.
+        progress: tqdm bar.
+
+    Returns:
+        A :class:`DrivingEvalResult`.
+    """
+    if isinstance(checkpoint, DrivingModel):
+        model, source = checkpoint, None
+    else:
+        model, _ = load_driving_model(checkpoint)
+        source = str(checkpoint)
+    result = closed_loop_driving(model, runs=runs, noise=noise, seed=seed, steps=steps,
+                                 shared_noise=shared_noise, progress=progress)
+    result.metrics["checkpoint"] = source
+    if json_path is not None:
+        path = Path(json_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result.metrics, indent=2) + "\n")
+    return result

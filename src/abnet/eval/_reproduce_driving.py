@@ -1,0 +1,441 @@
+"""``abnet reproduce driving``: Tables 3 and 4 of the paper (vision-based driving).
+
+Generates NMPC episodes, trains the eight trained models, merges ABNet and ABNet-att into
+ABNet-sc (Theorem 3.2), tests all nine in closed loop at the default image noise (Table 3)
+and at 50% noise (Table 4), measures the head-scaling curve, prints both tables beside the
+paper's numbers and writes ``results.json``, ``tables.md`` and ``figures/``. Finished models
+and evaluations are skipped on a rerun with the same output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data import DrivingDataset, generate_driving_dataset
+from ..train._checkpoint import CHECKPOINT_NAME
+from ..train._driving import save_driving_model, train_driving
+from ..train._driving_models import DRIVING_MODELS, attention_masks, merge_driving, select_heads
+from ..train._loop import parameter_digest
+from ._driving import DrivingEvalResult, closed_loop_driving
+
+__all__ = ["DRIVING_PAPER", "DrivingPlan", "driving_plan", "reproduce_driving"]
+
+_KEYS = ("crash_rate", "pass_rate", "safety", "conservativeness_mean", "conservativeness_std",
+         "u1_uncertainty", "u2_uncertainty")
+
+
+def _rows(values: dict[str, tuple[float, ...]]) -> dict[str, dict[str, float]]:
+    return {k: dict(zip(_KEYS, v, strict=True)) for k, v in values.items()}
+
+
+# Paper Table 3 (no added noise) and Table 4 (50% image noise): CRASH, PASS, SAFETY,
+# CONSER. mean, std, u1 and u2 UNCERTAINTY.
+DRIVING_PAPER: dict[str, dict[str, dict[str, float]]] = {
+    "table3": _rows({
+        "V-E2E": (0.06, 0.94, -60.297, -0.610, 21.165, 0.443, 0.222),
+        "E2Es-MCD": (0.08, 0.92, -60.566, -2.211, 22.343, 0.429, 0.227),
+        "E2Es-DR": (0.09, 0.91, -60.572, -1.499, 21.500, 0.431, 0.224),
+        "DFB": (0.04, 0.39, -18.114, -0.828, 5.444, 0.513, 0.125),
+        "BNet": (0.03, 0.33, -16.694, -4.882, 4.817, 0.724, 0.385),
+        "BNet-UP": (0.02, 0.35, -23.252, -5.190, 4.920, 0.726, 0.532),
+        "ABNet": (0.0, 1.0, 1.455, 6.132, 2.181, 0.168, 0.316),
+        "ABNet-att": (0.0, 1.0, 4.198, 8.053, 1.449, 0.172, 0.269),
+        "ABNet-sc": (0.0, 1.0, 2.221, 7.224, 1.667, 0.130, 0.256),
+    }),
+    "table4": _rows({
+        "V-E2E": (0.31, 0.69, -59.455, -8.932, 19.741, 0.529, 0.239),
+        "E2Es-MCD": (0.28, 0.72, -58.405, -8.116, 20.802, 0.524, 0.232),
+        "E2Es-DR": (0.27, 0.73, -60.267, -8.781, 20.910, 0.512, 0.225),
+        "DFB": (0.01, 0.37, -13.281, -0.256, 4.348, 0.482, 0.127),
+        "BNet": (0.23, 0.37, -45.415, -9.114, 13.382, 0.730, 0.316),
+        "BNet-UP": (0.24, 0.39, -44.634, -8.866, 13.167, 0.747, 0.278),
+        "ABNet": (0.0, 1.0, 4.268, 8.315, 2.147, 0.151, 0.326),
+        "ABNet-att": (0.0, 1.0, 5.986, 7.032, 0.405, 0.118, 0.213),
+        "ABNet-sc": (0.0, 1.0, 4.118, 7.515, 1.120, 0.128, 0.255),
+    }),
+}
+_ORDER = ("v-e2e", "e2e-mcd", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-att",
+          "abnet-sc")
+
+
+@dataclass(frozen=True)
+class DrivingPlan:
+    """Sizes of a driving reproduction.
+
+    Attributes:
+        episodes: NMPC training episodes.
+        steps: steps per training episode.
+        epochs: training epochs (the paper: 5).
+        batch_size: episodes per batch.
+        chunk: truncated-BPTT length.
+        runs: closed-loop runs per model and noise level (the paper: 100).
+        eval_steps: steps per closed-loop run.
+        members: ``{kind: members}``.
+        noises: ``(Table 3 noise, Table 4 noise)``.
+        curve_heads: head counts of the head-scaling curve (sub-ABNets of ABNet-sc).
+    """
+
+    episodes: int = 200
+    steps: int = 100
+    epochs: int = 5
+    batch_size: int = 8
+    chunk: int = 10
+    runs: int = 100
+    eval_steps: int = 100
+    members: dict[str, int] = field(default_factory=lambda: {
+        k: v[1] for k, v in DRIVING_MODELS.items()})
+    noises: tuple[float, float] = (0.0, 0.5)
+    curve_heads: tuple[int, ...] = (1, 2, 5, 10, 20)
+
+
+def driving_plan(quick: bool) -> DrivingPlan:
+    """The full plan (paper sizes where CPU-feasible) or the ``--quick`` one."""
+    full = DrivingPlan()
+    if not quick:
+        return full
+    members = dict(full.members)
+    members.update({"e2e-mcd": 5, "e2e-dr": 5, "bnet-up": 5})
+    return replace(full, episodes=24, steps=80, epochs=3, batch_size=4, runs=20,
+                   eval_steps=80, members=members)
+
+
+def _reductions(full: DrivingPlan, plan: DrivingPlan) -> list[str]:
+    notes = []
+    for name in ("episodes", "steps", "epochs", "runs", "eval_steps"):
+        a, b = getattr(full, name), getattr(plan, name)
+        if a != b:
+            notes.append(f"{name} {a} -> {b}")
+    for k, v in plan.members.items():
+        if full.members[k] != v:
+            notes.append(f"{DRIVING_MODELS[k][0]} members {full.members[k]} -> {v}")
+    return notes
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
+                 record: bool) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    tag = f"noise{noise:g}"
+    metrics_path, roll_path = folder / f"eval_{tag}.json", folder / f"rollout_{tag}.npz"
+    if metrics_path.is_file() and roll_path.is_file():
+        saved = json.loads(metrics_path.read_text())
+        if saved.get("key") == key:
+            with np.load(roll_path) as z:
+                return saved, dict(z)
+    res: DrivingEvalResult = model_fn()
+    saved = {**res.metrics, "key": key}
+    roll = {"states": res.states.numpy(), "controls": res.controls.numpy(),
+            "obstacle": res.obstacle.numpy()}
+    if record and res.frames is not None:
+        roll["frames"] = res.frames.numpy()
+    np.savez_compressed(roll_path, **roll)
+    metrics_path.write_text(json.dumps(saved, indent=2) + "\n")
+    return saved, roll
+
+
+def _fmt(v: float | None, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{100 * v:.0f}%" if pct else f"{v:.3f}"
+
+
+def format_driving_table(title: str, ours: dict[str, dict[str, Any]],
+                         paper: dict[str, dict[str, float]]) -> str:
+    """Markdown table of our metrics with the paper's in brackets."""
+    lines = [f"### {title}", "",
+             "| model | CRASH | PASS | SAFETY | CONSER. | u1 UNC. | u2 UNC. |",
+             "|---|---|---|---|---|---|---|"]
+    for label, p in paper.items():
+        m = ours.get(label)
+        if m is None:
+            continue
+        lines.append(
+            f"| {label} | {_fmt(m['crash_rate'], True)} ({_fmt(p['crash_rate'], True)}) "
+            f"| {_fmt(m['pass_rate'], True)} ({_fmt(p['pass_rate'], True)}) "
+            f"| {_fmt(m['safety'])} ({_fmt(p['safety'])}) "
+            f"| {_fmt(m['conservativeness_mean'])} ± {_fmt(m['conservativeness_std'])} "
+            f"({_fmt(p['conservativeness_mean'])} ± {_fmt(p['conservativeness_std'])}) "
+            f"| {_fmt(m['u1_uncertainty'])} ({_fmt(p['u1_uncertainty'])}) "
+            f"| {_fmt(m['u2_uncertainty'])} ({_fmt(p['u2_uncertainty'])}) |"
+        )
+    lines += ["", "Ours first, the paper's value in brackets. SAFETY / CONSER. are in the "
+              "units of our b = (s - s0)^2 + (d - d0)^2 - R^2 (R = 2 m), not VISTA's."]
+    return "\n".join(lines)
+
+
+def _curve_index(k: int, a_heads: int, total: int) -> list[int]:
+    """Heads of a ``k``-head sub-ABNet of ABNet-sc: alternate ABNet and ABNet-att heads."""
+    b_heads = total - a_heads
+    order = []
+    for i in range(max(a_heads, b_heads)):
+        if i < a_heads:
+            order.append(i)
+        if i < b_heads:
+            order.append(a_heads + i)
+    return order[:k]
+
+
+def reproduce_driving(
+    *,
+    quick: bool = False,
+    out: str | Path | None = None,
+    data: str | Path | None = None,
+    epochs: int | None = None,
+    runs: int | None = None,
+    seed: int = 0,
+    models: list[str] | None = None,
+    workers: int = 2,
+) -> dict[str, Any]:
+    """Reproduce Tables 3 and 4 (``abnet reproduce driving [--quick]``).
+
+    Args:
+        quick: reduced sizes (printed) that end within about 20 minutes on 2 CPU cores.
+        out: output folder (default ``runs/driving``).
+        data: an episode folder to train on (default: generated into ``out/data``).
+        epochs: override the plan's epochs.
+        runs: override the plan's closed-loop runs.
+        seed: seed of data, training, scenarios and noise.
+        models: subset of kinds (e.g. ``["bnet", "abnet"]``); ``abnet-sc`` needs ``abnet``
+            and ``abnet-att``.
+        workers: data-generation processes.
+
+    Returns:
+        The content of ``results.json``.
+    """
+    started = time.perf_counter()
+    out = Path("runs") / "driving" if out is None else Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plan = driving_plan(quick)
+    if epochs is not None:
+        plan = replace(plan, epochs=epochs)
+    if runs is not None:
+        plan = replace(plan, runs=runs)
+    kinds = list(_ORDER) if models is None else list(models)
+    unknown = sorted(set(kinds) - set(_ORDER))
+    if unknown:
+        raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(_ORDER)}")
+    notes = _reductions(DrivingPlan(), plan)
+    _say(f"abnet reproduce driving{' --quick' if quick else ''} -> {out}")
+    if notes:
+        _say("reduced from the full setting: " + "; ".join(notes))
+
+    # ------------------------------------------------------------------ data
+    root = Path(data) if data is not None else out / "data"
+    t0 = time.perf_counter()
+    if data is None:
+        rep = generate_driving_dataset(root, episodes=plan.episodes, steps=plan.steps, seed=seed,
+                                       workers=workers, progress=True)
+        _say(f"data: {len(rep.generated)} episodes generated, {len(rep.skipped)} reused "
+             f"({time.perf_counter() - t0:.0f} s) in {root}")
+    data_seconds = time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- training
+    trained: dict[str, Any] = {}
+    timing: dict[str, dict[str, float]] = {}
+    for kind in kinds:
+        if kind == "abnet-sc":
+            continue
+        folder = out / "models" / kind
+        t1 = time.perf_counter()
+        res = train_driving(kind, out=folder, heads=plan.members[kind], data=root,
+                            epochs=plan.epochs, batch_size=plan.batch_size, chunk=plan.chunk,
+                            seed=seed, progress=True)
+        trained[kind] = res.model
+        timing[kind] = {"train_seconds": res.seconds,
+                        "this_session_seconds": time.perf_counter() - t1}
+        last = res.history[-1]["train_loss"] if res.history else float("nan")
+        _say(f"{DRIVING_MODELS[kind][0]}: trained {res.seconds:.0f} s, last loss {last:.4f}")
+    if "abnet-sc" in kinds:
+        if not ("abnet" in trained and "abnet-att" in trained):
+            raise ValueError("abnet-sc is merged from abnet and abnet-att; include both")
+        folder = out / "models" / "abnet-sc"
+        t1 = time.perf_counter()
+        merged = merge_driving(trained["abnet"], trained["abnet-att"]).eval()
+        save_driving_model(merged, folder / CHECKPOINT_NAME, merged_from=["abnet", "abnet-att"])
+        trained["abnet-sc"] = merged
+        timing["abnet-sc"] = {"train_seconds": timing["abnet"]["train_seconds"]
+                              + timing["abnet-att"]["train_seconds"],
+                              "merge_seconds": time.perf_counter() - t1}
+
+    # ------------------------------------------------------------- evaluation
+    tables: dict[str, dict[str, dict[str, Any]]] = {"table3": {}, "table4": {}}
+    rollouts: dict[str, dict[str, np.ndarray]] = {}
+    for kind in kinds:
+        label = DRIVING_MODELS[kind][0]
+        folder = out / "models" / kind
+        digest = parameter_digest(trained[kind])
+        for table, noise in zip(("table3", "table4"), plan.noises, strict=True):
+            key = {"runs": plan.runs, "steps": plan.eval_steps, "noise": noise, "seed": seed,
+                   "parameters": digest}
+            model = trained[kind]
+
+            def run(model: Any = model, noise: float = noise) -> DrivingEvalResult:
+                return closed_loop_driving(model, runs=plan.runs, noise=noise, seed=seed + 1,
+                                           steps=plan.eval_steps, record_frames=True,
+                                           progress=True)
+
+            metrics, roll = _eval_cached(folder, run, key, noise, record=True)
+            tables[table][label] = metrics
+            if table == "table3":
+                rollouts[label] = roll
+            timing[kind][f"eval_seconds_{table}"] = metrics["seconds"]
+            _say(f"{label} noise {noise:g}: crash {metrics['crash_rate']:.0%}, pass "
+                 f"{metrics['pass_rate']:.0%}, SAFETY {metrics['safety']:.3f}, CONSER. "
+                 f"{metrics['conservativeness_mean']:.3f}, u unc. "
+                 f"{metrics['u1_uncertainty']:.3f}/{metrics['u2_uncertainty']:.3f} "
+                 f"({metrics['seconds']:.0f} s)")
+
+    # ------------------------------------------------------- head-scaling curve
+    curve: list[dict[str, Any]] = []
+    if "abnet-sc" in trained:
+        sc = trained["abnet-sc"]
+        a_heads = trained["abnet"].members
+        folder = out / "models" / "abnet-sc" / "curve"
+        folder.mkdir(parents=True, exist_ok=True)
+        digest = parameter_digest(sc)
+        for k in plan.curve_heads:
+            if k > sc.members:
+                continue
+            idx = _curve_index(k, a_heads, sc.members)
+            key = {"runs": plan.runs, "steps": plan.eval_steps, "noise": plan.noises[1],
+                   "seed": seed, "heads": idx, "parameters": digest}
+            sub = sc if k == sc.members else select_heads(sc, idx)
+
+            def run_sub(sub: Any = sub) -> DrivingEvalResult:
+                return closed_loop_driving(sub, runs=plan.runs, noise=plan.noises[1],
+                                           seed=seed + 1, steps=plan.eval_steps, progress=True)
+
+            sub_folder = folder / f"heads{k}"
+            sub_folder.mkdir(exist_ok=True)
+            metrics, _ = _eval_cached(sub_folder, run_sub, key, plan.noises[1], record=False)
+            curve.append({"heads": k, **{m: metrics[m] for m in _KEYS}})
+            _say(f"head scaling {k} heads: u1 unc. {metrics['u1_uncertainty']:.3f}, u2 unc. "
+                 f"{metrics['u2_uncertainty']:.3f}, crash {metrics['crash_rate']:.0%}")
+
+    # ----------------------------------------------------------------- outputs
+    text = "\n\n".join([
+        format_driving_table(f"Table 3 (image noise {plan.noises[0]:g})", tables["table3"],
+                             DRIVING_PAPER["table3"]),
+        format_driving_table(f"Table 4 (image noise {plan.noises[1]:g})", tables["table4"],
+                             DRIVING_PAPER["table4"]),
+    ])
+    print(text)
+    (out / "tables.md").write_text(text + "\n")
+    figures = _figures(out / "figures", root, rollouts, curve, trained)
+    summary = {
+        "task": "driving", "quick": quick, "plan": asdict(plan), "reductions": notes,
+        "data": str(root), "data_seconds": data_seconds, "tables": tables,
+        "paper": DRIVING_PAPER, "head_scaling": curve, "timing": timing,
+        "figures": figures, "seconds": time.perf_counter() - started,
+    }
+    (out / "results.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    _say(f"wrote {out / 'results.json'}, {out / 'tables.md'} and {len(figures)} figures "
+         f"({summary['seconds']:.0f} s)")
+    return summary
+
+
+def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]],
+             curve: list[dict[str, Any]], trained: dict[str, Any]) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..envs.driving import save_gif
+
+    folder.mkdir(parents=True, exist_ok=True)
+    written: list[str] = []
+
+    def save(fig: Any, name: str) -> None:
+        path = folder / name
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(str(path))
+
+    labels = list(rollouts)
+    if labels:
+        cols = 3
+        rows = -(-len(labels) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.6 * rows), squeeze=False)
+        for ax, label in zip(axes.flat, labels, strict=False):
+            r = rollouts[label]
+            s = r["states"][..., 0] - r["obstacle"][None, :, 0]
+            d = r["states"][..., 1] - r["obstacle"][None, :, 1]
+            ax.plot(s, d, lw=0.6, alpha=0.6)
+            ax.add_patch(plt.Circle((0, 0), 2.0, color="k", alpha=0.3))
+            ax.set_xlim(-40, 25)
+            ax.set_ylim(-5, 5)
+            ax.set_title(label)
+            ax.set_xlabel("s - s0 [m]")
+            ax.set_ylabel("d - d0 [m]")
+        for ax in list(axes.flat)[len(labels):]:
+            ax.axis("off")
+        fig.suptitle("closed-loop trajectories relative to the obstacle (disc: b < 0)")
+        save(fig, "trajectories.png")
+
+        fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+        for label in labels:
+            u = rollouts[label]["controls"]
+            t = np.arange(u.shape[0]) * 0.1
+            for i, ax in enumerate(axes):
+                mean, std = u[..., i].mean(1), u[..., i].std(1)
+                ax.plot(t, mean, label=label, lw=1)
+                ax.fill_between(t, mean - std, mean + std, alpha=0.15)
+        axes[0].set_ylabel("u1 acceleration [m/s²]")
+        axes[1].set_ylabel("u2 steering rate [rad/s]")
+        for ax in axes:
+            ax.set_xlabel("t [s]")
+        axes[1].legend(fontsize=7, ncol=2)
+        fig.suptitle("control profiles: mean ± std over runs")
+        save(fig, "controls.png")
+
+    data = DrivingDataset(root, episodes=[0])
+    frame = data.render(torch.tensor([min(20, len(data) - 1)]))[0]
+    masks = attention_masks()
+    fig, axes = plt.subplots(2, 3, figsize=(12, 3.4))
+    names = ("full image", "left-most part", "left lane boundary", "lane centre",
+             "right lane boundary", "right-most part")
+    for ax, mask, name in zip(axes.flat, masks, names, strict=True):
+        ax.imshow((frame * mask).permute(1, 2, 0).numpy())
+        ax.set_title(name, fontsize=9)
+        ax.axis("off")
+    fig.suptitle("ABNet-att attention images (Fig. 8)")
+    save(fig, "attention.png")
+
+    idx = torch.linspace(0, len(data) - 1, 6).long()
+    frames = data.render(idx)
+    fig, axes = plt.subplots(2, 3, figsize=(12, 3.4))
+    for ax, f, i in zip(axes.flat, frames, idx.tolist(), strict=True):
+        ax.imshow(f.permute(1, 2, 0).numpy())
+        ax.set_title(f"training frame, step {i}", fontsize=9)
+        ax.axis("off")
+    save(fig, "sample_frames.png")
+
+    if curve:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        h = [p["heads"] for p in curve]
+        ax.plot(h, [p["u1_uncertainty"] for p in curve], "o-", label="u1 uncertainty")
+        ax.plot(h, [p["u2_uncertainty"] for p in curve], "s-", label="u2 uncertainty")
+        ax.set_xscale("log")
+        ax.set_xlabel("heads (sub-ABNets of ABNet-sc)")
+        ax.set_ylabel("mean over t of std over runs")
+        ax.legend()
+        save(fig, "head_scaling.png")
+
+    gif_label = next((lab for lab in ("ABNet-sc", "ABNet", "BNet") if lab in rollouts), None)
+    if gif_label is not None and "frames" in rollouts[gif_label]:
+        path = folder / f"closed_loop_{gif_label.lower()}.gif"
+        save_gif(torch.from_numpy(rollouts[gif_label]["frames"]), path, fps=10, scale=3)
+        written.append(str(path))
+    return written

@@ -1,0 +1,77 @@
+"""Driving: tiny end-to-end training, closed-loop evaluation and image noise."""
+
+import json
+
+import pytest
+import torch
+
+from abnet.data import generate_driving_dataset
+from abnet.eval._driving import evaluate_driving, image_noise
+from abnet.train._driving import load_driving_model, train_driving
+
+KEYS = ("crash_rate", "pass_rate", "safety", "conservativeness_mean", "conservativeness_std",
+        "u1_uncertainty", "u2_uncertainty")
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    pytest.importorskip("casadi")
+    root = tmp_path_factory.mktemp("driving") / "data"
+    generate_driving_dataset(root, episodes=2, steps=12, seed=0, workers=1)
+    return root
+
+
+def test_train_then_closed_loop(episodes, tmp_path):
+    out = tmp_path / "abnet"
+    res = train_driving("abnet", out=out, heads=2, data=episodes, epochs=1, batch_size=2,
+                        chunk=6, progress=False)
+    assert len(res.history) == 1 and res.history[0]["train_loss"] > 0
+    assert res.checkpoint.is_file()
+    # A rerun finds the finished checkpoint and trains nothing more.
+    again = train_driving("abnet", out=out, heads=2, data=episodes, epochs=1, batch_size=2,
+                          chunk=6, progress=False)
+    assert again.history == res.history
+    for a, b in zip(again.model.parameters(), res.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    model, payload = load_driving_model(out)
+    assert model.kind == "abnet" and model.members == 2 and payload["finished"]
+
+    path = tmp_path / "eval.json"
+    result = evaluate_driving(out, runs=4, steps=8, noise=0.5, json_path=path, progress=False)
+    saved = json.loads(path.read_text())
+    for key in KEYS:
+        assert isinstance(saved[key], float), key
+    assert 0.0 <= saved["crash_rate"] <= 1.0 and 0.0 <= saved["pass_rate"] <= 1.0
+    assert saved["runs"] == 4 and saved["noise"] == 0.5
+    assert result.states.shape == (9, 4, 5) and result.controls.shape == (8, 4, 2)
+    # SAFETY is the minimum, CONSER. the mean of the per-run minima of b.
+    assert saved["safety"] <= saved["conservativeness_mean"]
+    u_std = result.controls.std(dim=1, correction=0).mean(0)
+    assert saved["u1_uncertainty"] == pytest.approx(float(u_std[0]))
+    # Deterministic given the seed.
+    again = evaluate_driving(model, runs=4, steps=8, noise=0.5, progress=False)
+    assert torch.equal(again.controls, result.controls)
+
+
+def test_train_errors(tmp_path):
+    with pytest.raises(ValueError, match="abnet-sc is merged"):
+        train_driving("abnet-sc", out=tmp_path)
+    with pytest.raises(ValueError, match="chunk must be a positive int"):
+        train_driving("bnet", out=tmp_path, chunk=0)
+
+
+def test_image_noise():
+    gen = torch.Generator().manual_seed(0)
+    frames = torch.full((2, 3, 4, 5), 0.5)
+    noisy = image_noise(frames, 0.3, 3, gen)
+    assert noisy.shape == (3, 2, 3, 4, 5)
+    assert noisy.min() >= 0.2 - 1e-6 and noisy.max() <= 0.8 + 1e-6
+    assert (noisy - 0.5).abs().max() > 0.25  # the whole ±0.3 range is used
+    assert not torch.equal(noisy[0], noisy[1])  # one draw per member
+    shared = image_noise(frames, 0.3, 3, gen, shared=True)
+    assert torch.equal(shared[0], shared[2])
+    clipped = image_noise(torch.ones(1, 3, 4, 5), 0.5, 1, gen)
+    assert clipped.max() <= 1.0 and clipped.min() >= 0.5
+    assert torch.equal(image_noise(frames, 0.0, 2), frames.expand(2, *frames.shape))
+    with pytest.raises(ValueError, match="level must be a non-negative number"):
+        image_noise(frames, -0.1, 1)
