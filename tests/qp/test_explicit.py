@@ -93,3 +93,25 @@ def test_dot_matches_sum():
     torch.testing.assert_close(dot(x, y, -2), (x * y).sum(-2))
     empty = torch.zeros(2, 0, 3, dtype=f64)
     assert torch.equal(dot(empty, empty, 1), torch.zeros(2, 3, dtype=f64))
+
+
+def test_single_row_closed_form_values_and_gradients():
+    # m = 1 takes a closed form (projection onto one half-space) instead of the enumeration:
+    # compare values and all four gradients with the general method, and gradcheck it.
+    H, F, A, b = cbf_instances(400, 1, 2, gen(31))
+    leaves = {}
+    for method in ("explicit", "general"):
+        ts = [t.clone().requires_grad_() for t in (H, F, A, b)]
+        u, info = solve_qp(*ts, method=method, return_info=True)
+        c = torch.randn(u.shape, generator=gen(32), dtype=f64)
+        (u * c).sum().backward()
+        leaves[method] = (u.detach(), info.active, [t.grad for t in ts])
+    (u_e, act_e, g_e), (u_g, act_g, g_g) = leaves["explicit"], leaves["general"]
+    assert 50 <= int(act_e.sum()) <= 350  # both active and inactive instances occur
+    torch.testing.assert_close(u_e, u_g, atol=1e-9, rtol=0)
+    assert torch.equal(act_e, act_g)
+    for ge, gg in zip(g_e, g_g, strict=True):
+        torch.testing.assert_close(ge, gg, atol=1e-7, rtol=1e-7)
+    sub = [t[:6].clone().requires_grad_() for t in (H, F, A, b)]
+    sym = lambda h, f, a, bb: solve_qp(0.5 * (h + h.mT), f, a, bb, method="explicit")  # noqa: E731
+    assert torch.autograd.gradcheck(sym, sub)

@@ -256,6 +256,24 @@ class ExplicitQP(torch.autograd.Function):
             H_t = H_inv.permute(1, 2, 0).contiguous()
             AH = dot(A_t[:, :, None], H_t, 1)  # rows H⁻¹a_j (H symmetric), (m, q, N)
             u0 = dot(H_t, F_t, 1).neg_()
+        if m == 1:
+            # One row: the optimum is u0 projected onto the half-space, λ = max(r, 0) / |a|²
+            # (metric H⁻¹); no enumeration, and a scalar M_S needs no refinement.
+            tiny = torch.finfo(A.dtype).tiny
+            d = dot(A_t, AH, 1)  # (1, N)
+            r = dot(A_t, u0, 1).sub_(b_t)
+            w = ((r > 0) & (d > tiny)).to(A.dtype)
+            M_s = torch.addcmul(1 - w, d, w)[None]  # (1, 1, N): d where active, else 1
+            lam = r.mul_(w).div_(M_s[0])
+            A_s, G_s = A_t * w[:, None], AH * w[:, None]
+            u = u0 - G_s[0] * lam
+            # Infeasible only when a = 0 and b < 0; the tolerance test below decides.
+            found = _primal_ok(A_t, b_t, u)
+            idx = torch.zeros_like(b_t, dtype=torch.long)
+            ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
+            ctx.m = m
+            ctx.mark_non_differentiable(found)
+            return u.mT.contiguous(), found
         choice, found = select_active_set(A_t, AH, F_t, u0, b_t, q, check_primal)
 
         index, mask = candidate_table(m, q, A.device)
