@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, default=None, help="output folder (default runs/<task>)")
     rp.add_argument("--epochs", type=_positive, default=None)
     rp.add_argument("--runs", type=_positive, default=None)
+    rp.add_argument("--trajectories", type=_positive, default=None,
+                    help="robots: generated training trajectories (default: the paper's 100 / "
+                    "1000, --quick 50 / 30)")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
@@ -279,6 +282,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         from .eval._reproduce_driving import reproduce_driving
         from .train._driving_models import DRIVING_MODELS
 
+        if args.trajectories is not None:
+            raise ValueError("--trajectories applies to robot2d / manipulator; the driving "
+                             "plan's episode count is fixed (or pass --data)")
         by_label = {v[0].lower(): k for k, v in DRIVING_MODELS.items()}
         if models is not None:
             models = [by_label.get(name.lower(), name.lower()) for name in models]
@@ -286,7 +292,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                           runs=args.runs, seed=args.seed, models=models)
         return 0
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
-              runs=args.runs, seed=args.seed, models=models)
+              runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories)
     return 0
 
 

@@ -10,6 +10,7 @@ from abnet.data import (
     NormStats,
     TrajectoryDataset,
     load_mat,
+    merge_every,
     select_test_trajectory,
     split_every,
     split_trajectories,
@@ -119,6 +120,19 @@ def test_splits():
         split_trajectories(d.trajectory(0), 0.5)
 
 
+def test_merge_every_inverts_split_every():
+    d = _toy(n_traj=3, steps=7)  # 21 rows: valid gets rows 0, 10, 20
+    train, valid = split_every(d, k=10)
+    merged = merge_every(train, valid, k=10)
+    for name in ("inputs", "labels", "states", "trajectory_ids", "time_index"):
+        assert torch.equal(getattr(merged, name), getattr(d, name)), name
+    with pytest.raises(ValueError, match="valid must hold every 10-th of the 20 merged rows"):
+        merge_every(train.select(torch.arange(1, len(train))), valid, k=10)
+    shuffled = valid.select(torch.tensor([2, 1, 0]))  # ids 2, 1, 0: not the same trajectories
+    with pytest.raises(ValueError, match="disagree on the trajectories"):
+        merge_every(train, shuffled, k=10)
+
+
 def test_select_test_trajectory():
     d = _toy()
     tt = select_test_trajectory(d, goal=0.4)
@@ -189,3 +203,17 @@ def test_load_shared_robot_data():
     torch.testing.assert_close(dv, 0.1 * t.labels[:-1, 1][gaps], atol=1e-9, rtol=0)
     tt = select_test_trajectory(train, goal=0.0)
     assert tt.goal.item() == pytest.approx(-0.01)
+
+
+@pytest.mark.skipif(not (SHARED / "dataM_valid.mat").is_file(), reason="needs ../shared data")
+def test_merge_shared_robot_files_restores_full_rate_trajectories():
+    full = merge_every(load_mat(SHARED / "dataM_train.mat"), load_mat(SHARED / "dataM_valid.mat"))
+    assert len(full) == 13457 and full.num_trajectories == 101
+    for i in (0, 50, 100):
+        t = full.trajectory(i)
+        assert bool((t.time_index == torch.arange(len(t))).all())
+        # (the authors' trajectories after the first start one step after (5, 15, 0, 2))
+        assert 5.0 <= float(t.states[0, 0]) <= 5.21
+        # every consecutive pair is one dt = 0.1 step: v_{k+1} = v_k + 0.1 u2_k throughout
+        dv = t.states[1:, 3] - t.states[:-1, 3]
+        torch.testing.assert_close(dv, 0.1 * t.labels[:-1, 1], atol=1e-9, rtol=0)

@@ -127,6 +127,17 @@ def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
     return small
 
 
+def _mat_test_set(path: Path, task: str) -> TrajectoryDataset:
+    """The trajectories of an authors' ``.mat`` file, merged with its ``valid`` sibling."""
+    from ..data import load_mat, merge_every
+
+    train = load_mat(path, env=task)
+    sibling = path.with_name(path.name.replace("train", "valid"))
+    if sibling != path and sibling.is_file():
+        return merge_every(train, load_mat(sibling, env=task))
+    return train
+
+
 def reproduce(
     task: str,
     *,
@@ -137,6 +148,7 @@ def reproduce(
     runs: int | None = None,
     seed: int = 0,
     models: list[str] | None = None,
+    trajectories: int | None = None,
 ) -> dict[str, Any]:
     """Train, test and tabulate the benchmark models of one task (Tables 1 and 2).
 
@@ -149,6 +161,7 @@ def reproduce(
         runs: override the plan's closed-loop runs.
         seed: seed of data generation, training and test noise.
         models: subset of table labels to run (default all nine).
+        trajectories: override the plan's number of generated training trajectories.
 
     Returns:
         The content of ``results.json``.
@@ -163,6 +176,8 @@ def reproduce(
         plan = replace(plan, epochs=epochs)
     if runs is not None:
         plan = replace(plan, runs=runs)
+    if trajectories is not None:
+        plan = replace(plan, trajectories=trajectories)
     rows = [r for r in TABLE_ROWS if models is None or r[0] in models]
     if models is not None:
         unknown = sorted(set(models) - {r[0] for r in TABLE_ROWS})
@@ -193,7 +208,12 @@ def reproduce(
             _say(f"  {len(train_data)} samples in {time.perf_counter() - t0:.1f} s -> {cached}")
         data_desc = str(cached)
     test_path = out / TEST_NAME
-    if test_path.is_file():
+    if data is not None and Path(data).suffix == ".mat":
+        # Test on the file's own trajectories at full rate (the authors' valid file holds
+        # every tenth row of the same trajectories), not on this package's expert.
+        test_set = _mat_test_set(Path(data), task)
+        test_path = Path(data)
+    elif test_path.is_file():
         test_set = TrajectoryDataset.load(test_path)
     else:
         from ..experts import generate_dataset
