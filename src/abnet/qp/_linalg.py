@@ -119,6 +119,11 @@ def spd_inverse(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ``(H⁻¹ (..., q, q), spd (...) bool)``; ``H⁻¹`` is meaningless where ``spd`` is False.
     """
     q = H.shape[-1]
+    if q == 2:  # the common CBF case, in as few ops as possible
+        a, b, c, d = H.flatten(-2).unbind(-1)
+        det = a * d - b * c
+        inv = torch.stack((d, -b, -c, a), -1).div_(det[..., None]).view(H.shape)
+        return inv, (a > 0) & (det > 0)
     if q <= CLOSED_FORM_MAX:
         adj, det = _adjugate(H)
         # Sylvester's criterion: all leading principal minors positive.
