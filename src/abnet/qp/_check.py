@@ -211,6 +211,8 @@ def check_inputs(
             )
 
     def flat(t: torch.Tensor, tail: tuple[int, ...]) -> torch.Tensor:
+        if t.shape == (n, *tail):  # already flat: no view, no extra autograd node
+            return t
         return t.expand(*batch_shape, *tail).reshape(n, *tail)
 
     return Problem(

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 from typing import Any
 
 import torch
@@ -131,8 +132,14 @@ def _select_dual(q: int, zero: torch.Tensor, M: torch.Tensor, r: torch.Tensor) -
     # Zero tolerance would do (the caller verifies u); this one avoids spurious rejections.
     neg_tol = r.abs().amax(0).mul_(-KKT_TOL[r.dtype])
     r = r.masked_fill(zero, -torch.inf)  # a zero row is never in the chosen set
-    scores = [r.new_zeros(1, n), torch.where(r >= neg_tol, r * r, -torch.inf)]  # λ_j = r_j
-    if min(q, m) >= 2:
+    k = min(q, m)
+    sizes = [math.comb(m, size) for size in range(k + 1)]
+    scores = r.new_empty(sum(sizes), n)  # one row per candidate, in candidate_table order
+    scores[0] = 0.0
+    single = scores[1 : m + 1]
+    torch.mul(r, r, out=single).masked_fill_(r < neg_tol, -torch.inf)  # λ_j = r_j
+    first = m + 1
+    if k >= 2:
         # Pairs by Cramer's rule: λ_j = (r_j - c r_k) / det, det = 1 - c² with c = M_jk the
         # Hadamard ratio of M_SS (sin² of the angle between the rows); 2 obj = λ·r_S.
         flat, both = _pairs(m, r.device)
@@ -142,13 +149,16 @@ def _select_dual(q: int, zero: torch.Tensor, M: torch.Tensor, r: torch.Tensor) -
         n_j = torch.addcmul(r_j, c, r_k, value=-1)
         n_k = torch.addcmul(r_k, c, r_j, value=-1)
         good = (torch.minimum(n_j, n_k) >= neg_tol) & (det >= HADAMARD_TOL[r.dtype])
-        obj = torch.addcmul(n_j * r_j, n_k, r_k).div_(det)
-        scores.append(torch.where(good, obj, -torch.inf))
-    for size in range(3, min(q, m) + 1):
+        pair = scores[first : first + sizes[2]]
+        torch.addcmul(n_j * r_j, n_k, r_k, out=pair).div_(det).masked_fill_(~good, -torch.inf)
+        first += sizes[2]
+    for size in range(3, k + 1):
         lam, ratio, r_s = _solve_sets(M, r, _subsets(m, size, r.device))
         good = ((lam >= neg_tol).all(0)) & (ratio >= HADAMARD_TOL[r.dtype])
-        scores.append(torch.where(good, (lam * r_s).sum(0), -torch.inf))
-    return torch.cat(scores).max(0).indices  # (max(0) is much faster than argmax(0) on CPU)
+        block = scores[first : first + sizes[size]]
+        torch.sum(lam * r_s, 0, out=block).masked_fill_(~good, -torch.inf)
+        first += sizes[size]
+    return scores.max(0).indices  # (max(0) is much faster than argmax(0) on CPU)
 
 
 def _select_kkt(

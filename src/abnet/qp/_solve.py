@@ -117,10 +117,9 @@ def solve_qp(
         u, iterations, found = solve_interior(Q, prob.F, prob.A, prob.b)
         found = found & (_scaled_slack(prob, u.detach()) <= FEASIBLE_TOL[u.dtype]).all(-1)
 
-    relaxed = ~found
     feasible = found
-    if bool(relaxed.any()):
-        idx = torch.nonzero(relaxed)[:, 0]
+    if not bool(found.all()):
+        idx = torch.nonzero(~found)[:, 0]
         H_r = None if prob.H is None else prob.H[idx]
         u_r, iters_r = solve_relaxed(H_r, prob.F[idx], prob.A[idx], prob.b[idx])
         u = u.index_copy(0, idx, u_r)
