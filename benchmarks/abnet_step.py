@@ -195,9 +195,9 @@ def main() -> None:
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__}; load average at the end "
-        f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}. Other engineers were using the same "
-        "2 cores while this ran, so absolute numbers are noisy; the ratio is more stable "
-        "because the two models were timed alternately. When other processes hold the cores, "
+        f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (above ~1 means other processes "
+        "shared the cores, making absolute numbers noisy; the ratio is more stable because "
+        "the two models were timed alternately). When other processes hold the cores, "
         "2-thread runs stall in parallel regions (the loop baseline, with many more small "
         "kernels, suffers most); the 1-thread rows are the fairer comparison there.",
         "",
