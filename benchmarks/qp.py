@@ -15,6 +15,7 @@ cvxpylayers is not benchmarked: it cannot be installed alongside qpth in this en
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -163,8 +164,10 @@ def main():
         f"`{' '.join(['benchmarks/qp.py'] + (['--quick'] if args.quick else []))}` — "
         f"{time.strftime('%Y-%m-%d %H:%M')}, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}, {args.threads} thread(s), "
-        f"median of {repeats} repeats. The machine was shared with other jobs, so absolute "
-        f"times are noisy; ratios from the same row are more meaningful.\n"
+        f"median of {repeats} repeats; load average at the end "
+        f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())} (above ~1 means other processes "
+        f"shared the cores and absolute times are noisy; ratios from one row are more "
+        f"stable).\n"
         f"Errors: max |u - u_quadprog| over the batch; #>1e-3 counts solutions farther than "
         f"1e-3 from quadprog. cvxpylayers is not installable alongside qpth here.\n\n"
     )

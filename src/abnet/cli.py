@@ -203,7 +203,12 @@ def _test_trajectory(args: argparse.Namespace, task: str) -> Any:
         path = (args.checkpoint if args.checkpoint.is_dir() else args.checkpoint.parent) / DATA_NAME
         if not path.is_file():
             raise ValueError(f"--test-data is required (no generated {path} to use)")
-    data = load_dataset(path, task)
+    if path.suffix == ".mat":  # the file's trajectories at full rate (see reproduce)
+        from .eval._reproduce import _mat_test_set
+
+        data = _mat_test_set(path, task)
+    else:
+        data = load_dataset(path, task)
     if args.trajectory is not None:
         ids = data.trajectories.tolist()
         if args.trajectory not in ids:
