@@ -266,3 +266,30 @@ class BatchedEnv(abc.ABC):
 
     def _tensor(self, values: object) -> Tensor:
         return torch.as_tensor(values, dtype=self.dtype, device=self.device)
+
+
+class ObstacleGoalEnv(BatchedEnv):
+    """A :class:`BatchedEnv` whose model input is (state, goal), with circular obstacles.
+
+    Subclasses fill ``self._constraints`` (one :class:`~abnet.cbf.SafetyConstraint` per
+    obstacle) and ``self.u_max`` (symmetric action bounds) in ``__init__``.
+    """
+
+    _constraints: list[SafetyConstraint]
+    u_max: tuple[float, ...]
+
+    @property
+    def constraints(self) -> list[SafetyConstraint]:
+        """One relative-degree-2 :class:`~abnet.cbf.SafetyConstraint` per obstacle."""
+        return list(self._constraints)
+
+    def _control_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return tuple(-bound for bound in self.u_max), self.u_max
+
+    def observation(self, x: Tensor, goal: Tensor) -> Tensor:
+        """Model input (state, goal); x (..., n), goal (..., goal_dim) -> (..., n + goal_dim)."""
+        x = self.check_state(x)
+        goal = self.check_goal(goal)
+        batch = torch.broadcast_shapes(x.shape[:-1], goal.shape[:-1])
+        return torch.cat([x.expand(*batch, self.state_dim),
+                          goal.to(x.dtype).expand(*batch, self.goal_dim)], dim=-1)

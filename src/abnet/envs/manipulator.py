@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from ..cbf import SafetyConstraint
-from ._base import BatchedEnv
+from ._base import ObstacleGoalEnv
 from .robot2d import _obstacle_table
 
 __all__ = ["Manipulator"]
@@ -44,8 +44,11 @@ def _box(value: object, name: str) -> tuple[tuple[float, float], tuple[float, fl
     return (x0, x1), (y0, y1)
 
 
-class Manipulator(BatchedEnv):
+class Manipulator(ObstacleGoalEnv):
     """Batched two-link planar manipulator with circular obstacles (Appendix B.2).
+
+    State (θ1, ω1, θ2, ω2), controls the joint accelerations; the model input is
+    (θ1, ω1, θ2, ω2, goal_x, goal_y), the end-effector target.
 
     Args:
         l1: length of the first link.
@@ -201,22 +204,7 @@ class Manipulator(BatchedEnv):
 
         return b
 
-    @property
-    def constraints(self) -> list[SafetyConstraint]:
-        """One relative-degree-2 :class:`~abnet.cbf.SafetyConstraint` per obstacle."""
-        return list(self._constraints)
-
-    def _control_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        return (-self.u_max[0], -self.u_max[1]), self.u_max
-
     # ---------------------------------------------------------------------- task
-    def observation(self, x: Tensor, goal: Tensor) -> Tensor:
-        """Model input (θ1, ω1, θ2, ω2, goal_x, goal_y); -> (..., 6)."""
-        x = self.check_state(x)
-        goal = self.check_goal(goal)
-        batch = torch.broadcast_shapes(x.shape[:-1], goal.shape[:-1])
-        return torch.cat([x.expand(*batch, 4), goal.to(x.dtype).expand(*batch, 2)], dim=-1)
-
     def goal_distance(self, x: Tensor, goal: Tensor) -> Tensor:
         """Distance of the end effector to the goal; -> (...)."""
         goal = self.check_goal(goal)

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from ..cbf import SafetyConstraint
-from ._base import BatchedEnv
+from ._base import ObstacleGoalEnv
 
 __all__ = ["Robot2D"]
 
@@ -36,8 +36,11 @@ def _obstacle_table(obstacles: object) -> tuple[tuple[float, float, float], ...]
     return rows
 
 
-class Robot2D(BatchedEnv):
+class Robot2D(ObstacleGoalEnv):
     """Batched unicycle robot with circular obstacles (Appendix B.1).
+
+    State (px, py, θ, v), controls (angular speed, acceleration); the model input is
+    (px, py, θ, v, dst), dst the destination offset.
 
     Args:
         obstacles: (x, y, R) of each circular obstacle; default the paper's (40, 15, 6).
@@ -150,22 +153,7 @@ class Robot2D(BatchedEnv):
 
         return b
 
-    @property
-    def constraints(self) -> list[SafetyConstraint]:
-        """One relative-degree-2 :class:`~abnet.cbf.SafetyConstraint` per obstacle."""
-        return list(self._constraints)
-
-    def _control_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        return (-self.u_max[0], -self.u_max[1]), self.u_max
-
     # ---------------------------------------------------------------------- task
-    def observation(self, x: Tensor, goal: Tensor) -> Tensor:
-        """Model input (px, py, θ, v, dst); x (..., 4), goal = dst (..., 1) -> (..., 5)."""
-        x = self.check_state(x)
-        goal = self.check_goal(goal)
-        batch = torch.broadcast_shapes(x.shape[:-1], goal.shape[:-1])
-        return torch.cat([x.expand(*batch, 4), goal.to(x.dtype).expand(*batch, 1)], dim=-1)
-
     def goal_point(self, goal: Tensor) -> Tensor:
         """Destination (goal_x, y_ref + dst); goal (..., 1) -> (..., 2)."""
         goal = self.check_goal(goal)
