@@ -51,7 +51,7 @@ def main() -> None:
             with torch.no_grad():
                 pred = head(cnn(frames[test][None])[0])
             r2 = 1 - (pred - u[test]).square().mean(0) / u[test].var(0)
-            print(f"step {step:4d}  train loss {float(loss):.4f}  held-out R2 u1 {r2[0]:+.3f} "
+            print(f"step {step:4d}  train loss {loss.item():.4f}  held-out R2 u1 {r2[0]:+.3f} "
                   f"u2 {r2[1]:+.3f}  ({time.perf_counter() - start:.0f} s)")
 
 
