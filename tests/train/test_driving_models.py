@@ -187,3 +187,22 @@ def test_abnet_rejects_incompatible_batch_hocbf(batch):
     wrong = driving_hocbf(scenario.road, scenario.obstacle, lane_margin=None)  # J = 1, not 3
     with pytest.raises(ValueError, match="hocbf must match the model's HOCBF"):
         model.barrier(x[:, 0], torch.zeros(2, B, 64), z_lower=torch.zeros(B, 64), hocbf=wrong)
+
+
+def test_vision_model_fits_one_batch(batch):
+    # The training mechanics (CNN -> LSTM -> FC, MSE, Adam 1e-3 as Appendix B.3) can fit a
+    # fixed batch: a model that only learns the label mean on real data is a data-scale
+    # limit, not a broken gradient path.
+    frames, x, scenario = batch
+    torch.manual_seed(0)
+    model = build_driving_model("v-e2e", dropout=0.0)
+    target = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(1)) * 0.3
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    first = None
+    for _ in range(40):
+        loss = model.loss(model(frames, x, scenario), target)
+        first = loss.item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.05 * first
