@@ -367,7 +367,8 @@ def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]
     if labels:
         cols = 3
         rows = -(-len(labels) // cols)
-        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.6 * rows), squeeze=False)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.8 * rows), squeeze=False,
+                                 layout="constrained")
         for ax, label in zip(axes.flat, labels, strict=False):
             r = rollouts[label]
             s = r["states"][..., 0] - r["obstacle"][None, :, 0]
