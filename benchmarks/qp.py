@@ -155,7 +155,7 @@ def main():
     if args.quick:
         ms, batches, repeats = (2, 4), (1, 64, 1024), args.repeats or 3
     else:
-        ms, batches, repeats = (1, 2, 4, 8), (1, 64, 1024, 6400), args.repeats or 5
+        ms, batches, repeats = (1, 2, 4, 8), (1, 64, 1024, 6400), args.repeats or 11
     out = args.out or (None if args.quick else Path(__file__).parent / "results" / "qp.md")
     names, time_rows, err_rows = run(ms, batches, repeats)
     text = table(names, time_rows, err_rows)

@@ -159,8 +159,11 @@ def check_inputs(
     leading = {"F": F.shape[:-1], "A": A.shape[:-2], "b": b.shape[:-1]}
     if H is not None:
         leading["H"] = H.shape[:-2]
+    shapes = list(leading.values())
     try:
-        batch_shape = torch.broadcast_shapes(*leading.values())
+        # (equal shapes, the common case, need no broadcasting logic)
+        same = all(shape == shapes[0] for shape in shapes[1:])
+        batch_shape = shapes[0] if same else torch.broadcast_shapes(*shapes)
     except RuntimeError as err:
         got = ", ".join(f"{k}: {tuple(s)}" for k, s in leading.items())
         raise ValueError(
