@@ -4,23 +4,9 @@ import copy
 
 import pytest
 import torch
+from nn_helpers import DT, observations, scramble
 
 from abnet.nn import ABNet, BarrierNet, certify, merge, tie_lower
-
-DT = torch.float64
-
-
-def scramble(model: ABNet, *, seed: int, scale: float = 8.0) -> ABNet:
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.copy_(torch.randn(p.shape, generator=gen, dtype=p.dtype))
-        model.trunk.weights[-1].mul_(scale)
-    return model
-
-
-def observations(batch: int, *, seed: int) -> torch.Tensor:
-    return torch.randn(batch, 5, generator=torch.Generator().manual_seed(seed), dtype=DT)
 
 
 def with_lower_of(model: ABNet, donor: ABNet) -> ABNet:
