@@ -65,8 +65,11 @@ def test_resume_via_cli_matches_and_errors(tmp_path, capsys):
         main(["train", "robot2d", "--model", "mlp", "--out", str(tmp_path)])
 
 
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "robot2d"
+
+
 def test_train_on_the_authors_mat_file(tmp_path):
-    mat = Path("/work/shared/data/robot2d/dataM_valid.mat")
+    mat = SHARED / "dataM_valid.mat"
     if not mat.is_file():
         pytest.skip("authors' data not available")
     out = tmp_path / "mat"
@@ -74,6 +77,16 @@ def test_train_on_the_authors_mat_file(tmp_path):
                  "--out", str(out), "--no-progress"]) == 0
     meta = load_checkpoint(out)["metadata"]
     assert meta["data_source"] == str(mat) and meta["train_samples"] > 1000
+    # Either file of the authors' pair tests on the same full-rate trajectory (merged).
+    reports = []
+    for name in ("dataM_train.mat", "dataM_valid.mat"):
+        js = tmp_path / f"{name}.json"
+        assert main(["eval", "robot2d", "--checkpoint", str(out), "--test-data",
+                     str(SHARED / name), "--runs", "2", "--steps", "8", "--json", str(js)]) == 0
+        reports.append(json.loads(js.read_text()))
+    assert reports[0]["mse"] == reports[1]["mse"]
+    assert reports[0]["test_trajectory"] == reports[1]["test_trajectory"]
+    assert reports[1]["reference_step_error"] < 2e-3  # full rate, not every tenth row
 
 
 @pytest.mark.slow

@@ -128,14 +128,20 @@ def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
 
 
 def _mat_test_set(path: Path, task: str) -> TrajectoryDataset:
-    """The trajectories of an authors' ``.mat`` file, merged with its ``valid`` sibling."""
+    """The trajectories of an authors' ``.mat`` file at full rate.
+
+    Their ``*train*.mat`` / ``*valid*.mat`` pair is an every-tenth-row split of the same
+    trajectories; given either file, the pair is merged back when both exist.
+    """
     from ..data import load_mat, merge_every
 
-    train = load_mat(path, env=task)
-    sibling = path.with_name(path.name.replace("train", "valid"))
-    if sibling != path and sibling.is_file():
-        return merge_every(train, load_mat(sibling, env=task))
-    return train
+    if "valid" in path.name:
+        train_path, valid_path = path.with_name(path.name.replace("valid", "train")), path
+    else:
+        train_path, valid_path = path, path.with_name(path.name.replace("train", "valid"))
+    if train_path != valid_path and train_path.is_file() and valid_path.is_file():
+        return merge_every(load_mat(train_path, env=task), load_mat(valid_path, env=task))
+    return load_mat(path, env=task)
 
 
 def reproduce(
