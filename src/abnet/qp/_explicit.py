@@ -280,33 +280,30 @@ class ExplicitQP(torch.autograd.Function):
             # Infeasible only when a = 0 and b < 0; the tolerance test below decides.
             found = _primal_ok(A_t, b_t, u)
             idx = torch.zeros_like(b_t, dtype=torch.long)
-            ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
-            ctx.m = m
-            ctx.mark_non_differentiable(found)
-            return u.mT.contiguous(), found
-        choice, found = select_active_set(A_t, AH, F_t, u0, b_t, q, check_primal)
+        else:
+            choice, found = select_active_set(A_t, AH, F_t, u0, b_t, q, check_primal)
 
-        index, mask = candidate_table(m, q, A.device)
-        idx = index.index_select(0, choice).mT  # (k, N)
-        w = mask.index_select(0, choice).mT.to(A.dtype)
-        k = idx.shape[0]
-        rows = idx[:, None].expand(k, q, n)
-        A_s = A_t.gather(0, rows).mul_(w[:, None])  # (k, q, N), padding rows 0
-        G_s = AH.gather(0, rows).mul_(w[:, None])  # H⁻¹ A_Sᵀ
-        # A unit diagonal on padding rows keeps M_S invertible with λ_pad = 0.
-        M_s = dot(A_s[:, None], G_s, 2)  # (k, k, N)
-        M_s.diagonal(0, 0, 1).add_(1 - w.mT)
-        b_s = b_t.gather(0, idx).mul_(w)
-        lam, _ = solve_leading(M_s, dot(A_s, u0, 1).sub_(b_s))
-        u = u0 - dot(G_s, lam[:, None], 0)  # (q, N)
-        # One step of iterative refinement on the active rows: with nearly parallel rows in
-        # the H⁻¹ metric (ill-conditioned M_S) the closed form loses digits; the residual
-        # A_S u - b_S is computed accurately, so one correction restores them.
-        step, _ = solve_leading(M_s, dot(A_s, u, 1).sub_(b_s))
-        u = u.sub_(dot(G_s, step[:, None], 0))
-        lam = lam.add_(step)
-        if not check_primal:
-            found = _primal_ok(A_t, b_t, u)
+            index, mask = candidate_table(m, q, A.device)
+            idx = index.index_select(0, choice).mT  # (k, N)
+            w = mask.index_select(0, choice).mT.to(A.dtype)
+            k = idx.shape[0]
+            rows = idx[:, None].expand(k, q, n)
+            A_s = A_t.gather(0, rows).mul_(w[:, None])  # (k, q, N), padding rows 0
+            G_s = AH.gather(0, rows).mul_(w[:, None])  # H⁻¹ A_Sᵀ
+            # A unit diagonal on padding rows keeps M_S invertible with λ_pad = 0.
+            M_s = dot(A_s[:, None], G_s, 2)  # (k, k, N)
+            M_s.diagonal(0, 0, 1).add_(1 - w.mT)
+            b_s = b_t.gather(0, idx).mul_(w)
+            lam, _ = solve_leading(M_s, dot(A_s, u0, 1).sub_(b_s))
+            u = u0 - dot(G_s, lam[:, None], 0)  # (q, N)
+            # One step of iterative refinement on the active rows: with nearly parallel rows in
+            # the H⁻¹ metric (ill-conditioned M_S) the closed form loses digits; the residual
+            # A_S u - b_S is computed accurately, so one correction restores them.
+            step, _ = solve_leading(M_s, dot(A_s, u, 1).sub_(b_s))
+            u = u.sub_(dot(G_s, step[:, None], 0))
+            lam = lam.add_(step)
+            if not check_primal:
+                found = _primal_ok(A_t, b_t, u)
         ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
         ctx.m = m
         ctx.mark_non_differentiable(found)

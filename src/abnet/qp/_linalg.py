@@ -52,10 +52,6 @@ def dot(x: torch.Tensor, y: torch.Tensor, dim: int) -> torch.Tensor:
     ``dim`` indexes the broadcast shape; both tensors must have that dimension.
     """
     dim = dim - max(x.dim(), y.dim()) if dim >= 0 else dim
-    if x.shape[dim] == 2 and y.shape[dim] == 2:  # q = 2, the common CBF case
-        x0, x1 = x.unbind(dim)
-        y0, y1 = y.unbind(dim)
-        return (x0 * y0).addcmul_(x1, y1)
     if x.shape[dim] == 0 or y.shape[dim] == 0:
         return (x * y).sum(dim)
     xs, ys = x.unbind(dim), y.unbind(dim)
