@@ -1,8 +1,8 @@
-"""Numbers of the paper's Tables 1 (2D robot) and 2 (manipulator), for side-by-side display."""
+"""Numbers of the paper's Tables 1–4 (2D robot, manipulator, driving), for side-by-side display."""
 
 from __future__ import annotations
 
-__all__ = ["PAPER_TABLES", "TABLE_ROWS"]
+__all__ = ["DRIVING_KEYS", "DRIVING_PAPER", "PAPER_TABLES", "TABLE_ROWS"]
 
 # (label, registry model name, heads) in the order of the paper's tables.
 TABLE_ROWS: tuple[tuple[str, str, int], ...] = (
@@ -21,10 +21,16 @@ _KEYS = (
     "mse", "mse_std", "safety", "conservativeness_mean", "conservativeness_std",
     "u1_uncertainty", "u2_uncertainty",
 )
+DRIVING_KEYS = (
+    "crash_rate", "pass_rate", "safety", "conservativeness_mean", "conservativeness_std",
+    "u1_uncertainty", "u2_uncertainty",
+)
 
 
-def _table(rows: dict[str, tuple[float, ...]]) -> dict[str, dict[str, float]]:
-    return {label: dict(zip(_KEYS, values, strict=True)) for label, values in rows.items()}
+def _table(
+    keys: tuple[str, ...], rows: dict[str, tuple[float, ...]]
+) -> dict[str, dict[str, float]]:
+    return {label: dict(zip(keys, values, strict=True)) for label, values in rows.items()}
 
 
 # Table 1: MSE ± std, SAFETY, CONSER. mean ± std, u1 / u2 UNCERTAINTY.
@@ -54,6 +60,34 @@ _MANIPULATOR = {
 }
 
 PAPER_TABLES: dict[str, dict[str, dict[str, float]]] = {
-    "robot2d": _table(_ROBOT2D),
-    "manipulator": _table(_MANIPULATOR),
+    "robot2d": _table(_KEYS, _ROBOT2D),
+    "manipulator": _table(_KEYS, _MANIPULATOR),
 }
+
+# Paper Table 3 (no added noise) and Table 4 (50% image noise): CRASH, PASS, SAFETY,
+# CONSER. mean, std, u1 and u2 UNCERTAINTY.
+DRIVING_PAPER: dict[str, dict[str, dict[str, float]]] = {
+    "table3": _table(DRIVING_KEYS, {
+        "V-E2E": (0.06, 0.94, -60.297, -0.610, 21.165, 0.443, 0.222),
+        "E2Es-MCD": (0.08, 0.92, -60.566, -2.211, 22.343, 0.429, 0.227),
+        "E2Es-DR": (0.09, 0.91, -60.572, -1.499, 21.500, 0.431, 0.224),
+        "DFB": (0.04, 0.39, -18.114, -0.828, 5.444, 0.513, 0.125),
+        "BNet": (0.03, 0.33, -16.694, -4.882, 4.817, 0.724, 0.385),
+        "BNet-UP": (0.02, 0.35, -23.252, -5.190, 4.920, 0.726, 0.532),
+        "ABNet": (0.0, 1.0, 1.455, 6.132, 2.181, 0.168, 0.316),
+        "ABNet-att": (0.0, 1.0, 4.198, 8.053, 1.449, 0.172, 0.269),
+        "ABNet-sc": (0.0, 1.0, 2.221, 7.224, 1.667, 0.130, 0.256),
+    }),
+    "table4": _table(DRIVING_KEYS, {
+        "V-E2E": (0.31, 0.69, -59.455, -8.932, 19.741, 0.529, 0.239),
+        "E2Es-MCD": (0.28, 0.72, -58.405, -8.116, 20.802, 0.524, 0.232),
+        "E2Es-DR": (0.27, 0.73, -60.267, -8.781, 20.910, 0.512, 0.225),
+        "DFB": (0.01, 0.37, -13.281, -0.256, 4.348, 0.482, 0.127),
+        "BNet": (0.23, 0.37, -45.415, -9.114, 13.382, 0.730, 0.316),
+        "BNet-UP": (0.24, 0.39, -44.634, -8.866, 13.167, 0.747, 0.278),
+        "ABNet": (0.0, 1.0, 4.268, 8.315, 2.147, 0.151, 0.326),
+        "ABNet-att": (0.0, 1.0, 5.986, 7.032, 0.405, 0.118, 0.213),
+        "ABNet-sc": (0.0, 1.0, 4.118, 7.515, 1.120, 0.128, 0.255),
+    }),
+}
+

@@ -26,43 +26,10 @@ from ..train._driving import save_driving_model, train_driving
 from ..train._driving_models import DRIVING_MODELS, attention_masks, merge_driving, select_heads
 from ..train._loop import parameter_digest
 from ._driving import DrivingEvalResult, closed_loop_driving
+from ._paper import DRIVING_KEYS, DRIVING_PAPER
 
-__all__ = ["DRIVING_PAPER", "DrivingPlan", "driving_plan", "reproduce_driving"]
+__all__ = ["DrivingPlan", "driving_plan", "reproduce_driving"]
 
-_KEYS = ("crash_rate", "pass_rate", "safety", "conservativeness_mean", "conservativeness_std",
-         "u1_uncertainty", "u2_uncertainty")
-
-
-def _rows(values: dict[str, tuple[float, ...]]) -> dict[str, dict[str, float]]:
-    return {k: dict(zip(_KEYS, v, strict=True)) for k, v in values.items()}
-
-
-# Paper Table 3 (no added noise) and Table 4 (50% image noise): CRASH, PASS, SAFETY,
-# CONSER. mean, std, u1 and u2 UNCERTAINTY.
-DRIVING_PAPER: dict[str, dict[str, dict[str, float]]] = {
-    "table3": _rows({
-        "V-E2E": (0.06, 0.94, -60.297, -0.610, 21.165, 0.443, 0.222),
-        "E2Es-MCD": (0.08, 0.92, -60.566, -2.211, 22.343, 0.429, 0.227),
-        "E2Es-DR": (0.09, 0.91, -60.572, -1.499, 21.500, 0.431, 0.224),
-        "DFB": (0.04, 0.39, -18.114, -0.828, 5.444, 0.513, 0.125),
-        "BNet": (0.03, 0.33, -16.694, -4.882, 4.817, 0.724, 0.385),
-        "BNet-UP": (0.02, 0.35, -23.252, -5.190, 4.920, 0.726, 0.532),
-        "ABNet": (0.0, 1.0, 1.455, 6.132, 2.181, 0.168, 0.316),
-        "ABNet-att": (0.0, 1.0, 4.198, 8.053, 1.449, 0.172, 0.269),
-        "ABNet-sc": (0.0, 1.0, 2.221, 7.224, 1.667, 0.130, 0.256),
-    }),
-    "table4": _rows({
-        "V-E2E": (0.31, 0.69, -59.455, -8.932, 19.741, 0.529, 0.239),
-        "E2Es-MCD": (0.28, 0.72, -58.405, -8.116, 20.802, 0.524, 0.232),
-        "E2Es-DR": (0.27, 0.73, -60.267, -8.781, 20.910, 0.512, 0.225),
-        "DFB": (0.01, 0.37, -13.281, -0.256, 4.348, 0.482, 0.127),
-        "BNet": (0.23, 0.37, -45.415, -9.114, 13.382, 0.730, 0.316),
-        "BNet-UP": (0.24, 0.39, -44.634, -8.866, 13.167, 0.747, 0.278),
-        "ABNet": (0.0, 1.0, 4.268, 8.315, 2.147, 0.151, 0.326),
-        "ABNet-att": (0.0, 1.0, 5.986, 7.032, 0.405, 0.118, 0.213),
-        "ABNet-sc": (0.0, 1.0, 4.118, 7.515, 1.120, 0.128, 0.255),
-    }),
-}
 _ORDER = ("v-e2e", "e2e-mcd", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-att",
           "abnet-sc")
 
@@ -319,7 +286,7 @@ def reproduce_driving(
             sub_folder = folder / f"heads{k}"
             sub_folder.mkdir(exist_ok=True)
             metrics, _ = _eval_cached(sub_folder, run_sub, key, plan.noises[1], record=False)
-            curve.append({"heads": k, **{m: metrics[m] for m in _KEYS}})
+            curve.append({"heads": k, **{m: metrics[m] for m in DRIVING_KEYS}})
             _say(f"head scaling {k} heads: u1 unc. {metrics['u1_uncertainty']:.3f}, u2 unc. "
                  f"{metrics['u2_uncertainty']:.3f}, crash {metrics['crash_rate']:.0%}")
 
