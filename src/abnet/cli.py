@@ -24,7 +24,6 @@ from typing import Any
 __all__ = ["build_parser", "main"]
 
 _TASKS = ("robot2d", "manipulator", "driving")
-_ROBOTS = ("robot2d", "manipulator")
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -195,7 +194,7 @@ def _shutdown_distributed() -> None:
 
 def _test_trajectory(args: argparse.Namespace, task: str) -> Any:
     from .data import select_test_trajectory
-    from .train import load_dataset
+    from .train import load_test_set
     from .train._api import DATA_NAME
 
     path = args.test_data
@@ -203,12 +202,7 @@ def _test_trajectory(args: argparse.Namespace, task: str) -> Any:
         path = (args.checkpoint if args.checkpoint.is_dir() else args.checkpoint.parent) / DATA_NAME
         if not path.is_file():
             raise ValueError(f"--test-data is required (no generated {path} to use)")
-    if path.suffix == ".mat":  # the file's trajectories at full rate (see reproduce)
-        from .eval._reproduce import _mat_test_set
-
-        data = _mat_test_set(path, task)
-    else:
-        data = load_dataset(path, task)
+    data = load_test_set(path, task)
     if args.trajectory is not None:
         ids = data.trajectories.tolist()
         if args.trajectory not in ids:

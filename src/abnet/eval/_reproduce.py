@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..data import TrajectoryDataset, select_test_trajectory
-from ..train import MODELS, TrainedPolicy, get_task, load_policy, train
+from ..train import MODELS, TrainedPolicy, get_task, load_policy, load_test_set, train
 from ..train._api import DATA_NAME
 from ..train._checkpoint import CHECKPOINT_NAME, load_checkpoint
 from ._closed_loop import ClosedLoopResult, evaluate
@@ -127,23 +127,6 @@ def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
     return small
 
 
-def _mat_test_set(path: Path, task: str) -> TrajectoryDataset:
-    """The trajectories of an authors' ``.mat`` file at full rate.
-
-    Their ``*train*.mat`` / ``*valid*.mat`` pair is an every-tenth-row split of the same
-    trajectories; given either file, the pair is merged back when both exist.
-    """
-    from ..data import load_mat, merge_every
-
-    if "valid" in path.name:
-        train_path, valid_path = path.with_name(path.name.replace("valid", "train")), path
-    else:
-        train_path, valid_path = path, path.with_name(path.name.replace("train", "valid"))
-    if train_path != valid_path and train_path.is_file() and valid_path.is_file():
-        return merge_every(load_mat(train_path, env=task), load_mat(valid_path, env=task))
-    return load_mat(path, env=task)
-
-
 def reproduce(
     task: str,
     *,
@@ -217,7 +200,7 @@ def reproduce(
     if data is not None and Path(data).suffix == ".mat":
         # Test on the file's own trajectories at full rate (the authors' valid file holds
         # every tenth row of the same trajectories), not on this package's expert.
-        test_set = _mat_test_set(Path(data), task)
+        test_set = load_test_set(Path(data), task)
         test_path = Path(data)
     elif test_path.is_file():
         test_set = TrajectoryDataset.load(test_path)

@@ -4,6 +4,7 @@ from ._api import TrainedPolicy as TrainedPolicy
 from ._api import generate_data as generate_data
 from ._api import load_dataset as load_dataset
 from ._api import load_policy as load_policy
+from ._api import load_test_set as load_test_set
 from ._api import seed_everything as seed_everything
 from ._api import to_split as to_split
 from ._api import train as train

@@ -12,7 +12,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..data import NormStats, TrajectoryDataset, load_mat, split_every, split_trajectories
+from ..data import (
+    NormStats,
+    TrajectoryDataset,
+    load_mat,
+    merge_every,
+    split_every,
+    split_trajectories,
+)
 from ._checkpoint import CHECKPOINT_NAME, load_checkpoint
 from ._loop import Split, TrainConfig, TrainResult, fit
 from ._models import MODELS, Policy, build_policy
@@ -75,6 +82,26 @@ def load_dataset(path: str | os.PathLike[str], task: Task | str) -> TrajectoryDa
             raise ValueError(f"{path} holds {data.env!r} data, not {task.name!r}")
         return data
     raise ValueError(f"data must be a .mat or .npz file, got {str(path)!r}")
+
+
+def load_test_set(path: str | os.PathLike[str], task: Task | str) -> TrajectoryDataset:
+    """Like :func:`load_dataset`, but an authors' ``.mat`` file comes at full rate.
+
+    Their ``*train*.mat`` / ``*valid*.mat`` pair is an every-tenth-row split of the same
+    trajectories (:func:`abnet.data.merge_every`); given either file, the pair is merged back
+    when both exist, so a closed-loop test compares controls with labels step by step.
+    """
+    path = Path(path)
+    if path.suffix != ".mat":
+        return load_dataset(path, task)
+    task = get_task(task) if isinstance(task, str) else task
+    if "valid" in path.name:
+        train_path, valid_path = path.with_name(path.name.replace("valid", "train")), path
+    else:
+        train_path, valid_path = path, path.with_name(path.name.replace("train", "valid"))
+    if train_path != valid_path and train_path.is_file() and valid_path.is_file():
+        return merge_every(load_mat(train_path, env=task.name), load_mat(valid_path, env=task.name))
+    return load_mat(path, env=task.name)
 
 
 def generate_data(
