@@ -485,6 +485,26 @@ def test_error_given_relative_degree_too_high():
         HOCBF(prob.system, con)
 
 
+def test_error_given_relative_degree_too_low():
+    # the robot's obstacle has degree 2: declared 1, its row would be A = 0 (filters nothing)
+    prob = P.ROBOT2D
+    con = SafetyConstraint(prob.b, relative_degree=1, name="obstacle")
+    with pytest.raises(
+        ValueError,
+        match=r"constraint 0 \('obstacle'\) was given relative_degree=1 but the control does "
+        r"not appear in derivative 1 .*detected relative degree is 2; pass relative_degree=2",
+    ):
+        HOCBF(prob.system, con)
+    # degree 3 declared 2 on the triple integrator
+    triple = P.TRIPLE_INTEGRATOR
+    with pytest.raises(ValueError, match="detected relative degree is 3"):
+        HOCBF(triple.system, SafetyConstraint(triple.b, relative_degree=2))
+    # a constant never sees the control: the message says so instead of naming a degree
+    const = SafetyConstraint(lambda x: 1.0 + 0.0 * x[..., 0], relative_degree=1, name="c")
+    with pytest.raises(ValueError, match="the control does not appear up to derivative 6"):
+        HOCBF(prob.system, const)
+
+
 def test_error_non_finite_probe():
     prob = P.ROBOT2D
     con = SafetyConstraint(lambda x: torch.log(x[..., 0]) - 100.0)  # NaN for x < 0

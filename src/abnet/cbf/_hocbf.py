@@ -302,6 +302,29 @@ def _not_found(label: str, max_order: int, count: int) -> ValueError:
     )
 
 
+def _too_low(
+    system: ControlAffineSystem,
+    fn: _Fn,
+    x: Tensor,
+    given: int,
+    max_order: int,
+    label: str,
+    autodiff: str,
+) -> ValueError:
+    """The error for a declared degree below the true one, naming the detected degree."""
+    true = _guarded(_first_control_order, system, fn, x, max(max_order, given + 1), autodiff)
+    found = (
+        f"the detected relative degree is {true}; pass relative_degree={true}"
+        if true is not None
+        else f"the control does not appear up to derivative {max(max_order, given + 1)}"
+    )
+    return ValueError(
+        f"{label} was given relative_degree={given} but the control does not appear in "
+        f"derivative {given} (L_g L_f^{given - 1} b ≈ 0 at all {x.shape[0]} probe states, so "
+        f"its HOCBF row would be A = 0): {found}, or pass probe= states where the control acts"
+    )
+
+
 def _guarded(fn: Callable[..., object], *args: object) -> object:
     """Run a probe-state check; a failure inside user code is re-raised with the probe's form."""
     x = next(a for a in args if isinstance(a, Tensor))
@@ -333,7 +356,9 @@ class HOCBF:
         system: the control-affine system (eq. 2).
         constraints: one or more :class:`SafetyConstraint`. Those without a relative degree get
             one detected at ``probe`` states (see :func:`detect_relative_degree`); those with
-            one are checked there not to have the control appear at a lower order.
+            one are checked there: the control must appear in derivative m (L_g ψ_{m-1} not
+            ≈ 0 at some probe state) and not earlier, else a ValueError names the detected
+            degree.
         class_k: α for all orders (``"linear"``: α(ψ) = ψ, ``"cubic"``: α(ψ) = ψ³, a
             :class:`ClassK` or an elementwise callable) or a sequence with one per order
             1..max_j m_j.
@@ -410,6 +435,9 @@ class HOCBF:
                     f"{label} was given relative_degree={given} but the control already "
                     f"appears in derivative {found} (L_g L_f^{found - 1} b != 0 at probe states)"
                 )
+            if given is not None and found is None:
+                # L_g psi_{m-1} ≡ 0: the top-order row would be A = 0 and filter nothing.
+                raise _too_low(system, con.fn, x, given, max_relative_degree, label, autodiff)
             degrees.append(given if given is not None else found)
         self.system = system
         self.constraints = constraints
