@@ -139,6 +139,38 @@ def test_merge_checks_compatibility(pair, robot_hocbf, robot_hocbf_bounded):
         merge(a, torch.nn.Linear(2, 2))
 
 
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("activation", torch.nn.Tanh, r"same activation, got ReLU \(a\) and Tanh \(b\)"),
+        ("dropout", 0.25, r"same dropout, got 0.0 \(a\) and 0.25 \(b\)"),
+        ("h_eps", 1e-2, r"same h_eps, got 0.001 \(a\) and 0.01 \(b\)"),
+        ("qp_method", "general", r"same qp_method, got 'auto' \(a\) and 'general' \(b\)"),
+        ("on_infeasible", "raise",
+         r"same on_infeasible, got 'relax' \(a\) and 'raise' \(b\)"),
+    ],
+)
+def test_merge_refuses_other_options(robot_hocbf_bounded, make_states, option, value, message):
+    # merge rebuilds with a's options: a Tanh head rebuilt as ReLU would change its output
+    kw = {"hidden": (16, 8), "dtype": DT, "learn_H": True}
+    a = BarrierNet(robot_hocbf_bounded, 5, **kw)
+    b = BarrierNet(robot_hocbf_bounded, 5, **kw, **{option: value})
+    with pytest.raises(ValueError, match=message):
+        merge(a, b, tie="first")
+    with pytest.raises(ValueError, match=message):
+        a.add_heads(b, tie="first")
+    # the same options in both merge, and b's head keeps its output
+    b2 = scramble(BarrierNet(robot_hocbf_bounded, 5, **kw, **{option: value}), seed=3)
+    c = BarrierNet(robot_hocbf_bounded, 5, **kw, **{option: value})
+    merged = merge(c, b2, tie="first").eval()
+    x, z = make_states(6, seed=4), observations(6, seed=5)
+    _, info = merged(x, z, return_info=True)
+    _, info_b = b2.eval()(x, z, return_info=True)
+    # head 1 is b2's head (its lower branch is c's, so compare what the head itself computes)
+    torch.testing.assert_close(info.u_ref[1], info_b.u_ref[0], rtol=0, atol=0)
+    torch.testing.assert_close(info.H[1], info_b.H[0], rtol=0, atol=0)
+
+
 def test_tie_lower_per_head_model(robot_hocbf, make_states):
     p = scramble(ABNet(robot_hocbf, 5, hidden=(16, 8), heads=3, lower="per_head", dtype=DT),
                  seed=12)

@@ -10,6 +10,13 @@ from ._stacked import StackedMLP
 __all__ = ["merge", "tie_lower"]
 
 _TIE_CHOICES = ("first", "mean")
+# ABNet options besides the sizes that merge compares (the result is rebuilt with a's).
+_REBUILT_OPTIONS = ("activation", "dropout", "h_eps", "qp_method", "on_infeasible")
+
+
+def _show(value: object) -> str:
+    """A readable form of an option: a class by its name, anything else by its repr."""
+    return value.__name__ if isinstance(value, type) else repr(value)
 
 
 def _check_tie(tie: object, *, allow_none: bool) -> None:
@@ -84,7 +91,8 @@ def merge(a: ABNet, b: ABNet, *, tie: str | None = None) -> ABNet:
     Args:
         a: first model.
         b: second model, on the same HOCBF object, with the same observation size, layer
-            sizes, penalty map, ``learn_H``, dtype and device.
+            sizes, penalty map, ``learn_H``, activation, dropout, ``h_eps``, ``qp_method``,
+            ``on_infeasible``, dtype and device (a ValueError names the first that differs).
         tie: ``None``, ``"first"`` or ``"mean"``.
 
     Returns:
@@ -105,9 +113,15 @@ def merge(a: ABNet, b: ABNet, *, tie: str | None = None) -> ABNet:
         "dtype": (a.theta.dtype, b.theta.dtype),
         "device": (a.theta.device, b.theta.device),
     }
+    # The merged model is rebuilt with a's options: any option that changes what a head
+    # computes (or how its QP is solved) must agree, else b's heads would change output.
+    for option in _REBUILT_OPTIONS:
+        checks[option] = (a._config[option], b._config[option])
     for what, (va, vb) in checks.items():
         if va != vb:
-            raise ValueError(f"merge needs the same {what}, got {va!r} (a) and {vb!r} (b)")
+            raise ValueError(
+                f"merge needs the same {what}, got {_show(va)} (a) and {_show(vb)} (b)"
+            )
     branch = _merged_lower(a, b, tie)
     h_a, h_b = a.heads, b.heads
     w = torch.cat([h_a * a.weights.detach(), h_b * b.weights.detach()]) / (h_a + h_b)
