@@ -24,6 +24,7 @@ from typing import Any
 __all__ = ["build_parser", "main"]
 
 _TASKS = ("robot2d", "manipulator", "driving")
+DEFAULT_THREADS = 1  # measured: benchmarks/threads.py, BENCHMARKS.md
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -44,6 +45,20 @@ def _positive(text: str) -> int:
     return value
 
 
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``abnet`` argument parser."""
     from .train import model_names
@@ -55,8 +70,14 @@ def build_parser() -> argparse.ArgumentParser:
         "paper's benchmarks (robot2d, manipulator, driving).",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--threads", type=_positive, default=None,
+                        help="torch intra-op threads (default 1 per process: these small "
+                        "models gain little from more and slow down badly on a shared "
+                        "machine; see BENCHMARKS.md)")
 
-    tr = sub.add_parser("train", help="train one model (data parallel under torchrun)")
+    tr = sub.add_parser("train", parents=[common],
+                        help="train one model (data parallel under torchrun)")
     tr.add_argument("task", choices=_TASKS)
     tr.add_argument("--model", required=True, choices=models,
                     help=f"robots: {', '.join(model_names())}; driving: "
@@ -83,9 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
     tr.add_argument("--option", type=_option, action="append", default=[], metavar="KEY=VALUE",
                     help="model option, e.g. dropout=0.2 (e2e-mcd), aux=0.5 (abnet)")
+    tr.add_argument("--explore", type=_fraction, default=0.1,
+                    help="robots, generated data: exploration noise of the expert runs, as a "
+                    "fraction of the control bounds (0: the expert's own trajectories)")
+    tr.add_argument("--dagger", type=_count, default=0, metavar="K",
+                    help="robots: K DAgger rounds (label the learner's visited states with "
+                    "the HOCBF-QP expert and train on the aggregate); off by default")
     tr.add_argument("--no-progress", action="store_true")
 
-    ev = sub.add_parser("eval", help="closed-loop test of a checkpoint under input noise")
+    ev = sub.add_parser("eval", parents=[common], help="closed-loop test of a checkpoint under input noise")
     ev.add_argument("task", choices=_TASKS)
     ev.add_argument("--checkpoint", type=Path, required=True)
     ev.add_argument("--test-data", type=Path, default=None,
@@ -107,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--json", type=Path, default=None, help="write the metrics here")
 
-    rp = sub.add_parser("reproduce",
+    rp = sub.add_parser("reproduce", parents=[common],
                         help="train and evaluate the models of Table 1 / 2 / 3 and 4")
     rp.add_argument("task", choices=_TASKS)
     rp.add_argument("--quick", action="store_true",
@@ -121,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--trajectories", type=_positive, default=None,
                     help="robots: generated training trajectories (default: the paper's 100 / "
                     "1000, --quick 50 / 30)")
+    rp.add_argument("--explore", type=_fraction, default=None,
+                    help="robots: exploration noise of the generated training data (default "
+                    "0.1 of the control bounds; 0: the expert's own trajectories)")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
@@ -141,7 +171,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         epochs=20 if args.epochs is None else args.epochs, seed=args.seed, out=args.out,
         resume=args.resume, batch_size=64 if args.batch_size is None else args.batch_size,
         lr=args.lr, options=dict(args.option),
-        generate_trajectories=args.trajectories, progress=not args.no_progress,
+        generate_trajectories=args.trajectories, explore=args.explore, dagger=args.dagger,
+        progress=not args.no_progress,
     )
     result = trained.result
     assert result is not None
@@ -248,7 +279,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     noise = InputNoise(args.noise, args.noise_mode, shared=args.shared_noise)
     env = trained.task.make_env()
     result = evaluate(trained.policy, env, test, trained.stats, runs=args.runs, noise=noise,
-                      seed=args.seed, steps=args.steps, goal_tol=trained.task.goal_tol)
+                      seed=args.seed, steps=args.steps, goal_tol=trained.task.goal_tol,
+                      overtime=trained.task.overtime)
     gap = result.settings["reference_step_error"]
     if gap is not None and gap > 1e-3:
         print(f"warning: the test trajectory is not a rollout of this simulator at dt (median "
@@ -291,13 +323,25 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                           runs=args.runs, seed=args.seed, models=models)
         return 0
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
-              runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories)
+              runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories,
+              explore=args.explore)
     return 0
+
+
+def _set_threads(threads: int | None) -> None:
+    """One intra-op thread per process unless asked otherwise (see ``--threads``)."""
+    import torch
+
+    if threads is None:
+        world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+        threads = 1 if world > 1 else DEFAULT_THREADS
+    torch.set_num_threads(threads)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``abnet`` command; returns the exit status."""
     args = build_parser().parse_args(argv)
+    _set_threads(args.threads)
     handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce}
     try:
         return handlers[args.command](args)

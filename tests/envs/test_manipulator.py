@@ -5,6 +5,7 @@ import torch
 
 from abnet.cbf import HOCBF
 from abnet.envs import Manipulator
+from abnet.envs.manipulator import AUTHORS_LAYOUT, MIRRORED_LAYOUT
 
 F64 = torch.float64
 
@@ -47,11 +48,13 @@ def test_inverse_kinematics_round_trip(elbow):
     assert bool((elbow * (angles[:, 1] - angles[:, 0]) >= 0).all())
 
 
-def test_default_task_puts_the_obstacle_in_the_way():
-    env = Manipulator()
+@pytest.mark.parametrize("layout", ["authors", "mirrored"])
+def test_layouts_put_the_obstacle_in_the_way(layout):
+    env = Manipulator(**(AUTHORS_LAYOUT if layout == "authors" else MIRRORED_LAYOUT))
+    lo_x, hi_x = env.start_box[0]
     x0 = env.initial_state(5, generator=torch.Generator().manual_seed(0))
     p0 = env.end_effector(x0)
-    assert bool((p0[:, 0] >= 3.5).all() and (p0[:, 0] <= 5.0).all())
+    assert bool((p0[:, 0] >= lo_x).all() and (p0[:, 0] <= hi_x).all())
     assert bool((x0[:, [1, 3]] == 0).all())
     goals = env.goal_grid(9)
     assert bool((env.barrier(x0) > 0).all())
@@ -73,8 +76,35 @@ def test_several_obstacles_and_hocbf():
     assert HOCBF(env.system, env.constraints).relative_degrees == (2, 2)
 
 
-def test_initial_state_determinism():
+def test_authors_layout_is_the_default_and_matches_their_trajectories():
+    # the authors' 49 validation runs: start angles θ1 in [1.63, 3.06], θ2 in [1.68, 3.13]
+    # with the end effector in x [-5.98, -3.17], y [0.39, 4.88]; goals x [1.25, 5.58],
+    # y [1.01, 4.17]
     env = Manipulator()
+    assert env.start_box == AUTHORS_LAYOUT["start_box"]
+    gen = torch.Generator().manual_seed(0)
+    x0 = env.initial_state(500, generator=gen)
+    for col, (lo, hi) in zip((0, 2), AUTHORS_LAYOUT["start_angles"]):
+        assert float(x0[:, col].min()) >= lo and float(x0[:, col].max()) <= hi
+        assert float(x0[:, col].max() - x0[:, col].min()) > 0.8 * (hi - lo)
+    p0 = env.end_effector(x0)
+    (x_lo, x_hi), (y_lo, y_hi) = AUTHORS_LAYOUT["start_box"]
+    assert float(p0[:, 0].min()) >= x_lo and float(p0[:, 0].max()) <= x_hi
+    assert float(p0[:, 1].min()) >= y_lo and float(p0[:, 1].max()) <= y_hi
+    assert bool((env.barrier(x0) > 0).all()) and bool((x0[:, [1, 3]] == 0).all())
+    goals = torch.cat([env.sample_goals(500, generator=gen), env.goal_grid(30)])
+    (x_lo, x_hi), (y_lo, y_hi) = AUTHORS_LAYOUT["goal_box"]
+    assert float(goals[:, 0].min()) >= x_lo and float(goals[:, 0].max()) <= x_hi
+    assert float(goals[:, 1].min()) >= y_lo and float(goals[:, 1].max()) <= y_hi
+    # the box reaches past the arm's reach (6) and is cut to it
+    assert float(torch.linalg.vector_norm(goals, dim=-1).max()) <= 6.0 - 0.05
+    fixed = env.initial_state(3)
+    torch.testing.assert_close(fixed[0], fixed[2])
+    assert bool(env._start_point_ok(env.end_effector(fixed)).all())
+
+
+def test_initial_state_determinism():
+    env = Manipulator(**MIRRORED_LAYOUT)
     a = env.initial_state(4, generator=torch.Generator().manual_seed(7))
     b = env.initial_state(4, generator=torch.Generator().manual_seed(7))
     c = env.initial_state(4, generator=torch.Generator().manual_seed(8))
@@ -87,7 +117,7 @@ def test_initial_state_determinism():
 
 
 def test_errors():
-    with pytest.raises(ValueError, match="goal_box .* is not inside the reachable annulus"):
+    with pytest.raises(ValueError, match="goal_box .* has no point inside the reachable annulus"):
         Manipulator(goal_box=((-7.0, -6.5), (0.0, 1.0)))
     with pytest.raises(ValueError, match="elbow must be 1 or -1, received 0"):
         Manipulator(elbow=0)

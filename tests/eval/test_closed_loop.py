@@ -93,3 +93,23 @@ def test_noise_and_evaluate_errors(robot_data):
         evaluate(policy, env, test, NormStats(torch.zeros(5), torch.ones(5)), steps=41)
     with pytest.raises(ValueError, match="runs must be a positive int"):
         evaluate(policy, env, test, NormStats(torch.zeros(5), torch.ones(5)), runs=0)
+
+
+def test_overtime_runs_past_the_labels_but_compares_only_them(robot_data):
+    env, data = robot_data
+    test = pick_test(data)
+    stats = data.input_stats()
+    policy = Replay(torch.cat([test.labels, test.labels[-1:].expand(20, -1)]), copies=1)
+    res = evaluate(policy, env, test, stats, runs=3, noise=InputNoise(0.0), overtime=0.5,
+                   goal_tol=0.5)
+    assert res.settings["steps"] == 40 and res.settings["run_steps"] == 60
+    assert res.controls.shape == (60, 3, 2) and res.states.shape == (61, 3, 4)
+    assert res.metrics.mse == pytest.approx(0.0, abs=1e-24)  # only the 40 labelled steps
+    torch.testing.assert_close(res.states[:40, 0], test.states, rtol=1e-9, atol=1e-9)
+    # the goal counts over the whole run: the replayed expert keeps going toward it
+    far = env.goal_distance(res.states[:41], test.goal.expand(41, 3, -1)).amin(0)
+    torch.testing.assert_close(res.goal_distance, env.goal_distance(
+        res.states, test.goal.expand(61, 3, -1)).amin(0))
+    assert bool((res.goal_distance < far).all())
+    with pytest.raises(ValueError, match=r"overtime must be a number in \[0, 10\]"):
+        evaluate(policy, env, test, stats, overtime=-1.0)

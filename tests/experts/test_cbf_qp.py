@@ -5,6 +5,7 @@ from abnet.envs import Manipulator, Robot2D
 from abnet.experts import (
     CBFQPExpert,
     JointGoalController,
+    TaskSpaceGoalController,
     UnicycleGoalController,
     generate_dataset,
 )
@@ -153,3 +154,80 @@ def test_exact_head_on_goal_stays_safe_but_deadlocks():
     assert float(roll.min_barrier.min()) >= 0
     assert float(roll.states[-1, 0, 3]) < 0.5 and float(roll.states[-1, 0, 0]) < 34.0
     assert float(roll.controls[:, 0, 0].abs().max()) < 1e-9
+
+
+@pytest.mark.parametrize("make", [Robot2D, Manipulator])
+def test_exploration_keeps_expert_labels_at_the_visited_states(make):
+    env = make()
+    plain = generate_dataset(env, n_trajectories=4, steps=60, seed=3)
+    data, roll = generate_dataset(env, n_trajectories=4, steps=60, seed=3, explore=0.2,
+                                  return_rollout=True)
+    expert = CBFQPExpert(env)
+    goals = roll.goals.repeat_interleave(60, dim=0)
+    # every label is the unperturbed expert's control at the state the run visited ...
+    torch.testing.assert_close(data.labels, expert(data.states, goals), rtol=0, atol=1e-12)
+    # ... while the runs themselves left the expert's path, and stayed safe
+    assert float((data.states - plain.states).abs().max()) > 0.1
+    assert float(roll.min_barrier.min()) >= -1e-6
+    assert data.metadata["explore"] == 0.2 and plain.metadata["explore"] == 0.0
+    if make is Robot2D:
+        # the runs' speeds before the obstacle: one profile for every expert run (so the
+        # speed is a function of the position in the data), a spread once they explore
+        def spread(d):
+            return float(d.states[:, 3].reshape(4, 60)[:, :30].std(dim=0).mean())
+
+        assert spread(plain) < 1e-9 and spread(data) > 0.05
+
+
+@pytest.mark.parametrize("explore", [-0.1, float("nan"), float("inf"), True])
+def test_exploration_must_be_finite_and_non_negative(explore):
+    with pytest.raises(ValueError, match="explore must be a finite number >= 0"):
+        generate_dataset(Robot2D(), n_trajectories=1, steps=1, explore=explore)
+
+
+def test_task_space_controller_tracks_the_end_effector_pd_law():
+    # with no damping and a bent arm, the joint accelerations must give the end effector
+    # exactly p'' = k_p (p* - p) - k_d p'; p'' is computed here from autograd derivatives of
+    # the env's forward kinematics, independently of the controller's Jacobian formulas
+    env = Manipulator()
+    ctrl = TaskSpaceGoalController(damping=0.0)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.stack([torch.rand(5, generator=gen, dtype=F64) * 2 + 0.3,
+                     torch.randn(5, generator=gen, dtype=F64),
+                     torch.rand(5, generator=gen, dtype=F64) + 2.6,
+                     torch.randn(5, generator=gen, dtype=F64)], -1)
+    goal = env.sample_goals(5, generator=gen)
+    u = ctrl(env, x, goal)
+
+    def p_of(theta):
+        s = torch.stack([theta[0], theta.new_zeros(()), theta[1], theta.new_zeros(())])
+        return env.end_effector(s)
+
+    for k in range(5):
+        theta, omega = x[k, [0, 2]], x[k, [1, 3]]
+        jac = torch.autograd.functional.jacobian(p_of, theta)
+        hess = torch.autograd.functional.hessian(lambda t: p_of(t)[0], theta), \
+            torch.autograd.functional.hessian(lambda t: p_of(t)[1], theta)
+        p_ddot = jac @ u[k] + torch.stack([omega @ h @ omega for h in hess])
+        wanted = 0.25 * (goal[k] - p_of(theta)) - 1.0 * (jac @ omega)
+        torch.testing.assert_close(p_ddot, wanted, rtol=0, atol=1e-10)
+    at_goal = env.initial_state(3)
+    u0 = ctrl(env, at_goal, env.end_effector(at_goal))
+    torch.testing.assert_close(u0, torch.zeros_like(u0), rtol=0, atol=1e-12)
+
+
+def test_manipulator_default_expert_reaches_goals_the_joint_pd_deadlocks_on():
+    # from the authors' start region, the joint-space PD swings the arm over the top into
+    # the obstacle and some runs end pressed against it; the task-space nominal goes under
+    env = Manipulator()
+    gen = torch.Generator().manual_seed(0)
+    goals = torch.tensor([[4.13, 3.49], [4.76, 3.0], [3.42, 4.08]], dtype=F64)
+    x0 = env.initial_state(3, generator=gen)
+    reach = {}
+    for nominal in (JointGoalController(), TaskSpaceGoalController()):
+        _, roll = generate_dataset(env, CBFQPExpert(env, nominal=nominal), goals=goals, x0=x0,
+                                   steps=350, return_rollout=True)
+        assert float(roll.min_barrier.min()) >= -0.05
+        reach[type(nominal).__name__] = env.goal_distance(roll.states[-1], goals)
+    assert float(reach["TaskSpaceGoalController"].max()) < 0.05
+    assert float(reach["JointGoalController"].max()) > 1.0

@@ -7,14 +7,17 @@ p(x) = (l1 cos θ1 + l2 cos θ2, l1 sin θ1 + l2 sin θ2) and each circular obst
 b_j(x) = |p(x) - c_j|² - R_j² >= 0 (relative degree 2). The goal is an end-effector target
 (goal_x, goal_y) and the model input is (θ1, ω1, θ2, ω2, goal_x, goal_y).
 
-Defaults (the paper gives no numbers): l1 = l2 = 3 and one obstacle at (0, 7) with R = 4, which
-covers the top of the reachable disk (|p| <= 6) for y > 3. Runs start at rest with the end
-effector on the right, in the box x ∈ [3.5, 5], y ∈ [0.5, 2], and goals lie on the left, in
-x ∈ [-5, -3.5], y ∈ [0.5, 2]; a goal-reaching joint-space motion sweeps θ1 through π/2,
-i.e. over the top, so the obstacle is in the way of every run and the safe motion slides the
-end effector under it. (With y up to 2.5 a few runs toward the top-left corner end in the
-usual CBF-QP deadlock against the obstacle; l1 = l2 makes the two elbow branches mirror
-images, θ1 <-> θ2, with identical end-effector motion.)
+Defaults: l1 = l2 = 3 and one obstacle at (0, 7) with R = 4 (the authors' code). The start
+and goal regions are those of the authors' trajectories: runs start at rest with the end
+effector on the left, in x ∈ [-5.98, -3.17], y ∈ [0.39, 4.88], and go to goals on the right,
+x ∈ [1.25, 5.58], y ∈ [1.01, 4.17], on the elbow branch θ2 >= θ1 (their start angles are
+θ1 ∈ [1.63, 3.06], θ2 ∈ [1.68, 3.13]). Points of a region that the arm cannot reach or that
+lie inside an obstacle are never drawn (rejection sampling), so a region may be a box that
+overlaps the edge of the reachable disk |p| <= l1 + l2. A goal-reaching joint-space motion
+sweeps θ1 through π/2, i.e. over the top, so the obstacle is in the way of every run and the
+safe motion slides the end effector under it. The mirrored layout that earlier versions
+used (start x ∈ [3.5, 5], goals x ∈ [-5, -3.5], y ∈ [0.5, 2] for both) is
+:data:`MIRRORED_LAYOUT`.
 """
 
 from __future__ import annotations
@@ -29,7 +32,19 @@ from ..cbf import SafetyConstraint
 from ._base import ObstacleGoalEnv
 from .robot2d import _obstacle_table
 
-__all__ = ["Manipulator"]
+__all__ = ["AUTHORS_LAYOUT", "MIRRORED_LAYOUT", "Manipulator"]
+
+# ((x_low, x_high), (y_low, y_high)) of the end-effector start and goal regions.
+# start_angles: ((θ1 low, high), (θ2 low, high)) of the drawn start angles, or None to draw
+# start points uniformly in start_box and solve the inverse kinematics.
+AUTHORS_LAYOUT = {"start_box": ((-5.98, -3.17), (0.39, 4.88)),
+                  "start_angles": ((1.63, 3.06), (1.68, 3.13)),
+                  "goal_box": ((1.25, 5.58), (1.01, 4.17))}
+MIRRORED_LAYOUT = {"start_box": ((3.5, 5.0), (0.5, 2.0)), "start_angles": None,
+                   "goal_box": ((-5.0, -3.5), (0.5, 2.0))}
+# Drawn points keep this distance from the edge of the reachable annulus (a fully stretched
+# or folded arm is a kinematic singularity of the nominal controller).
+_REACH_MARGIN = 0.05
 
 
 def _box(value: object, name: str) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -54,8 +69,13 @@ class Manipulator(ObstacleGoalEnv):
         l1: length of the first link.
         l2: length of the second link.
         obstacles: (x, y, R) of each circular obstacle; default (0, 7, 4).
-        start_box: ((x_low, x_high), (y_low, y_high)) of the end-effector start positions.
-        goal_box: ((x_low, x_high), (y_low, y_high)) of the end-effector goals.
+        start_box: ((x_low, x_high), (y_low, y_high)) of the end-effector start positions
+            (default :data:`AUTHORS_LAYOUT`); only its reachable, obstacle-free part is drawn.
+        start_angles: ((θ1_low, θ1_high), (θ2_low, θ2_high)): draw start angles uniformly in
+            this box and keep those whose end effector lies in the admissible part of
+            ``start_box`` (the authors' starts); ``None`` draws the end-effector point in
+            ``start_box`` and solves the inverse kinematics on the ``elbow`` branch.
+        goal_box: ((x_low, x_high), (y_low, y_high)) of the end-effector goals, likewise.
         elbow: +1 or -1, the inverse-kinematics branch (sign of θ2 - θ1) used for starts and
             by the nominal controller of the expert.
         u_max: symmetric bounds (|u1|, |u2|) of the Gymnasium action box.
@@ -82,8 +102,9 @@ class Manipulator(ObstacleGoalEnv):
         l1: float = 3.0,
         l2: float = 3.0,
         obstacles: Sequence[Sequence[float]] = ((0.0, 7.0, 4.0),),
-        start_box: Sequence[Sequence[float]] = ((3.5, 5.0), (0.5, 2.0)),
-        goal_box: Sequence[Sequence[float]] = ((-5.0, -3.5), (0.5, 2.0)),
+        start_box: Sequence[Sequence[float]] = AUTHORS_LAYOUT["start_box"],
+        start_angles: Sequence[Sequence[float]] | None = AUTHORS_LAYOUT["start_angles"],
+        goal_box: Sequence[Sequence[float]] = AUTHORS_LAYOUT["goal_box"],
         elbow: int = 1,
         u_max: tuple[float, float] = (3.0, 3.0),
         dt: float = 0.1,
@@ -100,6 +121,7 @@ class Manipulator(ObstacleGoalEnv):
         self.obstacles = _obstacle_table(obstacles)
         self.start_box = _box(start_box, "start_box")
         self.goal_box = _box(goal_box, "goal_box")
+        self.start_angles = None if start_angles is None else _box(start_angles, "start_angles")
         for name, box in (("start_box", self.start_box), ("goal_box", self.goal_box)):
             self._check_reachable(box, name)
         self.elbow = int(elbow)
@@ -112,22 +134,35 @@ class Manipulator(ObstacleGoalEnv):
             for j in range(len(self.obstacles))
         ]
 
-    def _check_reachable(self, box: tuple[tuple[float, float], ...], name: str) -> None:
+    def _admissible(self, p: Tensor) -> Tensor:
+        """Whether end-effector points p (..., 2) are reachable and outside every obstacle."""
+        r = torch.linalg.vector_norm(p, dim=-1)
+        ok = (r >= abs(self.l1 - self.l2) + _REACH_MARGIN) & (
+            r <= self.l1 + self.l2 - _REACH_MARGIN
+        )
+        for cx, cy, radius in self.obstacles:
+            ok &= (p[..., 0] - cx) ** 2 + (p[..., 1] - cy) ** 2 > radius * radius
+        return ok
+
+    def _box_grid(self, box: tuple[tuple[float, float], ...], k: int) -> Tensor:
+        """Row-major k x k grid of a box, (k * k, 2)."""
         (x0, x1), (y0, y1) = box
-        far = max(math.hypot(x, y) for x in (x0, x1) for y in (y0, y1))
-        near_x = 0.0 if x0 <= 0 <= x1 else min(abs(x0), abs(x1))
-        near_y = 0.0 if y0 <= 0 <= y1 else min(abs(y0), abs(y1))
-        near = math.hypot(near_x, near_y)
-        if far > self.l1 + self.l2 or near < abs(self.l1 - self.l2):
+        gx = torch.linspace(x0, x1, k, dtype=torch.float64)
+        gy = torch.linspace(y0, y1, k, dtype=torch.float64)
+        return torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1).reshape(-1, 2)
+
+    def _check_reachable(self, box: tuple[tuple[float, float], ...], name: str) -> None:
+        if not bool(self._admissible(self._box_grid(box, 41)).any()):
             raise ValueError(
-                f"{name} {box} is not inside the reachable annulus "
-                f"{abs(self.l1 - self.l2)} <= |p| <= {self.l1 + self.l2}"
+                f"{name} {box} has no point inside the reachable annulus "
+                f"{abs(self.l1 - self.l2)} <= |p| <= {self.l1 + self.l2} and outside the "
+                f"obstacles {self.obstacles}"
             )
 
     def __repr__(self) -> str:
         return (
             f"Manipulator(l1={self.l1}, l2={self.l2}, obstacles={self.obstacles}, "
-            f"start_box={self.start_box}, goal_box={self.goal_box}, elbow={self.elbow}, "
+            f"start_box={self.start_box}, start_angles={self.start_angles}, goal_box={self.goal_box}, elbow={self.elbow}, "
             f"dt={self.dt})"
         )
 
@@ -138,6 +173,8 @@ class Manipulator(ObstacleGoalEnv):
             "l2": self.l2,
             "obstacles": [list(o) for o in self.obstacles],
             "start_box": [list(b) for b in self.start_box],
+            "start_angles": None if self.start_angles is None else [
+                list(b) for b in self.start_angles],
             "goal_box": [list(b) for b in self.goal_box],
             "elbow": self.elbow,
             "u_max": list(self.u_max),
@@ -211,24 +248,80 @@ class Manipulator(ObstacleGoalEnv):
         return torch.linalg.vector_norm(self.end_effector(x) - goal.to(x.dtype), dim=-1)
 
     def _uniform_in(self, box, n: int, generator: torch.Generator | None) -> Tensor:
-        lo = self._tensor([box[0][0], box[1][0]])
-        hi = self._tensor([box[0][1], box[1][1]])
-        r = torch.rand(n, 2, generator=generator, dtype=self.dtype).to(self.device)
-        return lo + (hi - lo) * r
+        """N points drawn uniformly from the admissible part of a box, (n, 2)."""
+        lo = torch.tensor([box[0][0], box[1][0]], dtype=torch.float64)
+        hi = torch.tensor([box[0][1], box[1][1]], dtype=torch.float64)
+        kept: list[Tensor] = []
+        count = 0
+        while count < n:  # rejection sampling; the check in __init__ makes the set non-empty
+            p = lo + (hi - lo) * torch.rand(2 * n, 2, generator=generator, dtype=torch.float64)
+            p = p[self._admissible(p)]
+            kept.append(p)
+            count += p.shape[0]
+        return torch.cat(kept)[:n].to(dtype=self.dtype, device=self.device)
+
+    def _start_point_ok(self, p: Tensor) -> Tensor:
+        (x0, x1), (y0, y1) = self.start_box
+        inside = (p[..., 0] >= x0) & (p[..., 0] <= x1) & (p[..., 1] >= y0) & (p[..., 1] <= y1)
+        return inside & self._admissible(p)
+
+    def _start_angles(self, n: int, generator: torch.Generator | None) -> Tensor:
+        """(θ1, θ2) of n starts drawn from ``start_angles`` (see the class), (n, 2).
+
+        Without a generator: the centre of ``start_angles`` when it is an admissible start,
+        else the first admissible draw of a generator seeded with 0.
+        """
+        (a0, a1), (b0, b1) = self.start_angles
+        lo = torch.tensor([a0, b0], dtype=torch.float64)
+        hi = torch.tensor([a1, b1], dtype=torch.float64)
+
+        def admissible(angles: Tensor) -> Tensor:
+            zero = torch.zeros_like(angles[:, 0])
+            x = torch.stack([angles[:, 0], zero, angles[:, 1], zero], -1)
+            return self._start_point_ok(self.end_effector(x))
+
+        centre = ((lo + hi) / 2).unsqueeze(0)
+        if generator is None and bool(admissible(centre).all()):
+            return centre.expand(n, 2)
+        gen = torch.Generator().manual_seed(0) if generator is None else generator
+        kept: list[Tensor] = []
+        count = 0
+        for _ in range(100):
+            draw = lo + (hi - lo) * torch.rand(8 * n, 2, generator=gen, dtype=torch.float64)
+            draw = draw[admissible(draw)]
+            kept.append(draw)
+            count += draw.shape[0]
+            if count >= n:
+                angles = torch.cat(kept)
+                return angles[:n] if generator is not None else angles[:1].expand(n, 2)
+        raise ValueError(
+            f"start_angles {self.start_angles} put the end effector in the admissible part of "
+            f"start_box {self.start_box} too rarely to draw {n} starts"
+        )
 
     def initial_state(self, n: int = 1, *, generator: torch.Generator | None = None) -> Tensor:
         """Start states at rest, (n, 4).
 
-        Without a generator every run starts with the end effector at the centre of
-        ``start_box``; with one, each start point is drawn uniformly from the box.
+        With ``start_angles``, the angles are drawn from it (see the class); without a
+        generator every run starts at the centre of ``start_angles``. Otherwise the start
+        points are drawn uniformly from the admissible part of ``start_box``, or, without a
+        generator, are its admissible point nearest the box centre.
         """
         n = self._check_count(n)
-        if generator is None:
-            (x0, x1), (y0, y1) = self.start_box
-            p = self._tensor([[(x0 + x1) / 2, (y0 + y1) / 2]]).expand(n, 2)
+        if self.start_angles is not None:
+            angles = self._start_angles(n, generator).to(dtype=self.dtype, device=self.device)
         else:
-            p = self._uniform_in(self.start_box, n, generator)
-        angles = self.inverse_kinematics(p)
+            if generator is None:
+                grid = self._box_grid(self.start_box, 41)
+                grid = grid[self._admissible(grid)]
+                centre = torch.tensor(
+                    [sum(self.start_box[0]) / 2, sum(self.start_box[1]) / 2], dtype=torch.float64
+                )
+                best = grid[torch.linalg.vector_norm(grid - centre, dim=-1).argmin()]
+                p = best.to(dtype=self.dtype, device=self.device).expand(n, 2)
+            else:
+                p = self._uniform_in(self.start_box, n, generator)
+            angles = self.inverse_kinematics(p)
         zero = torch.zeros_like(angles[..., 0])
         return torch.stack([angles[..., 0], zero, angles[..., 1], zero], dim=-1)
 
@@ -238,11 +331,13 @@ class Manipulator(ObstacleGoalEnv):
         return self._uniform_in(self.goal_box, n, generator)
 
     def goal_grid(self, n: int) -> Tensor:
-        """N goals on a row-major k x k grid of ``goal_box`` (k = ceil(sqrt(n))), (n, 2)."""
+        """N admissible goals of a row-major k x k grid of ``goal_box`` (the smallest k with
+        at least n admissible points), (n, 2)."""
         n = self._check_count(n)
         k = math.ceil(math.sqrt(n))
-        (x0, x1), (y0, y1) = self.goal_box
-        gx = torch.linspace(x0, x1, k, dtype=self.dtype, device=self.device)
-        gy = torch.linspace(y0, y1, k, dtype=self.dtype, device=self.device)
-        grid = torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1).reshape(-1, 2)
-        return grid[:n]
+        while True:
+            grid = self._box_grid(self.goal_box, k)
+            grid = grid[self._admissible(grid)]
+            if grid.shape[0] >= n:
+                return grid[:n].to(dtype=self.dtype, device=self.device)
+            k += 1

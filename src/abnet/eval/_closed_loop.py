@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -30,6 +31,8 @@ class ClosedLoopResult:
         labels: ``(T, q)`` the test trajectory's labels.
         reference_states: ``(T, n)`` the test trajectory's expert states.
         goal_distance: ``(N,)`` closest approach of each run to its goal.
+        controls, states and barriers cover the whole run (``settings["run_steps"]``
+        steps); ``labels`` and the MSE / uncertainty cover the first ``settings["steps"]``.
         seconds: wall time of the simulation.
         settings: JSON-ready description of the test (noise, runs, steps, trajectory,
             ``reference_step_error``: median gap between the expert's next state and one
@@ -81,6 +84,7 @@ def evaluate(
     steps: int | None = None,
     substeps: int = 4,
     goal_tol: float = 1.0,
+    overtime: float = 0.0,
 ) -> ClosedLoopResult:
     """Run a model in closed loop from the test trajectory's start, ``runs`` times at once.
 
@@ -102,6 +106,8 @@ def evaluate(
         steps: closed-loop steps; default the length of the test trajectory.
         substeps: integrator sub-steps per step (the crash rate checks ``b`` at each).
         goal_tol: a run reached its goal if it came within this distance of it.
+        overtime: extra run time after the compared horizon, as a fraction of it (0 stops
+            with the labels).
 
     Returns:
         A :class:`ClosedLoopResult`.
@@ -115,6 +121,11 @@ def evaluate(
         raise ValueError(f"steps must be an int in [1, {len(labels)}] (the test trajectory's "
                          f"length), got {steps!r}")
     labels = labels[:horizon]
+    if isinstance(overtime, bool) or not isinstance(overtime, (int, float)) or not (
+        0.0 <= float(overtime) <= 10.0
+    ):
+        raise ValueError(f"overtime must be a number in [0, 10], got {overtime!r}")
+    run_steps = horizon + math.ceil(float(overtime) * horizon)
     param = next(policy.parameters())
     dtype, device = param.dtype, param.device
     copies = int(getattr(policy, "input_copies", 1))
@@ -135,14 +146,14 @@ def evaluate(
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            states, controls, low = env.rollout(x0, control, horizon, substeps=substeps)
+            states, controls, low = env.rollout(x0, control, run_steps, substeps=substeps)
     finally:
         policy.train(was_training)
     seconds = time.perf_counter() - started
     barrier = env.barrier(states)
     distance = env.goal_distance(states, goal.unsqueeze(0)).amin(dim=0)
     metrics = closed_loop_metrics(
-        controls, labels, barrier, substep_barrier=low, reached=distance <= goal_tol
+        controls[:horizon], labels, barrier, substep_barrier=low, reached=distance <= goal_tol
     )
     settings = {
         **noise.describe(),
@@ -151,6 +162,7 @@ def evaluate(
         "input_copies": copies,
         "runs": runs,
         "steps": horizon,
+        "run_steps": run_steps,
         "substeps": substeps,
         "seed": seed,
         "goal_tol": goal_tol,

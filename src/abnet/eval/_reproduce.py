@@ -42,6 +42,8 @@ class ReproducePlan:
         heads: ``{table label: heads}``.
         scalable_heads: head counts of the scalable-training curve (prefixes of ABNet-10-sc).
         noise: input noise of the tests.
+        explore: exploration noise of the generated training data (see
+            :func:`abnet.experts.generate_dataset`; the test trajectories never explore).
     """
 
     trajectories: int
@@ -51,6 +53,7 @@ class ReproducePlan:
     heads: dict[str, int]
     scalable_heads: tuple[int, ...]
     noise: float = 0.1
+    explore: float = 0.1
 
 
 _PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
@@ -138,6 +141,7 @@ def reproduce(
     seed: int = 0,
     models: list[str] | None = None,
     trajectories: int | None = None,
+    explore: float | None = None,
 ) -> dict[str, Any]:
     """Train, test and tabulate the benchmark models of one task (Tables 1 and 2).
 
@@ -151,6 +155,7 @@ def reproduce(
         seed: seed of data generation, training and test noise.
         models: subset of table labels to run (default all nine).
         trajectories: override the plan's number of generated training trajectories.
+        explore: override the plan's exploration noise of the generated training data.
 
     Returns:
         The content of ``results.json``.
@@ -167,6 +172,8 @@ def reproduce(
         plan = replace(plan, runs=runs)
     if trajectories is not None:
         plan = replace(plan, trajectories=trajectories)
+    if explore is not None:
+        plan = replace(plan, explore=explore)
     rows = [r for r in TABLE_ROWS if models is None or r[0] in models]
     if models is not None:
         unknown = sorted(set(models) - {r[0] for r in TABLE_ROWS})
@@ -185,14 +192,20 @@ def reproduce(
         data_desc = str(data)
     else:
         cached = out / DATA_NAME
-        if cached.is_file():
-            train_data = TrajectoryDataset.load(cached)
-        else:
+        train_data = TrajectoryDataset.load(cached) if cached.is_file() else None
+        wanted = {"n_trajectories": plan.trajectories, "seed": seed, "explore": plan.explore}
+        if train_data is not None and any(
+            train_data.metadata.get(k) != v for k, v in wanted.items()
+        ):
+            _say(f"{cached} was generated with other settings; generating it again")
+            train_data = None
+        if train_data is None:
             _say(f"generating {plan.trajectories} expert trajectories ...")
             t0 = time.perf_counter()
             from ..experts import generate_dataset
 
-            train_data = generate_dataset(env, n_trajectories=plan.trajectories, seed=seed)
+            train_data = generate_dataset(env, n_trajectories=plan.trajectories, seed=seed,
+                                          explore=plan.explore)
             train_data.save(cached)
             _say(f"  {len(train_data)} samples in {time.perf_counter() - t0:.1f} s -> {cached}")
         data_desc = str(cached)
@@ -223,7 +236,7 @@ def reproduce(
         folder = out / "models" / _slug(label)
         metrics_path, rollout_path = folder / "eval.json", folder / "rollout.npz"
         want = {"epochs": plan.epochs, "runs": plan.runs, "heads": heads, "seed": seed,
-                "data": data_desc}
+                "data": data_desc, "explore": plan.explore if data is None else None}
         if metrics_path.is_file() and rollout_path.is_file():
             saved = json.loads(metrics_path.read_text())
             if saved.get("plan") == want:
@@ -243,7 +256,8 @@ def reproduce(
         train_seconds = sum(h["seconds"] for h in trained.metadata["history"])
         t1 = time.perf_counter()
         result = evaluate(trained.policy, env, test, trained.stats, runs=plan.runs,
-                          noise=noise, seed=seed, goal_tol=spec.goal_tol)
+                          noise=noise, seed=seed, goal_tol=spec.goal_tol,
+                          overtime=spec.overtime)
         entry = {
             "label": label, "model": name, "heads": heads,
             **result.to_dict(),
@@ -277,7 +291,8 @@ def reproduce(
                 if k > trained.policy.heads:
                     continue
                 res = evaluate(_slice_heads(trained, k), env, test, trained.stats,
-                               runs=plan.runs, noise=noise, seed=seed, goal_tol=spec.goal_tol)
+                               runs=plan.runs, noise=noise, seed=seed, goal_tol=spec.goal_tol,
+                               overtime=spec.overtime)
                 point = {"heads": k, **res.metrics.to_dict()}
                 scalable.append(point)
                 _say(f"  {k} heads: MSE {point['mse']:.4g}, u1 unc. "
@@ -375,8 +390,9 @@ def _figures(
             ax.plot(t, first["labels"][:, i], "k--", lw=1, label="expert label")
             for label in pair:
                 u = data[label]["controls"][:, :, i]
-                ax.fill_between(t, u.min(1), u.max(1), color=colors[label], alpha=0.25)
-                ax.plot(t, u.mean(1), color=colors[label], lw=1.2,
+                tu = np.arange(u.shape[0]) * dt
+                ax.fill_between(tu, u.min(1), u.max(1), color=colors[label], alpha=0.25)
+                ax.plot(tu, u.mean(1), color=colors[label], lw=1.2,
                         label=f"{label} (mean, min-max over runs)")
             ax.set_xlabel("t [s]")
             ax.set_ylabel(f"u{i + 1}")

@@ -29,6 +29,7 @@ __all__ = [
     "ExpertInfo",
     "ExpertRollout",
     "JointGoalController",
+    "TaskSpaceGoalController",
     "UnicycleGoalController",
     "generate_dataset",
 ]
@@ -100,10 +101,56 @@ class JointGoalController:
         return self.k_p * (target - angles) - self.k_d * rates
 
 
+@dataclass(frozen=True)
+class TaskSpaceGoalController:
+    """Nominal controller of the manipulator: end-effector PD toward the goal.
+
+    The end effector p(θ) follows p̈ = k_p (p* - p) - k_d ṗ, a straight line toward the goal
+    (critically damped for k_p = 0.25, k_d = 1), mapped to joint accelerations by the
+    damped least-squares inverse of the Jacobian J (absolute angles, so p̈ = J u - Σ_i l_i
+    ω_i² (cos θ_i, sin θ_i)):
+
+        u = Jᵀ (J Jᵀ + λ² I)⁻¹ (p̈_des + Σ_i l_i ω_i² (cos θ_i, sin θ_i)).
+
+    The damping λ keeps u bounded where the arm is stretched (J singular), as the authors'
+    starts nearly are. From the authors' start region on the left to their goals on the
+    right the straight line passes under the obstacle, and the HOCBF filter only has to
+    keep it clear of its lower edge. (The joint-space :class:`JointGoalController` swings
+    the arm over the top into the obstacle instead and ends in a CBF deadlock against it in
+    14% of 200 such runs; ``benchmarks/robot_competence.py --experts`` measures both.)
+    """
+
+    k_p: float = 0.25
+    k_d: float = 1.0
+    damping: float = 1.0
+
+    def __call__(self, env: BatchedEnv, x: Tensor, goal: Tensor) -> Tensor:
+        """u_ref (..., 2) at states x (..., 4) for end-effector goals (..., 2)."""
+        if not isinstance(env, Manipulator):
+            raise TypeError(
+                f"TaskSpaceGoalController needs a Manipulator env, received {env!r}"
+            )
+        t1, w1, t2, w2 = x.unbind(-1)
+        l1, l2 = env.l1, env.l2
+        c1, s1, c2, s2 = torch.cos(t1), torch.sin(t1), torch.cos(t2), torch.sin(t2)
+        p = torch.stack([l1 * c1 + l2 * c2, l1 * s1 + l2 * s2], dim=-1)
+        jac = torch.stack(
+            [torch.stack([-l1 * s1, -l2 * s2], -1), torch.stack([l1 * c1, l2 * c2], -1)], -2
+        )  # (..., 2, 2)
+        p_dot = (jac @ torch.stack([w1, w2], -1).unsqueeze(-1)).squeeze(-1)
+        centripetal = torch.stack(
+            [l1 * w1**2 * c1 + l2 * w2**2 * c2, l1 * w1**2 * s1 + l2 * w2**2 * s2], dim=-1
+        )
+        acc = self.k_p * (goal.to(x.dtype) - p) - self.k_d * p_dot + centripetal
+        eye = torch.eye(2, dtype=x.dtype, device=x.device)
+        jjt = jac @ jac.transpose(-1, -2) + self.damping**2 * eye
+        return (jac.transpose(-1, -2) @ torch.linalg.solve(jjt, acc.unsqueeze(-1))).squeeze(-1)
+
+
 # env name -> (nominal controller, penalties p_1, p_2 of the relative-degree-2 HOCBF)
 _DEFAULTS: dict[str, tuple[Nominal, tuple[float, ...]]] = {
     "robot2d": (UnicycleGoalController(), (1.0, 1.0)),
-    "manipulator": (JointGoalController(), (1.0, 1.0)),
+    "manipulator": (TaskSpaceGoalController(), (1.0, 1.0)),
 }
 
 
@@ -130,7 +177,7 @@ class CBFQPExpert:
     Args:
         env: the simulator (its ``system`` and ``constraints`` define the HOCBF).
         nominal: ``(env, x, goal) -> u_ref``; default :class:`UnicycleGoalController` for
-            ``Robot2D`` and :class:`JointGoalController` for ``Manipulator``.
+            ``Robot2D`` and :class:`TaskSpaceGoalController` for ``Manipulator``.
         penalties: p_1..p_M (M = highest relative degree), (M,) shared by all constraints or
             (J, M); default (1, 1) for both the robot and the manipulator.
         weights: diagonal W of the QP cost (q,); default ones (the paper's H = I).
@@ -220,13 +267,20 @@ class CBFQPExpert:
         }
 
     def __call__(
-        self, x: Tensor, goal: Tensor, *, return_info: bool = False
+        self,
+        x: Tensor,
+        goal: Tensor,
+        *,
+        perturb: Tensor | None = None,
+        return_info: bool = False,
     ) -> Tensor | tuple[Tensor, ExpertInfo]:
         """Safe expert controls.
 
         Args:
             x: states (N, n) (any leading shape).
             goal: goals (N, goal_dim), broadcast against x.
+            perturb: (N, q) added to the nominal control before the safety filter (the
+                exploration of :func:`generate_dataset`); the result stays safe.
             return_info: also return an :class:`ExpertInfo`.
 
         Returns:
@@ -237,6 +291,8 @@ class CBFQPExpert:
         goal = env.check_goal(goal)
         with torch.no_grad():
             u_ref = self.nominal(env, x, goal)
+            if perturb is not None:
+                u_ref = u_ref + perturb.to(u_ref)
             lower = None
             if self._lower is not None:
                 lower = self._lower.to(x.dtype).expand(*x.shape[:-1], *self._lower.shape)
@@ -288,12 +344,21 @@ def generate_dataset(
     x0: Tensor | None = None,
     seed: int = 0,
     substeps: int = 4,
+    explore: float = 0.0,
     return_rollout: bool = False,
 ) -> TrajectoryDataset | tuple[TrajectoryDataset, ExpertRollout]:
     """Simulate labelled expert trajectories toward randomised goals, all in one batch.
 
     Row t of trajectory i is (observation(x_t, goal_i), u_t = expert(x_t, goal_i), x_t);
     rows are stacked trajectory after trajectory, like the authors' files.
+
+    With ``explore > 0`` the simulated runs do not follow the expert exactly: each step
+    executes the expert's safe control for a nominal control perturbed by Gaussian noise,
+    while the label stays the expert's unperturbed control at the visited state (noise
+    injection in the spirit of DART, Laskey et al. 2017). Without it, every robot run starts
+    from one state and accelerates along the same speed profile, so the speed is a function
+    of the position in the data and a learner can fit the labels without the speed feedback
+    it needs in closed loop (``benchmarks/robot_competence.py`` measures this).
 
     Args:
         env: the simulator.
@@ -305,6 +370,9 @@ def generate_dataset(
             robot's fixed start; random starts in the manipulator's start box).
         seed: seed of the goal and start draws.
         substeps: RK4 sub-steps per interval (the min barrier over them is recorded).
+        explore: standard deviation of the nominal-control perturbation of the executed
+            runs, as a fraction of the env's control bounds (its ``u_max``; 1 per control
+            without finite bounds); 0 rolls out the expert itself.
         return_rollout: also return the :class:`ExpertRollout`.
 
     Returns:
@@ -334,6 +402,10 @@ def generate_dataset(
         steps = sizes[1] if steps is None else steps
     n = env._check_count(n_trajectories, "n_trajectories")
     steps = env._check_count(steps, "steps")
+    if isinstance(explore, bool) or not isinstance(explore, (int, float)) or not (
+        0.0 <= float(explore) < float("inf")
+    ):
+        raise ValueError(f"explore must be a finite number >= 0, received {explore!r}")
     gen = torch.Generator().manual_seed(int(seed))
     if goals is None:
         goals = env.sample_goals(n, generator=gen)
@@ -346,10 +418,17 @@ def generate_dataset(
             raise ValueError(
                 f"x0 must have shape ({n}, {env.state_dim}), received {tuple(x.shape)}"
             )
+    _, hi = env.control_bounds
+    scale = float(explore) * torch.where(hi.isfinite(), hi, torch.ones_like(hi))
+    noise_gen = torch.Generator().manual_seed(int(seed) + 1)
     states, controls, lows, margins, actives = [x], [], [], [], []
     for _ in range(steps):
         u, info = expert(x, goals, return_info=True)
-        x, step = env.step(x, u, substeps=substeps)
+        executed = u
+        if explore > 0:
+            kick = torch.randn(u.shape, generator=noise_gen, dtype=u.dtype).to(u.device)
+            executed = expert(x, goals, perturb=kick * scale)
+        x, step = env.step(x, executed, substeps=substeps)
         states.append(x)
         controls.append(u)
         lows.append(step.min_barrier)
@@ -371,6 +450,7 @@ def generate_dataset(
         "n_trajectories": n,
         "steps": steps,
         "substeps": substeps,
+        "explore": float(explore),
         "seed": int(seed),
         "dt": env.dt,
         "min_barrier": float(low.min()),

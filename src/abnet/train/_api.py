@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import random
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -105,14 +105,15 @@ def load_test_set(path: str | os.PathLike[str], task: Task | str) -> TrajectoryD
 
 
 def generate_data(
-    task: Task | str, *, n_trajectories: int, steps: int | None = None, seed: int = 0
+    task: Task | str, *, n_trajectories: int, steps: int | None = None, seed: int = 0,
+    explore: float = 0.1,
 ) -> TrajectoryDataset:
     """Label ``n_trajectories`` expert runs (``abnet.experts.CBFQPExpert``) of the task."""
     from ..experts import generate_dataset
 
     task = get_task(task) if isinstance(task, str) else task
     return generate_dataset(task.make_env(), n_trajectories=n_trajectories, steps=steps,
-                            seed=seed)
+                            seed=seed, explore=explore)
 
 
 def _sibling_valid(path: Path) -> Path | None:
@@ -162,6 +163,8 @@ def train(
     lr: float = 1e-3,
     options: dict[str, Any] | None = None,
     generate_trajectories: int = 20,
+    explore: float = 0.1,
+    dagger: int = 0,
     progress: bool = True,
 ) -> TrainedPolicy:
     """Train a registry model on a task (Appendix B: Adam, lr 1e-3, MSE, batch 64).
@@ -185,6 +188,13 @@ def train(
         lr: Adam learning rate.
         options: model options (see :mod:`abnet.train`).
         generate_trajectories: trajectories generated when ``data`` is ``None``.
+        explore: exploration noise of generated data (see
+            :func:`abnet.experts.generate_dataset`).
+        dagger: DAgger rounds after the first training (see :mod:`abnet.train._dagger`):
+            each rolls the policy out from as many starts as the training data has
+            trajectories, labels the visited states with the task's HOCBF-QP expert, and
+            trains ``epochs`` more epochs on all data so far. Only the last round writes
+            ``out`` (a run killed before it restarts from scratch; ``resume`` is refused).
         progress: progress bar and messages on stderr.
 
     Returns:
@@ -198,6 +208,11 @@ def train(
     out_path = None if out is None else Path(out)
     if resume and (out_path is None or not (out_path / CHECKPOINT_NAME).is_file()):
         raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
+    if isinstance(dagger, bool) or not isinstance(dagger, int) or dagger < 0:
+        raise ValueError(f"dagger must be an int >= 0, got {dagger!r}")
+    if dagger and resume:
+        raise ValueError("resume is not supported with dagger > 0 (only the last DAgger round "
+                         "writes a checkpoint); train again without resume")
 
     source: str
     if isinstance(data, TrajectoryDataset):
@@ -217,7 +232,8 @@ def train(
         else:
             _say(f"no data given: generating {generate_trajectories} expert trajectories "
                  f"(seed {seed})", show)
-            dataset = generate_data(task, n_trajectories=generate_trajectories, seed=seed)
+            dataset = generate_data(task, n_trajectories=generate_trajectories, seed=seed,
+                                    explore=explore)
             if cached is not None and rank0:
                 dataset.save(cached)
         source = str(cached) if cached is not None else "generated"
@@ -246,10 +262,46 @@ def train(
     }
     config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                          progress=progress)
-    result = fit(policy, to_split(train_ds, stats), to_split(valid_ds, stats), config=config,
-                 out=out_path, resume=resume, metadata=metadata)
+    valid_split = to_split(valid_ds, stats)
+    result = fit(policy, to_split(train_ds, stats), valid_split, config=config,
+                 out=None if dagger else out_path, resume=resume, metadata=metadata)
+    if dagger:
+        result = _dagger(task, env, policy, train_ds, valid_split, stats, rounds=dagger,
+                         config=config, out=out_path, metadata=metadata, show=show)
     policy.eval()
     return TrainedPolicy(policy, task, stats, metadata, result)
+
+
+def _dagger(
+    task: Task, env: Any, policy: Policy, train_ds: TrajectoryDataset, valid: Split,
+    stats: NormStats, *, rounds: int, config: TrainConfig, out: Path | None,
+    metadata: dict[str, Any], show: bool,
+) -> TrainResult:
+    """DAgger rounds 1..``rounds`` after the first fit (see :func:`train`)."""
+    from ..experts import CBFQPExpert
+    from ._dagger import concat_datasets, learner_rollout
+
+    expert = CBFQPExpert(env)
+    steps = int(train_ds.time_index.max()) + 1
+    aggregate = train_ds
+    history: list[dict[str, Any]] = []
+    result = None
+    for r in range(1, rounds + 1):
+        new, summary = learner_rollout(
+            policy, env, expert, stats, n_trajectories=train_ds.num_trajectories, steps=steps,
+            seed=config.seed + 7919 * r, first_id=int(aggregate.trajectory_ids.max()) + 1,
+        )
+        aggregate = concat_datasets(aggregate, new)
+        history.append({"round": r, **summary, "samples": len(aggregate)})
+        _say(f"DAgger round {r}/{rounds}: learner vs expert MSE on visited states "
+             f"{summary['expert_gap']:.4g}, min b {summary['min_barrier']:.3g}; training on "
+             f"{len(aggregate)} samples", show)
+        metadata.update(dagger=history, train_samples=len(aggregate))
+        result = fit(policy, to_split(aggregate, stats), valid,
+                     config=replace(config, seed=config.seed + r),
+                     out=out if r == rounds else None, metadata=metadata)
+    assert result is not None
+    return result
 
 
 def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:

@@ -24,6 +24,8 @@ class Task:
             ``[5, 128, 32, 32, 2]``, manipulator ``[6, 128, 256, 128, 128, 32, 32, 2]``).
         goal_tol: distance to the goal under which a closed-loop run counts as arrived.
         control_names: names of ``u_1, u_2`` for tables and plots.
+        overtime: closed-loop tests run this fraction longer than the test trajectory's
+            labels (for the goal and safety metrics; see :func:`abnet.eval.evaluate`).
     """
 
     name: str
@@ -31,6 +33,7 @@ class Task:
     hidden: tuple[int, ...]
     goal_tol: float
     control_names: tuple[str, ...]
+    overtime: float = 0.5
 
     def hocbf(self, env: BatchedEnv, *, bounds: bool = False) -> HOCBF:
         """The HOCBF of the models' QPs (eq. 7) on the env's system and constraints.
