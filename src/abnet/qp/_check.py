@@ -27,11 +27,15 @@ EXPLICIT_MAX_CANDIDATES = 20_000
 # |H - H^T| <= SYMMETRY_TOL * max|H| is accepted (H is symmetrised afterwards); the slack lets
 # finite-difference checks perturb single entries.
 SYMMETRY_TOL = {torch.float32: 1e-4, torch.float64: 1e-5}
+# Float64 problems with an entry above SCALE_ABOVE (or with max|H| below SCALE_BELOW) are
+# rescaled exactly before they are solved: the solvers square entries and invert H.
+SCALE_ABOVE = 1e60
+SCALE_BELOW = 1e-60
 
 
 @dataclass(frozen=True)
 class Problem:
-    """A batch of ``N`` QPs in standard form.
+    """A batch of ``N`` QPs in standard form, in float64 whatever the input dtype.
 
     Attributes:
         H: ``(N, q, q)`` symmetric positive definite, or ``None`` for the identity.
@@ -42,6 +46,11 @@ class Problem:
         batch_shape: broadcast leading shape; ``N = prod(batch_shape)``.
         method: ``"explicit"`` or ``"general"`` (``"auto"`` already resolved).
         on_infeasible: ``"relax"`` or ``"raise"``.
+        dtype: dtype of the inputs, in which ``u`` is returned.
+        u_scale: ``(N,)`` when the tensors above were rescaled (``u = u_scale * v`` with ``v``
+            the solution of the stored problem), else ``None``.
+        b_scale: ``(N, m)`` with ``u_scale``: row ``j`` of the stored problem is row ``j`` of the
+            caller's divided by ``b_scale[:, j]``.
     """
 
     H: torch.Tensor | None
@@ -52,6 +61,9 @@ class Problem:
     batch_shape: torch.Size
     method: str
     on_infeasible: str
+    dtype: torch.dtype = torch.float64
+    u_scale: torch.Tensor | None = None
+    b_scale: torch.Tensor | None = None
 
     @property
     def q(self) -> int:
@@ -110,7 +122,7 @@ def check_inputs(
         on_infeasible: ``"relax"`` or ``"raise"``.
 
     Returns:
-        The standard-form :class:`Problem`.
+        The standard-form :class:`Problem` (float64; rescaled when entries are extreme).
 
     Raises:
         TypeError: non-tensor arguments, non-floating or mixed dtypes.
@@ -131,6 +143,7 @@ def check_inputs(
     if len(dtypes) > 1:
         got = ", ".join(f"{k}: {t.dtype}" for k, t in named.items())
         raise TypeError(f"H, F, A, b must share one dtype, received {got}")
+    dtype = F.dtype
     devices = {t.device for t in named.values()}
     if len(devices) > 1:
         got = ", ".join(f"{k}: {t.device}" for k, t in named.items())
@@ -180,54 +193,122 @@ def check_inputs(
         )
 
     # One host synchronisation for all value checks (this runs on the training hot path).
-    # sum(0 * t) is NaN exactly when t holds a NaN or an infinity (and cannot overflow).
-    flags = [torch.stack([(t.detach() * 0).sum() for t in named.values()]).isfinite()]
+    # max|t| is NaN exactly when t holds a NaN and infinite when it holds an infinity; it also
+    # tells whether the problem must be rescaled before it is solved.
+    zero = torch.zeros((), dtype=F.dtype, device=F.device)
+    mags = [t.detach().abs().amax() if t.numel() else zero for t in named.values()]
+    flags = [torch.stack(mags)]
+    # Everything below runs in float64: the systems are tiny, and float32 selection and
+    # solves lose digits on nearly parallel rows (the result is cast back at the end).
+    if F.dtype != torch.float64:
+        named = {k: t.to(torch.float64) for k, t in named.items()}
+        F, A, b = named["F"], named["A"], named["b"]
+        H = named.get("H")
     H_inv = None
     if H is not None:
         # H^T through a flat gather: a strided transpose of (N, q, q) is slow on CPU.
         H_t = H.flatten(-2).index_select(-1, _transpose_index(q, H.device)).view(H.shape)
         scale = H.detach().abs().amax()
         asym = (H.detach() - H_t.detach()).abs().amax()
-        flags.append((asym <= SYMMETRY_TOL[H.dtype] * scale)[None])
+        flags.append((asym <= SYMMETRY_TOL[dtype] * scale).to(H.dtype)[None])
         H = 0.5 * (H + H_t)
         # The SPD test also yields H⁻¹, which the explicit method reuses (as a constant: its
         # backward pass differentiates with respect to H directly).
         with torch.no_grad():
             H_inv, spd = spd_inverse(H)
-        flags.append(spd.all()[None])
-    ok = torch.cat(flags).tolist()
-    for name, good in zip(named, ok[: len(named)], strict=True):
-        if not good:
+        flags.append(spd.all().to(H.dtype)[None])
+    ok = torch.cat([f.to(torch.float64) for f in flags]).tolist()
+    for name, mag in zip(named, ok[: len(named)], strict=True):
+        if not math.isfinite(mag):
             raise ValueError(f"{name} must be finite, received a tensor containing NaN or Inf")
+    # Magnitudes whose squares or inverses leave the float64 range are solved after an exact
+    # power-of-two rescaling (float32 inputs never need it: they are solved in float64).
+    mag = dict(zip(named, ok[: len(named)], strict=False))
+    rescale = max(mag.values()) > SCALE_ABOVE or (H is not None and 0 < mag["H"] < SCALE_BELOW)
     if H is not None:
         if not ok[-2]:
             raise ValueError(
                 f"H must be symmetric: received max|H - H^T| = {asym.item():.3g} > "
-                f"{SYMMETRY_TOL[H.dtype]:g} * max|H| = {SYMMETRY_TOL[H.dtype] * scale.item():.3g}"
+                f"{SYMMETRY_TOL[dtype]:g} * max|H| = {SYMMETRY_TOL[dtype] * scale.item():.3g}"
             )
-        if not ok[-1]:
-            bad = torch.nonzero(~spd.reshape(-1))[0, 0].item()
-            where = _unravel(bad, H.shape[:-2])
-            raise ValueError(
-                f"H must be positive definite, received a matrix that is not at leading index "
-                f"{where}"
-            )
+        if not ok[-1] and not rescale:
+            _not_spd(spd, H.shape[:-2])
 
     def flat(t: torch.Tensor, tail: tuple[int, ...]) -> torch.Tensor:
         if t.shape == (n, *tail):  # already flat: no view, no extra autograd node
             return t
         return t.expand(*batch_shape, *tail).reshape(n, *tail)
 
+    H_flat = None if H is None else flat(H, (q, q))
+    F, A, b = flat(F, (q,)), flat(A, (m, q)), flat(b, (m,))
+    u_scale = b_scale = None
+    if rescale:
+        H_flat, F, A, b, u_scale, b_scale = _rescale(H_flat, F, A, b)
+        if H_flat is not None:
+            with torch.no_grad():
+                H_inv, spd = spd_inverse(H_flat)
+            if not bool(spd.all()):
+                _not_spd(spd, batch_shape)
     return Problem(
-        H=None if H is None else flat(H, (q, q)),
+        H=H_flat,
         H_inv=None if H_inv is None else flat(H_inv, (q, q)),
-        F=flat(F, (q,)),
-        A=flat(A, (m, q)),
-        b=flat(b, (m,)),
+        F=F,
+        A=A,
+        b=b,
         batch_shape=batch_shape,
         method=method,
         on_infeasible=on_infeasible,
+        dtype=dtype,
+        u_scale=u_scale,
+        b_scale=b_scale,
     )
+
+
+def _not_spd(spd: torch.Tensor, shape: tuple[int, ...]) -> None:
+    bad = torch.nonzero(~spd.reshape(-1))[0, 0].item()
+    raise ValueError(
+        "H must be positive definite, received a matrix that is not at leading index "
+        f"{_unravel(bad, tuple(shape))}"
+    )
+
+
+def _pow2(x: torch.Tensor) -> torch.Tensor:
+    """The power of two nearest above ``x >= 0`` (1 where ``x = 0``): scaling by it is exact."""
+    return torch.ldexp(torch.ones_like(x), torch.frexp(x).exponent)
+
+
+def _rescale(
+    H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
+) -> tuple[
+    torch.Tensor | None, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor
+]:
+    """Bring a batch of QPs with extreme magnitudes to entries of order one, exactly.
+
+    With powers of two ``c`` (objective, ``max|H|``), ``r_j`` (row ``j``, ``max|a_j|``) and
+    ``σ`` (variables, the largest of ``|F|/c`` and ``|b_j|/r_j``), ``u = σ v`` where ``v``
+    solves the QP ``(H/c, F/(cσ), A/r, b/(rσ))``: same minimiser, same active set. The factors
+    are constants for autograd (piecewise constant in the data).
+
+    Args:
+        H: ``(N, q, q)`` or ``None``.
+        F: ``(N, q)``.
+        A: ``(N, m, q)``.
+        b: ``(N, m)``.
+
+    Returns:
+        ``(H', F', A', b', σ (N,), rσ (N, m))``.
+    """
+    with torch.no_grad():
+        c = None if H is None else _pow2(H.abs().flatten(-2).amax(-1))
+        r = _pow2(A.abs().amax(-1)) if A.shape[-2] else b.new_ones(b.shape)
+        f = F.abs().amax(-1) if c is None else F.abs().amax(-1) / c
+        bb = (b.abs() / r).amax(-1) if A.shape[-2] else torch.zeros_like(f)
+        sigma = _pow2(torch.maximum(f, bb))
+    if H is not None:
+        H = H / c[:, None, None]
+        F = F / c[:, None]
+    b_scale = r * sigma[:, None]
+    return H, F / sigma[:, None], A / r[..., None], b / b_scale, sigma, b_scale
 
 
 @functools.cache

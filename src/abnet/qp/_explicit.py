@@ -212,7 +212,7 @@ def _select_kkt(
         good = (err <= tol * (scale + lam.abs().sum(0))) & (ratio >= HADAMARD_TOL[r.dtype])
         scores.append(torch.where(good, 0.5 * (lam * r_s).sum(0), torch.inf))
     best, choice = torch.cat(scores).min(0)
-    zero_ok = (~zero | (b >= -tol * b.abs().amax(0))).all(0)
+    zero_ok = (~zero | (b >= 0)).all(0)  # 0 <= b_j, row by row
     found = torch.isfinite(best) & zero_ok
     return torch.where(found, choice, 0), found
 
@@ -227,11 +227,16 @@ def _solve_sets(
     return lam, ratio, r_s
 
 
-def _primal_ok(A: torch.Tensor, b: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """``(N,)``: ``(Au - b)_j <= tol (|b_j| + |a_j| |u|)`` for all rows (batch last)."""
+def _primal_ok(A: torch.Tensor, b: torch.Tensor, u: torch.Tensor, u0: torch.Tensor) -> torch.Tensor:
+    """``(N,)``: ``(Au - b)_j <= tol (|b_j| + |a_j| (|u| + |u0|))`` for all rows (batch last).
+
+    The scale is that of the rounding errors of row ``j`` alone; ``|u0|`` (``u`` is computed
+    from ``u0``) keeps it from vanishing when ``b ≈ 0`` and ``u ≈ 0``.
+    """
     slack = dot(A, u, 1).sub_(b)
-    scale = dot(A, A, 1).sqrt_().mul_(dot(u, u, 0).sqrt_()).add_(b.abs())
-    return (slack <= scale.add_(torch.finfo(u.dtype).tiny).mul_(KKT_TOL[u.dtype])).all(0)
+    size = dot(u, u, 0).sqrt_().add_(dot(u0, u0, 0).sqrt_())
+    scale = dot(A, A, 1).sqrt_().mul_(size).add_(b.abs())
+    return (slack <= scale.mul_(KKT_TOL[u.dtype])).all(0)
 
 
 class ExplicitQP(torch.autograd.Function):
@@ -278,7 +283,7 @@ class ExplicitQP(torch.autograd.Function):
             A_s, G_s = A_t * w[:, None], AH * w[:, None]
             u = u0 - G_s[0] * lam
             # Infeasible only when a = 0 and b < 0; the tolerance test below decides.
-            found = _primal_ok(A_t, b_t, u)
+            found = _primal_ok(A_t, b_t, u, u0)
             idx = torch.zeros_like(b_t, dtype=torch.long)
         else:
             choice, found = select_active_set(A_t, AH, F_t, u0, b_t, q, check_primal)
@@ -302,8 +307,8 @@ class ExplicitQP(torch.autograd.Function):
             step, _ = solve_leading(M_s, dot(A_s, u, 1).sub_(b_s))
             u = u.sub_(dot(G_s, step[:, None], 0))
             lam = lam.add_(step)
-            if not check_primal:
-                found = _primal_ok(A_t, b_t, u)
+            # (the KKT selection's tolerances grow with |λ|: its u is checked too)
+            found = _primal_ok(A_t, b_t, u, u0) & found
         ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
         ctx.m = m
         ctx.mark_non_differentiable(found)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from ._linalg import norm
 
@@ -27,6 +28,8 @@ IP_MAX_ITER = 50
 # Weight of the elastic slack in the least-violation problem, times the problem scale
 # 1 + |H|_F + |F| (see ``solve_relaxed``).
 RELAX_WEIGHT = 1e6
+# Relative eigenvalue below which active rows count as linearly dependent in the backward pass.
+DEPENDENT_TOL = 1e-12
 
 
 def _spd_solver(K: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -229,24 +232,49 @@ class _InteriorPointQP(torch.autograd.Function):
         return x, lam, s, iters, solved
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_x, *_):  # noqa: D102
         Q, G, x, lam, s = ctx.saved_tensors
-        n_batch, m, n = G.shape
-        # Differentiating Qx + p + Gᵀλ = 0 and λ ⊙ (Gx - h) = 0 gives a linear system in
-        # (dx, dλ); its adjoint, with w = λ ⊙ (adjoint of λ) and each complementarity row
-        # divided by λ_i + s_i, reads
-        #   Q a + Gᵀ w = -grad_x,   θ ⊙ (G a) - (1 - θ) ⊙ w = 0,   θ = λ / (λ + s),
-        # which stays well conditioned at strictly complementary solutions (θ -> 0 or 1).
-        total = lam + s
-        theta = torch.where(total > 0, lam / total.clamp(min=torch.finfo(lam.dtype).tiny), 0)
-        top = torch.cat((Q, G.mT), -1)
-        bottom = torch.cat((theta[..., None] * G, torch.diag_embed(theta - 1)), -1)
-        rhs = torch.cat((-grad_x, grad_x.new_zeros(n_batch, m)), -1)
-        sol = torch.linalg.solve(torch.cat((top, bottom), -2), rhs)
-        a, w = sol[:, :n], sol[:, n:]
+        # Differentiate the KKT system of the active rows S (λ > s) as the explicit method
+        # does: Q a + G_Sᵀ w = -grad_x, G_S a = 0, i.e. a = -Q⁻¹(grad_x + G_Sᵀ w) with
+        # (G_S Q⁻¹ G_Sᵀ) w = -G_S Q⁻¹ grad_x. Dependent active rows (duplicates, a row and its
+        # negation) make that matrix singular; the system is consistent, and its minimum-norm
+        # solution gives the unique a. Zero rows never bind.
+        chol, _ = torch.linalg.cholesky_ex(Q)
+        QG = torch.cholesky_solve(G.mT, chol)  # Q⁻¹ Gᵀ, (N, n, m)
+        Qg = torch.cholesky_solve(grad_x[..., None], chol)[..., 0]
+        M = G @ QG
+        d = M.diagonal(dim1=-2, dim2=-1)
+        nonzero = d > torch.finfo(d.dtype).tiny
+        active = (lam > s) & nonzero
+        w = _consistent_solve(M, -(G @ Qg[..., None])[..., 0], active)
+        a = -Qg - (QG @ w[..., None])[..., 0]
+        lam = torch.where(nonzero, lam, 0)
         grad_Q = 0.5 * (a[:, :, None] * x[:, None, :] + x[:, :, None] * a[:, None, :])
         grad_G = lam[:, :, None] * a[:, None, :] + w[:, :, None] * x[:, None, :]
         return grad_Q, a, grad_G, -w, None
+
+
+def _consistent_solve(M: torch.Tensor, r: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Minimum-norm solution of ``M_SS w_S = r_S`` (``w = 0`` off ``S``) for PSD ``M``.
+
+    Args:
+        M: ``(N, m, m)`` positive semidefinite with positive diagonal on ``S``.
+        r: ``(N, m)`` in the range of ``M_SS`` on ``S``.
+        rows: ``(N, m)`` bool, the set ``S``.
+
+    Returns:
+        ``w (N, m)``. Eigenvalues of the unit-diagonal ``D M_SS D`` below ``DEPENDENT_TOL``
+        times the largest are treated as zero (dependent rows).
+    """
+    on = rows.to(M.dtype)
+    scale = torch.where(rows, M.diagonal(dim1=-2, dim2=-1), 1).rsqrt() * on
+    Mn = M * (scale[:, :, None] * scale[:, None, :]) + torch.diag_embed(1 - on)
+    e, V = torch.linalg.eigh(Mn)
+    keep = e > DEPENDENT_TOL * e.amax(-1, keepdim=True)
+    inv = torch.where(keep, 1 / torch.where(keep, e, 1), 0)
+    wn = (V @ (inv * (V.mT @ (r * scale)[..., None])[..., 0])[..., None])[..., 0]
+    return wn * scale
 
 
 def solve_interior(

@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal, overload
 
 import torch
 
 from .._errors import InfeasibleQPError
-from ._check import Problem, _unravel, check_inputs
+from ._check import EXPLICIT_MAX_CANDIDATES, Problem, _unravel, check_inputs, num_candidates
 from ._explicit import ExplicitQP
 from ._info import QPInfo
 from ._interior import solve_interior, solve_relaxed
 from ._linalg import norm
 
-# Relative tolerance of A u <= b for calling a relaxed (least-violation) solution feasible.
-FEASIBLE_TOL = {torch.float32: 1e-4, torch.float64: 1e-7}
+# Tolerance of A u <= b, relative to the per-row scale of ``_row_scale``, for reporting a QP
+# feasible. Problems are solved in float64 whatever the input dtype, so it does not depend on it.
+FEASIBLE_TOL = 1e-7
 # Relative tolerance for reporting a constraint as active (binding) in ``QPInfo.active``.
 ACTIVE_TOL = {torch.float32: 1e-4, torch.float64: 1e-7}
 
@@ -106,54 +108,102 @@ def solve_qp(
         tensor([0.5000, 0.5000])
     """
     prob = check_inputs(H, F, A, b, method, on_infeasible)
-    if prob.method == "explicit":
-        u, found = _solve_explicit(prob)
-        iterations = None
-    else:
-        Q = prob.H
-        if Q is None:
-            eye = torch.eye(prob.q, dtype=prob.F.dtype, device=prob.F.device)
-            Q = eye.expand(prob.F.shape[0], prob.q, prob.q)
-        u, iterations, found = solve_interior(Q, prob.F, prob.A, prob.b)
-        found = found & (_scaled_slack(prob, u.detach()) <= FEASIBLE_TOL[u.dtype]).all(-1)
-
-    feasible = found
-    if not bool(found.all()):
-        idx = torch.nonzero(~found)[:, 0]
-        H_r = None if prob.H is None else prob.H[idx]
-        u_r, iters_r = solve_relaxed(H_r, prob.F[idx], prob.A[idx], prob.b[idx])
-        u = u.index_copy(0, idx, u_r)
-        if iterations is not None:
-            iterations = iterations.index_copy(0, idx, iters_r)
-        # A relaxed solution with (numerically) zero violation means the QP was feasible after
-        # all and the penalty was exact.
-        scaled = _scaled_slack(prob, u)
-        feasible = found | (scaled <= FEASIBLE_TOL[u.dtype]).all(-1)
+    u, iterations, feasible = _solve(prob)
+    if prob.u_scale is not None:
+        u = u * prob.u_scale[:, None]
 
     shape = prob.batch_shape
     if prob.on_infeasible == "raise" and not bool(feasible.all()):
         bad = torch.nonzero(~feasible)[:, 0]
-        slack = (prob.A[bad] @ u[bad, :, None].detach())[..., 0] - prob.b[bad]
         raise InfeasibleQPError(
             tuple(_unravel(i, tuple(shape)) for i in bad.tolist()),
-            tuple(slack.detach().clamp(min=0).amax(-1).tolist()),
+            tuple(_violation(prob, u.detach(), bad).amax(-1).tolist()),
         )
-    u = u.reshape(*shape, prob.q)
+    out = u if u.dtype == prob.dtype else u.to(prob.dtype)
+    out = out.reshape(*shape, prob.q)
     if not return_info:
-        return u
+        return out
     with torch.no_grad():
-        flat_u = u.reshape(-1, prob.q)
-        slack = (prob.A @ flat_u[..., None])[..., 0] - prob.b
-        max_violation = slack.clamp(min=0).amax(-1) if prob.m else slack.new_zeros(len(flat_u))
-        active = _scaled_slack(prob, flat_u, slack) >= -ACTIVE_TOL[u.dtype]
+        # at the returned u: after rescaling and rounding to the output dtype
+        flat_u = out.detach().reshape(-1, prob.q).to(torch.float64)
+        if prob.u_scale is not None:
+            flat_u = flat_u / prob.u_scale[:, None]
+        violation = _violation(prob, flat_u)
+        max_violation = violation.amax(-1) if prob.m else violation.new_zeros(len(flat_u))
+        active = _scaled_slack(prob, flat_u) >= -ACTIVE_TOL[prob.dtype]
     info = QPInfo(
         feasible=feasible.reshape(shape),
-        max_violation=max_violation.reshape(shape),
+        max_violation=max_violation.to(prob.dtype).reshape(shape),
         active=active.reshape(*shape, prob.m),
         iterations=None if iterations is None else iterations.reshape(shape),
         method=prob.method,
     )
-    return u, info
+    return out, info
+
+
+def _solve(prob: Problem) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Solve the standard-form problem: ``u (N, q)``, ``iterations (N,)`` or None, ``feasible``.
+
+    Samples the chosen method does not solve (infeasible, or numerically unresolved) get the
+    least-violation control. A relaxed control that violates nothing means the QP is feasible
+    but was missed: it is solved again by the other method, and stays flagged infeasible
+    unless that solve is verified (the relaxed control itself is not accurate enough to call
+    the QP solved).
+    """
+    if prob.method == "explicit":
+        u, found = _solve_explicit(prob)
+        iterations = None
+    else:
+        u, iterations, found = _solve_general(prob)
+    if bool(found.all()):
+        return u, iterations, found
+
+    idx = torch.nonzero(~found)[:, 0]
+    sub = _subset(prob, idx)
+    u_r, iters_r = solve_relaxed(sub.H, sub.F, sub.A, sub.b)
+    ok_r = torch.zeros_like(found[idx])
+    near = _primal_ok(sub, u_r.detach())
+    if bool(near.any()):
+        j = torch.nonzero(near)[:, 0]
+        again = _subset(sub, j)
+        if prob.method == "explicit":
+            u_2, _, ok_2 = _solve_general(again)
+        elif num_candidates(prob.m, prob.q) <= EXPLICIT_MAX_CANDIDATES:
+            u_2, ok_2 = _solve_explicit(again)
+        else:
+            u_2, ok_2 = u_r[j], torch.zeros_like(j, dtype=torch.bool)
+        u_r = u_r.index_copy(0, j, torch.where(ok_2[:, None], u_2, u_r[j]))
+        ok_r = ok_r.index_copy(0, j, ok_2)
+    u = u.index_copy(0, idx, u_r)
+    if iterations is not None:
+        iterations = iterations.index_copy(0, idx, iters_r)
+    return u, iterations, found.index_copy(0, idx, ok_r)
+
+
+def _subset(prob: Problem, idx: torch.Tensor) -> Problem:
+    """The samples ``idx`` of ``prob`` (same options)."""
+    pick = lambda t: None if t is None else t[idx]  # noqa: E731
+    return replace(
+        prob,
+        H=pick(prob.H),
+        H_inv=pick(prob.H_inv),
+        F=prob.F[idx],
+        A=prob.A[idx],
+        b=prob.b[idx],
+        batch_shape=torch.Size([len(idx)]),
+        u_scale=pick(prob.u_scale),
+        b_scale=pick(prob.b_scale),
+    )
+
+
+def _solve_general(prob: Problem) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Interior point; ``found`` also requires ``A u <= b`` within :data:`FEASIBLE_TOL`."""
+    Q = prob.H
+    if Q is None:
+        eye = torch.eye(prob.q, dtype=prob.F.dtype, device=prob.F.device)
+        Q = eye.expand(prob.F.shape[0], prob.q, prob.q)
+    u, iterations, found = solve_interior(Q, prob.F, prob.A, prob.b)
+    return u, iterations, found & _primal_ok(prob, u.detach())
 
 
 def _solve_explicit(prob: Problem) -> tuple[torch.Tensor, torch.Tensor]:
@@ -173,13 +223,41 @@ def _solve_explicit(prob: Problem) -> tuple[torch.Tensor, torch.Tensor]:
     return u, found
 
 
-def _scaled_slack(
-    prob: Problem, u: torch.Tensor, slack: torch.Tensor | None = None
+def _row_scale(prob: Problem, u: torch.Tensor) -> torch.Tensor:
+    """Per-row scale of the rounding errors of ``(A u - b)_j``, ``(N, m)``.
+
+    ``|b_j| + |a_j| (|u| + |u_0|)`` with ``u_0 = -H⁻¹F`` the unconstrained optimum (the
+    intermediate that ``u`` is computed from): an absolute floor in the problem's own units, so
+    that ``b ≈ 0`` and ``u ≈ 0`` do not make the test purely relative, and only row ``j``'s own
+    bound enters (a large ``|b|`` elsewhere does not widen it).
+    """
+    F = prob.F.detach()
+    u0 = F if prob.H_inv is None else (prob.H_inv @ F[..., None])[..., 0]
+    size = norm(u.detach()) + norm(u0)
+    return prob.b.detach().abs() + norm(prob.A.detach()) * size[..., None]
+
+
+def _violation(
+    prob: Problem, u: torch.Tensor, idx: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """``(A u - b)_j / (|b_j| + |a_j| |u| + tiny)``, shape ``(N, m)``."""
-    A, b = prob.A.detach(), prob.b.detach()
-    u = u.detach()
-    if slack is None:
-        slack = (A @ u[..., None])[..., 0] - b
-    scale = b.abs() + norm(A) * norm(u)[..., None] + torch.finfo(u.dtype).tiny
-    return slack / scale
+    """``max(0, A u - b)`` in the units of the caller's ``b``, ``(N, m)`` (or the rows ``idx``)."""
+    A, b, scale = prob.A.detach(), prob.b.detach(), prob.b_scale
+    if idx is not None:
+        A, b, u = A[idx], b[idx], u[idx]
+        scale = None if scale is None else scale[idx]
+    slack = ((A @ u[..., None])[..., 0] - b).clamp(min=0)
+    return slack if scale is None else slack * scale
+
+
+def _primal_ok(prob: Problem, u: torch.Tensor) -> torch.Tensor:
+    """``(N,)``: ``(A u - b)_j <= FEASIBLE_TOL * scale_j`` for every row (see ``_row_scale``)."""
+    if prob.m == 0:
+        return torch.ones_like(u[:, 0], dtype=torch.bool)
+    slack = (prob.A.detach() @ u[..., None])[..., 0] - prob.b.detach()
+    return (slack <= FEASIBLE_TOL * _row_scale(prob, u)).all(-1)
+
+
+def _scaled_slack(prob: Problem, u: torch.Tensor) -> torch.Tensor:
+    """``(A u - b)_j / (scale_j + tiny)``, shape ``(N, m)`` (see ``_row_scale``)."""
+    slack = (prob.A.detach() @ u[..., None])[..., 0] - prob.b.detach()
+    return slack / (_row_scale(prob, u) + torch.finfo(u.dtype).tiny)
