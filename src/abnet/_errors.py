@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["InfeasibleQPError"]
+__all__ = ["InfeasibleQPError", "NonFiniteLossError"]
 
 
 class InfeasibleQPError(RuntimeError):
@@ -21,3 +21,32 @@ class InfeasibleQPError(RuntimeError):
         shown = ", ".join(f"{i} (violation {v:.3g})" for i, v in pairs)
         more = f" and {len(indices) - 10} more" if len(indices) > 10 else ""
         super().__init__(f"{len(indices)} infeasible QP(s) at batch indices {shown}{more}")
+
+
+class NonFiniteLossError(ValueError):
+    """Training stopped because the loss or the model's parameters became NaN or infinite.
+
+    The usual causes are a learning rate that is too large (or infinite), non-finite values in
+    the training data, or a model whose parameters are already non-finite. No checkpoint of
+    the epoch in which it happened is written.
+
+    Attributes:
+        what: what was found non-finite (``"training loss"``, ``"validation loss"`` or
+            ``"model parameters after the optimizer step"``).
+        value: the offending value (``nan``, ``inf`` or ``-inf``).
+        epoch: the 1-based epoch in which it happened.
+        batch: the 1-based mini-batch of that epoch, or ``None`` when only the epoch total
+            (data-parallel runs) or the validation loss was checked.
+    """
+
+    def __init__(self, what: str, value: float, epoch: int, batch: int | None = None):
+        self.what = what
+        self.value = value
+        self.epoch = epoch
+        self.batch = batch
+        where = f"epoch {epoch}" + ("" if batch is None else f", batch {batch}")
+        super().__init__(
+            f"the {what} {'are' if what.startswith('model') else 'is'} not finite ({value}) "
+            f"in {where}: training stopped (lower the learning rate, and check the data and "
+            "the model's parameters for NaN / inf)"
+        )

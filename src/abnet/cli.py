@@ -225,6 +225,9 @@ def _eval_driving(args: argparse.Namespace) -> int:
     m = result.metrics
     print(f"{m['label']} ({m['members']} members), {args.runs} runs, image noise {noise:g}"
           f"{' shared' if args.shared_noise else ''}:")
+    if m["diverged_rate"]:
+        print(f"  {m['diverged_rate']:.0%} of the runs diverged (non-finite state or control); "
+              "they count as crashes")
     print(f"  CRASH {m['crash_rate']:.0%} | PASS {m['pass_rate']:.0%} | SAFETY "
           f"{m['safety']:.3f} | CONSER. {m['conservativeness_mean']:.3f} ± "
           f"{m['conservativeness_std']:.3f} | u1 unc. {m['u1_uncertainty']:.4f} | u2 unc. "
@@ -269,7 +272,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     print(f"  MSE {m.mse:.4g} ± {m.mse_std:.3g} | SAFETY {m.safety:.3f} | CONSER. "
           f"{m.conservativeness_mean:.3f} ± {m.conservativeness_std:.3f} | "
           + " | ".join(f"u{i + 1} unc. {v:.4f}" for i, v in enumerate(m.uncertainty))
-          + f" | crash {m.crash_rate:.0%} | goal {m.goal_rate:.0%}")
+          + f" | crash {m.crash_rate:.0%} | goal {m.goal_rate:.0%}"
+          + (f" | diverged {m.diverged_rate:.0%}" if m.diverged_rate else ""))
     return 0
 
 

@@ -1,8 +1,10 @@
+import math
+
 import pytest
 import torch
 from torch import nn
 
-from abnet.data import NormStats
+from abnet.data import NormStats, ReferenceTrajectory
 from abnet.data import select_test_trajectory as pick_test
 from abnet.envs import Robot2D
 from abnet.eval import InputNoise, NoiseMode, evaluate
@@ -93,3 +95,77 @@ def test_noise_and_evaluate_errors(robot_data):
         evaluate(policy, env, test, NormStats(torch.zeros(5), torch.ones(5)), steps=41)
     with pytest.raises(ValueError, match="runs must be a positive int"):
         evaluate(policy, env, test, NormStats(torch.zeros(5), torch.ones(5)), runs=0)
+
+
+class Constant(nn.Module):
+    """Outputs zero controls, or ``bad`` for run 0 from step ``after`` on."""
+
+    input_copies = 1
+
+    def __init__(self, bad=None, after=0):
+        super().__init__()
+        self.bad, self.after, self.t = bad, after, 0
+        self.dummy = nn.Parameter(torch.zeros(1, dtype=torch.float64))
+
+    def forward(self, x, z):
+        u = torch.zeros(x.shape[0], 2, dtype=x.dtype)
+        if self.bad is not None and self.t >= self.after:
+            u[0] = self.bad
+        self.t += 1
+        return u
+
+
+def _straight_line_test(x0, steps):
+    f64 = torch.float64
+    x0 = torch.tensor(x0, dtype=f64)
+    return ReferenceTrajectory(0, x0, torch.zeros(1, dtype=f64), x0.expand(steps, 4).clone(),
+                               torch.zeros(steps, 5, dtype=f64), torch.zeros(steps, 2, dtype=f64))
+
+
+_UNIT = NormStats(torch.zeros(5, dtype=torch.float64), torch.ones(5, dtype=torch.float64))
+
+
+def test_crash_between_samples_is_in_safety_and_crash_rate():
+    # 20 m/s along y = 20.95 past the obstacle (40, 15, r = 6): the samples at x = 39 and 41
+    # are outside (b = 0.4025) but the sub-steps at x = 39.5 .. 40.5 are inside (b < 0).
+    env = Robot2D()
+    test = _straight_line_test((39.0, 20.95, 0.0, 20.0), 2)
+    res = evaluate(Constant(), env, test, _UNIT, runs=2, noise=InputNoise(0.0), substeps=4)
+    m = res.metrics
+    assert float(res.barrier.min()) == pytest.approx(0.4025, abs=1e-9)  # control steps only
+    expected = min(float(res.barrier.min()), float(res.substep_barrier.min()))
+    assert expected < 0
+    assert m.safety == pytest.approx(expected)
+    assert m.conservativeness_mean == pytest.approx(expected)
+    assert m.crash_rate == 1.0 and m.diverged_rate == 0.0
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_model_output_is_a_diverged_crash(robot_data, bad):
+    env, data = robot_data
+    test = pick_test(data)
+    res = evaluate(Constant(bad, after=3), env, test, data.input_stats(), runs=4, steps=10,
+                   noise=InputNoise(0.0))
+    m = res.metrics
+    assert m.diverged_rate == 0.25
+    assert m.crash_rate >= 0.25
+    assert m.safety == -math.inf and not m.safety >= 0
+    assert res.to_dict()["diverged_rate"] == 0.25
+    # the other runs are unaffected: same minimum as a clean evaluation
+    clean = evaluate(Constant(), env, test, data.input_stats(), runs=4, steps=10,
+                     noise=InputNoise(0.0))
+    torch.testing.assert_close(res.barrier[:, 1:], clean.barrier[:, 1:])
+
+
+def test_noise_that_overflows_the_model_input_is_refused(robot_data):
+    env, data = robot_data
+    test = pick_test(data)
+
+    class Float32(Constant):
+        def __init__(self):
+            super().__init__()
+            self.dummy = nn.Parameter(torch.zeros(1))  # the model runs in float32
+
+    with pytest.raises(ValueError, match=r"noise level 1e\+300 makes the model input non-finite"):
+        evaluate(Float32(), env, test, data.input_stats(), runs=2, steps=3,
+                 noise=InputNoise(1e300))

@@ -8,6 +8,7 @@ from abnet.eval._metrics import (
     control_mse,
     control_uncertainty,
     crash_rate,
+    diverged_runs,
     min_barrier,
 )
 
@@ -55,24 +56,81 @@ def test_closed_loop_metrics_hand_computed():
                             reached=torch.tensor([True, False]))
     assert m.mse == pytest.approx(2.0)
     assert m.mse_std == pytest.approx(1.5)
+    # per-run minimum over the step series (2, -1) and the sub-step series (1.5, 0.2):
+    # (1.5, -1) -> SAFETY -1, CONSER. mean 0.25, std 1.25
     assert m.safety == pytest.approx(-1.0)
-    assert m.conservativeness_mean == pytest.approx(0.5)
-    assert m.conservativeness_std == pytest.approx(1.5)
+    assert m.conservativeness_mean == pytest.approx(0.25)
+    assert m.conservativeness_std == pytest.approx(1.25)
     assert m.uncertainty == pytest.approx((0.5, 1.5))
     assert m.crash_rate == pytest.approx(0.5)
+    assert m.diverged_rate == 0.0
     assert m.goal_rate == pytest.approx(0.5)
     d = m.to_dict()
     assert d["u1_uncertainty"] == pytest.approx(0.5) and d["u2_uncertainty"] == pytest.approx(1.5)
     assert "uncertainty" not in d and d["runs"] == 2
 
 
-def test_crash_between_steps_counts_only_in_crash_rate():
+def test_crash_between_steps_counts_in_safety_conser_and_crash_rate():
     controls, labels, _ = _runs()
-    barrier = torch.ones(3, 2)
-    sub = torch.tensor([[1.0, -0.5], [1.0, 1.0]])
+    barrier = torch.ones(3, 2)  # b >= 0 at every control step
+    sub = torch.tensor([[1.0, -0.5], [1.0, 1.0]])  # run 1 crashes between two steps
     m = closed_loop_metrics(controls, labels, barrier, substep_barrier=sub)
-    assert m.safety == 1.0 and m.crash_rate == 0.5 and m.goal_rate is None
+    assert m.safety == -0.5 and m.crash_rate == 0.5 and m.goal_rate is None
+    assert m.conservativeness_mean == pytest.approx(0.25)  # mean of (1, -0.5)
+    assert m.conservativeness_std == pytest.approx(0.75)
     assert not math.isnan(m.mse)
+
+
+def test_safety_and_crash_rate_always_agree():
+    gen = torch.Generator().manual_seed(0)
+    controls, labels, _ = _runs()
+    for _ in range(200):
+        barrier = torch.randn(3, 2, 2, generator=gen) + 1.5
+        sub = torch.minimum(barrier[1:], torch.randn(2, 2, 2, generator=gen) + 1.5)
+        m = closed_loop_metrics(controls, labels, barrier, substep_barrier=sub)
+        assert (m.safety >= 0) == (m.crash_rate == 0)
+        assert m.safety == pytest.approx(float(torch.cat([barrier, sub]).min()))
+
+
+def test_crash_rate_counts_nan_as_crash():
+    assert crash_rate(torch.tensor([1.0, math.nan, 0.0, 2.0])) == 0.25
+    assert crash_rate(torch.tensor([-math.inf, 1.0])) == 0.5
+
+
+def test_diverged_runs_are_crashes_and_never_safe():
+    controls, labels, _ = _runs()
+    controls = torch.cat([controls, controls], dim=1)  # N = 4
+    barrier = torch.full((3, 4), 2.0)
+    sub = torch.full((2, 4), 1.0)
+    controls[1, 0, 0] = math.nan  # run 0: the model output NaN
+    barrier[2, 1] = math.inf  # run 1: the state went off to infinity (b = +inf)
+    sub[0, 2] = math.nan  # run 2: NaN between two steps
+    m = closed_loop_metrics(controls, labels, barrier, substep_barrier=sub,
+                            reached=torch.tensor([True, True, True, True]))
+    assert m.diverged_rate == 0.75
+    assert m.crash_rate == 0.75
+    assert m.safety == -math.inf and not m.safety >= 0
+    assert m.conservativeness_mean == -math.inf
+    assert m.goal_rate == 0.25  # a diverged run never counts as having reached its goal
+    assert m.to_dict()["diverged_rate"] == 0.75
+    # a non-finite state alone also marks the run
+    states = torch.zeros(3, 4, 2)
+    states[1, 3, 1] = -math.inf
+    m2 = closed_loop_metrics(controls[:, 1:2].expand(2, 4, 2).clone(), labels,
+                             torch.ones(3, 4), states=states)
+    assert m2.diverged_rate == 0.25 and m2.crash_rate == 0.25 and m2.safety == -math.inf
+
+
+def test_diverged_runs_helper():
+    a = torch.zeros(4, 3, 2)
+    b = torch.zeros(5, 3)
+    a[2, 1, 0] = math.nan
+    b[4, 2] = math.inf
+    assert diverged_runs(a, None, b).tolist() == [False, True, True]
+    with pytest.raises(ValueError, match=r"same number of runs N = 3"):
+        diverged_runs(a, torch.zeros(5, 2))
+    with pytest.raises(ValueError, match="at least one"):
+        diverged_runs(None)
 
 
 def test_errors_name_argument():
@@ -83,5 +141,9 @@ def test_errors_name_argument():
         control_mse(controls, labels[:1])
     with pytest.raises(TypeError, match="barrier must be a torch.Tensor"):
         min_barrier([1.0])
+    with pytest.raises(ValueError, match=r"substep_barrier must hold N = 2 runs"):
+        closed_loop_metrics(controls, labels, torch.ones(3, 2), substep_barrier=torch.ones(2, 3))
+    with pytest.raises(ValueError, match=r"states must have shape \(T \+ 1, N, n\) with N = 2"):
+        closed_loop_metrics(controls, labels, torch.ones(3, 2), states=torch.ones(3, 5, 4))
     with pytest.raises(ValueError, match=r"reached must have shape \(2,\)"):
         closed_loop_metrics(controls, labels, torch.ones(3, 2), reached=torch.ones(3, dtype=bool))

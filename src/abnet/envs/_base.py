@@ -50,11 +50,23 @@ class StepInfo:
         barrier: b_j at the new states, (..., J).
         min_barrier: min of b_j over the ``substeps`` RK4 sub-step end points of the interval
             (the new state included), (..., J); it is <= ``barrier`` and exposes safety
-            violations between samples (the inter-sampling effect).
+            violations between samples (the inter-sampling effect). NaN where the run
+            diverged.
+        diverged: (...,) bool, ``True`` where the run's state, control, new state or some
+            sub-step's b_j is non-finite (NaN or +-inf). Such a run is not safe, whatever
+            ``min_barrier`` says (``NaN < 0`` is False). Left out, it is derived from
+            ``barrier`` and ``min_barrier``.
     """
 
     barrier: Tensor
     min_barrier: Tensor
+    diverged: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.diverged is None:
+            finite = torch.isfinite(self.barrier).all(dim=-1)
+            finite &= torch.isfinite(self.min_barrier).all(dim=-1)
+            object.__setattr__(self, "diverged", ~finite)
 
 
 def _shape(value: object) -> object:
@@ -213,6 +225,9 @@ class BatchedEnv(abc.ABC):
         ``dt / substeps``; b_j is evaluated at each sub-step end point so that
         ``info.min_barrier`` measures safety between samples.
 
+        Non-finite states or controls are not refused (one diverged run must not stop a
+        batch of runs): they propagate, and ``info.diverged`` flags the runs concerned.
+
         Args:
             x: states (..., n).
             u: controls (..., q), broadcast against x.
@@ -223,15 +238,25 @@ class BatchedEnv(abc.ABC):
         """
         x = self.check_state(x)
         u = self.check_control(u)
+        try:
+            batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        except RuntimeError:
+            raise ValueError(
+                f"u's leading shape must broadcast against x's, received x {tuple(x.shape)} "
+                f"and u {tuple(u.shape)}"
+            ) from None
         if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps must be a positive int, received {substeps!r}")
+        bad = ~(torch.isfinite(x).all(dim=-1) & torch.isfinite(u).all(dim=-1))
         h = self.dt / substeps
         lowest = None
         for _ in range(substeps):
             x = rk4_step(self.dynamics, x, u, h)
             b = self.barrier(x)
             lowest = b if lowest is None else torch.minimum(lowest, b)
-        return x, StepInfo(barrier=b, min_barrier=lowest)
+            bad = bad | ~torch.isfinite(b).all(dim=-1)
+        bad = (bad | ~torch.isfinite(x).all(dim=-1)).expand(batch)
+        return x, StepInfo(barrier=b, min_barrier=lowest, diverged=bad)
 
     def rollout(
         self,

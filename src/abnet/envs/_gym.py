@@ -25,7 +25,14 @@ class GymEnv(gym.Env):
     violated at a sub-step (``min_barrier < 0``) or the goal is within ``goal_tolerance``, and
     is truncated after ``max_episode_steps``. ``info`` holds ``"barrier"`` (J,) at the new
     state, ``"min_barrier"`` (J,) over the sub-steps, ``"state"`` (n,), ``"goal"`` and
-    ``"goal_distance"``.
+    ``"goal_distance"``; after a step also ``"collision"``, ``"goal_reached"`` and
+    ``"diverged"``.
+
+    A non-finite action (NaN or +-inf, checked before clipping), or a step whose state or
+    barrier values become non-finite, *diverges*: the episode terminates with
+    ``info["diverged"] = True``, the state stays at its last finite value (the returned
+    observation and ``info`` describe it) and the reward is 0. Such a step is never
+    reported as safe progress.
 
     Args:
         env: the batched simulator (its dtype is used for the internal state).
@@ -59,6 +66,8 @@ class GymEnv(gym.Env):
             )
         if not goal_tolerance > 0:
             raise ValueError(f"goal_tolerance must be positive, received {goal_tolerance!r}")
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise ValueError(f"substeps must be a positive int, received {substeps!r}")
         self.env = env
         self.max_episode_steps = max_episode_steps
         self.substeps = substeps
@@ -102,8 +111,15 @@ class GymEnv(gym.Env):
             self._goal = env.sample_goals(1, generator=gen)
         else:
             g = torch.as_tensor(np.asarray(goal, dtype=np.float64), device=env.device)
-            self._goal = env.check_goal(g.to(env.dtype).reshape(1, -1), "options['goal']")
-        self._x = env.initial_state(1, generator=gen if self.random_start else None)
+            g = env.check_goal(g.to(env.dtype).reshape(1, -1), "options['goal']")
+            if not bool(torch.isfinite(g).all()):
+                raise ValueError(f"options['goal'] must be finite, received {goal!r}")
+            self._goal = g
+        x = env.initial_state(1, generator=gen if self.random_start else None)
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"the start state of {type(env).__name__} must be finite, got "
+                             f"{x[0].tolist()}")
+        self._x = x
         self._t = 0
         b = env.barrier(self._x)
         return self._obs(), self._info(b, b)
@@ -117,16 +133,28 @@ class GymEnv(gym.Env):
             raise ValueError(
                 f"action must have shape {self.action_space.shape}, received {a.shape}"
             )
+        finite_action = bool(np.isfinite(a).all())
         a = np.clip(a, self.action_space.low, self.action_space.high)
-        u = torch.as_tensor(a, dtype=self.env.dtype, device=self.env.device).unsqueeze(0)
-        before = float(self.env.goal_distance(self._x, self._goal)[0])
-        self._x, info = self.env.step(self._x, u, substeps=self.substeps)
         self._t += 1
+        if finite_action:
+            u = torch.as_tensor(a, dtype=self.env.dtype, device=self.env.device).unsqueeze(0)
+            before = float(self.env.goal_distance(self._x, self._goal)[0])
+            x, info = self.env.step(self._x, u, substeps=self.substeps)
+            diverged = bool(info.diverged.any())
+        else:
+            diverged = True
+        if diverged:  # keep the last finite state; the episode ends here
+            b = self.env.barrier(self._x)
+            out = self._info(b, b)
+            out.update(collision=False, goal_reached=False, diverged=True)
+            return self._obs(), 0.0, True, False, out
+        self._x = x
         out = self._info(info.barrier, info.min_barrier)
         unsafe = bool((info.min_barrier < 0).any())
         reached = out["goal_distance"] <= self.goal_tolerance
         out["collision"] = unsafe
         out["goal_reached"] = reached
+        out["diverged"] = False
         reward = before - out["goal_distance"]
         truncated = self._t >= self.max_episode_steps and not (unsafe or reached)
         return self._obs(), float(reward), unsafe or reached, truncated, out

@@ -100,13 +100,18 @@ def evaluate(
         noise: input noise; default ``InputNoise()`` (uniform, 10% of the input magnitude).
         seed: seed of the noise (and of MC-dropout masks).
         steps: closed-loop steps; default the length of the test trajectory.
-        substeps: integrator sub-steps per step (the crash rate checks ``b`` at each).
+        substeps: integrator sub-steps per step (SAFETY, CONSER. and the crash rate check
+            ``b`` at each).
         goal_tol: a run reached its goal if it came within this distance of it.
 
     Returns:
-        A :class:`ClosedLoopResult`.
+        A :class:`ClosedLoopResult`. A run whose state, control or ``b`` becomes non-finite
+        (e.g. a model that outputs NaN) keeps being simulated with NaN values; the metrics
+        count it as diverged and crashed (see :func:`closed_loop_metrics`).
     """
     noise = InputNoise() if noise is None else noise
+    if not isinstance(noise, InputNoise):
+        raise TypeError(f"noise must be an InputNoise (or None), got {type(noise).__name__}")
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ValueError(f"runs must be a positive int, got {runs!r}")
     labels = test.labels.to(env.dtype)
@@ -124,9 +129,18 @@ def evaluate(
     goal = test.goal.to(env.dtype).expand(runs, -1)
 
     def control(x: Tensor, t: int) -> Tensor:
-        z = noise.apply(env.observation(x, goal), mean, std, copies, generator)
+        obs = env.observation(x, goal)
+        z = noise.apply(obs, mean, std, copies, generator).to(dtype=dtype, device=device)
+        if noise.level != 0 and not bool(torch.isfinite(z).all()):
+            clean = torch.isfinite(obs).all(dim=-1).to(device)  # runs that have not diverged
+            if not bool(torch.isfinite(z[:, clean]).all()):
+                raise ValueError(
+                    f"noise level {noise.level!r} makes the model input non-finite in "
+                    f"{dtype} at step {t} although the observation is finite; use a smaller "
+                    "noise level"
+                )
         with torch.no_grad():
-            u = policy(x.to(dtype=dtype, device=device), z.to(dtype=dtype, device=device))
+            u = policy(x.to(dtype=dtype, device=device), z)
         return u.to(env.dtype)
 
     was_training = policy.training
@@ -142,7 +156,8 @@ def evaluate(
     barrier = env.barrier(states)
     distance = env.goal_distance(states, goal.unsqueeze(0)).amin(dim=0)
     metrics = closed_loop_metrics(
-        controls, labels, barrier, substep_barrier=low, reached=distance <= goal_tol
+        controls, labels, barrier, substep_barrier=low, reached=distance <= goal_tol,
+        states=states,
     )
     settings = {
         **noise.describe(),

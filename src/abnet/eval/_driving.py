@@ -10,6 +10,7 @@ gives the controls, and the simulator advances. Metrics: CRASH, PASS
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ from torch import Tensor
 from ..envs.driving import DrivingConfig, DrivingEnv, driving_metrics, obstacle_barrier
 from ..train._driving import load_driving_model
 from ..train._driving_models import DRIVING_MODELS, DrivingModel
-from ._metrics import control_uncertainty, crash_rate
+from ._metrics import control_uncertainty, crash_rate, diverged_runs
 
 __all__ = ["DrivingEvalResult", "closed_loop_driving", "evaluate_driving", "image_noise"]
 
@@ -44,8 +45,13 @@ def image_noise(frames: Tensor, level: float, copies: int,
     Returns:
         ``(copies, N, 3, H, W)``.
     """
-    if not isinstance(level, (int, float)) or isinstance(level, bool) or level < 0:
-        raise ValueError(f"level must be a non-negative number, got {level!r}")
+    if (
+        not isinstance(level, (int, float))
+        or isinstance(level, bool)
+        or (isinstance(level, float) and not math.isfinite(level))
+        or level < 0
+    ):
+        raise ValueError(f"level must be a non-negative number and finite, got {level!r}")
     if level == 0:
         return frames.unsqueeze(0).expand(copies, *frames.shape)
     draws = 1 if shared else copies
@@ -59,7 +65,9 @@ class DrivingEvalResult:
     """Closed-loop runs of one model and their metrics.
 
     Attributes:
-        metrics: JSON-ready metrics (``crash_rate``, ``pass_rate``, ``safety``,
+        metrics: JSON-ready metrics (``crash_rate``, ``pass_rate``, ``diverged_rate``
+            (runs whose state, control or barrier became non-finite: counted as crashes, never
+            as passes, with SAFETY ``-inf``), ``safety``,
             ``conservativeness_mean``, ``conservativeness_std``, ``u1_uncertainty``,
             ``u2_uncertainty``, ``runs``, ``steps``, ``noise``, ``seconds``, ...).
         states: ``(T + 1, N, 5)`` trajectories.
@@ -140,11 +148,17 @@ def closed_loop_driving(
     states_t, controls_t, lows_t = torch.stack(states), torch.stack(controls), torch.stack(lows)
     outcome = driving_metrics(states_t, lows_t, scenario.obstacle, margin=env.config.pass_margin)
     run_min = outcome.min_barrier  # min_t b over steps and substeps, initial state included
+    # A run with a non-finite state, control or barrier diverged: a crash, never a pass.
+    diverged = diverged_runs(states_t, controls_t, lows_t)
+    run_min = torch.where(diverged, torch.full_like(run_min, -math.inf), run_min)
+    passed = outcome.passed & ~diverged
     unc = control_uncertainty(controls_t)
     step_b = obstacle_barrier(states_t.transpose(0, 1), scenario.obstacle).transpose(0, 1)
+    step_b = torch.where(diverged, torch.full_like(step_b, -math.inf), step_b)
     metrics = {
         "model": model.kind, "label": DRIVING_MODELS[model.kind][0], "members": model.members,
-        "crash_rate": crash_rate(run_min), "pass_rate": outcome.pass_rate,
+        "crash_rate": crash_rate(run_min), "pass_rate": float(passed.float().mean()),
+        "diverged_rate": float(diverged.double().mean()),
         "safety": float(run_min.min()),
         "conservativeness_mean": float(run_min.mean()),
         "conservativeness_std": float(run_min.std(correction=0)),

@@ -6,6 +6,7 @@ Sec. 4.1: "uniformly distributed noise, 10% of the input magnitude".
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import torch
@@ -42,7 +43,8 @@ class InputNoise:
     """Noise applied to the model input at every closed-loop step.
 
     Attributes:
-        level: noise magnitude (0.1 in the paper); 0 disables noise.
+        level: noise magnitude (0.1 in the paper), a finite number ``>= 0``; 0 disables
+            noise.
         mode: a :class:`NoiseMode` (or its name).
         shared: one draw per step shared by all heads / ensemble members of a run (a robot
             has one sensor); otherwise every head receives its own noisy copy.
@@ -54,8 +56,13 @@ class InputNoise:
 
     def __post_init__(self) -> None:
         level = self.level
-        if not isinstance(level, (int, float)) or isinstance(level, bool) or level < 0:
-            raise ValueError(f"level must be a non-negative number, got {self.level!r}")
+        if (
+            not isinstance(level, (int, float))
+            or isinstance(level, bool)
+            or (isinstance(level, float) and not math.isfinite(level))
+            or level < 0
+        ):
+            raise ValueError(f"level must be a non-negative number and finite, got {level!r}")
         object.__setattr__(self, "mode", NoiseMode.resolve(self.mode))
 
     def apply(

@@ -24,6 +24,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from .._errors import NonFiniteLossError
 from ._checkpoint import CHECKPOINT_NAME, capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from ._models import Policy
 
@@ -177,6 +178,12 @@ def _validate(policy: Policy, data: Split, chunk: int) -> float:
     return total / (len(data) * data.u.shape[1])
 
 
+def _finite_parameters(module: nn.Module) -> bool:
+    """Whether every parameter of ``module`` is finite (one device synchronisation)."""
+    flags = [torch.isfinite(p.detach()).all() for p in module.parameters()]
+    return bool(torch.stack(flags).all()) if flags else True
+
+
 def _log(message: str, show: bool) -> None:
     if show:
         from tqdm.auto import tqdm
@@ -310,8 +317,18 @@ def fit(
             batch = train.take(index)
             optimizer.zero_grad(set_to_none=True)
             loss = trainer(batch.x, batch.z, batch.u)
+            if world == 1 and not bool(torch.isfinite(loss.detach())):
+                if bar is not None:
+                    bar.close()
+                raise NonFiniteLossError("training loss", float(loss.detach()), epoch + 1, b + 1)
             loss.backward()
             optimizer.step()
+            if not _finite_parameters(policy):  # the same on every rank (averaged gradients)
+                if bar is not None:
+                    bar.close()
+                bad = next(v.detach() for v in policy.parameters() if not torch.isfinite(v).all())
+                raise NonFiniteLossError("model parameters after the optimizer step",
+                                         float(bad[~torch.isfinite(bad)][0]), epoch + 1, b + 1)
             loss_sum += loss.detach().double() * index.numel()
             count += index.numel()
             if bar is not None:
@@ -324,12 +341,16 @@ def fit(
             stats = torch.stack([loss_sum, torch.tensor(float(count), dtype=torch.float64)])
             dist.all_reduce(stats)
             loss_sum, count = stats[0], int(stats[1])
+        if not bool(torch.isfinite(loss_sum)):  # every rank sees the same reduced sum
+            raise NonFiniteLossError("training loss", float(loss_sum), epoch + 1)
         record = {
             "epoch": epoch + 1,
             "train_loss": float(loss_sum) / max(count, 1),
             "val_loss": _validate(policy, valid, config.val_batch),
             "seconds": time.perf_counter() - t0,
         }
+        if not math.isfinite(record["val_loss"]):
+            raise NonFiniteLossError("validation loss", record["val_loss"], epoch + 1)
         result.history.append(record)
         _log(
             f"{policy.name} epoch {epoch + 1}/{config.epochs}: train loss "

@@ -1,0 +1,118 @@
+"""Bad inputs to the closed-loop evaluation and to the training that feeds it.
+
+Every case is a clear error or a correct, flagged result: NaN is never scored as safe.
+"""
+
+import math
+
+import pytest
+import torch
+
+from abnet._errors import NonFiniteLossError
+from abnet.cli import main
+from abnet.data import select_test_trajectory
+from abnet.envs import Robot2D
+from abnet.eval import InputNoise, evaluate
+from abnet.eval._driving import image_noise
+from abnet.experts import generate_dataset
+from abnet.train import build_policy, get_task
+from abnet.train._loop import Split, TrainConfig, fit
+
+HIDDEN = (8, 8)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    env = Robot2D()
+    data = generate_dataset(env, n_trajectories=2, steps=30, seed=0)
+    return env, data, select_test_trajectory(data)
+
+
+def _policy(name, env, seed=0, heads=None):
+    torch.manual_seed(seed)
+    return build_policy(name, get_task("robot2d").hocbf(env), env.obs_dim, hidden=HIDDEN,
+                        heads=heads)
+
+
+@pytest.mark.parametrize("level", [math.nan, math.inf, -math.inf, -0.1, "0.1", True])
+def test_noise_level_must_be_finite_and_non_negative(level):
+    with pytest.raises(ValueError, match="level must be a non-negative number and finite"):
+        InputNoise(level)
+
+
+@pytest.mark.parametrize("level", [math.nan, math.inf, -1.0])
+def test_driving_image_noise_level_must_be_finite(level):
+    frames = torch.rand(2, 3, 4, 5)
+    with pytest.raises(ValueError, match="level must be a non-negative number and finite"):
+        image_noise(frames, level, copies=2)
+
+
+@pytest.mark.parametrize("runs", [0, -3, 2.5, True])
+def test_runs_must_be_a_positive_int(robot, runs):
+    env, data, test = robot
+    with pytest.raises(ValueError, match=r"runs must be a positive int, got"):
+        evaluate(_policy("e2e", env), env, test, data.input_stats(), runs=runs)
+
+
+def test_noise_must_be_an_input_noise(robot):
+    env, data, test = robot
+    with pytest.raises(TypeError, match="noise must be an InputNoise .*got float"):
+        evaluate(_policy("e2e", env), env, test, data.input_stats(), runs=2, noise=0.1)
+
+
+def test_nan_weights_are_diverged_crashed_runs(robot):
+    env, data, test = robot
+    policy = _policy("e2e", env)
+    with torch.no_grad():
+        next(policy.parameters()).fill_(math.nan)
+    res = evaluate(policy, env, test, data.input_stats(), runs=3, steps=5)
+    m = res.metrics
+    assert m.diverged_rate == 1.0 and m.crash_rate == 1.0
+    assert m.safety == -math.inf and not m.safety >= 0
+    assert m.goal_rate == 0.0
+
+
+@pytest.mark.parametrize("name", ["e2e", "bnet"])
+def test_infinite_learning_rate_stops_training(robot, name, tmp_path):
+    env, data, _ = robot
+    split = Split(x=data.states.float(), z=data.input_stats().normalize(data.inputs).float(),
+                  u=data.labels.float())
+    with pytest.raises(NonFiniteLossError, match=r"not finite \(.*\) in epoch 1, batch 1: "
+                       "training stopped") as err:
+        fit(_policy(name, env), split, out=tmp_path,
+            config=TrainConfig(epochs=1, batch_size=16, lr=math.inf, progress=False))
+    assert err.value.epoch == 1 and err.value.batch == 1
+    assert not (tmp_path / "checkpoint.pt").exists()  # nothing diverged is saved
+
+
+def test_nan_training_data_stops_training(robot):
+    env, data, _ = robot
+    z = data.input_stats().normalize(data.inputs).float()
+    z[5, 0] = math.nan
+    split = Split(x=data.states.float(), z=z, u=data.labels.float())
+    with pytest.raises(NonFiniteLossError, match=r"the training loss is not finite \(nan\)"):
+        fit(_policy("e2e", env), split,
+            config=TrainConfig(epochs=1, batch_size=len(split), progress=False))
+
+
+def test_cli_infinite_learning_rate_is_one_error_line(tmp_path, capsys):
+    code = main(["train", "robot2d", "--model", "e2e", "--epochs", "1", "--trajectories", "2",
+                 "--lr", "inf", "--out", str(tmp_path / "run"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("error: the model parameters after the optimizer step are not "
+                          "finite") and err.count("\n") == 1
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("noise", ["nan", "inf", "-0.5"])
+def test_cli_eval_refuses_non_finite_noise(tmp_path, capsys, noise):
+    out = tmp_path / "run"
+    assert main(["train", "robot2d", "--model", "e2e", "--epochs", "1", "--trajectories", "2",
+                 "--out", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+    code = main(["eval", "robot2d", "--checkpoint", str(out), "--runs", "2", "--steps", "3",
+                 f"--noise={noise}"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "level must be a non-negative number and finite" in err and err.count("\n") == 1
