@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["InfeasibleQPError", "NonFiniteLossError"]
+__all__ = ["CheckpointError", "InfeasibleQPError", "NonFiniteLossError"]
 
 
 class InfeasibleQPError(RuntimeError):
@@ -21,6 +21,24 @@ class InfeasibleQPError(RuntimeError):
         shown = ", ".join(f"{i} (violation {v:.3g})" for i, v in pairs)
         more = f" and {len(indices) - 10} more" if len(indices) > 10 else ""
         super().__init__(f"{len(indices)} infeasible QP(s) at batch indices {shown}{more}")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read safely.
+
+    Raised when the file is empty, truncated, not a ``torch.save`` archive, or holds objects
+    other than tensors and plain Python data (unpickling those could run code, so they are
+    refused, never executed).
+
+    Attributes:
+        path: the file that was read.
+        reason: what is wrong with it.
+    """
+
+    def __init__(self, path: object, reason: str):
+        self.path = path
+        self.reason = reason
+        super().__init__(f"cannot load the checkpoint {path}: {reason}")
 
 
 class NonFiniteLossError(ValueError):

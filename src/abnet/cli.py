@@ -14,16 +14,29 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
+import pickle
 import sys
+import tempfile
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
+
+from .train._checkpoint import atomic_write_text
 
 __all__ = ["build_parser", "main"]
 
 _TASKS = ("robot2d", "manipulator", "driving")
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr (exit status 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -38,7 +51,10 @@ def _option(text: str) -> tuple[str, Any]:
 
 
 def _positive(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
     return value
@@ -50,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .train._driving_models import DRIVING_MODELS
 
     models = sorted(set(model_names()) | set(DRIVING_MODELS))
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="abnet", description="Attention BarrierNet: train, evaluate and reproduce the "
         "paper's benchmarks (robot2d, manipulator, driving).",
     )
@@ -69,18 +85,23 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--valid", type=Path, default=None,
                     help="validation data (default: dataM_valid.mat beside dataM_train.mat, "
                     "else 10%% of the trajectories)")
-    tr.add_argument("--trajectories", type=_positive, default=20,
-                    help="expert trajectories generated when --data is not given")
-    tr.add_argument("--episodes", type=_positive, default=200,
-                    help="driving: NMPC episodes generated when --data is not given")
+    tr.add_argument("--trajectories", type=_positive, default=None,
+                    help="expert trajectories generated when --data is not given (default 20)")
+    tr.add_argument("--episodes", type=_positive, default=None,
+                    help="driving: NMPC episodes generated when --data is not given "
+                    "(default 200)")
     tr.add_argument("--epochs", type=_positive, default=None,
                     help="default 20 (robots), 5 (driving)")
     tr.add_argument("--batch-size", type=_positive, default=None,
                     help="default 64 samples (robots), 8 episodes (driving)")
-    tr.add_argument("--lr", type=float, default=1e-3)
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    tr.add_argument("--seed", type=int, default=None, help="default 0")
     tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
-    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue the run in --out (same data, --lr, --seed, --batch-size; "
+                    "--epochs may grow an unfinished run)")
+    tr.add_argument("--overwrite", action="store_true",
+                    help="replace a checkpoint already in --out by a fresh run")
     tr.add_argument("--option", type=_option, action="append", default=[], metavar="KEY=VALUE",
                     help="model option, e.g. dropout=0.2 (e2e-mcd), aux=0.5 (abnet)")
     tr.add_argument("--no-progress", action="store_true")
@@ -128,9 +149,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _run_settings(args: argparse.Namespace) -> None:
+    """Fill the options not given: from the run's checkpoint on ``--resume``, else defaults.
+
+    A resumed run keeps its own settings unless an option is given again; a given value that
+    differs from the run's is refused by the training functions, naming it.
+    """
+    from .train._checkpoint import CHECKPOINT_NAME, load_checkpoint
+
+    if args.resume and (args.out / CHECKPOINT_NAME).is_file():
+        state = load_checkpoint(args.out)
+        if args.task == "driving":
+            saved = dict(state.get("plan") or {})
+        else:
+            saved = {**dict(state.get("train_config") or {}),
+                     "heads": dict(state.get("model") or {}).get("heads")}
+        for key in ("heads", "epochs", "batch_size", "lr", "seed", "episodes"):
+            if getattr(args, key) is None and saved.get(key) is not None:
+                setattr(args, key, saved[key])
+    robots = args.task != "driving"
+    defaults = {"epochs": 20 if robots else 5, "batch_size": 64 if robots else 8, "lr": 1e-3,
+                "seed": 0, "episodes": 200}
+    for key, value in defaults.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train import model_names, train
 
+    if args.resume and args.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other: continue the run in "
+                         "--out, or replace it")
+    _run_settings(args)
     if args.task == "driving":
         return _train_driving(args)
     if args.model not in model_names():
@@ -138,9 +189,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          f"got {args.model!r}")
     trained = train(
         args.task, args.model, heads=args.heads, data=args.data, valid=args.valid,
-        epochs=20 if args.epochs is None else args.epochs, seed=args.seed, out=args.out,
-        resume=args.resume, batch_size=64 if args.batch_size is None else args.batch_size,
-        lr=args.lr, options=dict(args.option),
+        epochs=args.epochs, seed=args.seed, out=args.out,
+        resume=args.resume, overwrite=args.overwrite,
+        batch_size=args.batch_size, lr=args.lr, options=dict(args.option),
         generate_trajectories=args.trajectories, progress=not args.no_progress,
     )
     result = trained.result
@@ -156,7 +207,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "seconds": result.seconds, "checkpoint": str(result.checkpoint),
             "finalize": result.finalize,
         }
-        (args.out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
         print(json.dumps(summary))
     _shutdown_distributed()
     if result.ranks_agree is False:
@@ -172,15 +223,15 @@ def _train_driving(args: argparse.Namespace) -> int:
         raise ValueError("driving training runs in one process (no torchrun)")
     res = train_driving(
         args.model, out=args.out, heads=args.heads, data=args.data, episodes=args.episodes,
-        epochs=5 if args.epochs is None else args.epochs,
-        batch_size=8 if args.batch_size is None else args.batch_size, lr=args.lr,
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         seed=args.seed, options=dict(args.option), progress=not args.no_progress,
+        resume=args.resume, overwrite=args.overwrite,
     )
     last = res.history[-1] if res.history else {}
     summary = {"task": "driving", "model": args.model, "heads": res.model.members,
                "epochs": len(res.history), "train_loss": last.get("train_loss"),
                "seconds": res.seconds, "checkpoint": str(res.checkpoint), "data": str(res.data)}
-    (args.out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary))
     return 0
 
@@ -219,6 +270,8 @@ def _eval_driving(args: argparse.Namespace) -> int:
         raise ValueError("driving tests on random scenarios: --test-data / --trajectory do "
                          "not apply")
     noise = 0.0 if args.noise is None else args.noise
+    if args.json is not None:
+        _check_output_file(args.json, "--json")
     result = evaluate_driving(args.checkpoint, runs=args.runs, noise=noise, seed=args.seed,
                               steps=args.steps, shared_noise=args.shared_noise,
                               json_path=args.json)
@@ -243,6 +296,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return _eval_driving(args)
     if args.noise is None:
         args.noise = 0.1
+    if args.json is not None:
+        _check_output_file(args.json, "--json")
     trained = load_policy(args.checkpoint)
     if trained.task.name != args.task:
         raise ValueError(f"{args.checkpoint} is a {trained.task.name!r} model, "
@@ -264,8 +319,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         **result.to_dict(),
     }
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
     m = result.metrics
     print(f"{report['label']} ({trained.policy.heads} heads), {args.runs} runs, noise "
           f"{args.noise} {args.noise_mode}{' shared' if args.shared_noise else ''}:")
@@ -299,16 +353,48 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_output_file(path: Path, option: str) -> None:
+    """Fail now, not after the work, when ``path`` cannot be written."""
+    if path.is_dir():
+        raise ValueError(f"{option} {path} is a folder; give a file name")
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise ValueError(f"{option} {path}: {parent} is a file, not a folder")
+    parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryFile(dir=parent):  # PermissionError, read-only file system, ...
+        pass
+    if path.exists() and not os.access(path, os.W_OK):
+        raise PermissionError(errno.EACCES, f"{option}: cannot write", str(path))
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Errors that a bad input or a failing disk raise: reported in one line, no traceback."""
+    errors: list[type[BaseException]] = [ValueError, OSError, EOFError, zipfile.BadZipFile,
+                                         pickle.UnpicklingError]
+    try:
+        from scipy.io.matlab import MatReadError
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        pass
+    else:
+        errors.append(MatReadError)
+    return tuple(errors)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``abnet`` command; returns the exit status."""
+    """Entry point of the ``abnet`` command; returns the exit status.
+
+    A user error (bad option, unreadable file, folder in use, full disk, ...) prints one
+    ``error: ...`` line on stderr and returns 2; ``ABNET_DEBUG=1`` raises it instead.
+    """
     args = build_parser().parse_args(argv)
     handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce}
     try:
         return handlers[args.command](args)
-    except (ValueError, FileNotFoundError) as err:
+    except _user_errors() as err:
         if os.environ.get("ABNET_DEBUG"):
             raise
-        print(f"error: {err}", file=sys.stderr)
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"error: {message}", file=sys.stderr)
         return 2
 
 

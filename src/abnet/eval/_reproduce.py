@@ -7,9 +7,11 @@ same folder skips every finished model (and resumes an interrupted training).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -17,15 +19,30 @@ from typing import Any
 import numpy as np
 import torch
 
+from .._errors import CheckpointError
 from ..data import TrajectoryDataset, select_test_trajectory
-from ..train import MODELS, TrainedPolicy, get_task, load_policy, load_test_set, train
+from ..train import (
+    MODELS,
+    TrainedPolicy,
+    get_task,
+    load_dataset,
+    load_policy,
+    load_test_set,
+    train,
+)
 from ..train._api import DATA_NAME
-from ..train._checkpoint import CHECKPOINT_NAME, load_checkpoint
+from ..train._checkpoint import (
+    CHECKPOINT_NAME,
+    atomic_write,
+    atomic_write_text,
+    load_checkpoint,
+    run_lock,
+)
 from ._closed_loop import ClosedLoopResult, evaluate
 from ._noise import InputNoise
 from ._paper import PAPER_TABLES, TABLE_ROWS
 
-__all__ = ["ReproducePlan", "plan_for", "reproduce"]
+__all__ = ["ReproducePlan", "plan_for", "read_cached_json", "reproduce"]
 
 TEST_NAME = "test.npz"
 
@@ -94,18 +111,98 @@ def _slug(label: str) -> str:
 
 
 def _save_rollout(path: Path, result: ClosedLoopResult) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(
-        tmp, states=result.states.numpy(), controls=result.controls.numpy(),
-        barrier=result.barrier.numpy(), substep_barrier=result.substep_barrier.numpy(),
-        labels=result.labels.numpy(), reference_states=result.reference_states.numpy(),
-    )
-    tmp.replace(path)
+    arrays = {
+        "states": result.states.numpy(), "controls": result.controls.numpy(),
+        "barrier": result.barrier.numpy(), "substep_barrier": result.substep_barrier.numpy(),
+        "labels": result.labels.numpy(), "reference_states": result.reference_states.numpy(),
+    }
+    atomic_write(path, lambda handle: np.savez_compressed(handle, **arrays))
 
 
-def _finished(folder: Path) -> bool:
+def read_cached_json(path: Path) -> dict[str, Any] | None:
+    """A cached JSON object, or ``None`` (said on stderr, naming the file) when it is corrupt.
+
+    A missing file is ``None`` too; the caller recomputes the entry either way.
+    """
+    if not path.is_file():
+        return None
+    try:
+        value = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        _say(f"the cached file {path} is corrupt ({type(err).__name__}: {err}); computing it "
+             "again")
+        return None
+    if not isinstance(value, dict):
+        _say(f"the cached file {path} holds a {type(value).__name__}, not an object; computing "
+             "it again")
+        return None
+    return value
+
+
+def _readable_npz(path: Path) -> bool:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            for name in z.files:
+                z[name]
+        return True
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        _say(f"the cached rollout {path} is unreadable ({type(err).__name__}); computing it "
+             "again")
+        return False
+
+
+def _cached_dataset(path: Path, task: str) -> TrajectoryDataset | None:
+    """A dataset cached in the output folder, or ``None`` when missing or unreadable (said)."""
+    if not path.is_file():
+        return None
+    try:
+        return load_dataset(path, task)
+    except ValueError as err:
+        _say(f"{err}; generating it again")
+        return None
+
+
+def _checkpoint_status(folder: Path) -> str | None:
+    """``"finished"``, ``"partial"``, or ``None`` for no readable checkpoint (said on stderr)."""
     ckpt = folder / CHECKPOINT_NAME
-    return ckpt.is_file() and bool(load_checkpoint(ckpt).get("finalized"))
+    if not ckpt.is_file():
+        return None
+    try:
+        return "finished" if load_checkpoint(ckpt).get("finalized") else "partial"
+    except CheckpointError as err:
+        _say(f"{err}; training it again")
+        return None
+
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _data_key(path: Path) -> dict[str, str]:
+    """The cache key of training data: the content of the file (and of its validation file).
+
+    By content, not by path, so a relative ``--out``, another working directory or a moved
+    folder finds its models again.
+    """
+    key = {"sha256": _file_digest(path)}
+    if "train" in path.name:
+        sibling = path.with_name(path.name.replace("train", "valid"))
+        if sibling.is_file():  # train() validates on it
+            key["valid_sha256"] = _file_digest(sibling)
+    return key
+
+
+def _same_plan(saved: Any, want: dict[str, Any], legacy_data: str) -> bool:
+    """``saved == want``, also for entries that recorded the data path as typed."""
+    if not isinstance(saved, dict):
+        return False
+    if saved.get("data") == legacy_data:
+        saved = {**saved, "data": want["data"]}
+    return saved == want
 
 
 def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
@@ -158,7 +255,8 @@ def reproduce(
     started = time.perf_counter()
     spec = get_task(task)
     out = Path("runs") / task if out is None else Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):  # a writable folder; removes the temporary files of killed writes
+        pass
     full = plan_for(task, quick=False)
     plan = plan_for(task, quick)
     if epochs is not None:
@@ -183,11 +281,13 @@ def reproduce(
     if data is not None:
         train_data: Any = Path(data)
         data_desc = str(data)
+        if not train_data.is_file():
+            raise FileNotFoundError(f"no data file {data}")
+        data_key = _data_key(train_data)
     else:
         cached = out / DATA_NAME
-        if cached.is_file():
-            train_data = TrajectoryDataset.load(cached)
-        else:
+        train_data = _cached_dataset(cached, task)
+        if train_data is None:
             _say(f"generating {plan.trajectories} expert trajectories ...")
             t0 = time.perf_counter()
             from ..experts import generate_dataset
@@ -196,14 +296,15 @@ def reproduce(
             train_data.save(cached)
             _say(f"  {len(train_data)} samples in {time.perf_counter() - t0:.1f} s -> {cached}")
         data_desc = str(cached)
+        data_key = _data_key(cached)
     test_path = out / TEST_NAME
     if data is not None and Path(data).suffix == ".mat":
         # Test on the file's own trajectories at full rate (the authors' valid file holds
         # every tenth row of the same trajectories), not on this package's expert.
         test_set = load_test_set(Path(data), task)
         test_path = Path(data)
-    elif test_path.is_file():
-        test_set = TrajectoryDataset.load(test_path)
+    elif (cached_test := _cached_dataset(test_path, task)) is not None:
+        test_set = cached_test
     else:
         from ..experts import generate_dataset
 
@@ -223,22 +324,26 @@ def reproduce(
         folder = out / "models" / _slug(label)
         metrics_path, rollout_path = folder / "eval.json", folder / "rollout.npz"
         want = {"epochs": plan.epochs, "runs": plan.runs, "heads": heads, "seed": seed,
-                "data": data_desc}
-        if metrics_path.is_file() and rollout_path.is_file():
-            saved = json.loads(metrics_path.read_text())
-            if saved.get("plan") == want:
-                _say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
-                results[label], rollouts[label] = saved, rollout_path
-                continue
+                "data": data_key}
+        if folder.is_dir():
+            with run_lock(folder):  # removes the temporary files of killed writes
+                pass
+        saved = read_cached_json(metrics_path) if rollout_path.is_file() else None
+        if (saved is not None and _same_plan(saved.get("plan"), want, data_desc)
+                and _readable_npz(rollout_path)):
+            _say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
+            results[label], rollouts[label] = saved, rollout_path
+            continue
         _say(f"[{i}/{len(rows)}] {label}: {name}, {heads} head(s), {plan.epochs} epochs")
         plan_file = folder / "plan.json"
-        same_plan = plan_file.is_file() and json.loads(plan_file.read_text()) == want
-        if not (same_plan and _finished(folder)):
-            resume = same_plan and (folder / CHECKPOINT_NAME).is_file()
+        same_plan = _same_plan(read_cached_json(plan_file), want, data_desc)
+        status = _checkpoint_status(folder)
+        if not (same_plan and status == "finished"):
+            resume = same_plan and status == "partial"
             folder.mkdir(parents=True, exist_ok=True)
-            plan_file.write_text(json.dumps(want) + "\n")
+            atomic_write_text(plan_file, json.dumps(want) + "\n")
             train(task, name, heads=heads, data=train_data, epochs=plan.epochs, seed=seed,
-                  out=folder, resume=resume)
+                  out=folder, resume=resume, overwrite=not resume)
         trained = load_policy(folder)
         train_seconds = sum(h["seconds"] for h in trained.metadata["history"])
         t1 = time.perf_counter()
@@ -254,7 +359,7 @@ def reproduce(
             "plan": want,
         }
         _save_rollout(rollout_path, result)
-        metrics_path.write_text(json.dumps(entry, indent=2) + "\n")
+        atomic_write_text(metrics_path, json.dumps(entry, indent=2) + "\n")
         results[label], rollouts[label] = entry, rollout_path
         m = result.metrics
         _say(f"  MSE {m.mse:.4g}, SAFETY {m.safety:.3f}, CONSER. {m.conservativeness_mean:.3f}, "
@@ -264,11 +369,13 @@ def reproduce(
     # -------------------------------------------------- scalable training curve
     scalable: list[dict[str, Any]] = []
     sc_folder = out / "models" / _slug("ABNet-10-sc")
-    if "ABNet-10-sc" in results and _finished(sc_folder):
+    if "ABNet-10-sc" in results and _checkpoint_status(sc_folder) == "finished":
         curve_path = out / "scalable.json"
         want_curve = {"heads": list(plan.scalable_heads), "plan": results["ABNet-10-sc"]["plan"]}
-        if curve_path.is_file() and json.loads(curve_path.read_text()).get("key") == want_curve:
-            scalable = json.loads(curve_path.read_text())["points"]
+        cached_curve = read_cached_json(curve_path)
+        if (cached_curve is not None and cached_curve.get("key") == want_curve
+                and isinstance(cached_curve.get("points"), list)):
+            scalable = cached_curve["points"]
             _say("scalable-training curve: done earlier, skipped")
         else:
             _say(f"scalable-training curve: ABNet-sc with {list(plan.scalable_heads)} heads")
@@ -282,12 +389,13 @@ def reproduce(
                 scalable.append(point)
                 _say(f"  {k} heads: MSE {point['mse']:.4g}, u1 unc. "
                      f"{point['u1_uncertainty']:.4f}, u2 unc. {point['u2_uncertainty']:.4f}")
-            curve_path.write_text(json.dumps({"key": want_curve, "points": scalable}, indent=2))
+            atomic_write_text(curve_path,
+                              json.dumps({"key": want_curve, "points": scalable}, indent=2))
 
     # ------------------------------------------------------------ outputs
     table = format_table(task, results)
     print(table)
-    (out / "table.md").write_text(table + "\n")
+    atomic_write_text(out / "table.md", table + "\n")
     figures = _figures(task, env, out, results, rollouts, scalable, test_set)
     summary = {
         "task": task, "quick": quick, "plan": asdict(plan), "reductions": notes,
@@ -296,7 +404,7 @@ def reproduce(
         "paper": PAPER_TABLES[task], "scalable": scalable, "figures": figures,
         "seconds": time.perf_counter() - started,
     }
-    (out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(summary, indent=2) + "\n")
     _say(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(figures)} figures "
          f"({summary['seconds']:.0f} s)")
     return summary

@@ -13,6 +13,7 @@ import json
 import math
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -21,12 +22,13 @@ import numpy as np
 import torch
 
 from ..data import DrivingDataset, generate_driving_dataset
-from ..train._checkpoint import CHECKPOINT_NAME
+from ..train._checkpoint import CHECKPOINT_NAME, atomic_write, atomic_write_text
 from ..train._driving import save_driving_model, train_driving
 from ..train._driving_models import DRIVING_MODELS, attention_masks, merge_driving, select_heads
 from ..train._loop import parameter_digest
 from ._driving import DrivingEvalResult, closed_loop_driving
 from ._paper import DRIVING_KEYS, DRIVING_PAPER
+from ._reproduce import read_cached_json
 
 __all__ = ["DrivingPlan", "driving_plan", "reproduce_driving"]
 
@@ -96,19 +98,31 @@ def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
     tag = f"noise{noise:g}"
     metrics_path, roll_path = folder / f"eval_{tag}.json", folder / f"rollout_{tag}.npz"
     if metrics_path.is_file() and roll_path.is_file():
-        saved = json.loads(metrics_path.read_text())
-        if saved.get("key") == key:
-            with np.load(roll_path) as z:
-                return saved, dict(z)
+        saved = read_cached_json(metrics_path)
+        if saved is not None and saved.get("key") == key:
+            roll = _read_rollout(roll_path)
+            if roll is not None:
+                return saved, roll
     res: DrivingEvalResult = model_fn()
     saved = {**res.metrics, "key": key}
     roll = {"states": res.states.numpy(), "controls": res.controls.numpy(),
             "obstacle": res.obstacle.numpy()}
     if record and res.frames is not None:
         roll["frames"] = res.frames.numpy()
-    np.savez_compressed(roll_path, **roll)
-    metrics_path.write_text(json.dumps(saved, indent=2) + "\n")
+    atomic_write(roll_path, lambda handle: np.savez_compressed(handle, **roll))
+    atomic_write_text(metrics_path, json.dumps(saved, indent=2) + "\n")
     return saved, roll
+
+
+def _read_rollout(path: Path) -> dict[str, np.ndarray] | None:
+    """The arrays of a cached rollout, or ``None`` (said on stderr) when it is unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return dict(z)
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        _say(f"the cached rollout {path} is unreadable ({type(err).__name__}: "
+             f"{' '.join(str(err).split())[:120]}); computing it again")
+        return None
 
 
 def _fmt(v: float | None, pct: bool = False) -> str:
@@ -217,7 +231,7 @@ def reproduce_driving(
         t1 = time.perf_counter()
         res = train_driving(kind, out=folder, heads=plan.members[kind], data=root,
                             epochs=plan.epochs, batch_size=plan.batch_size, chunk=plan.chunk,
-                            seed=seed, progress=True)
+                            seed=seed, progress=True, overwrite=True)
         trained[kind] = res.model
         timing[kind] = {"train_seconds": res.seconds,
                         "this_session_seconds": time.perf_counter() - t1}
@@ -298,7 +312,7 @@ def reproduce_driving(
                              DRIVING_PAPER["table4"]),
     ])
     print(text)
-    (out / "tables.md").write_text(text + "\n")
+    atomic_write_text(out / "tables.md", text + "\n")
     figures = _figures(out / "figures", root, rollouts, curve, trained)
     summary = {
         "task": "driving", "quick": quick, "plan": asdict(plan), "reductions": notes,
@@ -306,7 +320,7 @@ def reproduce_driving(
         "paper": DRIVING_PAPER, "head_scaling": curve, "timing": timing,
         "figures": figures, "seconds": time.perf_counter() - started,
     }
-    (out / "results.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(summary, indent=2, default=str) + "\n")
     _say(f"wrote {out / 'results.json'}, {out / 'tables.md'} and {len(figures)} figures "
          f"({summary['seconds']:.0f} s)")
     return summary

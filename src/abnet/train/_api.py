@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import pickle
 import random
 import sys
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,8 +23,8 @@ from ..data import (
     split_every,
     split_trajectories,
 )
-from ._checkpoint import CHECKPOINT_NAME, load_checkpoint
-from ._loop import Split, TrainConfig, TrainResult, fit
+from ._checkpoint import CHECKPOINT_NAME, load_checkpoint, run_lock
+from ._loop import FORMAT, Split, TrainConfig, TrainResult, fit
 from ._models import MODELS, Policy, build_policy
 from ._tasks import Task, get_task
 
@@ -66,18 +69,41 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _read_data(path: Path, read: Any) -> Any:
+    """``read(path)``, with the errors of an unreadable file as one ``ValueError`` naming it."""
+    if path.is_dir():
+        raise ValueError(f"data file {path} is a folder")
+    if not path.is_file():
+        raise FileNotFoundError(f"no data file {path}")
+    try:
+        return read(path)
+    except (ValueError, FileNotFoundError):
+        raise
+    except (OSError, EOFError, KeyError, IndexError, TypeError, zipfile.BadZipFile,
+            pickle.UnpicklingError) as err:
+        raise ValueError(f"cannot read the data file {path}: {type(err).__name__}: "
+                         f"{' '.join(str(err).split())}") from err
+    except Exception as err:  # scipy's MatReadError (empty or not a MATLAB file), ...
+        if type(err).__module__.split(".")[0] not in ("scipy", "numpy"):
+            raise
+        raise ValueError(f"cannot read the data file {path}: {type(err).__name__}: "
+                         f"{' '.join(str(err).split())}") from err
+
+
 def load_dataset(path: str | os.PathLike[str], task: Task | str) -> TrajectoryDataset:
     """Read the authors' ``.mat`` file or a dataset saved by ``TrajectoryDataset.save``.
 
     Raises:
-        ValueError: when the file is of another task or of an unknown type.
+        FileNotFoundError: when there is no file at ``path``.
+        ValueError: when the file is of another task, of an unknown type, empty, truncated
+            or otherwise unreadable.
     """
     task = get_task(task) if isinstance(task, str) else task
     path = Path(path)
     if path.suffix == ".mat":
-        return load_mat(path, env=task.name)
+        return _read_data(path, lambda p: load_mat(p, env=task.name))
     if path.suffix == ".npz":
-        data = TrajectoryDataset.load(path)
+        data = _read_data(path, TrajectoryDataset.load)
         if data.env != task.name:
             raise ValueError(f"{path} holds {data.env!r} data, not {task.name!r}")
         return data
@@ -100,8 +126,8 @@ def load_test_set(path: str | os.PathLike[str], task: Task | str) -> TrajectoryD
     else:
         train_path, valid_path = path, path.with_name(path.name.replace("train", "valid"))
     if train_path != valid_path and train_path.is_file() and valid_path.is_file():
-        return merge_every(load_mat(train_path, env=task.name), load_mat(valid_path, env=task.name))
-    return load_mat(path, env=task.name)
+        return merge_every(load_dataset(train_path, task), load_dataset(valid_path, task))
+    return load_dataset(path, task)
 
 
 def generate_data(
@@ -158,10 +184,11 @@ def train(
     seed: int = 0,
     out: str | os.PathLike[str] | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     batch_size: int = 64,
     lr: float = 1e-3,
     options: dict[str, Any] | None = None,
-    generate_trajectories: int = 20,
+    generate_trajectories: int | None = None,
     progress: bool = True,
 ) -> TrainedPolicy:
     """Train a registry model on a task (Appendix B: Adam, lr 1e-3, MSE, batch 64).
@@ -179,26 +206,92 @@ def train(
             else 10% of the trajectories (seeded by ``seed``).
         epochs: epochs (a resumed run continues up to this number).
         seed: seeds the initialisation, the shuffling and the data split.
-        out: checkpoint folder (``checkpoint.pt`` after every epoch).
-        resume: continue the run in ``out``.
+        out: checkpoint folder (``checkpoint.pt`` after every epoch). The run holds it
+            (:func:`abnet.train._checkpoint.run_lock`): a second run into the same folder
+            is refused while this one lives.
+        resume: continue the run in ``out``; it must be the same run (model, data by
+            content, generated trajectories, batch size, lr, seed), else ``ValueError``
+            names what differs. ``epochs`` may grow an unfinished run.
+        overwrite: start afresh in an ``out`` that holds a checkpoint (without it, or
+            ``resume``, such a folder is refused).
         batch_size: mini-batch size.
         lr: Adam learning rate.
         options: model options (see :mod:`abnet.train`).
-        generate_trajectories: trajectories generated when ``data`` is ``None``.
+        generate_trajectories: trajectories generated when ``data`` is ``None`` (default 20;
+            ``None`` also accepts the generated data kept in ``out`` whatever its size).
         progress: progress bar and messages on stderr.
 
     Returns:
         A :class:`TrainedPolicy`.
+
+    Raises:
+        ValueError: for a bad setting, a folder that holds another run (or is in use by a
+            live one), or a resume that would change the run.
     """
     task = get_task(task) if isinstance(task, str) else task
     if model not in MODELS:
         raise ValueError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other: continue the run in out, "
+                         "or replace it")
+    config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                         progress=progress)
     rank0 = int(os.environ.get("RANK", "0")) == 0
-    show = progress and rank0
     out_path = None if out is None else Path(out)
-    if resume and (out_path is None or not (out_path / CHECKPOINT_NAME).is_file()):
-        raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
+    with contextlib.ExitStack() as stack:
+        if out_path is not None and rank0:
+            stack.enter_context(run_lock(out_path))  # also checks that out is a writable folder
+        has_checkpoint = out_path is not None and (out_path / CHECKPOINT_NAME).is_file()
+        if resume and not has_checkpoint:
+            raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
+        if has_checkpoint and not (resume or overwrite):
+            raise ValueError(f"{out} already holds a checkpoint ({CHECKPOINT_NAME}): continue "
+                             "that run with --resume (resume=True), or replace it with "
+                             "--overwrite (overwrite=True)")
+        return _train(
+            task, model, config, heads=heads, data=data, valid=valid, out_path=out_path,
+            resume=resume, overwrite=overwrite, options=options,
+            generate_trajectories=generate_trajectories, show=progress and rank0, rank0=rank0,
+        )
 
+
+def _generated(
+    task: Task, out_path: Path | None, trajectories: int | None, seed: int, resume: bool,
+    show: bool, rank0: bool,
+) -> tuple[TrajectoryDataset, str]:
+    """Expert data for a run without ``data``: the copy kept in ``out`` when it matches."""
+    cached = None if out_path is None else out_path / DATA_NAME
+    if cached is not None and cached.is_file():
+        dataset = load_dataset(cached, task)
+        meta = dataset.metadata
+        wanted = {"n_trajectories": trajectories, "seed": seed}
+        differ = {k: (meta.get(k), v) for k, v in wanted.items()
+                  if v is not None and k in meta and meta.get(k) != v}
+        if not differ:
+            _say(f"using the generated data in {cached}", show)
+            return dataset, str(cached)
+        shown = ", ".join(f"{k} {a} there, {b} asked" for k, (a, b) in differ.items())
+        if resume:
+            raise ValueError(f"cannot resume the run in {out_path}: its generated data "
+                             f"{cached} differ ({shown}); resume with the run's own "
+                             "--trajectories and --seed")
+        _say(f"the generated data in {cached} differ ({shown}): generating them again", show)
+    trajectories = 20 if trajectories is None else trajectories
+    _say(f"no data given: generating {trajectories} expert trajectories (seed {seed})", show)
+    dataset = generate_data(task, n_trajectories=trajectories, seed=seed)
+    if cached is not None and rank0:
+        dataset.save(cached)
+    return dataset, str(cached) if cached is not None else "generated"
+
+
+def _train(
+    task: Task, model: str, config: TrainConfig, *, heads: int | None,
+    data: str | os.PathLike[str] | TrajectoryDataset | None,
+    valid: str | os.PathLike[str] | TrajectoryDataset | None, out_path: Path | None,
+    resume: bool, overwrite: bool, options: dict[str, Any] | None,
+    generate_trajectories: int | None, show: bool, rank0: bool,
+) -> TrainedPolicy:
+    seed = config.seed
     source: str
     if isinstance(data, TrajectoryDataset):
         dataset, source = data, str(data.metadata.get("source", "in-memory dataset"))
@@ -210,17 +303,8 @@ def train(
                 valid = sibling
                 _say(f"validation data: {sibling}", show)
     else:
-        cached = None if out_path is None else out_path / DATA_NAME
-        if cached is not None and cached.is_file():
-            dataset = TrajectoryDataset.load(cached)
-            _say(f"using the generated data in {cached}", show)
-        else:
-            _say(f"no data given: generating {generate_trajectories} expert trajectories "
-                 f"(seed {seed})", show)
-            dataset = generate_data(task, n_trajectories=generate_trajectories, seed=seed)
-            if cached is not None and rank0:
-                dataset.save(cached)
-        source = str(cached) if cached is not None else "generated"
+        dataset, source = _generated(task, out_path, generate_trajectories, seed, resume, show,
+                                     rank0)
     if isinstance(valid, (str, os.PathLike)):
         valid = load_dataset(valid, task)
     train_ds, valid_ds = _splits(dataset, valid, seed)
@@ -244,10 +328,8 @@ def train(
         "seed": seed,
         "label": MODELS[model].label,
     }
-    config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                         progress=progress)
     result = fit(policy, to_split(train_ds, stats), to_split(valid_ds, stats), config=config,
-                 out=out_path, resume=resume, metadata=metadata)
+                 out=out_path, resume=resume, overwrite=overwrite, metadata=metadata)
     policy.eval()
     return TrainedPolicy(policy, task, stats, metadata, result)
 
@@ -255,6 +337,9 @@ def train(
 def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
     """Rebuild a trained model from a checkpoint file or folder written by :func:`train`."""
     state = load_checkpoint(path)
+    if state.get("format") != FORMAT:
+        raise ValueError(f"the checkpoint at {path} is not a robot-task model of train (format "
+                         f"{state.get('format')!r}, expected {FORMAT!r})")
     meta = dict(state.get("metadata", {}))
     if "task" not in meta:
         raise ValueError(f"the checkpoint at {path} has no task metadata (not written by train)")

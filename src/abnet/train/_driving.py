@@ -10,6 +10,7 @@ resumes, and a finished run is returned as it is.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 import time
@@ -19,8 +20,16 @@ from typing import Any
 
 import torch
 
+from .._errors import CheckpointError
 from ..data import DrivingDataset, generate_driving_dataset
-from ._checkpoint import CHECKPOINT_NAME, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from ._checkpoint import (
+    CHECKPOINT_NAME,
+    capture_rng,
+    load_checkpoint,
+    restore_rng,
+    run_lock,
+    save_checkpoint,
+)
 from ._driving_models import DRIVING_MODELS, DrivingModel, DrivingModelConfig, build_driving_model
 
 __all__ = ["DrivingTrainResult", "load_driving_model", "train_driving"]
@@ -101,6 +110,8 @@ def train_driving(
     workers: int = 2,
     options: dict[str, Any] | None = None,
     progress: bool = True,
+    resume: bool | None = None,
+    overwrite: bool = False,
 ) -> DrivingTrainResult:
     """Train one driving model (``abnet train driving --model KIND``).
 
@@ -121,9 +132,18 @@ def train_driving(
         workers: data-generation processes.
         options: :class:`DrivingModelConfig` fields (``dropout``, ``aux``, ...).
         progress: tqdm bars and messages on stderr.
+        resume: ``None`` continues a checkpoint in ``out`` of the same run (model, heads,
+            epochs, batch size, chunk, lr, seed, options and the data by content) and
+            refuses one of another run; ``True`` requires such a checkpoint; ``False``
+            refuses any checkpoint in ``out``.
+        overwrite: replace the checkpoint that ``resume`` would refuse by a fresh run.
 
     Returns:
         A :class:`DrivingTrainResult`.
+
+    Raises:
+        ValueError: for a bad setting, a checkpoint of another run in ``out`` (without
+            ``overwrite``), or an ``out`` in use by another live run.
     """
     if model not in DRIVING_MODELS or not DRIVING_MODELS[model][2]:
         trainable = [k for k, v in DRIVING_MODELS.items() if v[2]]
@@ -132,8 +152,68 @@ def train_driving(
     for name, value in (("epochs", epochs), ("batch_size", batch_size), ("chunk", chunk)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other: continue the run in out, "
+                         "or replace it")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):  # one writer per folder; also checks that out is a writable folder
+        return _fit_driving(
+            model, out, heads=heads, data=data, episodes=episodes, steps=steps, epochs=epochs,
+            batch_size=batch_size, chunk=chunk, lr=lr, seed=seed, workers=workers,
+            options=options, progress=progress, resume=resume, overwrite=overwrite,
+        )
+
+
+def _content_digest(dataset: DrivingDataset) -> str:
+    """SHA-256 of the episodes' states, controls and scenarios (what training reads)."""
+    digest = hashlib.sha256()
+
+    def add(value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            digest.update(f"{value.dtype}{tuple(value.shape)}".encode())
+            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+        elif isinstance(value, dict):
+            for key in sorted(value, key=str):
+                digest.update(str(key).encode())
+                add(value[key])
+        elif isinstance(value, (list, tuple)):
+            digest.update(f"{type(value).__name__}{len(value)}".encode())
+            for item in value:
+                add(item)
+        else:
+            digest.update(repr(value).encode())
+
+    add([dataset.episode_ids, dataset.states, dataset.controls,
+         [r.get("scenario") for r in dataset._records]])
+    return digest.hexdigest()
+
+
+def _plan_changes(saved: Any, want: dict[str, Any], legacy_data: str) -> list[str]:
+    """What differs between a checkpoint's plan and this run's (empty: the same run)."""
+    if not isinstance(saved, dict):
+        return ["the checkpoint records no training plan"]
+    saved = dict(saved)
+    if saved.get("data") == legacy_data:  # plans once recorded the data folder as typed
+        saved["data"] = want["data"]
+    changes = []
+    for key in want:
+        if saved.get(key) != want[key]:
+            if key == "data":
+                changes.append(f"the data differ (episode content sha256 "
+                               f"{str(saved.get(key))[:12]} in the checkpoint, {want[key][:12]} "
+                               "in this run)")
+            else:
+                changes.append(f"{key} is {saved.get(key)!r} in the checkpoint, {want[key]!r} "
+                               "in this run")
+    return changes
+
+
+def _fit_driving(
+    model: str, out: Path, *, heads: int | None, data: str | os.PathLike[str] | None,
+    episodes: int, steps: int | None, epochs: int, batch_size: int, chunk: int, lr: float,
+    seed: int, workers: int, options: dict[str, Any] | None, progress: bool,
+    resume: bool | None, overwrite: bool,
+) -> DrivingTrainResult:
     root = Path(data) if data is not None else out.parent / "data"
     if data is None:
         report = generate_driving_dataset(root, episodes=episodes, steps=steps, seed=seed,
@@ -152,11 +232,33 @@ def train_driving(
     seconds = 0.0
     start_epoch = 0
     want = {"model": model, "heads": net.members, "epochs": epochs, "batch_size": batch_size,
-            "chunk": chunk, "lr": lr, "seed": seed, "data": str(root),
+            "chunk": chunk, "lr": lr, "seed": seed, "data": _content_digest(dataset),
             "episodes": len(dataset.episode_ids), "options": dict(options or {})}
-    if ckpt_path.is_file():
-        payload = load_checkpoint(ckpt_path)
-        if payload.get("format") == _FORMAT and payload.get("plan") == want:
+    if resume and not ckpt_path.is_file():
+        raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
+    if ckpt_path.is_file() and resume is False and not overwrite:
+        raise ValueError(f"{out} already holds a checkpoint ({CHECKPOINT_NAME}): continue that "
+                         "run with --resume (resume=True), or replace it with --overwrite "
+                         "(overwrite=True)")
+    if ckpt_path.is_file() and resume is not False:
+        try:
+            payload = load_checkpoint(ckpt_path)
+        except CheckpointError as err:
+            if not overwrite:
+                raise
+            changes = [err.reason]
+        else:
+            if payload.get("format") != _FORMAT:
+                changes = [f"not a driving-model checkpoint (format {payload.get('format')!r})"]
+            else:
+                changes = _plan_changes(payload.get("plan"), want, str(root))
+        if changes and not overwrite:
+            raise ValueError(f"{out} holds a checkpoint of another run (" + "; ".join(changes)
+                             + "): resume with that run's settings, or replace it with "
+                             "--overwrite (overwrite=True)")
+        if changes:
+            _say(f"replacing the checkpoint in {out} (" + "; ".join(changes) + ")", progress)
+        else:
             net.load_state_dict(payload["state_dict"])
             optimizer.load_state_dict(payload["optimizer"])
             restore_rng(payload["rng"], generator)

@@ -199,6 +199,7 @@ def fit(
     config: TrainConfig | None = None,
     out: str | os.PathLike[str] | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     metadata: dict[str, Any] | None = None,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
 ) -> TrainResult:
@@ -216,7 +217,12 @@ def fit(
         out: folder of ``checkpoint.pt``, written atomically after every epoch; ``None``
             keeps nothing on disk.
         resume: continue from the checkpoint in ``out`` (exactly, on CPU). A finished run
-            returns at once.
+            returns at once. The run must be the same: model, training and validation
+            data (compared by content), ``batch_size``, ``lr`` and ``seed``; ``epochs`` may
+            grow an unfinished run (the new total is recorded), never end before the
+            checkpoint. Any other change raises ``ValueError`` naming it.
+        overwrite: replace a checkpoint already in ``out`` by a fresh run (without it, and
+            without ``resume``, a checkpoint in ``out`` raises ``ValueError``).
         metadata: extra JSON-ready entries stored in the checkpoint (task, normalisation
             statistics, data source, ...).
         on_epoch: called with each epoch's record after its checkpoint is written.
@@ -240,10 +246,16 @@ def fit(
     result = TrainResult(world_size=world)
     start_epoch = 0
     target = None if out is None else Path(out) / CHECKPOINT_NAME
+    data_digest = _data_digest(train, valid)
+    if not resume and not overwrite and target is not None and target.is_file():
+        raise ValueError(f"{out} already holds a checkpoint ({target}); continue that run "
+                         "with resume=True (--resume) or replace it with overwrite=True "
+                         "(--overwrite)")
     if resume:
         assert target is not None
         state = load_checkpoint(target)
         _check_compatible(state, policy)
+        _check_same_run(state, config, data_digest, out)
         if state["finalized"] and state["epoch"] < config.epochs:
             raise ValueError(
                 f"the checkpoint in {out} is finished at epoch {state['epoch']}; it cannot be "
@@ -288,6 +300,7 @@ def fit(
                     "finalized": policy.finalized,
                     "finalize_info": result.finalize,
                     "world_size": world,
+                    "data_digest": data_digest,
                     "metadata": dict(metadata or {}),
                 },
                 target,
@@ -395,3 +408,37 @@ def _check_compatible(state: dict[str, Any], policy: Policy) -> None:
     if saved != mine:
         raise ValueError(f"the checkpoint holds model {saved}, but the run builds {mine}; "
                          "resume with the same --model, --heads and options")
+
+
+def _data_digest(train: Split, valid: Split) -> str:
+    """SHA-256 of the training and validation tensors (dtype, shape and bytes)."""
+    digest = hashlib.sha256()
+    for split in (train, valid):
+        for value in (split.x, split.z, split.u):
+            digest.update(f"{value.dtype}{tuple(value.shape)}".encode())
+            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _check_same_run(state: dict[str, Any], config: TrainConfig, data_digest: str,
+                    out: str | os.PathLike[str] | None) -> None:
+    """Refuse to resume a checkpoint with settings that would make it another run."""
+    saved = dict(state.get("train_config", {}))
+    problems = []
+    for key, option in (("batch_size", "--batch-size"), ("lr", "--lr"), ("seed", "--seed")):
+        if key in saved and saved[key] != getattr(config, key):
+            problems.append(f"{key} ({option}) is {saved[key]!r} in the checkpoint, "
+                            f"{getattr(config, key)!r} in this run")
+    if config.epochs < int(state["epoch"]):
+        problems.append(f"epochs (--epochs) {config.epochs} ends before the checkpoint's "
+                        f"epoch {state['epoch']}")
+    previous = state.get("data_digest")
+    if previous is not None and previous != data_digest:
+        source = dict(state.get("metadata", {})).get("data_source", "?")
+        problems.append(f"the training / validation data (--data, --valid) differ from the "
+                        f"checkpoint's (from {source}; content sha256 {previous[:12]} there, "
+                        f"{data_digest[:12]} here)")
+    if problems:
+        raise ValueError(f"cannot resume the run in {out}: " + "; ".join(problems)
+                         + ". Resume with the run's own settings, or start afresh with "
+                         "overwrite=True (--overwrite)")
