@@ -105,17 +105,23 @@ def test_theorem_3_1_fused_control_is_safe(robot_hocbf_bounded, make_states):
     u, info = model(x, z, return_info=True)
     feasible = info.qp.feasible.all(0)
     assert feasible.sum() >= batch // 2
-    head_margin = certify(hocbf, x, info.u_heads, info.lower, info.top)  # (h, B, J)
+    head_margin = certify(hocbf, x, info.u_heads, info.lower, info.top).margin  # (h, B, J)
     assert head_margin.shape == (heads, batch, 1)
     assert head_margin[:, feasible].min() >= -1e-9
     # the constraint is binding for many heads (the test is not vacuous)
     assert (head_margin[:, feasible].abs() < 1e-7).sum() >= 10
-    margin = certify(hocbf, x, u, info.lower, info.fused_top)
+    cert = certify(hocbf, x, u, info.lower, info.fused_top, qp_feasible=feasible)
+    margin = cert.margin
     assert margin.shape == (batch, 1)
     assert margin[feasible].min() >= -1e-9
     # the proof's identity: the fused margin is the w-average of the heads' margins
     torch.testing.assert_close(margin, torch.einsum("h,hbj->bj", info.weights, head_margin))
-    assert info.certified is bool(feasible.all())
+    # the forward pass carries the same certificate; certified needs every sample to hold
+    torch.testing.assert_close(info.certificate.margin, margin, rtol=0, atol=0)
+    assert torch.equal(info.certificate.failed, cert.failed)
+    assert torch.equal(info.certificate.qp_feasible, feasible)
+    assert info.certified is bool(cert.holds.all())
+    assert bool((cert.holds <= feasible).all())  # an infeasible head never holds
 
 
 def test_per_head_lower_branch_is_not_certified(robot_hocbf, make_states):
@@ -160,7 +166,9 @@ def test_relative_degree_one_has_no_lower_branch(integrator_hocbf):
     u, info = model(x, torch.randn(5, 3, dtype=DT), return_info=True)
     assert info.lower is None and info.top.shape == (2, 5, 2)
     assert info.certified is True
-    assert certify(integrator_hocbf, x, u, None, info.fused_top).min() >= -1e-9
+    cert = certify(integrator_hocbf, x, u, None, info.fused_top)
+    assert cert.margin.min() >= -1e-9 and bool(cert.holds.all())
+    torch.testing.assert_close(cert.psi[..., 0], torch.cat([1 - x, 1 + x], -1))
 
 
 def test_gradients_reach_all_parameters(robot_hocbf_bounded, make_states):

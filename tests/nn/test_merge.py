@@ -47,9 +47,10 @@ def test_merge_with_shared_lower_preserves_heads_and_is_safe(pair, robot_hocbf_b
     # Theorem 3.2: the merged control is safe wherever all heads were feasible
     feasible = im.qp.feasible.all(0)
     assert feasible.sum() >= 40
-    margin = certify(robot_hocbf_bounded, x, u, im.lower, im.fused_top)
-    assert margin[feasible].min() >= -1e-9
-    assert im.certified is bool(feasible.all())
+    cert = certify(robot_hocbf_bounded, x, u, im.lower, im.fused_top, qp_feasible=feasible)
+    assert cert.margin[feasible].min() >= -1e-9
+    assert im.certified is bool(cert.holds.all())
+    assert torch.equal(im.certificate.holds, cert.holds)
 
 
 def test_merge_copies_parameters_and_keeps_inputs(pair):
@@ -101,7 +102,7 @@ def test_tie_mean_averages_lower_penalties(pair, make_states):
     torch.testing.assert_close(im.lower, (ia.lower + ib.lower) / 2, rtol=0, atol=1e-15)
     assert not torch.allclose(im.lower, ia.lower)
     feasible = im.qp.feasible.all(0)
-    margin = certify(merged.hocbf, x, u, im.lower, im.fused_top)
+    margin = certify(merged.hocbf, x, u, im.lower, im.fused_top).margin
     assert margin[feasible].min() >= -1e-9
 
 
@@ -181,7 +182,11 @@ def test_tie_lower_per_head_model(robot_hocbf, make_states):
     _, i0 = first(x, z, return_info=True)
     torch.testing.assert_close(i0.lower, ip.lower[0], rtol=0, atol=0)
     torch.testing.assert_close(i0.u_heads[0], ip.u_heads[0], rtol=0, atol=1e-12)
-    assert i0.certified is bool(i0.qp.feasible.all())
+    cert = i0.certificate
+    assert i0.certified is bool(cert.holds.all())
+    # b > 0 at these states: the fused control's certificate fails exactly where psi_1 < 0
+    assert bool((cert.psi[:, 0, 0] > 0).all()) and bool((cert.psi[:, 0, 1] < 0).any())
+    assert torch.equal(cert.holds, i0.qp.feasible.all(0) & (cert.psi[:, 0, 1] >= 0))
     _, i2 = tie_lower(p, 2)(x, z, return_info=True)
     torch.testing.assert_close(i2.lower, ip.lower[2], rtol=0, atol=0)
     _, im = tie_lower(p, "mean")(x, z, return_info=True)

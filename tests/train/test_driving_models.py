@@ -156,13 +156,13 @@ def test_fused_control_satisfies_hocbf_margin(batch):
         out = model(frames.double(), x.double(), scenario)
     info = out.info
     xs = x.double().reshape(B * T, 5)
-    margin = certify(out.hocbf, xs, out.u.reshape(B * T, 2), info.lower, info.fused_top)
+    margin = certify(out.hocbf, xs, out.u.reshape(B * T, 2), info.lower, info.fused_top).margin
     feasible = info.qp.feasible.all(dim=0)
     assert feasible.any()
     assert margin.shape == (B * T, 3)
     assert margin[feasible].min() >= -1e-9
     # Each head's QP solution satisfies its own HOCBF rows as well.
-    head_margin = certify(out.hocbf, xs, info.u_heads, info.lower, info.top)
+    head_margin = certify(out.hocbf, xs, info.u_heads, info.lower, info.top).margin
     assert head_margin[:, feasible].min() >= -1e-9
 
 

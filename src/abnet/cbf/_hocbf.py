@@ -57,12 +57,17 @@ class HOCBFTerms:
         lf: L_f ψ_{m_j-1}(x), shape (..., J).
         lg: L_g ψ_{m_j-1}(x), shape (..., J, q).
         alpha: α_{m_j}(ψ_{m_j-1}(x)), shape (..., J).
+        psi_all: ψ_0(x) = b(x), ψ_1(x), ..., ψ_{M-1}(x) of every constraint, shape (..., J, M)
+            with M = max_j m_j; entries i >= m_j are NaN (constraint j has no such order).
+            Forward invariance (Theorem 3.1) needs every defined entry >= 0 at the initial
+            state. ``None`` when the terms were assembled by hand.
     """
 
     psi: Tensor
     lf: Tensor
     lg: Tensor
     alpha: Tensor
+    psi_all: Tensor | None = None
 
     @property
     def num_constraints(self) -> int:
@@ -102,19 +107,25 @@ def _psi_fn(
     penalties: Tensor | None,
     alphas: Sequence[ClassK],
 ) -> _Fn:
-    """ψ_level as a function of y (..., n) -> (..., Jg) for forward mode (eq. 8).
+    """ψ_level as a function of y (..., n) -> ((..., Jg), (..., Jg, level + 1)) for forward mode.
 
-    ``penalties`` (..., Jg, level) holds p_1..p_level broadcastable against the output of ``b``;
-    ``None`` means p_i α_i dropped, i.e. ψ_level = L_f^level b (used to detect relative degree).
+    The function returns ψ_level and, as an auxiliary output that is not differentiated,
+    ψ_0..ψ_level stacked on a last axis (eq. 8). ``penalties`` (..., Jg, level) holds
+    p_1..p_level broadcastable against the output of ``b``; ``None`` means p_i α_i dropped,
+    i.e. ψ_level = L_f^level b (used to detect relative degree).
     """
-    psi = b
+
+    def psi(y: Tensor) -> tuple[Tensor, Tensor]:
+        val = b(y)
+        return val, val.unsqueeze(-1)
+
     for i in range(level):
 
-        def nxt(y: Tensor, prev: _Fn = psi, i: int = i) -> Tensor:
-            val, dval = jvp(prev, (y,), (system.f(y),))  # ψ̇_i = L_f ψ_i below degree m
-            if penalties is None:
-                return dval
-            return dval + penalties[..., i] * alphas[i](val)
+        def nxt(y: Tensor, prev: Callable = psi, i: int = i) -> tuple[Tensor, Tensor]:
+            # ψ̇_i = L_f ψ_i below degree m
+            val, dval, seen = jvp(prev, (y,), (system.f(y),), has_aux=True)
+            out = dval if penalties is None else dval + penalties[..., i] * alphas[i](val)
+            return out, torch.cat([seen.expand(*out.shape, i + 1), out.unsqueeze(-1)], -1)
 
         psi = nxt
     return psi
@@ -127,15 +138,19 @@ def _lie_forward(
     pen: Tensor | None,
     alphas: Sequence[ClassK],
     level: int,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """ψ_level, L_f ψ_level, L_g ψ_level by nested jvps; one batched jvp along f, g_1..g_q."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """ψ_level, L_f ψ_level, L_g ψ_level, ψ_0..ψ_level by nested jvps.
+
+    One batched jvp along f, g_1..g_q gives the top-order derivatives.
+    """
     p = None if pen is None else pen.unsqueeze(-3)  # extra axis for the q + 1 directions
     psi = _psi_fn(system, _stack(fns), level, p, alphas)
     dirs = torch.cat([system.f(x).unsqueeze(-2), system.g(x).transpose(-1, -2)], dim=-2)
     # the primal must own its memory (forward AD refuses expanded views)
     xs = x.unsqueeze(-2).expand(dirs.shape).contiguous()
-    val, der = jvp(psi, (xs,), (dirs,))
-    return val[..., 0, :], der[..., 0, :], der[..., 1:, :].transpose(-1, -2)
+    val, der, seen = jvp(psi, (xs,), (dirs,), has_aux=True)
+    seen = seen.expand(*val.shape, level + 1)[..., 0, :, :]
+    return val[..., 0, :], der[..., 0, :], der[..., 1:, :].transpose(-1, -2), seen
 
 
 def _grad(out: Tensor, wrt: Tensor, create_graph: bool) -> Tensor:
@@ -153,8 +168,8 @@ def _lie_reverse(
     pen: Tensor | None,
     alphas: Sequence[ClassK],
     level: int,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """ψ_level, L_f ψ_level, L_g ψ_level by nested reverse-mode gradients (create_graph).
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """ψ_level, L_f ψ_level, L_g ψ_level, ψ_0..ψ_level by nested reverse-mode gradients.
 
     Every constraint gets its own copy of the (broadcast) state so that the gradient of the
     summed output is the per-row, per-constraint gradient ∇ψ.
@@ -178,15 +193,18 @@ def _lie_reverse(
             psi = fns[0](xs[..., 0, :]).unsqueeze(-1)
         else:
             psi = torch.stack([fn(xs[..., j, :]) for j, fn in enumerate(fns)], dim=-1)
+        seen = [psi]
         for i in range(level):
             lf = (_grad(psi, xs, create_graph=True) * fx).sum(-1)  # ψ̇_i = L_f ψ_i below m
             psi = lf if pen is None else lf + pen[..., i] * alphas[i](psi)
+            seen.append(psi)
         grad = _grad(psi, xs, create_graph=need_graph)
         lf = (grad * fx).sum(-1)
         lg = (grad.unsqueeze(-2) @ system.g(xs)).squeeze(-2)
+    levels = torch.stack(torch.broadcast_tensors(*seen), dim=-1)
     if not need_graph:
-        return psi.detach(), lf.detach(), lg.detach()
-    return psi, lf, lg
+        return psi.detach(), lf.detach(), lg.detach(), levels.detach()
+    return psi, lf, lg, levels
 
 
 _AUTODIFF = ("reverse", "forward")
@@ -200,8 +218,10 @@ def _lie(
     alphas: Sequence[ClassK],
     level: int,
     autodiff: str,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """ψ_level (..., Jg), L_f ψ_level (..., Jg), L_g ψ_level (..., Jg, q) (eq. 8).
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """ψ_level (..., Jg), L_f ψ_level (..., Jg), L_g ψ_level (..., Jg, q), ψ_0..ψ_level (eq. 8).
+
+    The last output stacks ψ_0 = b, ..., ψ_level on a last axis, (..., Jg, level + 1).
 
     ``pen`` (..., Jg, level) holds p_1..p_level, or None for ψ_level = L_f^level b. Reverse mode
     is faster on CPU for the small systems of the paper; forward mode also runs under
@@ -244,7 +264,7 @@ def _first_control_order(
     eps = torch.finfo(x.dtype).eps
     with torch.no_grad():
         for k in range(max_order):
-            psi, lf, lg = _lie(system, [fn], x, None, (), k, autodiff)
+            psi, lf, lg, _ = _lie(system, [fn], x, None, (), k, autodiff)
             ok = psi.isfinite().all(-1) & lf.isfinite().all(-1) & lg.isfinite().flatten(-2).all(-1)
             if not bool(ok.any()):
                 raise ValueError(
@@ -598,13 +618,16 @@ class HOCBF:
     def _terms(self, x: Tensor, pen: Tensor | None) -> HOCBFTerms:
         """terms() on checked inputs; pen (..., J, M_low) or None."""
         outs = []
+        m_top, nan = self.num_lower + 1, float("nan")
         for m, idx, fns in self._groups:
             p = None
             if m > 1:
                 p = pen[..., list(idx), :] if len(idx) < self.num_constraints else pen
                 p = p[..., : m - 1]
-            psi, lf, lg = _lie(self.system, fns, x, p, self.class_k, m - 1, self.autodiff)
-            outs.append((psi, lf, lg, self.class_k[m - 1](psi)))  # α_m(ψ_{m-1})
+            psi, lf, lg, seen = _lie(self.system, fns, x, p, self.class_k, m - 1, self.autodiff)
+            if m < m_top:  # orders this group does not have
+                seen = torch.cat([seen, seen.new_full((*seen.shape[:-1], m_top - m), nan)], -1)
+            outs.append((psi, lf, lg, self.class_k[m - 1](psi), seen))  # α_m(ψ_{m-1})
         if len(outs) == 1:
             return HOCBFTerms(*outs[0])
         batch = torch.broadcast_shapes(*(o[0].shape[:-1] for o in outs))
@@ -621,7 +644,9 @@ class HOCBF:
             return torch.cat(parts, dim=-1 - len(tail)).index_select(-1 - len(tail), inv)
 
         q = self.system.control_dim
-        return HOCBFTerms(merge(0, ()), merge(1, ()), merge(2, (q,)), merge(3, ()))
+        return HOCBFTerms(
+            merge(0, ()), merge(1, ()), merge(2, (q,)), merge(3, ()), merge(4, (m_top,))
+        )
 
     def rows(self, terms: HOCBFTerms, top: Tensor) -> tuple[Tensor, Tensor]:
         """QP rows A u <= b of the HOCBF constraints and control bounds (solve_qp convention).

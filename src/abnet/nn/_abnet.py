@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from ..qp import QPInfo, solve_qp
+from ._certify import Certificate, _certificate
 from ._stacked import StackedMLP
 
 __all__ = ["ABNet", "ABNetInfo", "BarrierNet"]
@@ -37,10 +38,15 @@ class ABNetInfo:
         weights: ``(h,)`` fusion weights ``w = softmax(theta)`` (eq. 9).
         H: ``(h, B, q, q)`` learned QP cost matrices, or ``None`` for ``H = I``.
         qp: the ``QPInfo`` of the single batched solve, leading shape ``(h, B)``.
-        certified: ``True`` iff Theorem 3.1 applies to this output: the heads share one
-            lower-order branch (so every ``psi_{j, m-1}`` is the same for all heads) and every
-            head's QP was reported feasible by ``solve_qp``. Then ``certify(hocbf, x, u,
-            lower, fused_top)`` is ``>= 0`` up to solver tolerance.
+        certified: ``True`` iff the heads share one lower-order branch (so every
+            ``psi_{j, i}`` is the same for all heads, as Theorem 3.1 needs) and
+            ``certificate.holds`` for every sample: each state is inside the safe set and
+            every intermediate set (all ``psi_{j, i} >= 0``), every head's QP was reported
+            feasible and the fused control's margin is ``>= 0``. It is a check at the
+            batch's states, not a guarantee along a trajectory (README, "Safety contract").
+        certificate: the :class:`Certificate` ``(B,)`` of the fused control (what
+            ``certify(hocbf, x, u, lower, fused_top, qp_feasible=qp.feasible.all(0))``
+            returns), or ``None`` for ``lower="per_head"`` (no common ``psi`` to certify).
     """
 
     u_heads: Tensor
@@ -51,6 +57,7 @@ class ABNetInfo:
     H: Tensor | None
     qp: QPInfo
     certified: bool
+    certificate: Certificate | None = None
 
     @property
     def fused_top(self) -> Tensor:
@@ -356,10 +363,14 @@ class ABNet(nn.Module):
         u = torch.einsum("h,hbq->bq", w, u_heads)  # eq. (9)
         if not return_info:
             return u
-        certified = self.certifiable and bool(torch.all(qp.feasible))
+        certificate = None
+        if self.certifiable:  # the terms of the shared lower branch serve the fused control
+            fused_top = torch.einsum("h,hbj->bj", w, top)
+            certificate = _certificate(hocbf, terms, u, fused_top, qp.feasible.all(0), None)
+        certified = certificate is not None and bool(certificate.holds.all())
         info = ABNetInfo(
             u_heads=u_heads, u_ref=u_ref, top=top, lower=lower, weights=w, H=H, qp=qp,
-            certified=certified,
+            certified=certified, certificate=certificate,
         )
         return u, info
 
