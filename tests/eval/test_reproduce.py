@@ -1,11 +1,13 @@
 import json
 
+import numpy as np
 import pytest
 
 from abnet.envs import Robot2D
 from abnet.eval._paper import PAPER_TABLES, TABLE_ROWS
 from abnet.eval._reproduce import format_table, plan_for, reproduce
 from abnet.experts import generate_dataset
+from abnet.train import load_checkpoint
 
 
 def test_plans():
@@ -27,9 +29,20 @@ def test_reproduce_subset_then_rerun_skips(tmp_path, capsys):
     saved = json.loads((out / "results.json").read_text())
     assert saved["results"]["BNet"]["runs"] == 3
     assert saved["paper"]["BNet"]["safety"] == pytest.approx(5.045)
-    for r in saved["results"].values():
-        assert r["train_seconds"] > 0 and r["eval_seconds"] > 0
-        assert r["safety"] <= r["conservativeness_mean"]
+    for label, r in saved["results"].items():
+        folder = out / "models" / label.lower()
+        # the times are the checkpoint's epoch times and include the simulation's own time
+        history = load_checkpoint(folder / "checkpoint.pt")["history"]
+        assert r["train_seconds"] == pytest.approx(sum(h["seconds"] for h in history))
+        assert r["eval_seconds"] >= r["seconds"] > 0
+        # SAFETY, CONSER. and crash rate recomputed from the saved rollout (steps and sub-steps)
+        roll = np.load(folder / "rollout.npz")
+        run_min = np.minimum(roll["barrier"].min(axis=(0, 2)),
+                             roll["substep_barrier"].min(axis=(0, 2)))
+        assert run_min.shape == (3,)
+        assert r["safety"] == pytest.approx(run_min.min(), rel=1e-12)
+        assert r["conservativeness_mean"] == pytest.approx(run_min.mean(), rel=1e-12)
+        assert r["crash_rate"] == pytest.approx((run_min < 0).mean())
     assert [p["heads"] for p in saved["scalable"]] == [1, 2, 5, 10]
     names = sorted(p.split("/")[-1] for p in saved["figures"])
     assert names == ["barrier.png", "controls.png", "scalable.png", "trajectories.png"]

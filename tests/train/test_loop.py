@@ -100,9 +100,20 @@ def test_abnet_sc_is_tied_and_fused_by_eq10(toy_hocbf, toy_split):
         out = p.act(toy_split.x, toy_split.z)
     per_head = (out.members - toy_split.u).square().mean(dim=(1, 2))
     torch.testing.assert_close(per_head, losses.to(per_head.dtype))
-    # the ABNet output is certified once tied
-    _, info = p.net(toy_split.x, toy_split.z, return_info=True)
-    assert info.certified
+    # the ABNet output is certified once tied; checked by hand for the double integrator
+    # (b = 1 - pos, linear class K): psi_1 = -vel + p_1 b, and the fused control's margin
+    # -u - p_1 vel + p_2 psi_1 with p_2 the fused top penalty
+    with torch.no_grad():
+        u, info = p.net(toy_split.x, toy_split.z, return_info=True)
+    pos, vel = toy_split.x[:, 0].double(), toy_split.x[:, 1].double()
+    p1, p2 = info.lower[:, 0, 0].double(), info.fused_top[:, 0].double()
+    psi1 = -vel + p1 * (1.0 - pos)
+    margin = -u[:, 0].double() - p1 * vel + p2 * psi1
+    tol = 1e-5 * (1.0 + float(margin.abs().max()))
+    heads_ok = (info.u_heads.abs() <= 3.0 + 1e-5).all()  # inside the control box
+    hand = bool((1.0 - pos >= 0).all() & (psi1 >= 0).all() & (margin >= -tol).all() & heads_ok)
+    assert hand and info.certified
+    torch.testing.assert_close(info.certificate.margin[:, 0].double(), margin, rtol=0, atol=tol)
 
 
 def test_member_copies_and_fusions(toy_hocbf, toy_split):
