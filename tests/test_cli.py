@@ -136,3 +136,129 @@ def test_driving_train_eval_via_cli(tmp_path, capsys):
                  "--data", str(data), "--no-progress"]) == 2
     assert main(["eval", "driving", "--checkpoint", str(out), "--test-data", "t.mat"]) == 2
     assert main(["train", "robot2d", "--model", "abnet-att", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_fresh_run_into_a_checkpoint_folder_needs_overwrite(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _train(out) == 0
+    digest = parameter_digest(load_policy(out).policy)
+    capsys.readouterr()
+    assert _train(out, "--seed", "3") == 2
+    err = capsys.readouterr().err
+    assert "already holds a checkpoint" in err and "--resume" in err and "--overwrite" in err
+    assert parameter_digest(load_policy(out).policy) == digest  # not replaced
+    assert _train(out, "--seed", "3", "--overwrite") == 0
+    assert parameter_digest(load_policy(out).policy) != digest
+    assert load_checkpoint(out)["train_config"]["seed"] == 3
+    assert _train(out, "--resume", "--overwrite") == 2
+    assert "exclude each other" in capsys.readouterr().err
+
+
+def test_resume_refuses_other_data_lr_seed_batch_size(tmp_path, capsys):
+    from abnet.envs import Robot2D
+    from abnet.experts import generate_dataset
+
+    data, other = tmp_path / "a.npz", tmp_path / "b.npz"
+    generate_dataset(Robot2D(), n_trajectories=3, steps=20, seed=0).save(data)
+    generate_dataset(Robot2D(), n_trajectories=3, steps=20, seed=1).save(other)
+    out = tmp_path / "run"
+    base = ["train", "robot2d", "--model", "e2e", "--out", str(out), "--no-progress"]
+    assert main([*base, "--data", str(data), "--epochs", "1", "--lr", "0.002"]) == 0
+    before = load_checkpoint(out)
+    capsys.readouterr()
+    cases = [
+        (["--data", str(other)], "training / validation data (--data, --valid) differ"),
+        (["--data", str(data), "--lr", "0.01"], "lr (--lr) is 0.002 in the checkpoint, 0.01"),
+        (["--data", str(data), "--seed", "5"], "seed (--seed) is 0 in the checkpoint, 5 in"),
+        (["--data", str(data), "--batch-size", "7"], "batch_size (--batch-size) is 64 in the"),
+    ]
+    for extra, message in cases:
+        assert main([*base, "--resume", *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and "--overwrite" in err and err.count("\n") == 1, err
+    after = load_checkpoint(out)
+    assert after["metadata"]["data_source"] == str(data) == before["metadata"]["data_source"]
+    assert after["train_config"] == before["train_config"]
+    # options not given again keep the run's own: --lr 0.002 here; more epochs continue it
+    assert main([*base, "--resume", "--data", str(data), "--epochs", "2"]) == 2  # finished
+    assert "finished at epoch 1" in capsys.readouterr().err
+    assert main([*base, "--resume", "--data", str(data)]) == 0
+
+
+def _wait_for(predicate, seconds=120.0):
+    import time
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_two_trains_into_one_out_and_the_lock_of_a_killed_run(tmp_path, capsys):
+    import signal
+
+    out = tmp_path / "run"
+    lock = out / ".abnet.lock"
+    cmd = [sys.executable, "-m", "abnet", "train", "robot2d", "--model", "e2e",
+           "--trajectories", "2", "--epochs", "100000", "--out", str(out), "--no-progress"]
+    first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        assert _wait_for(lambda: lock.is_file() and b"pid" in lock.read_bytes()), \
+            "the first run never took the folder"
+        assert first.poll() is None
+        assert _train(out, "--overwrite") == 2  # the second writer is refused
+        err = capsys.readouterr().err
+        assert f"is in use by another abnet run (pid {first.pid}" in err
+        assert err.count("\n") == 1
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=60)
+        first.stderr.close()
+    assert lock.is_file()  # a killed run leaves its lock file ...
+    (out / ".checkpoint.pt.killed_1.tmp").write_bytes(b"partial")  # ... and maybe a temp file
+    assert _train(out, "--overwrite") == 0  # ... which blocks nobody
+    assert not lock.exists() and not (out / ".checkpoint.pt.killed_1.tmp").exists()
+    for name in ("checkpoint.pt", "train_summary.json", "data.npz"):
+        assert oct(os.stat(out / name).st_mode & 0o777) == oct(0o666 & ~_umask()), name
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').close()",))
+
+
+def test_malicious_checkpoint_never_runs_through_the_cli(tmp_path, capsys):
+    marker = tmp_path / "ran"
+    out = tmp_path / "run"
+    assert _train(out) == 0
+    state = load_checkpoint(out)
+    state["metadata"] = {**state["metadata"], "note": _RunsCode(marker)}
+    torch.save(state, out / "checkpoint.pt")
+    torch.load(out / "checkpoint.pt", weights_only=False)
+    assert marker.is_file()  # the file is live
+    marker.unlink()
+    capsys.readouterr()
+    calls = [
+        ["eval", "robot2d", "--checkpoint", str(out), "--runs", "1", "--steps", "2"],
+        ["eval", "driving", "--checkpoint", str(out), "--runs", "1", "--steps", "2"],
+        ["train", "robot2d", "--model", "abnet", "--heads", "2", "--epochs", "1",
+         "--trajectories", "2", "--out", str(out), "--no-progress", "--resume"],
+    ]
+    for argv in calls:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "was not loaded (unpickling it could run code)" in err and str(out) in err
+        assert err.count("\n") == 1
+    assert not marker.exists()

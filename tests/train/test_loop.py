@@ -161,3 +161,174 @@ def test_registry_errors(toy_hocbf):
         TrainConfig(epochs=-1)
     with pytest.raises(ValueError, match="x, z and u must have the same number of rows"):
         Split(torch.zeros(3, 2), torch.zeros(3, 2), torch.zeros(2, 1))
+
+
+# --------------------------------------------------------- checkpoints: safe loading, resume
+
+
+class _RunsCode:
+    """Unpickling this object creates ``marker``: a stand-in for a malicious payload."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').close()",))
+
+
+def _malicious_checkpoint(path, marker, **fields):
+    """A checkpoint file that runs code when loaded with ``weights_only=False``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({**fields, "payload": _RunsCode(marker)}, path)
+    return path
+
+
+def test_malicious_checkpoint_is_refused_not_run(tmp_path, toy_hocbf, toy_split):
+    from abnet import _errors
+    from abnet.train import load_policy
+    from abnet.train._driving import load_driving_model
+    from abnet.train._loop import FORMAT
+
+    marker = tmp_path / "ran"
+    probe = _malicious_checkpoint(tmp_path / "probe.pt", marker)
+    torch.load(probe, weights_only=False)  # the file is live: a plain load runs its payload
+    assert marker.is_file()
+    marker.unlink()
+
+    run = tmp_path / "run"
+    _malicious_checkpoint(run / "checkpoint.pt", marker, format=FORMAT, epoch=1)
+    for load in (load_checkpoint, load_policy, load_driving_model):
+        with pytest.raises(_errors.CheckpointError, match=r"exec.*was not loaded"):
+            load(run)
+    with pytest.raises(ValueError, match="was not loaded"):
+        fit(_build(toy_hocbf, "e2e", 0), toy_split, config=_cfg(2), out=run, resume=True)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint\n", bytes(range(256)) * 4, "half"])
+def test_unreadable_checkpoints_name_the_file(tmp_path, content):
+    from abnet import _errors
+
+    path = tmp_path / "checkpoint.pt"
+    if content == "half":
+        save_checkpoint({"w": torch.zeros(1000)}, path)
+        content = path.read_bytes()[:700]
+    path.write_bytes(content)
+    with pytest.raises(_errors.CheckpointError, match=f"cannot load the checkpoint {path}: it"):
+        load_checkpoint(tmp_path)
+
+
+def test_checkpoints_hold_plain_data_and_old_numpy_rng_states_load(tmp_path):
+    import random
+
+    import numpy as np
+
+    from abnet.train._checkpoint import capture_rng, restore_rng
+
+    np.random.seed(7)
+    random.seed(7)
+    state = capture_rng(torch.Generator().manual_seed(3))
+    save_checkpoint({"rng": state}, tmp_path)
+    expected = (np.random.rand(), random.random())
+    restore_rng(load_checkpoint(tmp_path)["rng"])
+    assert (np.random.rand(), random.random()) == expected
+    # checkpoints written before kept NumPy's state as (name, uint32 array, ...): still read
+    old = dict(state, numpy=np.random.get_state())
+    after = np.random.rand()
+    torch.save({"rng": old}, tmp_path / "old.pt")
+    np.random.seed(0)
+    restore_rng(load_checkpoint(tmp_path / "old.pt")["rng"])
+    assert np.random.rand() == after
+    with pytest.raises(TypeError, match="cannot be stored as a checkpoint: it holds an object"):
+        save_checkpoint({"a": np.zeros(3)}, tmp_path / "bad.pt")
+    assert not (tmp_path / "bad.pt").exists()
+
+
+def test_checkpoint_files_get_the_usual_mode_and_temp_files_are_cleaned(tmp_path):
+    from abnet.train._checkpoint import atomic_write_text, run_lock
+
+    old = os.umask(0o022)
+    try:
+        path = save_checkpoint({"a": 1}, tmp_path)
+        text = atomic_write_text(tmp_path / "eval.json", "{}\n")
+        os.umask(0o077)
+        private = atomic_write_text(tmp_path / "private.json", "{}\n")
+    finally:
+        os.umask(old)
+    assert oct(os.stat(path).st_mode & 0o777) == "0o644"
+    assert oct(os.stat(text).st_mode & 0o777) == "0o644"
+    assert oct(os.stat(private).st_mode & 0o777) == "0o600"  # the umask is respected
+    left = [tmp_path / ".checkpoint.pt.ab12cd_9.tmp", tmp_path / ".eval.json.zz99zz99.tmp"]
+    for f in left:  # what a run killed mid-write leaves
+        f.write_bytes(b"partial")
+    (tmp_path / "notes.tmp").write_text("user file")
+    with run_lock(tmp_path):
+        pass
+    assert sorted(os.listdir(tmp_path)) == ["checkpoint.pt", "eval.json", "notes.tmp",
+                                            "private.json"]
+
+
+def test_fresh_fit_into_a_checkpoint_folder_needs_overwrite(tmp_path, toy_hocbf, toy_split):
+    first = _build(toy_hocbf, "e2e", 0)
+    fit(first, toy_split, config=_cfg(1), out=tmp_path)
+    digest = parameter_digest(first)
+    with pytest.raises(ValueError, match=r"already holds a checkpoint .*resume=True .*"
+                                         r"overwrite=True"):
+        fit(_build(toy_hocbf, "e2e", 1), toy_split, config=_cfg(1, seed=1), out=tmp_path)
+    assert parameter_digest(_restored(tmp_path, toy_hocbf)) == digest  # untouched
+    other = _build(toy_hocbf, "e2e", 1)
+    fit(other, toy_split, config=_cfg(1, seed=1), out=tmp_path, overwrite=True)
+    assert parameter_digest(_restored(tmp_path, toy_hocbf)) == parameter_digest(other) != digest
+
+
+def _restored(folder, hocbf):
+    policy = _build(hocbf, "e2e", 0)
+    policy.load_state_dict(load_checkpoint(folder)["model_state"])
+    return policy
+
+
+def _killed_after_first_epoch(tmp_path, toy_hocbf, toy_split, epochs=2):
+    def kill(record):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(_build(toy_hocbf, "e2e", 0), toy_split, config=_cfg(epochs), out=tmp_path,
+            on_epoch=kill)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"lr": 1e-2}, r"lr \(--lr\) is 0.001 in the checkpoint, 0.01 in this run"),
+        ({"batch_size": 8}, r"batch_size \(--batch-size\) is 16 in the checkpoint, 8 in this"),
+        ({"seed": 4}, r"seed \(--seed\) is 0 in the checkpoint, 4 in this run"),
+        ({"epochs": 0}, r"epochs \(--epochs\) 0 ends before the checkpoint's epoch 1"),
+        ({"data": True}, r"training / validation data \(--data, --valid\) differ"),
+    ],
+)
+def test_resume_refuses_a_changed_run(tmp_path, toy_hocbf, toy_split, change, message):
+    _killed_after_first_epoch(tmp_path, toy_hocbf, toy_split)
+    before = load_checkpoint(tmp_path)
+    settings = {"epochs": 2, "batch_size": 16, "seed": 0, "lr": 1e-3, "progress": False}
+    data = toy_split
+    if change.pop("data", False):
+        data = toy_split.take(torch.arange(len(toy_split) - 1))  # one sample less
+    settings.update(change)
+    with pytest.raises(ValueError, match=message):
+        fit(_build(toy_hocbf, "e2e", 0), data, config=TrainConfig(**settings), out=tmp_path,
+            resume=True)
+    after = load_checkpoint(tmp_path)
+    assert after["epoch"] == before["epoch"] == 1
+    assert all(torch.equal(after["model_state"][k], v) for k, v in before["model_state"].items())
+
+
+def test_resume_may_grow_epochs_and_records_them(tmp_path, toy_hocbf, toy_split):
+    straight = _build(toy_hocbf, "e2e", 0)
+    ref = fit(straight, toy_split, config=_cfg(3))
+    _killed_after_first_epoch(tmp_path, toy_hocbf, toy_split, epochs=2)
+    again = _build(toy_hocbf, "e2e", 9)
+    res = fit(again, toy_split, config=_cfg(3), out=tmp_path, resume=True)
+    assert parameter_digest(again) == parameter_digest(straight)
+    assert [h["train_loss"] for h in res.history] == [h["train_loss"] for h in ref.history]
+    state = load_checkpoint(tmp_path)
+    assert state["train_config"]["epochs"] == 3 and state["epoch"] == 3

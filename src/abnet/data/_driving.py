@@ -104,6 +104,9 @@ def _run_episode(job: tuple[str, int, int, int]) -> int:
     target = episode_path(root, index)
     fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=root)
     try:
+        mask = os.umask(0o022)  # mkstemp makes 0o600 files: give the usual mode
+        os.umask(mask)
+        os.fchmod(fd, 0o666 & ~mask)
         with os.fdopen(fd, "wb") as fh:
             torch.save(record, fh)
         os.replace(tmp, target)  # atomic: the episode file is either absent or complete
