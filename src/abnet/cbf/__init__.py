@@ -3,6 +3,8 @@
 from ._class_k import CUBIC as CUBIC
 from ._class_k import LINEAR as LINEAR
 from ._class_k import ClassK as ClassK
+from ._feasibility import FeasibilityInfo as FeasibilityInfo
+from ._feasibility import check_feasibility as check_feasibility
 from ._hocbf import HOCBF as HOCBF
 from ._hocbf import HOCBFTerms as HOCBFTerms
 from ._hocbf import detect_relative_degree as detect_relative_degree
