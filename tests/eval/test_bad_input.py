@@ -116,3 +116,45 @@ def test_cli_eval_refuses_non_finite_noise(tmp_path, capsys, noise):
     err = capsys.readouterr().err
     assert code == 2
     assert "level must be a non-negative number and finite" in err and err.count("\n") == 1
+
+
+def test_the_model_never_sees_a_diverged_state(robot):
+    env, data, test = robot
+
+    class Strict(torch.nn.Module):
+        """Outputs NaN for run 0 from step 2 on; refuses non-finite states like a QP layer."""
+
+        input_copies = 1
+
+        def __init__(self):
+            super().__init__()
+            self.dummy = torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
+            self.t = 0
+
+        def forward(self, x, z):
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError("x must be finite")
+            u = torch.zeros(x.shape[0], 2, dtype=x.dtype)
+            if self.t >= 2:
+                u[0] = math.nan
+            self.t += 1
+            return u
+
+    res = evaluate(Strict(), env, test, data.input_stats(), runs=3, steps=6,
+                   noise=InputNoise(0.0))
+    assert res.metrics.diverged_rate == pytest.approx(1 / 3)
+    assert bool(torch.isnan(res.states[-1, 0]).all())  # the simulation itself went on
+
+
+def test_driving_nan_weights_are_diverged_crashes_not_passes():
+    from abnet.eval._driving import closed_loop_driving
+    from abnet.train._driving_models import build_driving_model
+
+    torch.manual_seed(0)
+    model = build_driving_model("v-e2e")
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(math.nan)
+    m = closed_loop_driving(model, runs=2, steps=3).metrics
+    assert m["diverged_rate"] == 1.0 and m["crash_rate"] == 1.0 and m["pass_rate"] == 0.0
+    assert m["safety"] == -math.inf and m["safety_at_steps"] == -math.inf

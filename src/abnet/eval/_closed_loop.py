@@ -106,7 +106,8 @@ def evaluate(
 
     Returns:
         A :class:`ClosedLoopResult`. A run whose state, control or ``b`` becomes non-finite
-        (e.g. a model that outputs NaN) keeps being simulated with NaN values; the metrics
+        (e.g. a model that outputs NaN) keeps being simulated with those values (the model
+        sees its last finite state, so that one such run cannot stop the batch); the metrics
         count it as diverged and crashed (see :func:`closed_loop_metrics`).
     """
     noise = InputNoise() if noise is None else noise
@@ -128,17 +129,18 @@ def evaluate(
     x0 = test.x0.to(env.dtype).expand(runs, -1).clone()
     goal = test.goal.to(env.dtype).expand(runs, -1)
 
+    seen = [x0]  # what the model sees: a diverged run's last finite state
+
     def control(x: Tensor, t: int) -> Tensor:
-        obs = env.observation(x, goal)
-        z = noise.apply(obs, mean, std, copies, generator).to(dtype=dtype, device=device)
+        x = torch.where(torch.isfinite(x).all(dim=-1, keepdim=True), x, seen[0])
+        seen[0] = x
+        z = noise.apply(env.observation(x, goal), mean, std, copies, generator)
+        z = z.to(dtype=dtype, device=device)
         if noise.level != 0 and not bool(torch.isfinite(z).all()):
-            clean = torch.isfinite(obs).all(dim=-1).to(device)  # runs that have not diverged
-            if not bool(torch.isfinite(z[:, clean]).all()):
-                raise ValueError(
-                    f"noise level {noise.level!r} makes the model input non-finite in "
-                    f"{dtype} at step {t} although the observation is finite; use a smaller "
-                    "noise level"
-                )
+            raise ValueError(
+                f"noise level {noise.level!r} makes the model input non-finite in {dtype} at "
+                f"step {t} although the observation is finite; use a smaller noise level"
+            )
         with torch.no_grad():
             u = policy(x.to(dtype=dtype, device=device), z)
         return u.to(env.dtype)

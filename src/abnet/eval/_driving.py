@@ -111,7 +111,9 @@ def closed_loop_driving(
         progress: tqdm bar.
 
     Returns:
-        A :class:`DrivingEvalResult`.
+        A :class:`DrivingEvalResult`. A run whose state, control or barrier becomes
+        non-finite is simulated on with those values (camera and model see its last finite
+        state) and counted as diverged: a crash, never a pass.
     """
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ValueError(f"runs must be a positive int, got {runs!r}")
@@ -130,14 +132,16 @@ def closed_loop_driving(
         from tqdm import tqdm
 
         loop = tqdm(loop, desc=f"closed loop {model.kind}", leave=False)
+    seen = x  # what camera and model see: a diverged run's last finite state
     with torch.no_grad():
         for _ in loop:
-            frames = env.render(x)  # (N, 3, H, W)
+            seen = torch.where(torch.isfinite(x).all(dim=-1, keepdim=True), x, seen)
+            frames = env.render(seen)  # (N, 3, H, W)
             if record_frames:
                 frames_rec.append(frames[0])
             copies = image_noise(frames, noise, model.input_copies, generator,
                                  shared=shared_noise)
-            out = model(copies.unsqueeze(2), x.unsqueeze(1), scenario, state)
+            out = model(copies.unsqueeze(2), seen.unsqueeze(1), scenario, state)
             state = out.state
             u = out.u[:, 0]
             x, info = env.step(x, u)
