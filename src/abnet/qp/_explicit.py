@@ -28,6 +28,9 @@ from ._linalg import dot, solve_leading
 
 # Relative KKT tolerance for accepting a candidate (primal and dual feasibility).
 KKT_TOL = {torch.float32: 1e-4, torch.float64: 1e-9}
+# Relative tolerance of A u <= b at the (refined) solution of the selected set: tighter than
+# KKT_TOL, which must absorb the unrefined round-off of ill-conditioned candidates.
+PRIMAL_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
 # A candidate set is rejected when the Hadamard ratio det(M_S) / prod(diag(M_S)) of its reduced
 # KKT matrix M_S = A_S H⁻¹ A_Sᵀ falls below this (parallel, duplicate or dependent rows).
 # For two rows the ratio is sin² of their angle in the H⁻¹ metric.
@@ -227,16 +230,19 @@ def _solve_sets(
     return lam, ratio, r_s
 
 
-def _primal_ok(A: torch.Tensor, b: torch.Tensor, u: torch.Tensor, u0: torch.Tensor) -> torch.Tensor:
-    """``(N,)``: ``(Au - b)_j <= tol (|b_j| + |a_j| (|u| + |u0|))`` for all rows (batch last).
+def _primal_ok(
+    A: torch.Tensor, b: torch.Tensor, u: torch.Tensor, u0: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Primal feasibility of ``u`` and its number of binding rows, ``(N,)`` each (batch last).
 
-    The scale is that of the rounding errors of row ``j`` alone; ``|u0|`` (``u`` is computed
-    from ``u0``) keeps it from vanishing when ``b ≈ 0`` and ``u ≈ 0``.
+    Row ``j`` holds when ``(Au - b)_j <= tol (|b_j| + |a_j| (|u| + |u0|))``: the scale of the
+    rounding errors of row ``j`` alone (``u`` is computed from ``u0``, whose norm keeps the scale
+    from vanishing when ``b ≈ 0`` and ``u ≈ 0``). It binds when ``|(Au - b)_j|`` is below that.
     """
     slack = dot(A, u, 1).sub_(b)
     size = dot(u, u, 0).sqrt_().add_(dot(u0, u0, 0).sqrt_())
-    scale = dot(A, A, 1).sqrt_().mul_(size).add_(b.abs())
-    return (slack <= scale.mul_(KKT_TOL[u.dtype])).all(0)
+    scale = dot(A, A, 1).sqrt_().mul_(size).add_(b.abs()).mul_(PRIMAL_TOL[u.dtype])
+    return (slack <= scale).all(0), (slack >= scale.neg_()).sum(0)
 
 
 class ExplicitQP(torch.autograd.Function):
@@ -283,7 +289,7 @@ class ExplicitQP(torch.autograd.Function):
             A_s, G_s = A_t * w[:, None], AH * w[:, None]
             u = u0 - G_s[0] * lam
             # Infeasible only when a = 0 and b < 0; the tolerance test below decides.
-            found = _primal_ok(A_t, b_t, u, u0)
+            found, _ = _primal_ok(A_t, b_t, u, u0)
             idx = torch.zeros_like(b_t, dtype=torch.long)
         else:
             choice, found = select_active_set(A_t, AH, F_t, u0, b_t, q, check_primal)
@@ -308,7 +314,13 @@ class ExplicitQP(torch.autograd.Function):
             u = u.sub_(dot(G_s, step[:, None], 0))
             lam = lam.add_(step)
             # (the KKT selection's tolerances grow with |λ|: its u is checked too)
-            found = _primal_ok(A_t, b_t, u, u0) & found
+            ok, binding = _primal_ok(A_t, b_t, u, u0)
+            found = ok & found
+            if not check_primal:
+                # A binding row outside the set: a near-tie that the dual scores may have
+                # resolved wrongly (e.g. the optimal set was rejected as nearly dependent);
+                # the KKT selection decides those.
+                found = found & (binding <= w.sum(0))
         ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
         ctx.m = m
         ctx.mark_non_differentiable(found)

@@ -202,7 +202,13 @@ def _solve_general(prob: Problem) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     if Q is None:
         eye = torch.eye(prob.q, dtype=prob.F.dtype, device=prob.F.device)
         Q = eye.expand(prob.F.shape[0], prob.q, prob.q)
-    u, iterations, found = solve_interior(Q, prob.F, prob.A, prob.b)
+    # Unit rows (same solution): the interior point's residuals and steps are not invariant
+    # to row scaling, and rows of very different norms stall it.
+    with torch.no_grad():
+        size = norm(prob.A)
+        size = torch.where(size > 0, size, 1)
+    A, b = prob.A / size[..., None], prob.b / size
+    u, iterations, found = solve_interior(Q, prob.F, A, b)
     return u, iterations, found & _primal_ok(prob, u.detach())
 
 
