@@ -179,9 +179,13 @@ def _validate(policy: Policy, data: Split, chunk: int) -> float:
 
 
 def _finite_parameters(module: nn.Module) -> bool:
-    """Whether every parameter of ``module`` is finite (one device synchronisation)."""
-    flags = [torch.isfinite(p.detach()).all() for p in module.parameters()]
-    return bool(torch.stack(flags).all()) if flags else True
+    """Whether every parameter of ``module`` is finite (one device synchronisation).
+
+    A NaN or an infinity makes its tensor's sum non-finite (``inf - inf`` is NaN), and
+    summing costs far less than an elementwise ``isfinite`` per tensor.
+    """
+    sums = [p.detach().sum().double() for p in module.parameters()]
+    return bool(torch.isfinite(torch.stack(sums).sum())) if sums else True
 
 
 def _log(message: str, show: bool) -> None:
