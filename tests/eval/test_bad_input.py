@@ -3,6 +3,7 @@
 Every case is a clear error or a correct, flagged result: NaN is never scored as safe.
 """
 
+import json
 import math
 
 import pytest
@@ -105,17 +106,27 @@ def test_cli_infinite_learning_rate_is_one_error_line(tmp_path, capsys):
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
-@pytest.mark.parametrize("noise", ["nan", "inf", "-0.5"])
-def test_cli_eval_refuses_non_finite_noise(tmp_path, capsys, noise):
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
     assert main(["train", "robot2d", "--model", "e2e", "--epochs", "1", "--trajectories", "2",
                  "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+@pytest.mark.parametrize(("noise", "message"), [
+    ("nan", "level must be a non-negative number and finite"),
+    ("inf", "level must be a non-negative number and finite"),
+    ("-0.5", "level must be a non-negative number and finite"),
+    ("1e300", "noise level 1e+300 makes the model input non-finite in torch.float32"),
+])
+def test_cli_eval_refuses_bad_noise(checkpoint, capsys, noise, message):
     capsys.readouterr()
-    code = main(["eval", "robot2d", "--checkpoint", str(out), "--runs", "2", "--steps", "3",
-                 f"--noise={noise}"])
+    code = main(["eval", "robot2d", "--checkpoint", str(checkpoint), "--runs", "2", "--steps",
+                 "3", f"--noise={noise}"])
     err = capsys.readouterr().err
     assert code == 2
-    assert "level must be a non-negative number and finite" in err and err.count("\n") == 1
+    assert message in err and err.count("\n") == 1
 
 
 def test_the_model_never_sees_a_diverged_state(robot):
@@ -158,3 +169,25 @@ def test_driving_nan_weights_are_diverged_crashes_not_passes():
     m = closed_loop_driving(model, runs=2, steps=3).metrics
     assert m["diverged_rate"] == 1.0 and m["crash_rate"] == 1.0 and m["pass_rate"] == 0.0
     assert m["safety"] == -math.inf and m["safety_at_steps"] == -math.inf
+
+
+def test_cli_eval_of_nan_weights_reports_diverged_crashes(checkpoint, tmp_path, capsys):
+    from abnet.train import load_checkpoint, save_checkpoint
+
+    state = load_checkpoint(checkpoint)
+    for value in state["model_state"].values():
+        if value.is_floating_point():
+            value.fill_(math.nan)
+    bad = tmp_path / "nan"
+    bad.mkdir()
+    save_checkpoint(state, bad / "checkpoint.pt")
+    js = tmp_path / "nan.json"
+    capsys.readouterr()
+    assert main(["eval", "robot2d", "--checkpoint", str(bad), "--test-data",
+                 str(checkpoint / "data.npz"), "--runs", "2", "--steps", "3", "--json",
+                 str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "SAFETY -inf" in out and "crash 100%" in out and "diverged 100%" in out
+    report = json.loads(js.read_text())
+    assert report["diverged_rate"] == 1.0 and report["crash_rate"] == 1.0
+    assert report["safety"] == -math.inf
