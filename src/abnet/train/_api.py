@@ -77,8 +77,13 @@ def _read_data(path: Path, read: Any) -> Any:
         raise FileNotFoundError(f"no data file {path}")
     try:
         return read(path)
-    except (ValueError, FileNotFoundError):
+    except FileNotFoundError:
         raise
+    except ValueError as err:
+        if str(path) in str(err):  # the readers' own messages name the file
+            raise
+        raise ValueError(f"cannot read the data file {path}: {' '.join(str(err).split())}") \
+            from err
     except (OSError, EOFError, KeyError, IndexError, TypeError, zipfile.BadZipFile,
             pickle.UnpicklingError) as err:
         raise ValueError(f"cannot read the data file {path}: {type(err).__name__}: "

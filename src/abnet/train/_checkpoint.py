@@ -19,6 +19,7 @@ import re
 import socket
 import tempfile
 import time
+import warnings
 import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -170,7 +171,9 @@ def _legacy_numpy() -> list[Any]:
 
 def _read(file: str | os.PathLike[str], shown: object) -> dict[str, Any]:
     try:
-        with torch.serialization.safe_globals(_legacy_numpy()):
+        with torch.serialization.safe_globals(_legacy_numpy()), warnings.catch_warnings():
+            # a plain pickle file warns about its protocol before it is refused
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
             payload = torch.load(file, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         text = str(err)

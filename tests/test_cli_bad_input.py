@@ -1,0 +1,240 @@
+"""Bad input to the ``abnet`` command: every case is one ``error:`` line on stderr, exit 2.
+
+Each case names what it feeds the CLI and a fragment the message must hold (the file or
+option at fault). Nothing here trains for more than one epoch on a few samples.
+"""
+
+import errno
+import pathlib
+import pickle
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from abnet.cli import main
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """Three short robot2d expert trajectories saved as .npz."""
+    from abnet.envs import Robot2D
+    from abnet.experts import generate_dataset
+
+    path = tmp_path_factory.mktemp("data") / "tiny.npz"
+    generate_dataset(Robot2D(), n_trajectories=3, steps=20, seed=0).save(path)
+    return path
+
+
+def _one_line_error(capsys, argv, *fragments):
+    """Run the CLI; check exit status 2 and a single ``error:`` line holding ``fragments``."""
+    status = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert status == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: ") and "Traceback" not in err
+    for fragment in fragments:
+        assert str(fragment) in lines[0], (fragment, lines[0])
+    return lines[0]
+
+
+def _train(out, *extra):
+    return ["train", "robot2d", "--model", "e2e", "--epochs", "1", "--out", out,
+            "--no-progress", *extra]
+
+
+def _eval(checkpoint, *extra):
+    return ["eval", "robot2d", "--checkpoint", checkpoint, "--runs", "1", "--steps", "2",
+            *extra]
+
+
+# ------------------------------------------------------------------- unreadable data files
+
+def _half_npz(path, tiny_data):
+    path.write_bytes(tiny_data.read_bytes()[:300])
+
+
+DATA_FILES = {
+    "empty .mat (MatReadError)": ("d.mat", lambda p, _: p.write_bytes(b"")),
+    "text named .mat": ("d.mat", lambda p, _: p.write_text("x,y\n1,2\n" * 40)),
+    "text named .npz": ("d.npz", lambda p, _: p.write_text("hello\n")),
+    "truncated .npz (BadZipFile)": ("d.npz", _half_npz),
+    "empty .npz (EOFError)": ("d.npz", lambda p, _: p.write_bytes(b"")),
+    "pickle named .npz": ("d.npz", lambda p, _: p.write_bytes(pickle.dumps({"a": 1}))),
+}
+
+
+@pytest.mark.parametrize("case", list(DATA_FILES))
+def test_unreadable_data_file(tmp_path, capsys, tiny_data, case):
+    name, write = DATA_FILES[case]
+    path = tmp_path / name
+    write(path, tiny_data)
+    _one_line_error(capsys, _train(tmp_path / "out", "--data", path), path)
+
+
+def test_unreadable_test_data(tmp_path, capsys):
+    path = tmp_path / "test.mat"
+    path.write_bytes(b"")
+    run = tmp_path / "run"
+    assert main([str(a) for a in _train(run, "--trajectories", "2")]) == 0
+    capsys.readouterr()
+    _one_line_error(capsys, _eval(run, "--test-data", path), path)
+
+
+def test_missing_folder_and_unknown_data_files(tmp_path, capsys):
+    _one_line_error(capsys, _train(tmp_path / "o", "--data", tmp_path / "nope.npz"),
+                    "no data file", "nope.npz")
+    (tmp_path / "dir.npz").mkdir()
+    _one_line_error(capsys, _train(tmp_path / "o", "--data", tmp_path / "dir.npz"),
+                    "dir.npz is a folder")
+    (tmp_path / "d.csv").write_text("1,2\n")
+    _one_line_error(capsys, _train(tmp_path / "o", "--data", tmp_path / "d.csv"),
+                    "must be a .mat or .npz file")
+
+
+# ------------------------------------------------------------------ unreadable checkpoints
+
+CHECKPOINTS = {
+    "empty (EOFError)": lambda p: p.write_bytes(b""),
+    "random bytes": lambda p: p.write_bytes(bytes(range(7, 256)) * 9),
+    "plain pickle (UnpicklingError)": lambda p: p.write_bytes(pickle.dumps({"epoch": 1})),
+    "truncated": lambda p: p.write_bytes(_saved_bytes()[:500]),
+    "a tensor, not a dict": lambda p: torch.save(torch.zeros(2), p),
+}
+
+
+def _saved_bytes():
+    import io
+
+    buffer = io.BytesIO()
+    torch.save({"w": torch.zeros(500)}, buffer)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize("case", list(CHECKPOINTS))
+def test_unreadable_checkpoint(tmp_path, capsys, case):
+    path = tmp_path / "checkpoint.pt"
+    CHECKPOINTS[case](path)
+    _one_line_error(capsys, _eval(path), "cannot load the checkpoint", path)
+    _one_line_error(capsys, ["eval", "driving", "--checkpoint", path, "--runs", "1"], path)
+    _one_line_error(capsys, _train(tmp_path, "--resume"), path)
+
+
+def test_missing_checkpoint_and_wrong_kind(tmp_path, capsys):
+    _one_line_error(capsys, _eval(tmp_path / "none"), "no checkpoint at")
+    path = tmp_path / "other.pt"
+    torch.save({"format": "something else"}, path)
+    _one_line_error(capsys, _eval(path), "not a robot-task model")
+
+
+def test_random_checkpoint_through_the_real_entry_point(tmp_path):
+    path = tmp_path / "c.pt"
+    path.write_bytes(pickle.dumps({"epoch": 1}, protocol=4))  # torch warns on this one
+    proc = subprocess.run([sys.executable, "-m", "abnet", "eval", "robot2d", "--checkpoint",
+                           str(path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+    assert str(path) in proc.stderr
+
+
+# ----------------------------------------------------------------- options and arguments
+
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["train", "robot2d", "--model", "mlp", "--out", "x"], "argument --model: invalid"),
+        (["train", "robot2d", "--model", "e2e", "--epochs", "-3", "--out", "x"],
+         "expected a positive integer, got -3"),
+        (["train", "robot2d", "--model", "e2e", "--epochs", "ten", "--out", "x"],
+         "expected a positive integer, got 'ten'"),
+        (["train", "robot2d", "--model", "e2e"], "--out"),
+        (["eval", "robot2d", "--checkpoint", "x", "--noise-mode", "pink"], "--noise-mode"),
+        (["fly"], "invalid choice: 'fly'"),
+    ],
+    ids=["bad-model", "negative-epochs", "epochs-not-int", "missing-out", "bad-choice",
+         "unknown-command"],
+)
+def test_bad_options(capsys, argv, fragment):
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    assert fragment in err
+
+
+def test_resume_with_overwrite(tmp_path, capsys):
+    _one_line_error(capsys, _train(tmp_path, "--resume", "--overwrite"), "exclude each other")
+
+
+# ------------------------------------------------- outputs: checked before any work is done
+
+def test_out_that_is_a_file(tmp_path, capsys, tiny_data, monkeypatch):
+    out = tmp_path / "out.txt"
+    out.write_text("mine")
+    _forbid_training(monkeypatch)
+    _one_line_error(capsys, _train(out, "--data", tiny_data), out, "is a file, not a folder")
+    _one_line_error(capsys, _train(out / "sub", "--data", tiny_data), out)  # NotADirectory
+    _one_line_error(capsys, ["reproduce", "robot2d", "--out", out, "--epochs", "1"], out)
+    assert out.read_text() == "mine"
+
+
+def test_json_that_is_a_folder(tmp_path, capsys):
+    # the checkpoint does not exist: the --json check comes first, before any loading
+    (tmp_path / "metrics").mkdir()
+    _one_line_error(capsys, _eval(tmp_path / "none", "--json", tmp_path / "metrics"),
+                    "--json", "is a folder")
+    _one_line_error(capsys, ["eval", "driving", "--checkpoint", tmp_path / "none", "--json",
+                             tmp_path / "metrics"], "--json", "is a folder")
+    (tmp_path / "f").write_text("")
+    _one_line_error(capsys, _eval(tmp_path / "none", "--json", tmp_path / "f" / "m.json"),
+                    "is a file, not a folder")
+
+
+def _forbid_training(monkeypatch):
+    import abnet.train._api as api
+
+    def no(*args, **kwargs):
+        raise AssertionError("training started before the output was checked")
+
+    monkeypatch.setattr(api, "fit", no)
+    monkeypatch.setattr(api, "generate_data", no)
+
+
+def test_permission_denied(tmp_path, capsys, tiny_data, monkeypatch):
+    locked = tmp_path / "locked"
+    real = pathlib.Path.mkdir
+
+    def mkdir(self, *args, **kwargs):  # what a folder without write permission answers
+        if str(self).startswith(str(locked)):
+            raise PermissionError(errno.EACCES, "Permission denied", str(self))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(pathlib.Path, "mkdir", mkdir)
+    _forbid_training(monkeypatch)
+    _one_line_error(capsys, _train(locked / "run", "--data", tiny_data), "Permission denied",
+                    locked)
+
+
+@pytest.mark.parametrize(
+    "failure",
+    [RuntimeError("[enforce fail at inline_container.cc:603] . PytorchStreamWriter failed "
+                  "writing file data/0: file write failed"),
+     OSError(errno.ENOSPC, "No space left on device")],
+    ids=["torch-runtime-error", "enospc"],
+)
+def test_disk_full_while_writing_the_checkpoint(tmp_path, capsys, tiny_data, monkeypatch,
+                                                failure):
+    def full(obj, handle, *args, **kwargs):
+        handle.write(b"PK\x03\x04partial")
+        raise failure
+
+    monkeypatch.setattr(torch, "save", full)
+    out = tmp_path / "run"
+    _one_line_error(capsys, _train(out, "--data", tiny_data), "checkpoint" if isinstance(
+        failure, RuntimeError) else "No space left on device")
+    monkeypatch.undo()
+    assert sorted(p.name for p in out.iterdir()) == []  # no partial file, no lock left
