@@ -91,10 +91,18 @@ def _check_class_k(k: ClassK, where: str) -> None:
             f"{where} ({k.name}) must map a tensor elementwise, shape (11,) -> (11,), "
             f"received {shape}"
         )
-    if abs(float(val[0])) > 1e-12 or not bool((val.diff() > 0).all()):
+    if not abs(float(val[0])) <= 1e-12:
         raise ValueError(
-            f"{where} ({k.name}) is not class-K: need alpha(0) = 0 and strictly increasing "
-            f"on [0, 1], received alpha(0) = {float(val[0]):.3g}"
+            f"{where} ({k.name}) is not class-K: need alpha(0) = 0, received alpha(0) = "
+            f"{float(val[0]):.3g}"
+        )
+    steps = val.diff()
+    if not bool((steps > 0).all()):
+        at = int((~(steps > 0)).nonzero()[0, 0])
+        raise ValueError(
+            f"{where} ({k.name}) is not class-K: need strictly increasing on [0, 1], received "
+            f"alpha({float(grid[at]):.1f}) = {float(val[at]):.3g} >= "
+            f"alpha({float(grid[at + 1]):.1f}) = {float(val[at + 1]):.3g}"
         )
 
 

@@ -73,7 +73,8 @@ def check_feasibility(
 
     Args:
         hocbf: the HOCBF, built with the control bounds to check (``u_min``, ``u_max``).
-        states: ``(N, n)`` states, e.g. sampled uniformly from a box of the state space.
+        states: ``(N, n)`` finite states, e.g. sampled uniformly from a box of the state
+            space.
         top: p_m: a float, ``(J,)``/``(N, J)`` per constraint or ``(N,)`` shared (as in
             :meth:`HOCBF.rows`); nonnegative.
         lower: p_1..p_{M_low}: a float, ``(M_low,)``/``(N, M_low)`` shared or
@@ -112,6 +113,12 @@ def check_feasibility(
     if states.ndim != 2 or states.shape[-1] != n or states.shape[0] == 0:
         raise ValueError(f"states must have shape (N, {n}) with N >= 1, received "
                          f"{_shape(states)}")
+    finite = states.isfinite().all(-1)
+    if not bool(finite.all()):
+        raise ValueError(
+            f"states must be finite; {int((~finite).sum())} of {states.shape[0]} rows hold NaN "
+            f"or Inf (first: row {int((~finite).nonzero()[0, 0])})"
+        )
     if isinstance(worst, bool) or not isinstance(worst, int) or worst < 0:
         raise ValueError(f"worst must be a nonnegative int, received {worst!r}")
     x = states.detach().to(torch.float64)

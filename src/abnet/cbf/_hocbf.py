@@ -301,6 +301,7 @@ def detect_relative_degree(
     Raises:
         ValueError: if L_g L_f^k b ≈ 0 at all probe states for every k < max_order.
     """
+    _check_max_order(max_order, "max_order")
     label = "b"
     if isinstance(fn, SafetyConstraint):
         label = _label(fn, 0).replace("constraint 0", "constraint")
@@ -312,6 +313,11 @@ def detect_relative_degree(
     if m is None:
         raise _not_found(label, max_order, x.shape[0])
     return m
+
+
+def _check_max_order(value: object, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, received {value!r}")
 
 
 def _not_found(label: str, max_order: int, count: int) -> ValueError:
@@ -438,6 +444,7 @@ class HOCBF:
                 )
         if autodiff not in _AUTODIFF:
             raise ValueError(f"autodiff must be one of {list(_AUTODIFF)}, received {autodiff!r}")
+        _check_max_order(max_relative_degree, "max_relative_degree")
         self.autodiff = autodiff
         x = _probe_states(system, probe)
         _guarded(system.check, x)

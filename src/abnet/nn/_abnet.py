@@ -14,6 +14,8 @@ import torch
 from torch import Tensor, nn
 
 from ..qp import QPInfo, solve_qp
+from ..qp._check import METHODS as QP_METHODS
+from ..qp._check import ON_INFEASIBLE as QP_ON_INFEASIBLE
 from ._certify import Certificate, _certificate
 from ._stacked import StackedMLP
 
@@ -169,6 +171,18 @@ class ABNet(nn.Module):
             raise ValueError(f"penalty_scale must be a positive number, got {penalty_scale!r}")
         if not (isinstance(h_eps, (int, float)) and h_eps > 0):
             raise ValueError(f"h_eps must be a positive number, got {h_eps!r}")
+        if not isinstance(learn_H, bool):
+            raise TypeError(f"learn_H must be a bool, got {type(learn_H).__name__}")
+        if isinstance(activation, nn.Module) or not callable(activation):
+            raise TypeError(
+                "activation must be a callable that returns an nn.Module (a class such as "
+                f"nn.ReLU), got {activation!r}"
+            )
+        # checked here as well as by solve_qp, so a bad option fails at construction
+        for name, value, choices in (("qp_method", qp_method, QP_METHODS),
+                                     ("on_infeasible", on_infeasible, QP_ON_INFEASIBLE)):
+            if not (isinstance(value, str) and value in choices):
+                raise ValueError(f"{name} must be one of {choices}, got {value!r}")
         self.hocbf = hocbf
         self.in_features = in_features
         self.control_dim = q
