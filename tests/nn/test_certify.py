@@ -138,3 +138,10 @@ def test_failure_codes_in_order_and_mixed_degrees(mode):
     # passes and its margin (-u - 2 v + psi_1 = -3.5) is the next condition that fails
     assert FAILURES[int(certify(hocbf, x, u, lower, top).failed[3])] == "none"
     assert FAILURES[int(certify(hocbf, x, u, lower, top, tol=0.6).failed[2])] == "margin"
+
+
+def test_per_head_lower_has_no_fused_certificate(robot_hocbf):
+    # heads with their own psi_1 give the fused control no common set to certify
+    model = ABNet(robot_hocbf, 5, hidden=(8,), heads=2, lower="per_head", dtype=DT)
+    _, info = model(_near_and_fast(0.5), observations(1, seed=2), return_info=True)
+    assert info.certificate is None and info.certified is False

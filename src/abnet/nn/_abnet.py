@@ -48,7 +48,8 @@ class ABNetInfo:
             batch's states, not a guarantee along a trajectory (README, "Safety contract").
         certificate: the :class:`Certificate` ``(B,)`` of the fused control (what
             ``certify(hocbf, x, u, lower, fused_top, qp_feasible=qp.feasible.all(0))``
-            returns), or ``None`` for ``lower="per_head"`` (no common ``psi`` to certify).
+            returns), or ``None`` for ``lower="per_head"`` (no common ``psi`` to certify) and
+            for an HOCBF whose terms carry no ``psi_all``; ``certified`` is False then.
     """
 
     u_heads: Tensor
@@ -378,7 +379,8 @@ class ABNet(nn.Module):
         if not return_info:
             return u
         certificate = None
-        if self.certifiable:  # the terms of the shared lower branch serve the fused control
+        # the terms of the shared lower branch serve the fused control
+        if self.certifiable and getattr(terms, "psi_all", None) is not None:
             fused_top = torch.einsum("h,hbj->bj", w, top)
             certificate = _certificate(hocbf, terms, u, fused_top, qp.feasible.all(0), None)
         certified = certificate is not None and bool(certificate.holds.all())

@@ -67,7 +67,7 @@ class Certificate:
     def explain(self, *index: int) -> str:
         """A one-line account of sample ``index`` (leading indices; none for an unbatched one).
 
-        Example: ``"fails (psi): constraint 0 ('obstacle0') has psi_1 = -252 < 0 ..."``.
+        Example: ``"fails (psi): constraint 0 ('obstacle0') has psi_1 = -267 < 0 ..."``.
         """
         if len(index) != self.holds.dim():
             raise ValueError(
