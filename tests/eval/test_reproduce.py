@@ -67,3 +67,89 @@ def test_format_table_layout():
     assert text.startswith("Table 2 (manipulator)")
     line = [ln for ln in text.splitlines() if ln.startswith("| ABNet-100")][0]
     assert "0.0100 ± 0.0020 [1.1e-04 ± 4.4e-05]" in line and "| yes |" in line
+
+
+def _mode(path):
+    import os
+
+    return os.stat(path).st_mode & 0o777
+
+
+def test_reproduce_cache_survives_moves_and_recomputes_corrupt_entries(tmp_path, monkeypatch,
+                                                                       capsys):
+    import os
+    import shutil
+
+    import torch
+
+    first = tmp_path / "first"
+    first.mkdir()
+    generate_dataset(Robot2D(), n_trajectories=3, steps=60, seed=0).save(first / "train.npz")
+    kw = dict(quick=True, epochs=1, runs=2, models=["BNet"])
+    monkeypatch.chdir(first)
+    reproduce("robot2d", data="train.npz", out="repro", **kw)  # relative paths
+    folder = first / "repro" / "models" / "bnet"
+    for name in ("eval.json", "plan.json", "rollout.npz", "checkpoint.pt"):
+        assert _mode(folder / name) == 0o666 & ~_umask(), name
+    assert _mode(first / "repro" / "results.json") == 0o666 & ~_umask()
+    capsys.readouterr()
+
+    # the same data and folder, moved, from another working directory: nothing is redone
+    moved = tmp_path / "moved"
+    shutil.move(first, moved)
+    monkeypatch.chdir(tmp_path)
+    out, data = moved / "repro", moved / "train.npz"
+    folder = out / "models" / "bnet"
+    stamp = os.stat(folder / "checkpoint.pt").st_mtime_ns
+    reproduce("robot2d", data=data, out=out, **kw)
+    assert "[1/1] BNet: done earlier, skipped" in capsys.readouterr().err
+    assert os.stat(folder / "checkpoint.pt").st_mtime_ns == stamp
+
+    # a truncated eval.json is named and re-evaluated (the finished model is kept);
+    # temporary files of killed writes are removed
+    text = (folder / "eval.json").read_text()
+    (folder / "eval.json").write_text(text[: len(text) // 2])
+    for name in (".checkpoint.pt.abcd1234.tmp", ".eval.json.zzzz_999.tmp"):
+        (folder / name).write_bytes(b"partial")
+    again = reproduce("robot2d", data=data, out=out, **kw)
+    err = capsys.readouterr().err
+    assert f"the cached file {folder / 'eval.json'} is corrupt" in err
+    assert "done earlier" not in err
+    assert os.stat(folder / "checkpoint.pt").st_mtime_ns == stamp
+    assert json.loads((folder / "eval.json").read_text())["mse"] == again["results"]["BNet"]["mse"]
+    assert not [p for p in os.listdir(folder) if p.endswith(".tmp")]
+
+    # a checkpoint that would run code when unpickled is refused, named, and retrained
+    marker = tmp_path / "ran"
+    torch.save({"format": "abnet-checkpoint-v1", "x": _RunsCode(marker)}, folder / "checkpoint.pt")
+    (folder / "plan.json").write_text("{")  # and a truncated plan
+    (folder / "eval.json").unlink()
+    reproduce("robot2d", data=data, out=out, **kw)
+    err = capsys.readouterr().err
+    assert f"the cached file {folder / 'plan.json'} is corrupt" in err
+    assert f"cannot load the checkpoint {folder / 'checkpoint.pt'}" in err
+    assert "was not loaded" in err and "training it again" in err
+    assert not marker.exists()
+    assert load_checkpoint(folder)["finalized"]
+    # another data file (other content) retrains
+    generate_dataset(Robot2D(), n_trajectories=3, steps=60, seed=5).save(data)
+    stamp = os.stat(folder / "checkpoint.pt").st_mtime_ns
+    reproduce("robot2d", data=data, out=out, **kw)
+    assert "done earlier" not in capsys.readouterr().err
+    assert os.stat(folder / "checkpoint.pt").st_mtime_ns != stamp
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').close()",))
+
+
+def _umask():
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
