@@ -14,17 +14,30 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
+import pickle
 import sys
+import tempfile
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
+
+from .train._checkpoint import atomic_write_text
 
 __all__ = ["build_parser", "main"]
 
 _TASKS = ("robot2d", "manipulator", "driving")
 DEFAULT_THREADS = 1  # measured: benchmarks/threads.py, BENCHMARKS.md
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr (exit status 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -39,7 +52,10 @@ def _option(text: str) -> tuple[str, Any]:
 
 
 def _positive(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
     return value
@@ -65,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .train._driving_models import DRIVING_MODELS
 
     models = sorted(set(model_names()) | set(DRIVING_MODELS))
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="abnet", description="Attention BarrierNet: train, evaluate and reproduce the "
         "paper's benchmarks (robot2d, manipulator, driving).",
     )
@@ -90,18 +106,23 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--valid", type=Path, default=None,
                     help="validation data (default: dataM_valid.mat beside dataM_train.mat, "
                     "else 10%% of the trajectories)")
-    tr.add_argument("--trajectories", type=_positive, default=20,
-                    help="expert trajectories generated when --data is not given")
-    tr.add_argument("--episodes", type=_positive, default=200,
-                    help="driving: NMPC episodes generated when --data is not given")
+    tr.add_argument("--trajectories", type=_positive, default=None,
+                    help="expert trajectories generated when --data is not given (default 20)")
+    tr.add_argument("--episodes", type=_positive, default=None,
+                    help="driving: NMPC episodes generated when --data is not given "
+                    "(default 200)")
     tr.add_argument("--epochs", type=_positive, default=None,
                     help="default 20 (robots), 5 (driving)")
     tr.add_argument("--batch-size", type=_positive, default=None,
                     help="default 64 samples (robots), 8 episodes (driving)")
-    tr.add_argument("--lr", type=float, default=1e-3)
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    tr.add_argument("--seed", type=int, default=None, help="default 0")
     tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
-    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue the run in --out (same data, --lr, --seed, --batch-size; "
+                    "--epochs may grow an unfinished run)")
+    tr.add_argument("--overwrite", action="store_true",
+                    help="replace a checkpoint already in --out by a fresh run")
     tr.add_argument("--option", type=_option, action="append", default=[], metavar="KEY=VALUE",
                     help="model option, e.g. dropout=0.2 (e2e-mcd), aux=0.5 (abnet)")
     tr.add_argument("--explore", type=_fraction, default=0.1,
@@ -158,9 +179,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _run_settings(args: argparse.Namespace) -> None:
+    """Fill the options not given: from the run's checkpoint on ``--resume``, else defaults.
+
+    A resumed run keeps its own settings unless an option is given again; a given value that
+    differs from the run's is refused by the training functions, naming it.
+    """
+    from .train._checkpoint import CHECKPOINT_NAME, load_checkpoint
+
+    if args.resume and (args.out / CHECKPOINT_NAME).is_file():
+        state = load_checkpoint(args.out)
+        if args.task == "driving":
+            saved = dict(state.get("plan") or {})
+        else:
+            saved = {**dict(state.get("train_config") or {}),
+                     "heads": dict(state.get("model") or {}).get("heads")}
+        for key in ("heads", "epochs", "batch_size", "lr", "seed", "episodes"):
+            if getattr(args, key) is None and saved.get(key) is not None:
+                setattr(args, key, saved[key])
+    robots = args.task != "driving"
+    defaults = {"epochs": 20 if robots else 5, "batch_size": 64 if robots else 8, "lr": 1e-3,
+                "seed": 0, "episodes": 200}
+    for key, value in defaults.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train import model_names, train
 
+    if args.resume and args.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other: continue the run in "
+                         "--out, or replace it")
+    _run_settings(args)
     if args.task == "driving":
         return _train_driving(args)
     if args.model not in model_names():
@@ -168,9 +219,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          f"got {args.model!r}")
     trained = train(
         args.task, args.model, heads=args.heads, data=args.data, valid=args.valid,
-        epochs=20 if args.epochs is None else args.epochs, seed=args.seed, out=args.out,
-        resume=args.resume, batch_size=64 if args.batch_size is None else args.batch_size,
-        lr=args.lr, options=dict(args.option),
+        epochs=args.epochs, seed=args.seed, out=args.out,
+        resume=args.resume, overwrite=args.overwrite,
+        batch_size=args.batch_size, lr=args.lr, options=dict(args.option),
         generate_trajectories=args.trajectories, explore=args.explore, dagger=args.dagger,
         progress=not args.no_progress,
     )
@@ -187,7 +238,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "seconds": result.seconds, "checkpoint": str(result.checkpoint),
             "finalize": result.finalize,
         }
-        (args.out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
         print(json.dumps(summary))
     _shutdown_distributed()
     if result.ranks_agree is False:
@@ -203,15 +254,15 @@ def _train_driving(args: argparse.Namespace) -> int:
         raise ValueError("driving training runs in one process (no torchrun)")
     res = train_driving(
         args.model, out=args.out, heads=args.heads, data=args.data, episodes=args.episodes,
-        epochs=5 if args.epochs is None else args.epochs,
-        batch_size=8 if args.batch_size is None else args.batch_size, lr=args.lr,
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         seed=args.seed, options=dict(args.option), progress=not args.no_progress,
+        resume=args.resume, overwrite=args.overwrite,
     )
     last = res.history[-1] if res.history else {}
     summary = {"task": "driving", "model": args.model, "heads": res.model.members,
                "epochs": len(res.history), "train_loss": last.get("train_loss"),
                "seconds": res.seconds, "checkpoint": str(res.checkpoint), "data": str(res.data)}
-    (args.out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary))
     return 0
 
@@ -250,12 +301,17 @@ def _eval_driving(args: argparse.Namespace) -> int:
         raise ValueError("driving tests on random scenarios: --test-data / --trajectory do "
                          "not apply")
     noise = 0.0 if args.noise is None else args.noise
+    if args.json is not None:
+        _check_output_file(args.json, "--json")
     result = evaluate_driving(args.checkpoint, runs=args.runs, noise=noise, seed=args.seed,
                               steps=args.steps, shared_noise=args.shared_noise,
                               json_path=args.json)
     m = result.metrics
     print(f"{m['label']} ({m['members']} members), {args.runs} runs, image noise {noise:g}"
           f"{' shared' if args.shared_noise else ''}:")
+    if m["diverged_rate"]:
+        print(f"  {m['diverged_rate']:.0%} of the runs diverged (non-finite state or control); "
+              "they count as crashes")
     print(f"  CRASH {m['crash_rate']:.0%} | PASS {m['pass_rate']:.0%} | SAFETY "
           f"{m['safety']:.3f} | CONSER. {m['conservativeness_mean']:.3f} ± "
           f"{m['conservativeness_std']:.3f} | u1 unc. {m['u1_uncertainty']:.4f} | u2 unc. "
@@ -271,6 +327,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return _eval_driving(args)
     if args.noise is None:
         args.noise = 0.1
+    if args.json is not None:
+        _check_output_file(args.json, "--json")
     trained = load_policy(args.checkpoint)
     if trained.task.name != args.task:
         raise ValueError(f"{args.checkpoint} is a {trained.task.name!r} model, "
@@ -293,15 +351,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         **result.to_dict(),
     }
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
     m = result.metrics
     print(f"{report['label']} ({trained.policy.heads} heads), {args.runs} runs, noise "
           f"{args.noise} {args.noise_mode}{' shared' if args.shared_noise else ''}:")
     print(f"  MSE {m.mse:.4g} ± {m.mse_std:.3g} | SAFETY {m.safety:.3f} | CONSER. "
           f"{m.conservativeness_mean:.3f} ± {m.conservativeness_std:.3f} | "
           + " | ".join(f"u{i + 1} unc. {v:.4f}" for i, v in enumerate(m.uncertainty))
-          + f" | crash {m.crash_rate:.0%} | goal {m.goal_rate:.0%}")
+          + f" | crash {m.crash_rate:.0%} | goal {m.goal_rate:.0%}"
+          + (f" | diverged {m.diverged_rate:.0%}" if m.diverged_rate else ""))
     return 0
 
 
@@ -338,17 +396,49 @@ def _set_threads(threads: int | None) -> None:
     torch.set_num_threads(threads)
 
 
+def _check_output_file(path: Path, option: str) -> None:
+    """Fail now, not after the work, when ``path`` cannot be written."""
+    if path.is_dir():
+        raise ValueError(f"{option} {path} is a folder; give a file name")
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise ValueError(f"{option} {path}: {parent} is a file, not a folder")
+    parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryFile(dir=parent):  # PermissionError, read-only file system, ...
+        pass
+    if path.exists() and not os.access(path, os.W_OK):
+        raise PermissionError(errno.EACCES, f"{option}: cannot write", str(path))
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Errors that a bad input or a failing disk raise: reported in one line, no traceback."""
+    errors: list[type[BaseException]] = [ValueError, OSError, EOFError, zipfile.BadZipFile,
+                                         pickle.UnpicklingError]
+    try:
+        from scipy.io.matlab import MatReadError
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        pass
+    else:
+        errors.append(MatReadError)
+    return tuple(errors)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``abnet`` command; returns the exit status."""
+    """Entry point of the ``abnet`` command; returns the exit status.
+
+    A user error (bad option, unreadable file, folder in use, full disk, ...) prints one
+    ``error: ...`` line on stderr and returns 2; ``ABNET_DEBUG=1`` raises it instead.
+    """
     args = build_parser().parse_args(argv)
     _set_threads(args.threads)
     handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce}
     try:
         return handlers[args.command](args)
-    except (ValueError, FileNotFoundError) as err:
+    except _user_errors() as err:
         if os.environ.get("ABNET_DEBUG"):
             raise
-        print(f"error: {err}", file=sys.stderr)
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"error: {message}", file=sys.stderr)
         return 2
 
 

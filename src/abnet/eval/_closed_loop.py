@@ -104,15 +104,21 @@ def evaluate(
         noise: input noise; default ``InputNoise()`` (uniform, 10% of the input magnitude).
         seed: seed of the noise (and of MC-dropout masks).
         steps: closed-loop steps; default the length of the test trajectory.
-        substeps: integrator sub-steps per step (the crash rate checks ``b`` at each).
+        substeps: integrator sub-steps per step (SAFETY, CONSER. and the crash rate check
+            ``b`` at each).
         goal_tol: a run reached its goal if it came within this distance of it.
         overtime: extra run time after the compared horizon, as a fraction of it (0 stops
             with the labels).
 
     Returns:
-        A :class:`ClosedLoopResult`.
+        A :class:`ClosedLoopResult`. A run whose state, control or ``b`` becomes non-finite
+        (e.g. a model that outputs NaN) keeps being simulated with those values (the model
+        sees its last finite state, so that one such run cannot stop the batch); the metrics
+        count it as diverged and crashed (see :func:`closed_loop_metrics`).
     """
     noise = InputNoise() if noise is None else noise
+    if not isinstance(noise, InputNoise):
+        raise TypeError(f"noise must be an InputNoise (or None), got {type(noise).__name__}")
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ValueError(f"runs must be a positive int, got {runs!r}")
     labels = test.labels.to(env.dtype)
@@ -134,10 +140,20 @@ def evaluate(
     x0 = test.x0.to(env.dtype).expand(runs, -1).clone()
     goal = test.goal.to(env.dtype).expand(runs, -1)
 
+    seen = [x0]  # what the model sees: a diverged run's last finite state
+
     def control(x: Tensor, t: int) -> Tensor:
+        x = torch.where(torch.isfinite(x).all(dim=-1, keepdim=True), x, seen[0])
+        seen[0] = x
         z = noise.apply(env.observation(x, goal), mean, std, copies, generator)
+        z = z.to(dtype=dtype, device=device)
+        if noise.level != 0 and not bool(torch.isfinite(z).all()):
+            raise ValueError(
+                f"noise level {noise.level!r} makes the model input non-finite in {dtype} at "
+                f"step {t} although the observation is finite; use a smaller noise level"
+            )
         with torch.no_grad():
-            u = policy(x.to(dtype=dtype, device=device), z.to(dtype=dtype, device=device))
+            u = policy(x.to(dtype=dtype, device=device), z)
         return u.to(env.dtype)
 
     was_training = policy.training
@@ -153,7 +169,8 @@ def evaluate(
     barrier = env.barrier(states)
     distance = env.goal_distance(states, goal.unsqueeze(0)).amin(dim=0)
     metrics = closed_loop_metrics(
-        controls[:horizon], labels, barrier, substep_barrier=low, reached=distance <= goal_tol
+        controls[:horizon], labels, barrier, substep_barrier=low,
+        reached=distance <= goal_tol, states=states,
     )
     settings = {
         **noise.describe(),

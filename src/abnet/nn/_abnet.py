@@ -14,6 +14,9 @@ import torch
 from torch import Tensor, nn
 
 from ..qp import QPInfo, solve_qp
+from ..qp._check import METHODS as QP_METHODS
+from ..qp._check import ON_INFEASIBLE as QP_ON_INFEASIBLE
+from ._certify import Certificate, _certificate
 from ._stacked import StackedMLP
 
 __all__ = ["ABNet", "ABNetInfo", "BarrierNet"]
@@ -37,10 +40,16 @@ class ABNetInfo:
         weights: ``(h,)`` fusion weights ``w = softmax(theta)`` (eq. 9).
         H: ``(h, B, q, q)`` learned QP cost matrices, or ``None`` for ``H = I``.
         qp: the ``QPInfo`` of the single batched solve, leading shape ``(h, B)``.
-        certified: ``True`` iff Theorem 3.1 applies to this output: the heads share one
-            lower-order branch (so every ``psi_{j, m-1}`` is the same for all heads) and every
-            head's QP was reported feasible by ``solve_qp``. Then ``certify(hocbf, x, u,
-            lower, fused_top)`` is ``>= 0`` up to solver tolerance.
+        certified: ``True`` iff the heads share one lower-order branch (so every
+            ``psi_{j, i}`` is the same for all heads, as Theorem 3.1 needs) and
+            ``certificate.holds`` for every sample: each state is inside the safe set and
+            every intermediate set (all ``psi_{j, i} >= 0``), every head's QP was reported
+            feasible and the fused control's margin is ``>= 0``. It is a check at the
+            batch's states, not a guarantee along a trajectory (README, "Safety contract").
+        certificate: the :class:`Certificate` ``(B,)`` of the fused control (what
+            ``certify(hocbf, x, u, lower, fused_top, qp_feasible=qp.feasible.all(0))``
+            returns), or ``None`` for ``lower="per_head"`` (no common ``psi`` to certify) and
+            for an HOCBF whose terms carry no ``psi_all``; ``certified`` is False then.
     """
 
     u_heads: Tensor
@@ -51,6 +60,7 @@ class ABNetInfo:
     H: Tensor | None
     qp: QPInfo
     certified: bool
+    certificate: Certificate | None = None
 
     @property
     def fused_top(self) -> Tensor:
@@ -162,6 +172,18 @@ class ABNet(nn.Module):
             raise ValueError(f"penalty_scale must be a positive number, got {penalty_scale!r}")
         if not (isinstance(h_eps, (int, float)) and h_eps > 0):
             raise ValueError(f"h_eps must be a positive number, got {h_eps!r}")
+        if not isinstance(learn_H, bool):
+            raise TypeError(f"learn_H must be a bool, got {type(learn_H).__name__}")
+        if isinstance(activation, nn.Module) or not callable(activation):
+            raise TypeError(
+                "activation must be a callable that returns an nn.Module (a class such as "
+                f"nn.ReLU), got {activation!r}"
+            )
+        # checked here as well as by solve_qp, so a bad option fails at construction
+        for name, value, choices in (("qp_method", qp_method, QP_METHODS),
+                                     ("on_infeasible", on_infeasible, QP_ON_INFEASIBLE)):
+            if not (isinstance(value, str) and value in choices):
+                raise ValueError(f"{name} must be one of {choices}, got {value!r}")
         self.hocbf = hocbf
         self.in_features = in_features
         self.control_dim = q
@@ -356,10 +378,15 @@ class ABNet(nn.Module):
         u = torch.einsum("h,hbq->bq", w, u_heads)  # eq. (9)
         if not return_info:
             return u
-        certified = self.certifiable and bool(torch.all(qp.feasible))
+        certificate = None
+        # the terms of the shared lower branch serve the fused control
+        if self.certifiable and getattr(terms, "psi_all", None) is not None:
+            fused_top = torch.einsum("h,hbj->bj", w, top)
+            certificate = _certificate(hocbf, terms, u, fused_top, qp.feasible.all(0), None)
+        certified = certificate is not None and bool(certificate.holds.all())
         info = ABNetInfo(
             u_heads=u_heads, u_ref=u_ref, top=top, lower=lower, weights=w, H=H, qp=qp,
-            certified=certified,
+            certified=certified, certificate=certificate,
         )
         return u, info
 
