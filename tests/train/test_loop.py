@@ -332,3 +332,47 @@ def test_resume_may_grow_epochs_and_records_them(tmp_path, toy_hocbf, toy_split)
     assert [h["train_loss"] for h in res.history] == [h["train_loss"] for h in ref.history]
     state = load_checkpoint(tmp_path)
     assert state["train_config"]["epochs"] == 3 and state["epoch"] == 3
+
+
+@pytest.fixture(scope="module")
+def driving_episodes(tmp_path_factory):
+    pytest.importorskip("casadi")
+    from abnet.data import generate_driving_dataset
+
+    root = tmp_path_factory.mktemp("driving") / "data"
+    generate_driving_dataset(root, episodes=2, steps=8, seed=0, workers=1)
+    return root
+
+
+def test_driving_checkpoints_resume_only_the_same_run(tmp_path, driving_episodes):
+    import shutil
+
+    from abnet import _errors
+    from abnet.train._driving import train_driving
+
+    out = tmp_path / "bnet"
+    kw = dict(heads=1, epochs=1, batch_size=2, chunk=4, progress=False)
+    first = train_driving("bnet", out=out, data=driving_episodes, **kw)
+    stamp = os.stat(out / "checkpoint.pt").st_mtime_ns
+    # the same episodes in another folder are the same data: the finished run is returned
+    copy = tmp_path / "copy"
+    shutil.copytree(driving_episodes, copy)
+    again = train_driving("bnet", out=out, data=copy, **kw)
+    assert again.history == first.history and os.stat(out / "checkpoint.pt").st_mtime_ns == stamp
+    with pytest.raises(ValueError, match=r"holds a checkpoint of another run \(lr is 0.001 in "
+                                         r"the checkpoint, 0.01 in this run\).*--overwrite"):
+        train_driving("bnet", out=out, data=copy, lr=1e-2, **kw)
+    with pytest.raises(ValueError, match="already holds a checkpoint"):
+        train_driving("bnet", out=out, data=copy, resume=False, **kw)
+    with pytest.raises(FileNotFoundError, match="--resume: no checkpoint.pt in"):
+        train_driving("bnet", out=tmp_path / "none", data=copy, resume=True, **kw)
+    assert os.stat(out / "checkpoint.pt").st_mtime_ns == stamp  # all refused before writing
+    replaced = train_driving("bnet", out=out, data=copy, lr=1e-2, overwrite=True, **kw)
+    assert load_checkpoint(out)["plan"]["lr"] == 1e-2 and replaced.history != first.history
+
+    marker = tmp_path / "ran"
+    _malicious_checkpoint(out / "checkpoint.pt", marker, format="abnet.driving_model/1")
+    with pytest.raises(_errors.CheckpointError, match="was not loaded"):
+        train_driving("bnet", out=out, data=copy, **kw)
+    train_driving("bnet", out=out, data=copy, overwrite=True, **kw)  # replaced, not loaded
+    assert not marker.exists() and load_checkpoint(out)["finished"]
