@@ -154,6 +154,7 @@ def test_paper_systems_match_hand_derived(name, kind, mode):
     _close(terms.lf[:, 0], lf)
     _close(terms.lg[:, 0], lg)
     _close(terms.alpha[:, 0], a[0](psi))
+    _close(terms.psi_all[:, 0], torch.stack([prob.b(x), psi], -1))  # ψ_0 = b, ψ_1
     A, b = hocbf.rows(terms, p2)
     _close(A[:, 0], -lg)
     _close(b[:, 0], lf + p2[:, 0] * a[0](psi))
@@ -204,6 +205,9 @@ def test_relative_degree_three_triple_integrator(kinds, mode):
     _close(terms.lf[:, 0], lf)
     _close(terms.lg[:, 0], lg)
     _close(terms.alpha[:, 0], refs[kinds[2]][0](psi))
+    b0 = prob.b(x)
+    psi1 = -2 * x[:, 0] * x[:, 1] + low[:, 0] * refs[kinds[0]][0](b0)
+    _close(terms.psi_all[:, 0], torch.stack([b0, psi1, psi], -1))
     A, b = hocbf(x, torch.cat([low, top], -1))
     _close(b[:, 0], lf + top[:, 0] * refs[kinds[2]][0](psi))
 
@@ -259,6 +263,11 @@ def test_multiple_constraints_with_different_degrees(mode):
     _close(terms.psi, torch.stack([psi0, psi1, psi2], -1))
     _close(terms.lf, torch.stack([lf0, torch.zeros_like(lf0), lf2], -1))
     _close(terms.lg, torch.stack([lg0, lg1, lg2], -2))
+    # ψ_0 = b and ψ_1 per constraint; the degree-1 speed limit has no ψ_1 (NaN)
+    nan = torch.full_like(psi1, float("nan"))
+    b_all = torch.stack([prob.b(x), psi1, _obstacle2(x)], -1)
+    torch.testing.assert_close(terms.psi_all, torch.stack(
+        [b_all, torch.stack([psi0, nan, psi2], -1)], -1), equal_nan=True, **TOL)
     A, b = hocbf.rows(terms, top)
     assert A.shape == (B, 7, 2) and b.shape == (B, 7)
     _close(A[:, :3], -terms.lg)
