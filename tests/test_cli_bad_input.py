@@ -238,3 +238,12 @@ def test_disk_full_while_writing_the_checkpoint(tmp_path, capsys, tiny_data, mon
         failure, RuntimeError) else "No space left on device")
     monkeypatch.undo()
     assert sorted(p.name for p in out.iterdir()) == []  # no partial file, no lock left
+
+
+def test_truncated_driving_episode(tmp_path, capsys):
+    data = tmp_path / "episodes"
+    data.mkdir()
+    (data / "episode_00000.pt").write_bytes(_saved_bytes()[:300])
+    _one_line_error(capsys, ["train", "driving", "--model", "bnet", "--data", data, "--out",
+                             tmp_path / "out", "--epochs", "1", "--no-progress"],
+                    f"cannot read the driving episodes in {data}")

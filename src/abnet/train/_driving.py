@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import pickle
 import sys
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -220,7 +222,11 @@ def _fit_driving(
                                           workers=workers, progress=progress)
         if report.generated:
             _say(f"generated {len(report.generated)} NMPC episodes in {root}", progress)
-    dataset = DrivingDataset(root)
+    try:
+        dataset = DrivingDataset(root)
+    except (RuntimeError, EOFError, KeyError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
+        raise ValueError(f"cannot read the driving episodes in {root}: an episode file is "
+                         f"truncated or not one ({type(err).__name__})") from err
     seqs, length = _sequences(dataset)
     ckpt_path = out / CHECKPOINT_NAME
 
