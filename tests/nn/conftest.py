@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from nn_helpers import robot_b, robot_states
 
 from abnet.cbf import HOCBF, ControlAffineSystem, SafetyConstraint
-
-OBSTACLE = (40.0, 15.0, 6.0)  # x0, y0, R of b = (x - x0)^2 + (y - y0)^2 - R^2
 
 
 def robot_f(x: torch.Tensor) -> torch.Tensor:
@@ -23,22 +22,6 @@ def robot_g(x: torch.Tensor) -> torch.Tensor:
     g[2, 0] = 1.0
     g[3, 1] = 1.0
     return g.expand(*x.shape[:-1], 4, 2)
-
-
-def robot_b(x: torch.Tensor) -> torch.Tensor:
-    x0, y0, r = OBSTACLE
-    return (x[..., 0] - x0) ** 2 + (x[..., 1] - y0) ** 2 - r**2
-
-
-def robot_states(batch: int, *, seed: int, dtype=torch.float64) -> torch.Tensor:
-    """Random safe states around the obstacle (b >= 0)."""
-    gen = torch.Generator().manual_seed(seed)
-    x0, y0, r = OBSTACLE
-    ang = torch.rand(batch, generator=gen, dtype=dtype) * 2 * torch.pi
-    rad = r + 0.2 + 10.0 * torch.rand(batch, generator=gen, dtype=dtype)
-    th = (torch.rand(batch, generator=gen, dtype=dtype) * 2 - 1) * torch.pi
-    v = 0.5 + 2.0 * torch.rand(batch, generator=gen, dtype=dtype)
-    return torch.stack([x0 + rad * torch.cos(ang), y0 + rad * torch.sin(ang), th, v], dim=-1)
 
 
 @pytest.fixture(scope="session")

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import robot_states
-from nn_helpers import DT, observations
+from nn_helpers import DT, observations, robot_states
 
 from abnet.nn import ABNet, BarrierNet, certify, merge
 

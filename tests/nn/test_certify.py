@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import OBSTACLE, robot_b
-from nn_helpers import DT, observations, scramble
+from nn_helpers import DT, OBSTACLE, observations, robot_b, scramble
 
 from abnet.cbf import HOCBF, ControlAffineSystem, SafetyConstraint
 from abnet.nn import FAILURES, ABNet, Certificate, certify
