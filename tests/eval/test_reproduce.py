@@ -153,3 +153,46 @@ def _umask():
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def test_cache_entries_keyed_by_the_typed_path_still_match():
+    from abnet.eval._reproduce import _same_plan
+
+    want = {"epochs": 1, "data": {"sha256": "ab12"}}
+    assert _same_plan({"epochs": 1, "data": "runs/x/data.npz"}, want, "runs/x/data.npz")
+    assert _same_plan({"epochs": 1, "data": {"sha256": "ab12"}}, want, "elsewhere.npz")
+    assert not _same_plan({"epochs": 1, "data": "other.npz"}, want, "runs/x/data.npz")
+    assert not _same_plan({"epochs": 2, "data": "runs/x/data.npz"}, want, "runs/x/data.npz")
+    assert not _same_plan({"epochs": 1, "data": {"sha256": "cd34"}}, want, "runs/x/data.npz")
+    assert not _same_plan(None, want, "runs/x/data.npz")
+
+
+def test_driving_eval_cache_recomputes_corrupt_entries(tmp_path, capsys):
+    import torch
+
+    from abnet.eval._driving import DrivingEvalResult
+    from abnet.eval._reproduce_driving import _eval_cached
+
+    calls = []
+
+    def run():
+        calls.append(1)
+        return DrivingEvalResult({"crash_rate": 0.0, "seconds": 1.0}, torch.zeros(3, 2, 5),
+                                 torch.zeros(2, 2, 2), torch.zeros(2, 2), torch.zeros(2, 2),
+                                 None)
+
+    key = {"runs": 2, "parameters": "abc"}
+    first, _ = _eval_cached(tmp_path, run, key, 0.5, record=False)
+    again, roll = _eval_cached(tmp_path, run, key, 0.5, record=False)
+    assert len(calls) == 1 and again == first and roll["states"].shape == (3, 2, 5)
+    metrics = tmp_path / "eval_noise0.5.json"
+    assert _mode(metrics) == _mode(tmp_path / "rollout_noise0.5.npz") == 0o666 & ~_umask()
+    metrics.write_text(metrics.read_text()[:10])
+    _eval_cached(tmp_path, run, key, 0.5, record=False)
+    assert len(calls) == 2
+    assert f"the cached file {metrics} is corrupt" in capsys.readouterr().err
+    rollout = tmp_path / "rollout_noise0.5.npz"
+    rollout.write_bytes(rollout.read_bytes()[:40])
+    _eval_cached(tmp_path, run, key, 0.5, record=False)
+    assert len(calls) == 3
+    assert f"the cached rollout {rollout} is unreadable" in capsys.readouterr().err
