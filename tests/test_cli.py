@@ -136,6 +136,16 @@ def test_driving_train_eval_via_cli(tmp_path, capsys):
                  "--data", str(data), "--no-progress"]) == 2
     assert main(["eval", "driving", "--checkpoint", str(out), "--test-data", "t.mat"]) == 2
     assert main(["train", "robot2d", "--model", "abnet-att", "--out", str(tmp_path / "y")]) == 2
+    # a rerun into the same folder needs --resume (settings from the checkpoint) or --overwrite
+    capsys.readouterr()
+    again = ["train", "driving", "--model", "abnet-att", "--data", str(data), "--out", str(out),
+             "--no-progress"]
+    assert main(again) == 2
+    assert "already holds a checkpoint" in capsys.readouterr().err
+    assert main([*again, "--resume"]) == 0  # --heads, --epochs, --batch-size of the run
+    assert json.loads((out / "train_summary.json").read_text())["epochs"] == 1
+    assert main([*again, "--resume", "--lr", "0.01"]) == 2
+    assert "lr is 0.001 in the checkpoint, 0.01 in this run" in capsys.readouterr().err
 
 
 def test_fresh_run_into_a_checkpoint_folder_needs_overwrite(tmp_path, capsys):

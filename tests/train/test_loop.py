@@ -376,3 +376,23 @@ def test_driving_checkpoints_resume_only_the_same_run(tmp_path, driving_episodes
         train_driving("bnet", out=out, data=copy, **kw)
     train_driving("bnet", out=out, data=copy, overwrite=True, **kw)  # replaced, not loaded
     assert not marker.exists() and load_checkpoint(out)["finished"]
+
+
+def test_run_lock_is_reentrant_and_runs_unlocked_where_there_are_no_locks(tmp_path,
+                                                                           monkeypatch):
+    import errno
+
+    import abnet.train._checkpoint as ckpt
+
+    with ckpt.run_lock(tmp_path) as folder, ckpt.run_lock(tmp_path):
+        assert (folder / ckpt.LOCK_NAME).is_file()
+    assert not (tmp_path / ckpt.LOCK_NAME).exists()
+
+    def no_locks(fd, operation):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(ckpt.fcntl, "flock", no_locks)
+    (tmp_path / ".checkpoint.pt.abcdefgh.tmp").write_bytes(b"maybe a live writer's")
+    with pytest.warns(RuntimeWarning, match="offers no file locks"), ckpt.run_lock(tmp_path):
+        pass
+    assert (tmp_path / ".checkpoint.pt.abcdefgh.tmp").exists()  # not removed without a lock

@@ -11,6 +11,7 @@ worst a ``.<name>.<random>.tmp`` file that the next run holding the folder remov
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import pickle
@@ -52,6 +53,7 @@ CHECKPOINT_NAME = "checkpoint.pt"
 LOCK_NAME = ".abnet.lock"
 # ".<name>.<8 characters of tempfile.mkstemp>.tmp", the temporary files of atomic_write
 _TEMP_FILE = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
+_NO_LOCKS = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP}
 _HELD: dict[Path, int] = {}  # folders this process holds (run_lock is re-entrant)
 
 
@@ -273,7 +275,8 @@ def _holder(fd: int) -> str:
         return "its lock file holds no readable owner"
 
 
-def _acquire(lock: Path) -> int:
+def _acquire(lock: Path) -> int | None:
+    """The locked descriptor of ``lock``; ``None`` where the file system has no locks."""
     while True:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
         try:
@@ -285,6 +288,14 @@ def _acquire(lock: Path) -> int:
                 f"{lock.parent} is in use by another abnet run ({holder}); wait for it to "
                 "finish, or write to another folder"
             ) from None
+        except OSError as err:
+            os.close(fd)
+            if err.errno not in _NO_LOCKS:
+                raise
+            warnings.warn(f"the file system of {lock.parent} offers no file locks "
+                          f"({err.strerror}): running without the one-writer check",
+                          RuntimeWarning, stacklevel=4)
+            return None
         except BaseException:
             os.close(fd)
             raise
@@ -334,10 +345,12 @@ def run_lock(folder: str | os.PathLike[str]) -> Iterator[Path]:
     fd = _acquire(lock)
     _HELD[key] = 1
     try:
-        clean_temp_files(folder)
+        if fd is not None:  # without a lock, a temporary file may be a live writer's
+            clean_temp_files(folder)
         yield folder
     finally:
         del _HELD[key]
         with contextlib.suppress(FileNotFoundError):
             os.unlink(lock)
-        os.close(fd)
+        if fd is not None:
+            os.close(fd)
