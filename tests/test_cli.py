@@ -193,6 +193,8 @@ def test_resume_refuses_other_data_lr_seed_batch_size(tmp_path, capsys):
     assert main([*base, "--resume", "--data", str(data), "--epochs", "2"]) == 2  # finished
     assert "finished at epoch 1" in capsys.readouterr().err
     assert main([*base, "--resume", "--data", str(data)]) == 0
+    assert main([*base, "--resume"]) == 0  # --data too: the file the run recorded
+    assert load_checkpoint(out)["metadata"]["data_source"] == str(data)
 
 
 def _wait_for(predicate, seconds=120.0):

@@ -167,6 +167,11 @@ def _run_settings(args: argparse.Namespace) -> None:
         for key in ("heads", "epochs", "batch_size", "lr", "seed", "episodes"):
             if getattr(args, key) is None and saved.get(key) is not None:
                 setattr(args, key, saved[key])
+        source = dict(state.get("metadata") or {}).get("data_source")
+        if (args.task != "driving" and args.data is None and isinstance(source, str)
+                and Path(source).suffix in (".mat", ".npz") and Path(source).is_file()
+                and Path(source).resolve() != (args.out / "data.npz").resolve()):
+            args.data = Path(source)  # the file the run was trained on (checked by content)
     robots = args.task != "driving"
     defaults = {"epochs": 20 if robots else 5, "batch_size": 64 if robots else 8, "lr": 1e-3,
                 "seed": 0, "episodes": 200}
