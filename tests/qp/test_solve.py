@@ -79,10 +79,19 @@ def test_methods_agree_on_strict_instances():
         torch.testing.assert_close(u, u_star, atol=TOL[method], rtol=0)
 
 
-def test_auto_method_choice():
-    H, F, A, b = cbf_instances(4, 10, 2, gen(6))  # 1 + 10 + 45 = 56 candidates
+@pytest.mark.parametrize("q,m_max", [(1, 64), (2, 32), (3, 12), (4, 7), (5, 7)])
+def test_auto_method_choice(q, m_max):
+    # the measured switch points (benchmarks/qp_switch.py)
+    H, F, A, b = cbf_instances(4, m_max, q, gen(6))
     assert solve_qp(H, F, A, b, return_info=True)[1].method == "explicit"
-    H, F, A, b = cbf_instances(4, 11, 2, gen(6))  # 67 candidates
+    H, F, A, b = cbf_instances(4, m_max + 1, q, gen(6))
+    assert solve_qp(H, F, A, b, return_info=True)[1].method == "general"
+
+
+def test_auto_method_choice_beyond_measured_q():
+    H, F, A, b = cbf_instances(4, 6, 6, gen(6))  # 64 candidates
+    assert solve_qp(H, F, A, b, return_info=True)[1].method == "explicit"
+    H, F, A, b = cbf_instances(4, 7, 6, gen(6))  # 128 candidates
     assert solve_qp(H, F, A, b, return_info=True)[1].method == "general"
 
 

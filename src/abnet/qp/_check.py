@@ -18,8 +18,12 @@ from ._linalg import spd_inverse
 METHODS = ("auto", "explicit", "general")
 ON_INFEASIBLE = ("relax", "raise")
 
-# ``method="auto"`` uses the explicit method while the number of candidate active sets
-# sum_{k<=min(q,m)} C(m, k) is at most this (q = 2: m <= 10; q = 3: m <= 7).
+# ``method="auto"`` uses the explicit method for m <= AUTO_MAX_M[q], set by measurement
+# (benchmarks/qp_switch.py, BENCHMARKS.md): on CPU at batch 1024 the explicit method is faster
+# up to m = 256 (q = 1), 96 (q = 2), 12 (q = 3), 7 (q = 4, 5); for q = 1, 2 the switch is lower
+# to bound the memory of the explicit KKT fallback (~ 8 C(m, q) m bytes per fallback sample).
+AUTO_MAX_M = {1: 64, 2: 32, 3: 12, 4: 7, 5: 7}
+# Unmeasured q > 5: the explicit method while there are at most this many candidate sets.
 AUTO_MAX_CANDIDATES = 64
 # ``method="explicit"`` refuses problems with more candidates than this (memory grows with it).
 EXPLICIT_MAX_CANDIDATES = 20_000
@@ -185,7 +189,10 @@ def check_inputs(
     n = math.prod(batch_shape)
 
     if method == "auto":
-        method = "explicit" if num_candidates(m, q) <= AUTO_MAX_CANDIDATES else "general"
+        if q in AUTO_MAX_M:
+            method = "explicit" if m <= AUTO_MAX_M[q] else "general"
+        else:
+            method = "explicit" if num_candidates(m, q) <= AUTO_MAX_CANDIDATES else "general"
     elif method == "explicit" and num_candidates(m, q) > EXPLICIT_MAX_CANDIDATES:
         raise ValueError(
             f"method='explicit' enumerates {num_candidates(m, q)} active sets for m = {m}, "

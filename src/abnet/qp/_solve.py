@@ -74,8 +74,9 @@ def solve_qp(
         float64, finished by an exact solve on the identified active set) with an implicit-KKT
         backward pass; tested to 1e-6 against quadprog (typically ~1e-12; degenerate problems
         with weakly active constraints are the least accurate).
-        ``"auto"``: ``"explicit"`` when there are at most 64 candidate active sets (q = 2:
-        m <= 10; q = 3: m <= 7), else ``"general"``. The choice never depends on grad mode.
+        ``"auto"``: ``"explicit"`` for ``m <= 64, 32, 12, 7, 7`` at ``q = 1 ... 5`` (the
+        measured switch points, ``benchmarks/qp_switch.py``), for larger ``q`` while there are
+        at most 64 candidate sets; else ``"general"``. The choice never depends on grad mode.
 
     Infeasible QPs are never silent. With ``on_infeasible="relax"`` their solution is the
     least-violation control ``min ½uᵀHu + Fᵀu + ρ(1ᵀs + ½|s|²) s.t. Au <= b + s, s >= 0`` with
