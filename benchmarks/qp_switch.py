@@ -79,7 +79,7 @@ def main() -> None:
             if t_g < t_e:
                 crossing = m
                 break
-        verdict = f"general faster from m = {crossing}" if crossing else "explicit faster throughout"
+        verdict = f"general faster from m = {crossing}" if crossing else "explicit faster"
         print(f"q = {q}: {verdict}")
 
 

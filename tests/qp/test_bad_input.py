@@ -1,0 +1,205 @@
+"""Bad input to solve_qp: every case is a clear error naming the argument, or a correct result."""
+
+import numpy as np
+import pytest
+import torch
+
+from abnet._errors import InfeasibleQPError
+from abnet.qp import solve_qp
+
+f64 = torch.float64
+
+
+def good(dtype=f64):
+    """A valid QP: u* = (0.5, 0.5) (row 2 binds), H = I given explicitly."""
+    H = torch.eye(2, dtype=dtype)
+    F = torch.tensor([-1.0, -1.0], dtype=dtype)
+    A = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=dtype)
+    b = torch.tensor([1.0, 1.0, 1.0], dtype=dtype)
+    return {"H": H, "F": F, "A": A, "b": b}
+
+
+def with_(**changes):
+    args = good()
+    args.update(changes)
+    return args
+
+
+def nan_at(name, index):
+    t = good()[name].clone()
+    t.view(-1)[index] = float("nan")
+    return with_(**{name: t})
+
+
+ERRORS = {
+    "F is a list": (
+        with_(F=[-1.0, -1.0]), {}, TypeError, r"F must be a torch\.Tensor, received list"
+    ),
+    "A is a numpy array": (
+        with_(A=np.ones((3, 2))), {}, TypeError, r"A must be a torch\.Tensor, received ndarray"
+    ),
+    "integer b": (
+        with_(b=torch.ones(3, dtype=torch.int64)), {}, TypeError,
+        r"b must have dtype torch\.float32 or torch\.float64, received torch\.int64",
+    ),
+    "float16 F": (
+        with_(F=torch.ones(2, dtype=torch.float16)), {}, TypeError,
+        r"F must have dtype torch\.float32 or torch\.float64, received torch\.float16",
+    ),
+    "complex H": (
+        with_(H=torch.eye(2, dtype=torch.complex128)), {}, TypeError,
+        r"H must have dtype .* received torch\.complex128",
+    ),
+    "mixed dtypes": (
+        with_(b=torch.ones(3)), {}, TypeError,
+        r"H, F, A, b must share one dtype, received .* b: torch\.float32",
+    ),
+    "H not square for q": (
+        with_(H=torch.eye(3, dtype=f64)), {}, ValueError,
+        r"H must have shape \(\.\.\., q, q\) with q = F\.shape\[-1\] = 2, "
+        r"received H\.shape = \(3, 3\)",
+    ),
+    "A columns differ from q": (
+        with_(A=torch.ones(3, 3, dtype=f64)), {}, ValueError,
+        r"A must have shape \(\.\.\., m, q\) with q = F\.shape\[-1\] = 2",
+    ),
+    "b rows differ from m": (
+        with_(b=torch.ones(4, dtype=f64)), {}, ValueError,
+        r"b must have shape \(\.\.\., m\) with m = A\.shape\[-2\] = 3, received b\.shape = \(4,\)",
+    ),
+    "A is a vector": (
+        with_(A=torch.ones(2, dtype=f64)), {}, ValueError,
+        r"A must have shape \(\.\.\., m, q\) \(at least 2 dimensions\), received shape \(2,\)",
+    ),
+    "F is a scalar": (
+        with_(F=torch.tensor(1.0, dtype=f64)), {}, ValueError,
+        r"F must have shape \(\.\.\., q\) \(at least 1 dimensions\), received shape \(\)",
+    ),
+    "q = 0": (
+        {"H": None, "F": torch.zeros(0, dtype=f64), "A": torch.zeros(3, 0, dtype=f64),
+         "b": torch.ones(3, dtype=f64)},
+        {}, ValueError, r"F must have shape \(\.\.\., q\) with q >= 1",
+    ),
+    "leading dims do not broadcast": (
+        with_(F=torch.ones(5, 2, dtype=f64), b=torch.ones(4, 3, dtype=f64)), {}, ValueError,
+        r"leading dimensions of H, F, A, b do not broadcast",
+    ),
+    "NaN in H": (
+        nan_at("H", 3), {}, ValueError, r"H must be finite, received a tensor containing NaN"
+    ),
+    "NaN in F": (nan_at("F", 0), {}, ValueError, r"F must be finite"),
+    "inf in A": (
+        with_(A=torch.tensor([[1.0, 0.0], [0.0, float("inf")], [1.0, 1.0]], dtype=f64)), {},
+        ValueError, r"A must be finite",
+    ),
+    "-inf in b": (
+        with_(b=torch.tensor([1.0, -float("inf"), 1.0], dtype=f64)), {}, ValueError,
+        r"b must be finite",
+    ),
+    "H indefinite": (
+        with_(H=torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=f64)), {}, ValueError,
+        r"H must be positive definite, received a matrix that is not at leading index \(\)",
+    ),
+    "H singular (semidefinite)": (
+        with_(H=torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=f64)), {}, ValueError,
+        r"H must be positive definite",
+    ),
+    "H not symmetric": (
+        with_(H=torch.tensor([[1.0, 0.5], [0.0, 1.0]], dtype=f64)), {}, ValueError,
+        r"H must be symmetric: received max\|H - H\^T\| = 0\.5",
+    ),
+    "method misspelt": (
+        good(), {"method": "Explicit"}, ValueError,
+        r"method must be one of 'auto', 'explicit', 'general', received 'Explicit'",
+    ),
+    "method not a string": (
+        good(), {"method": 2}, ValueError, r"method must be one of .*, received 2"
+    ),
+    "on_infeasible unknown": (
+        good(), {"on_infeasible": "clip"}, ValueError,
+        r"on_infeasible must be one of 'relax', 'raise', received 'clip'",
+    ),
+    "explicit enumeration too large": (
+        {"H": None, "F": torch.zeros(4, dtype=f64), "A": torch.randn(80, 4, dtype=f64),
+         "b": torch.ones(80, dtype=f64)},
+        {"method": "explicit"}, ValueError, r"method='explicit' enumerates \d+ active sets",
+    ),
+    "devices mixed": (
+        with_(b=torch.ones(3, dtype=f64, device="meta")), {}, ValueError,
+        r"H, F, A, b must be on one device, received .* b: meta",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(ERRORS))
+def test_clear_error(case):
+    args, kwargs, exc, match = ERRORS[case]
+    with pytest.raises(exc, match=match):
+        solve_qp(args["H"], args["F"], args["A"], args["b"], **kwargs)
+
+
+# ---------------------------------------------------------------- correct results
+
+
+@pytest.mark.parametrize("method", ["auto", "explicit", "general"])
+def test_empty_batch(method):
+    u, info = solve_qp(
+        None, torch.zeros(0, 2), torch.zeros(0, 3, 2), torch.zeros(0, 3), method=method,
+        return_info=True,
+    )
+    assert u.shape == (0, 2) and info.feasible.shape == (0,) and info.active.shape == (0, 3)
+
+
+@pytest.mark.parametrize("method", ["explicit", "general"])
+def test_no_rows(method):
+    H, F = good()["H"] * 2, good()["F"]
+    u = solve_qp(H, F, torch.zeros(0, 2, dtype=f64), torch.zeros(0, dtype=f64), method=method)
+    torch.testing.assert_close(u, torch.tensor([0.5, 0.5], dtype=f64), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("method", ["explicit", "general"])
+def test_zero_rows_with_nonnegative_bounds_are_ignored(method):
+    A = torch.zeros(3, 2, dtype=f64)
+    b = torch.tensor([0.0, 1.0, 0.0], dtype=f64)
+    u, info = solve_qp(None, torch.tensor([-2.0, 3.0], dtype=f64), A, b, method=method,
+                       return_info=True)
+    torch.testing.assert_close(u, torch.tensor([2.0, -3.0], dtype=f64), atol=1e-9, rtol=0)
+    assert bool(info.feasible)
+
+
+@pytest.mark.parametrize("method", ["explicit", "general"])
+def test_zero_row_with_negative_bound_raises_with_indices(method):
+    A = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]] * 3, dtype=f64)
+    b = torch.tensor([[1.0, 1.0], [1.0, -1e-9], [1.0, 1.0]], dtype=f64)
+    with pytest.raises(InfeasibleQPError, match=r"1 infeasible QP\(s\) at batch indices \(1,\)"):
+        solve_qp(None, torch.zeros(3, 2, dtype=f64), A, b, method=method, on_infeasible="raise")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, f64])
+def test_huge_entries_are_solved(dtype):
+    # 1e300 (float64) / 3e38 (float32): squares overflow; the answer is that of the unit rows
+    big = 1e300 if dtype == f64 else 3e38
+    args = good(dtype)
+    A = args["A"].clone()
+    A[2] *= big
+    b = args["b"].clone()
+    b[2] *= big
+    u, info = solve_qp(args["H"], args["F"], A, b, return_info=True)
+    assert bool(info.feasible)
+    torch.testing.assert_close(u, torch.tensor([0.5, 0.5], dtype=dtype), atol=1e-6, rtol=0)
+
+
+def test_identity_hessian_as_none_equals_explicit_eye():
+    args = good()
+    u_none = solve_qp(None, args["F"], args["A"], args["b"])
+    u_eye = solve_qp(args["H"], args["F"], args["A"], args["b"])
+    torch.testing.assert_close(u_none, u_eye, atol=1e-14, rtol=0)
+    torch.testing.assert_close(u_none, torch.tensor([0.5, 0.5], dtype=f64), atol=1e-14, rtol=0)
+
+
+def test_nearly_symmetric_hessian_is_symmetrised():
+    args = good()
+    H = args["H"].clone()
+    H[0, 1] = 1e-8
+    u = solve_qp(H, args["F"], args["A"], args["b"])
+    torch.testing.assert_close(u, torch.tensor([0.5, 0.5], dtype=f64), atol=1e-7, rtol=0)
