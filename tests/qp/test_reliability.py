@@ -279,3 +279,18 @@ def test_extreme_entry_with_zero_feasible():
     u, info = solve_qp(None, F, A, b, return_info=True)
     assert bool(info.feasible)
     torch.testing.assert_close(u, torch.zeros(2, dtype=f64), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("method", ["explicit", "general"])
+def test_extreme_infeasible_reports_violation_in_caller_units(method):
+    # 1e200 x1 <= 1e200 and 1e200 x1 >= 2e200: the least violation is 0.5e200 per row
+    A = torch.tensor([[1e200, 0.0], [-1e200, 0.0]], dtype=f64)
+    b = torch.tensor([1e200, -2e200], dtype=f64)
+    F = torch.zeros(2, dtype=f64)
+    u, info = solve_qp(None, F, A, b, method=method, return_info=True)
+    assert not bool(info.feasible)
+    torch.testing.assert_close(u, torch.tensor([1.5, 0.0], dtype=f64), atol=1e-6, rtol=0)
+    assert abs(float(info.max_violation) / 0.5e200 - 1) <= 1e-5  # (the ρ-weighted optimum)
+    with pytest.raises(InfeasibleQPError) as err:
+        solve_qp(None, F, A, b, method=method, on_infeasible="raise")
+    assert abs(err.value.max_violation[0] / 0.5e200 - 1) <= 1e-5

@@ -65,15 +65,26 @@ def solve_qp(
     Leading dimensions of all inputs broadcast. Output dtype and device follow the inputs
     (float32 or float64, CPU or CUDA). Gradients flow to ``H``, ``F``, ``A`` and ``b``.
 
+    Every method computes in float64, whatever the input dtype (the systems are at most
+    ``q x q``), and rounds ``u`` to the input dtype at the end, so float32 results are the
+    float64 solution of the float32 data to within float32 rounding. Problems whose entries
+    reach beyond ``1e60`` (or whose ``H`` is below ``1e-60``) are first rescaled exactly by
+    powers of two (objective, each row, the variables); the answer is that of the unscaled
+    problem.
+
     Methods:
         ``"explicit"``: exact solution by enumerating every active set of at most ``q`` rows and
         solving its KKT system in closed form for the whole batch; the backward pass is one
         small batched solve on the selected active set (first derivatives only). Exact for
-        any ``m`` (cost grows with ``sum_{k<=q} C(m, k)``).
-        ``"general"``: batched primal-dual interior point (Mehrotra predictor-corrector, in
-        float64, finished by an exact solve on the identified active set) with an implicit-KKT
-        backward pass; tested to 1e-6 against quadprog (typically ~1e-12; degenerate problems
-        with weakly active constraints are the least accurate).
+        any ``m`` (cost grows with ``sum_{k<=q} C(m, k)``). Samples whose selection is not
+        verified (no KKT point, or a binding row outside a set chosen among near-ties) are
+        selected again among the verified KKT points.
+        ``"general"``: batched primal-dual interior point (Mehrotra predictor-corrector,
+        finished by an exact solve on the identified active set); the backward pass
+        differentiates the KKT system of the active rows, reducing linearly dependent ones
+        (duplicates, a row with its negation, zero rows), so it is finite for every sample.
+        Tested to 1e-6 against quadprog (typically ~1e-12; degenerate problems with weakly
+        active constraints are the least accurate).
         ``"auto"``: ``"explicit"`` for ``m <= 64, 32, 12, 7, 7`` at ``q = 1 ... 5`` (the
         measured switch points, ``benchmarks/qp_switch.py``), for larger ``q`` while there are
         at most 64 candidate sets; else ``"general"``. The choice never depends on grad mode.
@@ -83,6 +94,12 @@ def solve_qp(
     ``ρ = 1e6 (1 + |H|_F + |F|)`` per sample, computed for the infeasible samples only, and
     ``info.feasible`` is False there; ``on_infeasible="raise"`` raises
     :class:`abnet.InfeasibleQPError` listing their leading indices and least violations.
+    ``info.feasible`` is True only for a ``u`` verified by its method whose rows satisfy
+    ``(A u - b)_j <= 1e-7 (|b_j| + |a_j| (|u| + |u_0|))``, ``u_0 = -H⁻¹F`` (each row against its
+    own scale; ``|u_0|`` is an absolute floor when ``b ≈ 0`` and ``u ≈ 0``). A sample the
+    chosen method misses but whose least-violation control violates nothing is solved again
+    by the other method (``general`` for ``explicit``; ``explicit`` for ``general`` where the
+    enumeration is allowed) and stays flagged infeasible unless that solve is verified.
 
     Args:
         H: ``(..., q, q)`` symmetric positive definite, or ``None`` for the identity.
@@ -109,16 +126,15 @@ def solve_qp(
         tensor([0.5000, 0.5000])
     """
     prob = check_inputs(H, F, A, b, method, on_infeasible)
-    u, iterations, feasible = _solve(prob)
-    if prob.u_scale is not None:
-        u = u * prob.u_scale[:, None]
+    v, iterations, feasible = _solve(prob)  # v: solution of the stored (scaled) problem
+    u = v if prob.u_scale is None else v * prob.u_scale[:, None]
 
     shape = prob.batch_shape
     if prob.on_infeasible == "raise" and not bool(feasible.all()):
         bad = torch.nonzero(~feasible)[:, 0]
         raise InfeasibleQPError(
             tuple(_unravel(i, tuple(shape)) for i in bad.tolist()),
-            tuple(_violation(prob, u.detach(), bad).amax(-1).tolist()),
+            tuple(_violation(prob, v.detach(), bad).amax(-1).tolist()),
         )
     out = u if u.dtype == prob.dtype else u.to(prob.dtype)
     out = out.reshape(*shape, prob.q)
