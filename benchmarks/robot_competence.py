@@ -4,9 +4,11 @@
     python benchmarks/robot_competence.py speed      # one of: speed, horizon, experts
 
 speed    2D robot: an E2E MLP and a BNet trained on the expert's own trajectories
-         (explore 0) and on noise-injected runs (explore 0.1, the default): the learned
-         speed feedback du2/dv on the training states (the expert's is -0.5 off the
-         obstacle) and the closed-loop speed and goal rate from the fixed start.
+         (explore 0) and on noise-injected runs (explore 0.1, the default): the spread of
+         the runs' speeds over their first 30 steps (0: every run has the same speed
+         profile, so speed is a function of position in the data), the learned speed
+         feedback du2/dv on the training states (the expert's is -0.5 off the obstacle),
+         and the closed-loop top speed, goal and crash rates from the fixed start.
 horizon  2D robot: how close the expert's own test trajectory gets to its goal within its
          labels, i.e. why the goal test runs past the label horizon (``overtime``).
 experts  manipulator, the authors' start / goal regions: goal rate and min b of the
@@ -36,11 +38,11 @@ def speed() -> None:
     env = Robot2D()
     test = select_test_trajectory(generate_dataset(env, n_trajectories=3, seed=1000))
     print("speed feedback (2D robot, 50 trajectories, 10 epochs, seed 0)")
-    print(f"{'data':<12} {'model':<5} {'corr(v,px)':>10} {'du2/dv':>7} {'v max':>6} "
+    print(f"{'data':<12} {'model':<5} {'v spread':>8} {'du2/dv':>7} {'v max':>6} "
           f"{'goal':>5} {'crash':>5}")
     for explore in (0.0, 0.1):
         data = generate_dataset(env, n_trajectories=50, seed=0, explore=explore)
-        corr = float(torch.corrcoef(torch.stack([data.states[:, 0], data.states[:, 3]]))[0, 1])
+        spread = float(data.states[:, 3].reshape(50, -1)[:, :30].std(dim=0).mean())
         for model in ("e2e", "bnet"):
             trained = train("robot2d", model, data=data, epochs=10, seed=0, progress=False)
             policy, stats = trained.policy, trained.stats
@@ -57,7 +59,7 @@ def speed() -> None:
             slope = float(((u_at(1.0) - u_at(-1.0)) / 2)[:, 1].mean())
             res = evaluate(policy, env, test, stats, runs=100, noise=InputNoise(0.1),
                            goal_tol=2.0, overtime=0.5)
-            print(f"explore {explore:<4} {model:<5} {corr:>10.2f} {slope:>7.3f} "
+            print(f"explore {explore:<4} {model:<5} {spread:>8.3f} {slope:>7.3f} "
                   f"{float(res.states[..., 3].max()):>6.1f} {res.metrics.goal_rate:>5.0%} "
                   f"{res.metrics.crash_rate:>5.0%}")
 
