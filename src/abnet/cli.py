@@ -133,7 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "the HOCBF-QP expert and train on the aggregate); off by default")
     tr.add_argument("--no-progress", action="store_true")
 
-    ev = sub.add_parser("eval", parents=[common], help="closed-loop test of a checkpoint under input noise")
+    ev = sub.add_parser("eval", parents=[common],
+                        help="closed-loop test of a checkpoint under input noise")
     ev.add_argument("task", choices=_TASKS)
     ev.add_argument("--checkpoint", type=Path, required=True)
     ev.add_argument("--test-data", type=Path, default=None,

@@ -84,7 +84,7 @@ def test_authors_layout_is_the_default_and_matches_their_trajectories():
     assert env.start_box == AUTHORS_LAYOUT["start_box"]
     gen = torch.Generator().manual_seed(0)
     x0 = env.initial_state(500, generator=gen)
-    for col, (lo, hi) in zip((0, 2), AUTHORS_LAYOUT["start_angles"]):
+    for col, (lo, hi) in zip((0, 2), AUTHORS_LAYOUT["start_angles"], strict=True):
         assert float(x0[:, col].min()) >= lo and float(x0[:, col].max()) <= hi
         assert float(x0[:, col].max() - x0[:, col].min()) > 0.8 * (hi - lo)
     p0 = env.end_effector(x0)

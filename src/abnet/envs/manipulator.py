@@ -162,8 +162,8 @@ class Manipulator(ObstacleGoalEnv):
     def __repr__(self) -> str:
         return (
             f"Manipulator(l1={self.l1}, l2={self.l2}, obstacles={self.obstacles}, "
-            f"start_box={self.start_box}, start_angles={self.start_angles}, goal_box={self.goal_box}, elbow={self.elbow}, "
-            f"dt={self.dt})"
+            f"start_box={self.start_box}, start_angles={self.start_angles}, "
+            f"goal_box={self.goal_box}, elbow={self.elbow}, dt={self.dt})"
         )
 
     def settings(self) -> dict[str, object]:
@@ -331,8 +331,10 @@ class Manipulator(ObstacleGoalEnv):
         return self._uniform_in(self.goal_box, n, generator)
 
     def goal_grid(self, n: int) -> Tensor:
-        """N admissible goals of a row-major k x k grid of ``goal_box`` (the smallest k with
-        at least n admissible points), (n, 2)."""
+        """N admissible goals of a row-major k x k grid of ``goal_box``, (n, 2).
+
+        k is the smallest size (from ceil(sqrt(n))) with at least n admissible points.
+        """
         n = self._check_count(n)
         k = math.ceil(math.sqrt(n))
         while True:
