@@ -274,3 +274,24 @@ def test_malicious_checkpoint_never_runs_through_the_cli(tmp_path, capsys):
         assert "was not loaded (unpickling it could run code)" in err and str(out) in err
         assert err.count("\n") == 1
     assert not marker.exists()
+
+
+def test_threads_explore_and_dagger_options(tmp_path, capsys):
+    before = torch.get_num_threads()
+    try:
+        out = tmp_path / "dg"
+        assert _train(out, "--threads", "1", "--explore", "0.2", "--dagger", "1") == 0
+        assert torch.get_num_threads() == 1
+        state = load_checkpoint(out)
+        assert [r["round"] for r in state["metadata"]["dagger"]] == [1]
+        from abnet.data import TrajectoryDataset
+
+        assert TrajectoryDataset.load(out / "data.npz").metadata["explore"] == 0.2
+    finally:
+        torch.set_num_threads(before)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "robot2d", "--model", "bnet", "--out", str(tmp_path / "x"),
+              "--explore", "-1"])
+    assert exit_info.value.code == 2
+    assert "expected a finite number >= 0, got -1" in capsys.readouterr().err
