@@ -195,7 +195,7 @@ def test_explicit_ill_conditioned_active_sets_solved_or_flagged():
     assert len(u_star) >= 300
     u, info = solve_qp(H, F, A, b, method="explicit", return_info=True)
     err = (u - u_star).abs().amax(-1) / (1 + u_star.abs().amax(-1))
-    assert float(err[info.feasible].max()) <= 1e-6
+    assert float(err[info.feasible].max()) <= 1e-8
     assert float(info.feasible.double().mean()) >= 0.99
 
 

@@ -28,9 +28,10 @@ from ._linalg import dot, solve_leading
 
 # Relative KKT tolerance for accepting a candidate (primal and dual feasibility).
 KKT_TOL = {torch.float32: 1e-4, torch.float64: 1e-9}
-# Relative tolerance of A u <= b at the (refined) solution of the selected set: tighter than
-# KKT_TOL, which must absorb the unrefined round-off of ill-conditioned candidates.
-PRIMAL_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
+# Relative tolerance of A u <= b at the (refined) solution of the selected set: much tighter
+# than KKT_TOL, which must absorb the unrefined round-off of ill-conditioned candidates; a set
+# chosen among near-ties (its u off by ~1e-7 along a narrow wedge) violates rows by ~1e-12.
+PRIMAL_TOL = {torch.float32: 1e-5, torch.float64: 1e-13}
 # A candidate set is rejected when the Hadamard ratio det(M_S) / prod(diag(M_S)) of its reduced
 # KKT matrix M_S = A_S H⁻¹ A_Sᵀ falls below this (parallel, duplicate or dependent rows).
 # For two rows the ratio is sin² of their angle in the H⁻¹ metric.
@@ -237,12 +238,13 @@ def _primal_ok(
 
     Row ``j`` holds when ``(Au - b)_j <= tol (|b_j| + |a_j| (|u| + |u0|))``: the scale of the
     rounding errors of row ``j`` alone (``u`` is computed from ``u0``, whose norm keeps the scale
-    from vanishing when ``b ≈ 0`` and ``u ≈ 0``). It binds when ``|(Au - b)_j|`` is below that.
+    from vanishing when ``b ≈ 0`` and ``u ≈ 0``). It binds when ``(Au - b)_j`` is above minus
+    that bound (a zero row, whose bound is 0, never binds).
     """
     slack = dot(A, u, 1).sub_(b)
     size = dot(u, u, 0).sqrt_().add_(dot(u0, u0, 0).sqrt_())
     scale = dot(A, A, 1).sqrt_().mul_(size).add_(b.abs()).mul_(PRIMAL_TOL[u.dtype])
-    return (slack <= scale).all(0), (slack >= scale.neg_()).sum(0)
+    return (slack <= scale).all(0), (slack > scale.neg_()).sum(0)  # (zero rows never bind)
 
 
 class ExplicitQP(torch.autograd.Function):
