@@ -112,18 +112,24 @@ def lp_margin(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("method", ["explicit", "general"])
-def test_float32_never_reports_an_infeasible_qp_feasible(method):
-    g = gen(1)
-    n, m, q = 5000, 4, 2
+@pytest.mark.parametrize("dtype,q,m,n", [(torch.float32, 2, 4, 5000), (f64, 3, 6, 3000)])
+def test_feasibility_verdict_matches_an_lp(method, dtype, q, m, n):
+    # random QPs, about half of them infeasible; the verdict is checked against an LP on the
+    # same (rounded) data: no infeasible QP reported feasible (float32 did, with max_violation
+    # up to 101), no feasible one with an interior reported infeasible (the interior point
+    # stalls on some with |u*| ~ 1e4, whose multipliers exceed the relaxation weight)
+    g = gen(1 if dtype == torch.float32 else q * 100 + m)
     H = random_spd(n, q, g)
     F = torch.randn(n, q, generator=g, dtype=f64)
     A = torch.randn(n, m, q, generator=g, dtype=f64)
-    b = torch.randn(n, m, generator=g, dtype=f64) - 1.0  # about half of them infeasible
-    H, F, A, b = (t.float() for t in (H, F, A, b))
+    b = torch.randn(n, m, generator=g, dtype=f64) - 1.0
+    H, F, A, b = (t.to(dtype) for t in (H, F, A, b))
     u, info = solve_qp(H, F, A, b, method=method, return_info=True)
     margin = lp_margin(A.double().numpy(), b.double().numpy())
-    assert 1500 <= int((margin < 0).sum()) <= 3500
-    assert not bool((info.feasible.numpy() & (margin < -1e-5)).any())
+    assert 0.3 * n <= int((margin < 0).sum()) <= 0.7 * n
+    feasible = info.feasible.numpy()
+    assert not bool((feasible & (margin < -1e-5)).any())
+    assert not bool((~feasible & (margin > 1e-5)).any())
     # and the record never contradicts itself: feasible means a small violation at u
     scale = b.abs() + A.norm(dim=-1) * u.norm(dim=-1, keepdim=True)
     viol = (A.double() @ u.double()[..., None])[..., 0] - b.double()

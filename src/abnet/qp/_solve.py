@@ -8,7 +8,7 @@ from typing import Literal, overload
 import torch
 
 from .._errors import InfeasibleQPError
-from ._check import EXPLICIT_MAX_CANDIDATES, Problem, _unravel, check_inputs, num_candidates
+from ._check import Problem, _unravel, check_inputs, num_candidates
 from ._explicit import ExplicitQP
 from ._info import QPInfo
 from ._interior import solve_interior, solve_relaxed
@@ -17,6 +17,9 @@ from ._linalg import norm
 # Tolerance of A u <= b, relative to the per-row scale of ``_row_scale``, for reporting a QP
 # feasible. Problems are solved in float64 whatever the input dtype, so it does not depend on it.
 FEASIBLE_TOL = 1e-7
+# The explicit method re-solves samples the interior point misses while C(m, <=q) * m is at
+# most this (memory of its KKT fallback per sample, in floats).
+SECOND_OPINION_MAX = 20_000
 # Relative tolerance for reporting a constraint as active (binding) in ``QPInfo.active``.
 ACTIVE_TOL = {torch.float32: 1e-4, torch.float64: 1e-7}
 
@@ -97,9 +100,9 @@ def solve_qp(
     ``info.feasible`` is True only for a ``u`` verified by its method whose rows satisfy
     ``(A u - b)_j <= 1e-7 (|b_j| + |a_j| (|u| + |u_0|))``, ``u_0 = -H⁻¹F`` (each row against its
     own scale; ``|u_0|`` is an absolute floor when ``b ≈ 0`` and ``u ≈ 0``). A sample the
-    chosen method misses but whose least-violation control violates nothing is solved again
-    by the other method (``general`` for ``explicit``; ``explicit`` for ``general`` where the
-    enumeration is allowed) and stays flagged infeasible unless that solve is verified.
+    chosen method misses is solved again by the other method (``explicit`` after ``general``
+    where the enumeration is small; ``general`` after ``explicit`` where the least-violation
+    control violates nothing) and stays flagged infeasible unless that solve is verified.
 
     Args:
         H: ``(..., q, q)`` symmetric positive definite, or ``None`` for the identity.
@@ -161,17 +164,23 @@ def solve_qp(
 def _solve(prob: Problem) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """Solve the standard-form problem: ``u (N, q)``, ``iterations (N,)`` or None, ``feasible``.
 
-    Samples the chosen method does not solve (infeasible, or numerically unresolved) get the
-    least-violation control. A relaxed control that violates nothing means the QP is feasible
-    but was missed: it is solved again by the other method, and stays flagged infeasible
-    unless that solve is verified (the relaxed control itself is not accurate enough to call
-    the QP solved).
+    Samples the interior point does not solve are tried by the enumeration where it is small
+    (it does not stall on badly scaled feasible problems). Samples still unsolved get the
+    least-violation control. After the explicit method, a relaxed control that violates
+    nothing means the QP is feasible but was missed (e.g. its optimal active set is nearly
+    dependent): it is solved again by the interior point, and stays flagged infeasible unless
+    that solve is verified (the relaxed control is not accurate enough to call it solved).
     """
     if prob.method == "explicit":
         u, found = _solve_explicit(prob)
         iterations = None
     else:
         u, iterations, found = _solve_general(prob)
+        if not bool(found.all()) and _second_opinion_allowed(prob):
+            idx = torch.nonzero(~found)[:, 0]
+            u_2, ok_2 = _solve_explicit(_subset(prob, idx))
+            u = u.index_copy(0, idx, torch.where(ok_2[:, None], u_2, u[idx]))
+            found = found.index_copy(0, idx, ok_2)
     if bool(found.all()):
         return u, iterations, found
 
@@ -179,22 +188,25 @@ def _solve(prob: Problem) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tens
     sub = _subset(prob, idx)
     u_r, iters_r = solve_relaxed(sub.H, sub.F, sub.A, sub.b)
     ok_r = torch.zeros_like(found[idx])
-    near = _primal_ok(sub, u_r.detach())
-    if bool(near.any()):
-        j = torch.nonzero(near)[:, 0]
-        again = _subset(sub, j)
-        if prob.method == "explicit":
-            u_2, _, ok_2 = _solve_general(again)
-        elif num_candidates(prob.m, prob.q) <= EXPLICIT_MAX_CANDIDATES:
-            u_2, ok_2 = _solve_explicit(again)
-        else:
-            u_2, ok_2 = u_r[j], torch.zeros_like(j, dtype=torch.bool)
-        u_r = u_r.index_copy(0, j, torch.where(ok_2[:, None], u_2, u_r[j]))
-        ok_r = ok_r.index_copy(0, j, ok_2)
+    if prob.method == "explicit":
+        near = _primal_ok(sub, u_r.detach())
+        if bool(near.any()):
+            j = torch.nonzero(near)[:, 0]
+            u_2, _, ok_2 = _solve_general(_subset(sub, j))
+            u_r = u_r.index_copy(0, j, torch.where(ok_2[:, None], u_2, u_r[j]))
+            ok_r = ok_r.index_copy(0, j, ok_2)
     u = u.index_copy(0, idx, u_r)
     if iterations is not None:
         iterations = iterations.index_copy(0, idx, iters_r)
     return u, iterations, found.index_copy(0, idx, ok_r)
+
+
+def _second_opinion_allowed(prob: Problem) -> bool:
+    """Whether the enumeration may re-solve samples of a ``general`` problem.
+
+    Its KKT fallback holds ``candidates x m`` floats per sample (bounded here to 160 KB).
+    """
+    return num_candidates(prob.m, prob.q) * prob.m <= SECOND_OPINION_MAX
 
 
 def _subset(prob: Problem, idx: torch.Tensor) -> Problem:
