@@ -1,0 +1,570 @@
+"""A trained safe policy as one graph: ``torch.export`` (``.pt2``) and ONNX.
+
+The graph maps raw ``state (B, n)`` and ``goal (B, g)`` to the applied control ``u (B, q)`` and
+a per-sample flag ``feasible (B,)``: input normalisation, the heads, the HOCBF rows, every QP and
+the fusion, with nothing left in Python. Two parts of the library do not trace as they are
+and get a graph form here:
+
+* the HOCBF rows are computed by the library itself (reverse-mode autodiff, which
+  ``torch.export`` records as plain tensor operations);
+* the QP solver's data-dependent branches (the selection of an active set, the second
+  opinion, the least-violation solve of infeasible samples) become :func:`graph_qp`: every
+  candidate active set of the QP is solved for the whole batch and the optimal one is picked
+  with masks, and infeasible samples get the exact optimum of the least-violation problem
+  by the same enumeration. Both work in float64, like :func:`abnet.qp.solve_qp`.
+
+The reference is :func:`policy_control` (``TrainedPolicy.control``); :func:`export_policy`
+checks the written file against it.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ..qp._explicit import HADAMARD_TOL, KKT_TOL
+from ..qp._interior import RELAX_WEIGHT
+
+__all__ = [
+    "EXPORT_FORMATS",
+    "ControlInfo",
+    "ExportInfo",
+    "SafePolicyGraph",
+    "export_policy",
+    "graph_qp",
+    "load_exported",
+    "policy_control",
+]
+
+EXPORT_FORMATS = ("onnx", "pt2")
+INPUT_NAMES = ("state", "goal")
+OUTPUT_NAMES = ("u", "feasible")
+# Models whose test-time control is one deterministic function of (state, goal).
+_EXPORTABLE = ("e2e", "e2e-dr", "dfb", "bnet", "abnet", "abnet-sc")
+_NOT_EXPORTABLE = {
+    "e2e-mcd": "its test-time control averages random dropout samples",
+    "bnet-up": "its KDE-mode fusion is not exported yet",
+}
+_ABNET_MODELS = ("bnet", "abnet", "abnet-sc")
+
+
+@dataclass(frozen=True)
+class ControlInfo:
+    """What :func:`policy_control` computed besides the control.
+
+    Attributes:
+        feasible: ``(B,)`` bool, True iff every QP the policy solved for the sample was
+            feasible (always True for models without a QP).
+    """
+
+    feasible: Tensor
+
+
+@dataclass(frozen=True)
+class ExportInfo:
+    """What :func:`export_policy` wrote and how it was checked.
+
+    Attributes:
+        path: the written file.
+        format: ``"onnx"`` or ``"pt2"``.
+        model: the registry name of the exported model.
+        dtype: dtype of the graph's inputs and outputs (``"float64"`` or ``"float32"``).
+        checked: number of states at which the file was compared with :func:`policy_control`
+            (0: not checked, e.g. ONNX without ``onnxruntime``).
+        max_error: largest ``|u_file - u_torch|`` over the checked states (NaN if unchecked).
+        flag_mismatches: checked states whose feasibility flags differ.
+    """
+
+    path: Path
+    format: str
+    model: str
+    dtype: str
+    checked: int
+    max_error: float
+    flag_mismatches: int
+
+
+# ------------------------------------------------------------------------------ reference
+def _observation(trained: Any, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+    """True state and normalised observation in the policy's dtype, ``(B, n)`` and ``(B, d)``."""
+    env = trained.task.make_env()
+    n, g = env.state_dim, env.goal_dim
+    for name, t, dim in (("state", state, n), ("goal", goal, g)):
+        if not isinstance(t, Tensor) or not t.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor of shape (B, {dim}), got "
+                            f"{t.dtype if isinstance(t, Tensor) else type(t).__name__}")
+        if t.dim() != 2 or t.shape[-1] != dim:
+            raise ValueError(f"{name} must have shape (B, {dim}) for {trained.task.name}, got "
+                             f"{tuple(t.shape)}")
+    if state.shape[0] != goal.shape[0]:
+        raise ValueError(f"state and goal must have the same batch size, got {tuple(state.shape)}"
+                         f" and {tuple(goal.shape)}")
+    dtype = next(trained.policy.parameters()).dtype
+    obs = env.observation(state.to(torch.float64), goal.to(torch.float64))
+    z = trained.stats.normalize(obs)
+    return state.to(dtype), z.to(dtype)
+
+
+def policy_control(
+    trained: Any, state: Tensor, goal: Tensor, *, return_info: bool = False
+) -> Tensor | tuple[Tensor, ControlInfo]:
+    """Applied control of a trained robot-task policy, in raw units (no input noise).
+
+    Args:
+        trained: a :class:`abnet.train.TrainedPolicy`.
+        state: ``(B, n)`` true states.
+        goal: ``(B, g)`` goals (robot2d: the destination offset; manipulator: the target).
+        return_info: also return a :class:`ControlInfo`.
+
+    Returns:
+        ``u (B, q)`` in the policy's dtype, or ``(u, info)``.
+
+    Raises:
+        TypeError: non-tensor or non-floating inputs.
+        ValueError: shapes other than ``(B, n)`` and ``(B, g)`` with one ``B``.
+    """
+    x, z = _observation(trained, state, goal)
+    policy = trained.policy
+    with torch.no_grad():
+        if policy.name in _ABNET_MODELS:
+            u, info = policy.net(x, z, return_info=True)
+            feasible = info.qp.feasible.all(0)
+        elif policy.name == "dfb":
+            from ..qp import solve_qp
+
+            u_net = policy.net(z)[0]
+            lower, top = policy._penalties(x)
+            A, b = policy.hocbf.rows(policy.hocbf.terms(x, lower), top)
+            u, qp = solve_qp(None, -u_net, A, b, return_info=True)
+            feasible = qp.feasible
+        else:
+            u = policy.act(x, z).u
+            feasible = torch.ones(u.shape[0], dtype=torch.bool, device=u.device)
+    return (u, ControlInfo(feasible)) if return_info else u
+
+
+# ------------------------------------------------------------------------------ graph QP
+def _spd_solve(M: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+    """``M⁻¹ R`` by an unrolled Cholesky factorisation, and ``det(M) / prod(diag(M))``.
+
+    Args:
+        M: ``(N, k, k)`` symmetric positive (semi)definite, ``k`` small.
+        R: ``(N, k, c)``.
+
+    Returns:
+        ``X (N, k, c)`` and the Hadamard ratio ``(N,)`` (0 for a singular ``M``; ``X`` is then
+        finite but meaningless).
+    """
+    k = M.shape[-1]
+    tiny = torch.finfo(M.dtype).tiny
+    L: list[list[Tensor]] = [[M[:, 0, 0]] * k for _ in range(k)]
+    ratio = torch.ones_like(M[:, 0, 0])
+    for j in range(k):
+        d = M[:, j, j]
+        for t in range(j):
+            d = d - L[j][t] * L[j][t]
+        diag = M[:, j, j].clamp(min=tiny)
+        ratio = ratio * (d / diag).clamp(min=0.0)
+        L[j][j] = d.clamp(min=tiny * diag).sqrt()
+        for i in range(j + 1, k):
+            v = M[:, i, j]
+            for t in range(j):
+                v = v - L[i][t] * L[j][t]
+            L[i][j] = v / L[j][j]
+    y: list[Tensor] = []
+    for i in range(k):
+        v = R[:, i]
+        for t in range(i):
+            v = v - L[i][t][:, None] * y[t]
+        y.append(v / L[i][i][:, None])
+    x: list[Tensor] = [y[0]] * k
+    for i in reversed(range(k)):
+        v = y[i]
+        for t in range(i + 1, k):
+            v = v - L[t][i][:, None] * x[t]
+        x[i] = v / L[i][i][:, None]
+    return torch.stack(x, 1), ratio
+
+
+def _enumerate(
+    H_inv: Tensor | None, F: Tensor, A: Tensor, b: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Exact QP by evaluating every active set of at most ``q`` rows (float64, batch first).
+
+    In the metric of ``H`` with unit rows (``ã_j = a_j / |a_j|_{H⁻¹}``), set ``S`` gives
+    ``λ_S = M_SS⁻¹ r_S`` with ``M = ÃH⁻¹Ãᵀ``, ``r = Ãu0 - b̃``, ``u0 = -H⁻¹F``, and
+    ``u_S = u0 - H⁻¹Ã_Sᵀλ_S``. A set is a KKT point when its slacks ``r - M_{:,S} λ_S`` and
+    ``-λ_S`` are below ``KKT_TOL (|v0| + max|b̃| + Σ|λ_S|)`` and its rows are independent
+    (Hadamard ratio of ``M_SS`` at least ``HADAMARD_TOL``); the one of smallest objective
+    ``½ λ_S·r_S`` is returned.
+
+    Args:
+        H_inv: ``(N, q, q)`` or ``None`` (identity).
+        F: ``(N, q)``.
+        A: ``(N, m, q)``.
+        b: ``(N, m)``.
+
+    Returns:
+        ``u (N, q)`` and ``found (N,)`` (False: no KKT point, the QP is infeasible; ``u`` is
+        then ``u0``).
+    """
+    n_rows, q = A.shape[-2], A.shape[-1]
+    tol = KKT_TOL[torch.float64]
+    tiny = torch.finfo(torch.float64).tiny
+    if H_inv is None:
+        u0 = -F
+        AH = A
+    else:
+        u0 = -(H_inv @ F[..., None])[..., 0]
+        AH = A @ H_inv  # rows (H⁻¹a_j)ᵀ, H symmetric
+    d = (A * AH).sum(-1)  # |a_j|² in the H⁻¹ metric, (N, m)
+    zero = d <= tiny
+    s = torch.where(zero, 0.0, d.clamp(min=tiny).rsqrt())
+    G = AH * s[..., None]  # H⁻¹ã_j, (N, m, q)
+    M = (A * s[..., None]) @ G.mT  # (N, m, m), unit diagonal except zero rows
+    bs = b * s
+    r = ((A * s[..., None]) @ u0[..., None])[..., 0] - bs
+    scale = (-(F * u0).sum(-1)).clamp(min=0.0).sqrt() + bs.abs().amax(-1) + tiny
+    zero_ok = (~zero | (b >= 0)).all(-1)
+
+    inf = torch.full_like(scale, math.inf)
+    objs = [torch.where(r.amax(-1) <= tol * scale, torch.zeros_like(scale), inf)]
+    us = [u0]
+    for size in range(1, min(q, n_rows) + 1):
+        for rows in itertools.combinations(range(n_rows), size):
+            idx = list(rows)
+            M_s = M[:, idx][:, :, idx]
+            r_s = r[:, idx]
+            lam, ratio = _spd_solve(M_s, r_s[..., None])
+            lam = lam[..., 0]  # (N, k)
+            slack = r - (M[:, :, idx] * lam[:, None, :]).sum(-1)
+            err = torch.maximum(slack.amax(-1), (-lam).amax(-1))
+            good = (err <= tol * (scale + lam.abs().sum(-1))) & (ratio >= HADAMARD_TOL[
+                torch.float64])
+            good = good & ~zero[:, idx].any(-1)
+            objs.append(torch.where(good, 0.5 * (lam * r_s).sum(-1), inf))
+            us.append(u0 - (G[:, idx] * lam[..., None]).sum(1))
+    best, choice = torch.stack(objs, 0).min(0)
+    u_all = torch.stack(us, 0)  # (C, N, q)
+    u = u_all.gather(0, choice[None, :, None].expand(1, *u0.shape))[0]
+    found = (best < math.inf) & zero_ok
+    return torch.where(found[:, None], u, u0), found
+
+
+def graph_qp(
+    H: Tensor | None, F: Tensor, A: Tensor, b: Tensor
+) -> tuple[Tensor, Tensor]:
+    """``solve_qp(H, F, A, b, on_infeasible="relax")`` without data-dependent control flow.
+
+    The same QP ``argmin ½uᵀHu + Fᵀu s.t. Au <= b`` and, where it is infeasible, the same
+    least-violation control ``min ½uᵀHu + Fᵀu + ρ(1ᵀs + ½|s|²) s.t. Au <= b + s, s >= 0``
+    (``ρ = 1e6 (1 + |H|_F + |F|)``), both solved exactly by enumerating active sets (the
+    second one over ``(u, s)``), so it traces into one graph for ``torch.export`` and ONNX.
+    Its cost grows with the number of candidate sets: meant for the few rows of a CBF layer.
+    Inputs are not checked (shapes are the caller's; ``H`` must be positive definite).
+
+    Args:
+        H: ``(N, q, q)`` or ``None`` (identity).
+        F: ``(N, q)``.
+        A: ``(N, m, q)``.
+        b: ``(N, m)``.
+
+    Returns:
+        ``u (N, q)`` in the dtype of ``F`` (computed in float64) and ``feasible (N,)`` bool.
+    """
+    f64 = torch.float64
+    F64, A64, b64 = F.to(f64), A.to(f64), b.to(f64)
+    n, m, q = A64.shape
+    eye_q = torch.eye(q, dtype=f64, device=F.device).expand(n, q, q)
+    if H is None:
+        H_inv = None
+        h_norm = torch.full_like(F64[:, 0], math.sqrt(q))
+    else:
+        H64 = H.to(f64)
+        H_inv, _ = _spd_solve(H64, eye_q)
+        h_norm = H64.flatten(1).square().sum(-1).sqrt()
+    u, found = _enumerate(H_inv, F64, A64, b64)
+    if m == 0:
+        return u.to(F.dtype), found
+    # least violation over (u, s): Hessian blockdiag(H/ρ, I), linear (F/ρ, 1)
+    rho = RELAX_WEIGHT * (1 + h_norm + F64.square().sum(-1).sqrt())
+    eye_m = torch.eye(m, dtype=f64, device=F.device).expand(n, m, m)
+    zeros_qm = F64.new_zeros(n, q, m)
+    Hq_inv = eye_q if H_inv is None else H_inv
+    Q_inv = torch.cat((torch.cat((Hq_inv * rho[:, None, None], zeros_qm), -1),
+                       torch.cat((zeros_qm.mT, eye_m), -1)), -2)
+    p = torch.cat((F64 / rho[:, None], F64.new_ones(n, m)), -1)
+    G = torch.cat((torch.cat((A64, -eye_m), -1), torch.cat((zeros_qm.mT, -eye_m), -1)), -2)
+    h = torch.cat((b64, b64.new_zeros(n, m)), -1)
+    y, _ = _enumerate(Q_inv, p, G, h)
+    u = torch.where(found[:, None], u, y[:, :q])
+    return u.to(F.dtype), found
+
+
+# ------------------------------------------------------------------------------ the graph
+class SafePolicyGraph(nn.Module):
+    """A trained policy as a traceable module: ``forward(state, goal) -> (u, feasible)``.
+
+    Holds a copy of the policy in ``dtype`` and the normalisation statistics; the QPs are
+    :func:`graph_qp`. Equal to :func:`policy_control` of the same policy in ``dtype``.
+
+    Args:
+        trained: a :class:`abnet.train.TrainedPolicy` of an exportable model (``e2e``,
+            ``e2e-dr``, ``dfb``, ``bnet``, ``abnet``, ``abnet-sc``).
+        dtype: dtype of the inputs, the weights and ``u``.
+    """
+
+    def __init__(self, trained: Any, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        name = trained.policy.name
+        if name in _NOT_EXPORTABLE:
+            raise ValueError(f"model {name!r} cannot be exported: {_NOT_EXPORTABLE[name]}; "
+                             f"exportable models: {', '.join(_EXPORTABLE)}")
+        if name not in _EXPORTABLE:
+            raise ValueError(f"model {name!r} cannot be exported; exportable models: "
+                             f"{', '.join(_EXPORTABLE)}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        self.policy = copy.deepcopy(trained.policy).to(dtype).eval()
+        self.env = trained.task.make_env()
+        self.register_buffer("mean", trained.stats.mean.to(torch.float64))
+        self.register_buffer("std", trained.stats.std.to(torch.float64))
+        self.name = name
+        self.eval()
+
+    def forward(self, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        """Control and feasibility flag.
+
+        Args:
+            state: ``(B, n)`` true states.
+            goal: ``(B, g)`` goals.
+
+        Returns:
+            ``u (B, q)`` and ``feasible (B,)`` bool.
+        """
+        dtype = state.dtype
+        obs = self.env.observation(state.to(torch.float64), goal.to(torch.float64))
+        z = ((obs - self.mean) / self.std).to(dtype)
+        x = state
+        policy = self.policy
+        if self.name in _ABNET_MODELS:
+            return self._abnet(policy.net, x, z)
+        if self.name == "dfb":
+            u_net = policy.net(z)[0]
+            lower, top = policy._penalties(x)
+            A, b = policy.hocbf.rows(policy.hocbf.terms(x, lower), top)
+            return graph_qp(None, -u_net, A.expand(*b.shape, A.shape[-1]), b)
+        u = policy.act(x, z).u
+        return u, torch.ones_like(u[:, 0], dtype=torch.bool)
+
+    @staticmethod
+    def _abnet(net: Any, x: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+        """The forward pass of :class:`abnet.nn.ABNet` (eqs. 7-9) with :func:`graph_qp`."""
+        from ..nn._abnet import _tril_from_vector
+
+        q, nc, h = net.control_dim, net.num_constraints, net.heads
+        out = net.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
+        u_ref = out[..., :q]
+        top = net._penalty_map(out[..., q:q + nc])
+        if net.learn_H:
+            ltri = _tril_from_vector(out[..., q + nc:], q)
+            eye = torch.eye(q, dtype=out.dtype, device=out.device)
+            H = ltri @ ltri.transpose(-1, -2) + net.h_eps * eye
+            F = -(H @ u_ref.unsqueeze(-1)).squeeze(-1)
+        else:
+            H, F = None, -u_ref
+        lower = net.lower_penalties(z)
+        x_terms = x if lower is None or lower.dim() == 3 else x.expand(h, -1, -1)
+        A, b = net.hocbf.rows(net.hocbf.terms(x_terms, lower), top)  # b (h, B, m)
+        batch = b.shape[1]
+        A = A.expand(h, batch, *A.shape[-2:]).reshape(h * batch, *A.shape[-2:])
+        u_flat, ok = graph_qp(
+            None if H is None else H.reshape(h * batch, q, q), F.reshape(h * batch, q), A,
+            b.reshape(h * batch, -1),
+        )
+        u_heads = u_flat.reshape(h, batch, q)
+        u = torch.einsum("h,hbq->bq", net.weights, u_heads)  # eq. (9)
+        return u, ok.reshape(h, batch).all(0)
+
+
+# ------------------------------------------------------------------------------ export
+def _load_source(source: Any) -> Any:
+    """A TrainedPolicy from a checkpoint path or as given; driving checkpoints refused."""
+    if not isinstance(source, (str, os.PathLike)):
+        return source
+    from ._api import load_policy
+    from ._checkpoint import load_checkpoint
+    from ._driving import _FORMAT as DRIVING_FORMAT
+
+    state = load_checkpoint(source)
+    if state.get("format") == DRIVING_FORMAT:
+        raise ValueError(f"the checkpoint at {source} is a driving model: exporting driving "
+                         "models (camera input, per-run road HOCBF) is not supported yet; "
+                         "export a robot2d or manipulator checkpoint")
+    return load_policy(source)
+
+
+def _check_states(trained: Any, count: int, seed: int) -> tuple[Tensor, Tensor]:
+    """``count`` states and goals around the training data: mean ± 3 std of each input."""
+    env = trained.task.make_env()
+    n = env.state_dim
+    gen = torch.Generator().manual_seed(seed)
+    mean, std = trained.stats.mean, trained.stats.std
+    raw = mean + std * (6 * torch.rand(count, mean.shape[0], generator=gen,
+                                       dtype=torch.float64) - 3)
+    return raw[:, :n].contiguous(), raw[:, n:].contiguous()
+
+
+def _run_file(path: Path, fmt: str, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+    runner = load_exported(path, format=fmt)
+    return runner(state, goal)
+
+
+def load_exported(path: str | os.PathLike[str], *, format: str | None = None) -> Any:
+    """A callable ``(state, goal) -> (u, feasible)`` running an exported policy file.
+
+    ``.pt2`` files run with ``torch.export.load``; ``.onnx`` files with ONNX Runtime
+    (``pip install abnet[export]``). Inputs and outputs are tensors.
+
+    Args:
+        path: the file written by :func:`export_policy`.
+        format: ``"onnx"`` or ``"pt2"``; default from the file's suffix.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: an unknown format.
+        ImportError: ONNX Runtime is not installed (ONNX files).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no exported policy at {path}")
+    fmt = format or path.suffix.lstrip(".")
+    if fmt not in EXPORT_FORMATS:
+        raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    if fmt == "pt2":
+        module = torch.export.load(str(path)).module()
+
+        def run_pt2(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+            with torch.no_grad():
+                return module(state, goal)
+
+        return run_pt2
+    try:
+        import onnxruntime as ort
+    except ImportError as err:
+        raise ImportError("running ONNX files needs onnxruntime: pip install "
+                          "'abnet[export]'") from err
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+    def run_onnx(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        u, ok = session.run(list(OUTPUT_NAMES), {"state": state.numpy(), "goal": goal.numpy()})
+        return torch.from_numpy(u), torch.from_numpy(ok)
+
+    return run_onnx
+
+
+def export_policy(
+    source: Any,
+    out: str | os.PathLike[str],
+    *,
+    format: str = "onnx",
+    dtype: torch.dtype = torch.float64,
+    check: int = 1000,
+    seed: int = 0,
+) -> tuple[Path, ExportInfo]:
+    """Write a trained robot-task policy as one graph (``torch.export`` or ONNX).
+
+    The graph has inputs ``state (B, n)`` and ``goal (B, g)`` with a dynamic batch ``B``, and
+    outputs ``u (B, q)`` (the applied control, raw units) and ``feasible (B,)`` (every QP of
+    the sample feasible). After writing, the file is run at ``check`` states drawn around the
+    training data (mean ± 3 std of each input) and compared with :func:`policy_control`.
+
+    Args:
+        source: a checkpoint file or folder written by :func:`abnet.train.train`, or a
+            :class:`abnet.train.TrainedPolicy`.
+        out: the file to write.
+        format: ``"onnx"`` (needs the ``onnx`` and ``onnxscript`` packages) or ``"pt2"``.
+        dtype: ``torch.float64`` or ``torch.float32``: dtype of the graph's inputs, weights
+            and ``u`` (its QPs compute in float64 either way).
+        check: number of states for the check (0: none).
+        seed: seeds the check states.
+
+    Returns:
+        ``(path, info)``: the written file and an :class:`ExportInfo`.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``source``.
+        ValueError: an unknown format, a driving checkpoint, a model that cannot be
+            exported, or an exported file whose controls differ from PyTorch's by more
+            than ``1e-6`` (float64) or whose flags differ.
+        ImportError: ONNX export without the ``onnx`` / ``onnxscript`` packages.
+    """
+    if format not in EXPORT_FORMATS:
+        raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
+    if isinstance(check, bool) or not isinstance(check, int) or check < 0:
+        raise ValueError(f"check must be a nonnegative int, got {check!r}")
+    trained = _load_source(source)
+    graph = SafePolicyGraph(trained, dtype)
+    env = graph.env
+    path = Path(out)
+    example = (torch.zeros(2, env.state_dim, dtype=dtype), torch.zeros(2, env.goal_dim,
+                                                                       dtype=dtype))
+    batch = torch.export.Dim("batch", min=1)
+    shapes = {"state": {0: batch}, "goal": {0: batch}}
+    if format == "pt2":
+        program = torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
+        torch.export.save(program, str(path))
+    else:
+        for module in ("onnx", "onnxscript"):
+            try:
+                __import__(module)
+            except ImportError as err:
+                raise ImportError(f"ONNX export needs the {module} package: pip install "
+                                  "'abnet[export]'") from err
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(
+                graph, example, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
+                dynamic_shapes=shapes, dynamo=True, verbose=False, optimize=True,
+            )
+        program.save(str(path))
+    checked, max_error, mismatches = 0, math.nan, 0
+    if check > 0 and not (format == "onnx" and not _has_onnxruntime()):
+        state, goal = _check_states(trained, check, seed)
+        state, goal = state.to(dtype), goal.to(dtype)
+        ref_trained = copy.copy(trained)
+        ref_trained.policy = graph.policy
+        u_ref, info = policy_control(ref_trained, state, goal, return_info=True)
+        u_file, ok_file = _run_file(path, format, state, goal)
+        max_error = float((u_file.to(torch.float64) - u_ref.to(torch.float64)).abs().max())
+        mismatches = int((ok_file != info.feasible).sum())
+        checked = check
+        limit = 1e-6 if dtype == torch.float64 else 1e-3
+        if not max_error <= limit or mismatches:
+            raise ValueError(f"the exported {format} policy differs from PyTorch at {check} "
+                             f"check states: max |du| = {max_error:.3g} (limit {limit:g}), "
+                             f"{mismatches} feasibility flags differ")
+    info_out = ExportInfo(path=path, format=format, model=graph.name,
+                          dtype=str(dtype).removeprefix("torch."), checked=checked,
+                          max_error=max_error, flag_mismatches=mismatches)
+    return path, info_out
+
+
+def _has_onnxruntime() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
