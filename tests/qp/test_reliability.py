@@ -256,7 +256,7 @@ def test_large_bound_elsewhere_does_not_hide_infeasibility(method, case):
 
 
 @pytest.mark.parametrize("method", ["explicit", "general"])
-@pytest.mark.parametrize("dtype,big", [(f64, 1e200), (torch.float32, 1e20)])
+@pytest.mark.parametrize("dtype,big", [(f64, 1e200), (f64, 1e-200), (torch.float32, 1e20)])
 def test_extreme_magnitudes_are_solved(method, dtype, big):
     # rows scaled by `big` and a whole problem scaled by `big`: same answers as unscaled
     H, F, A, b = cbf_instances(50, 4, 2, gen(10))

@@ -31,8 +31,9 @@ EXPLICIT_MAX_CANDIDATES = 20_000
 # |H - H^T| <= SYMMETRY_TOL * max|H| is accepted (H is symmetrised afterwards); the slack lets
 # finite-difference checks perturb single entries.
 SYMMETRY_TOL = {torch.float32: 1e-4, torch.float64: 1e-5}
-# Float64 problems with an entry above SCALE_ABOVE (or with max|H| below SCALE_BELOW) are
-# rescaled exactly before they are solved: the solvers square entries and invert H.
+# Float64 problems with an entry above SCALE_ABOVE, or with a nonzero row of A, max|H| or
+# max(|F|, |b|) below SCALE_BELOW are rescaled exactly before they are solved: the solvers
+# square entries and invert H, and the interior point's residuals have absolute terms.
 SCALE_ABOVE = 1e60
 SCALE_BELOW = 1e-60
 
@@ -204,6 +205,10 @@ def check_inputs(
     # tells whether the problem must be rescaled before it is solved.
     zero = torch.zeros((), dtype=F.dtype, device=F.device)
     mags = [t.detach().abs().amax() if t.numel() else zero for t in named.values()]
+    if F.dtype == torch.float64 and A.numel():
+        # the smallest nonzero row of A: squares of rows below ~1e-154 underflow
+        rows = A.detach().abs().amax(-1)
+        mags.append(torch.where(rows > 0, rows, torch.inf).amin())
     flags = [torch.stack(mags)]
     # Everything below runs in float64: the systems are tiny, and float32 selection and
     # solves lose digits on nearly parallel rows (the result is cast back at the end).
@@ -231,7 +236,14 @@ def check_inputs(
     # Magnitudes whose squares or inverses leave the float64 range are solved after an exact
     # power-of-two rescaling (float32 inputs never need it: they are solved in float64).
     mag = dict(zip(named, ok[: len(named)], strict=False))
-    rescale = max(mag.values()) > SCALE_ABOVE or (H is not None and 0 < mag["H"] < SCALE_BELOW)
+    smallest_row = ok[len(named)] if len(mags) > len(named) else 1.0
+    data = max(mag["F"], mag["b"])
+    rescale = (
+        max(mag.values()) > SCALE_ABOVE
+        or smallest_row < SCALE_BELOW
+        or 0 < data < SCALE_BELOW
+        or (H is not None and 0 < mag["H"] < SCALE_BELOW)
+    )
     if H is not None:
         if not ok[-2]:
             raise ValueError(

@@ -70,10 +70,10 @@ def solve_qp(
 
     Every method computes in float64, whatever the input dtype (the systems are at most
     ``q x q``), and rounds ``u`` to the input dtype at the end, so float32 results are the
-    float64 solution of the float32 data to within float32 rounding. Problems whose entries
-    reach beyond ``1e60`` (or whose ``H`` is below ``1e-60``) are first rescaled exactly by
-    powers of two (objective, each row, the variables); the answer is that of the unscaled
-    problem.
+    float64 solution of the float32 data to within float32 rounding. Float64 problems with
+    entries beyond ``1e60``, or with a nonzero row of ``A``, ``H`` or all of ``F`` and ``b``
+    below ``1e-60``, are first rescaled exactly by powers of two (objective, each row, the
+    variables); the answer is that of the unscaled problem.
 
     Methods:
         ``"explicit"``: exact solution by enumerating every active set of at most ``q`` rows and
