@@ -204,11 +204,17 @@ def check_inputs(
     # max|t| is NaN exactly when t holds a NaN and infinite when it holds an infinity; it also
     # tells whether the problem must be rescaled before it is solved.
     zero = torch.zeros((), dtype=F.dtype, device=F.device)
-    mags = [t.detach().abs().amax() if t.numel() else zero for t in named.values()]
+    rows = None
     if F.dtype == torch.float64 and A.numel():
-        # the smallest nonzero row of A: squares of rows below ~1e-154 underflow
+        # per-row magnitudes of A: squares of rows below ~1e-154 underflow
         rows = A.detach().abs().amax(-1)
-        mags.append(torch.where(rows > 0, rows, torch.inf).amin())
+    mags = [
+        rows.amax() if k == "A" and rows is not None else t.detach().abs().amax()
+        if t.numel() else zero
+        for k, t in named.items()
+    ]
+    if rows is not None:
+        mags.append(rows.amin())
     flags = [torch.stack(mags)]
     # Everything below runs in float64: the systems are tiny, and float32 selection and
     # solves lose digits on nearly parallel rows (the result is cast back at the end).
@@ -236,7 +242,9 @@ def check_inputs(
     # Magnitudes whose squares or inverses leave the float64 range are solved after an exact
     # power-of-two rescaling (float32 inputs never need it: they are solved in float64).
     mag = dict(zip(named, ok[: len(named)], strict=False))
-    smallest_row = ok[len(named)] if len(mags) > len(named) else 1.0
+    smallest_row = ok[len(named)] if rows is not None else 1.0
+    if smallest_row == 0:  # zero rows (0 <= b_j) do not count: the smallest nonzero one
+        smallest_row = float(torch.where(rows > 0, rows, torch.inf).amin())
     data = max(mag["F"], mag["b"])
     rescale = (
         max(mag.values()) > SCALE_ABOVE

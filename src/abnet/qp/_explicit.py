@@ -317,12 +317,13 @@ class ExplicitQP(torch.autograd.Function):
             lam = lam.add_(step)
             # (the KKT selection's tolerances grow with |λ|: its u is checked too)
             ok, binding = _primal_ok(A_t, b_t, u, u0)
-            found = ok & found
-            if not check_primal:
+            if check_primal:
+                found = ok & found
+            else:
                 # A binding row outside the set: a near-tie that the dual scores may have
                 # resolved wrongly (e.g. the optimal set was rejected as nearly dependent);
                 # the KKT selection decides those.
-                found = found & (binding <= w.sum(0))
+                found = ok & (binding <= w.sum(0))
         ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
         ctx.m = m
         ctx.mark_non_differentiable(found)
