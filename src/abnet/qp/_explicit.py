@@ -252,8 +252,10 @@ class ExplicitQP(torch.autograd.Function):
 
     ``forward(H, F, A, b, H_inv, check_primal) -> (u (N, q), found (N,))`` with batch-first
     inputs ``H (N, q, q)`` or ``None``, ``F (N, q)``, ``A (N, m, q)``, ``b (N, m)`` and the
-    detached ``H_inv`` (or ``None``). Without ``check_primal``, ``found`` says whether the
-    dual selection gave a primal feasible ``u`` (see :func:`select_active_set`).
+    detached ``H_inv`` (or ``None``). ``found`` requires ``u`` primal feasible to
+    ``PRIMAL_TOL`` per row; without ``check_primal`` also that no row outside the selected set
+    binds (a near-tie the dual scores may have resolved wrongly), with it that a KKT point was
+    found (see :func:`select_active_set`).
 
     Backward differentiates the KKT system of the selected set ``S`` (as OptNet): with
     ``g = ∂L/∂u``, solve ``[[H, A_Sᵀ], [A_S, 0]] [a; w] = [g; 0]``, i.e.
