@@ -28,9 +28,10 @@ from ._linalg import dot, solve_leading
 
 # Relative KKT tolerance for accepting a candidate (primal and dual feasibility).
 KKT_TOL = {torch.float32: 1e-4, torch.float64: 1e-9}
-# Relative tolerance of A u <= b at the (refined) solution of the selected set: tighter than
-# KKT_TOL, which must absorb the unrefined round-off of ill-conditioned candidates.
-PRIMAL_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
+# Relative tolerance of A u <= b at the (refined) solution of the selected set: much tighter
+# than KKT_TOL, which must absorb the unrefined round-off of ill-conditioned candidates; a set
+# chosen among near-ties (its u off by ~1e-7 along a narrow wedge) violates rows by ~1e-12.
+PRIMAL_TOL = {torch.float32: 1e-5, torch.float64: 1e-13}
 # A candidate set is rejected when the Hadamard ratio det(M_S) / prod(diag(M_S)) of its reduced
 # KKT matrix M_S = A_S H⁻¹ A_Sᵀ falls below this (parallel, duplicate or dependent rows).
 # For two rows the ratio is sin² of their angle in the H⁻¹ metric.
@@ -237,12 +238,13 @@ def _primal_ok(
 
     Row ``j`` holds when ``(Au - b)_j <= tol (|b_j| + |a_j| (|u| + |u0|))``: the scale of the
     rounding errors of row ``j`` alone (``u`` is computed from ``u0``, whose norm keeps the scale
-    from vanishing when ``b ≈ 0`` and ``u ≈ 0``). It binds when ``|(Au - b)_j|`` is below that.
+    from vanishing when ``b ≈ 0`` and ``u ≈ 0``). It binds when ``(Au - b)_j`` is above minus
+    that bound (a zero row, whose bound is 0, never binds).
     """
     slack = dot(A, u, 1).sub_(b)
     size = dot(u, u, 0).sqrt_().add_(dot(u0, u0, 0).sqrt_())
     scale = dot(A, A, 1).sqrt_().mul_(size).add_(b.abs()).mul_(PRIMAL_TOL[u.dtype])
-    return (slack <= scale).all(0), (slack >= scale.neg_()).sum(0)
+    return (slack <= scale).all(0), (slack > scale.neg_()).sum(0)  # (zero rows never bind)
 
 
 class ExplicitQP(torch.autograd.Function):
@@ -250,8 +252,10 @@ class ExplicitQP(torch.autograd.Function):
 
     ``forward(H, F, A, b, H_inv, check_primal) -> (u (N, q), found (N,))`` with batch-first
     inputs ``H (N, q, q)`` or ``None``, ``F (N, q)``, ``A (N, m, q)``, ``b (N, m)`` and the
-    detached ``H_inv`` (or ``None``). Without ``check_primal``, ``found`` says whether the
-    dual selection gave a primal feasible ``u`` (see :func:`select_active_set`).
+    detached ``H_inv`` (or ``None``). ``found`` requires ``u`` primal feasible to
+    ``PRIMAL_TOL`` per row; without ``check_primal`` also that no row outside the selected set
+    binds (a near-tie the dual scores may have resolved wrongly), with it that a KKT point was
+    found (see :func:`select_active_set`).
 
     Backward differentiates the KKT system of the selected set ``S`` (as OptNet): with
     ``g = ∂L/∂u``, solve ``[[H, A_Sᵀ], [A_S, 0]] [a; w] = [g; 0]``, i.e.
@@ -315,12 +319,13 @@ class ExplicitQP(torch.autograd.Function):
             lam = lam.add_(step)
             # (the KKT selection's tolerances grow with |λ|: its u is checked too)
             ok, binding = _primal_ok(A_t, b_t, u, u0)
-            found = ok & found
-            if not check_primal:
+            if check_primal:
+                found = ok & found
+            else:
                 # A binding row outside the set: a near-tie that the dual scores may have
                 # resolved wrongly (e.g. the optimal set was rejected as nearly dependent);
                 # the KKT selection decides those.
-                found = found & (binding <= w.sum(0))
+                found = ok & (binding <= w.sum(0))
         ctx.save_for_backward(H_t, A_s, G_s, M_s, lam, u, idx)
         ctx.m = m
         ctx.mark_non_differentiable(found)
