@@ -146,6 +146,21 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
                     "(driving: kinds or labels, e.g. bnet,ABNet-att)")
+
+    ex = sub.add_parser("export", help="write a trained robot policy as one graph (ONNX or "
+                        "torch.export) for a control loop")
+    ex.add_argument("--checkpoint", type=Path, required=True,
+                    help="checkpoint file or folder of a robot2d / manipulator model")
+    ex.add_argument("--format", required=True, choices=("onnx", "pt2"),
+                    help="onnx (ONNX Runtime; pip install 'abnet[export]') or pt2 "
+                    "(torch.export)")
+    ex.add_argument("--out", type=Path, required=True, help="the file to write")
+    ex.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                    help="dtype of the graph's inputs, weights and control (its QPs compute "
+                    "in float64 either way; default float64)")
+    ex.add_argument("--check", type=int, default=1000,
+                    help="states at which the written file is compared with PyTorch "
+                    "(default 1000; 0: none)")
     return parser
 
 
@@ -358,6 +373,26 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    import torch
+
+    from .train._export import export_policy
+
+    if args.check < 0:
+        raise ValueError(f"--check must be >= 0, got {args.check}")
+    _check_output_file(args.out, "--out")
+    try:
+        _, info = export_policy(args.checkpoint, args.out, format=args.format,
+                                dtype=getattr(torch, args.dtype), check=args.check)
+    except ImportError as err:  # onnx / onnxscript missing
+        raise ValueError(str(err)) from err
+    print(json.dumps({"out": str(info.path), "format": info.format, "model": info.model,
+                      "dtype": info.dtype, "checked_states": info.checked,
+                      "max_error": info.max_error if info.checked else None,
+                      "flag_mismatches": info.flag_mismatches}))
+    return 0
+
+
 def _check_output_file(path: Path, option: str) -> None:
     """Fail now, not after the work, when ``path`` cannot be written."""
     if path.is_dir():
@@ -392,7 +427,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ``error: ...`` line on stderr and returns 2; ``ABNET_DEBUG=1`` raises it instead.
     """
     args = build_parser().parse_args(argv)
-    handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce}
+    handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce,
+                "export": _cmd_export}
     try:
         return handlers[args.command](args)
     except _user_errors() as err:

@@ -61,6 +61,23 @@ class TrainedPolicy:
     metadata: dict[str, Any]
     result: TrainResult | None = None
 
+    def control(self, state: torch.Tensor, goal: torch.Tensor, *,
+                return_info: bool = False) -> Any:
+        """The applied control in raw units, normalisation inside (no input noise).
+
+        Args:
+            state: ``(B, n)`` true states.
+            goal: ``(B, g)`` goals (robot2d: destination offset; manipulator: target).
+            return_info: also return a ``ControlInfo`` (``feasible (B,)``: every QP of the
+                sample was feasible).
+
+        Returns:
+            ``u (B, q)`` in the policy's dtype, or ``(u, info)``.
+        """
+        from ._export import policy_control
+
+        return policy_control(self, state, goal, return_info=return_info)
+
 
 def seed_everything(seed: int) -> None:
     """Seed Python's, NumPy's and torch's global generators."""

@@ -152,46 +152,55 @@ def policy_control(
 
 
 # ------------------------------------------------------------------------------ graph QP
-def _spd_solve(M: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
-    """``M⁻¹ R`` by an unrolled Cholesky factorisation, and ``det(M) / prod(diag(M))``.
-
-    Args:
-        M: ``(N, k, k)`` symmetric positive (semi)definite, ``k`` small.
-        R: ``(N, k, c)``.
+def _cholesky(M: Tensor) -> tuple[list[list[Tensor]], Tensor]:
+    """Unrolled Cholesky factor of ``M (..., k, k)`` (``k`` small) and its Hadamard ratio.
 
     Returns:
-        ``X (N, k, c)`` and the Hadamard ratio ``(N,)`` (0 for a singular ``M``; ``X`` is then
+        ``L`` as nested lists of ``(...)`` tensors (lower triangle) and
+        ``det(M) / prod(diag(M))`` ``(...)`` (0 for a singular ``M``, whose factor is then
         finite but meaningless).
     """
     k = M.shape[-1]
     tiny = torch.finfo(M.dtype).tiny
-    L: list[list[Tensor]] = [[M[:, 0, 0]] * k for _ in range(k)]
-    ratio = torch.ones_like(M[:, 0, 0])
+    L: list[list[Tensor]] = [[M[..., 0, 0]] * k for _ in range(k)]
+    ratio = torch.ones_like(M[..., 0, 0])
     for j in range(k):
-        d = M[:, j, j]
+        d = M[..., j, j]
         for t in range(j):
             d = d - L[j][t] * L[j][t]
-        diag = M[:, j, j].clamp(min=tiny)
+        diag = M[..., j, j].clamp(min=tiny)
         ratio = ratio * (d / diag).clamp(min=0.0)
         L[j][j] = d.clamp(min=tiny * diag).sqrt()
         for i in range(j + 1, k):
-            v = M[:, i, j]
+            v = M[..., i, j]
             for t in range(j):
                 v = v - L[i][t] * L[j][t]
             L[i][j] = v / L[j][j]
+    return L, ratio
+
+
+def _cholesky_solve(L: list[list[Tensor]], R: Tensor) -> Tensor:
+    """``M⁻¹ R`` for ``R (..., k, c)`` from the factor of :func:`_cholesky`."""
+    k = len(L)
     y: list[Tensor] = []
     for i in range(k):
-        v = R[:, i]
+        v = R[..., i, :]
         for t in range(i):
-            v = v - L[i][t][:, None] * y[t]
-        y.append(v / L[i][i][:, None])
+            v = v - L[i][t][..., None] * y[t]
+        y.append(v / L[i][i][..., None])
     x: list[Tensor] = [y[0]] * k
     for i in reversed(range(k)):
         v = y[i]
         for t in range(i + 1, k):
-            v = v - L[t][i][:, None] * x[t]
-        x[i] = v / L[i][i][:, None]
-    return torch.stack(x, 1), ratio
+            v = v - L[t][i][..., None] * x[t]
+        x[i] = v / L[i][i][..., None]
+    return torch.stack(x, -2)
+
+
+def _spd_solve(M: Tensor, R: Tensor) -> Tensor:
+    """``M⁻¹ R`` for ``M (..., k, k)`` positive definite and ``R (..., k, c)``."""
+    L, _ = _cholesky(M)
+    return _cholesky_solve(L, R)
 
 
 def _enumerate(
@@ -201,10 +210,13 @@ def _enumerate(
 
     In the metric of ``H`` with unit rows (``ã_j = a_j / |a_j|_{H⁻¹}``), set ``S`` gives
     ``λ_S = M_SS⁻¹ r_S`` with ``M = ÃH⁻¹Ãᵀ``, ``r = Ãu0 - b̃``, ``u0 = -H⁻¹F``, and
-    ``u_S = u0 - H⁻¹Ã_Sᵀλ_S``. A set is a KKT point when its slacks ``r - M_{:,S} λ_S`` and
-    ``-λ_S`` are below ``KKT_TOL (|v0| + max|b̃| + Σ|λ_S|)`` and its rows are independent
-    (Hadamard ratio of ``M_SS`` at least ``HADAMARD_TOL``); the one of smallest objective
-    ``½ λ_S·r_S`` is returned.
+    ``u_S = u0 - H⁻¹Ã_Sᵀλ_S`` (refined once on the rows of ``S``), with objective
+    ``obj_S = ½ λ_S·r_S = ½|v_S - v0|²`` (``v = Lᵀu``, ``H = LLᵀ``). A set is a KKT point
+    when its rows are independent (Hadamard ratio of ``M_SS`` at least ``HADAMARD_TOL``), its
+    slacks ``Ãu_S - b̃`` are below ``KKT_TOL (σ + |v_S - v0|)`` and ``-λ_S`` below
+    ``KKT_TOL (σ + Σ|λ_S|)``, ``σ = |v0| + max|b̃|``; the KKT point of smallest objective
+    is returned (the optimum is unique, ``H`` being positive definite). The sets of one size
+    are evaluated together, so the graph grows with ``q``, not with the number of sets.
 
     Args:
         H_inv: ``(N, q, q)`` or ``None`` (identity).
@@ -229,32 +241,42 @@ def _enumerate(
     zero = d <= tiny
     s = torch.where(zero, 0.0, d.clamp(min=tiny).rsqrt())
     G = AH * s[..., None]  # H⁻¹ã_j, (N, m, q)
-    M = (A * s[..., None]) @ G.mT  # (N, m, m), unit diagonal except zero rows
+    A_n = A * s[..., None]  # unit rows ã_j
+    M = A_n @ G.mT  # (N, m, m), unit diagonal except zero rows
     bs = b * s
-    r = ((A * s[..., None]) @ u0[..., None])[..., 0] - bs
+    r = (A_n @ u0[..., None])[..., 0] - bs
     scale = (-(F * u0).sum(-1)).clamp(min=0.0).sqrt() + bs.abs().amax(-1) + tiny
     zero_ok = (~zero | (b >= 0)).all(-1)
 
     inf = torch.full_like(scale, math.inf)
-    objs = [torch.where(r.amax(-1) <= tol * scale, torch.zeros_like(scale), inf)]
-    us = [u0]
+    objs = [torch.where(r.amax(-1) <= tol * scale, torch.zeros_like(scale), inf)[:, None]]
+    us = [u0[:, None]]
+    scale = scale[:, None]
     for size in range(1, min(q, n_rows) + 1):
-        for rows in itertools.combinations(range(n_rows), size):
-            idx = list(rows)
-            M_s = M[:, idx][:, :, idx]
-            r_s = r[:, idx]
-            lam, ratio = _spd_solve(M_s, r_s[..., None])
-            lam = lam[..., 0]  # (N, k)
-            slack = r - (M[:, :, idx] * lam[:, None, :]).sum(-1)
-            err = torch.maximum(slack.amax(-1), (-lam).amax(-1))
-            good = (err <= tol * (scale + lam.abs().sum(-1))) & (ratio >= HADAMARD_TOL[
-                torch.float64])
-            good = good & ~zero[:, idx].any(-1)
-            objs.append(torch.where(good, 0.5 * (lam * r_s).sum(-1), inf))
-            us.append(u0 - (G[:, idx] * lam[..., None]).sum(1))
-    best, choice = torch.stack(objs, 0).min(0)
-    u_all = torch.stack(us, 0)  # (C, N, q)
-    u = u_all.gather(0, choice[None, :, None].expand(1, *u0.shape))[0]
+        sets = torch.tensor(list(itertools.combinations(range(n_rows), size)),
+                            device=F.device)  # (C, k)
+        fac, ratio = _cholesky(M[:, sets[:, :, None], sets[:, None, :]])  # (N, C)
+        r_s, G_s, A_s, b_s = r[:, sets], G[:, sets], A_n[:, sets], bs[:, sets]
+        lam = _cholesky_solve(fac, r_s[..., None])[..., 0]  # (N, C, k)
+        u = u0[:, None] - (G_s * lam[..., None]).sum(-2)  # (N, C, q)
+        # one step of iterative refinement on the set's rows (nearly dependent rows lose
+        # digits in the closed form; the residual of the rows themselves is accurate)
+        res = (A_s @ u[..., None])[..., 0] - b_s
+        step = _cholesky_solve(fac, res[..., None])[..., 0]
+        u = u - (G_s * step[..., None]).sum(-2)
+        lam = lam + step
+        slack = (A_n[:, None] @ u[..., None])[..., 0] - bs[:, None]  # (N, C, m)
+        obj = 0.5 * (lam * r_s).sum(-1)  # ½|v_S - v0|²
+        # slacks are computed from u (rounding ~ |v_S| <= |v0| + |v_S - v0|); the
+        # multipliers' rounding grows with their size
+        good = slack.amax(-1) <= tol * (scale + (2 * obj).clamp(min=0.0).sqrt())
+        good = good & ((-lam).amax(-1) <= tol * (scale + lam.abs().sum(-1)))
+        good = good & (ratio >= HADAMARD_TOL[torch.float64]) & ~zero[:, sets].any(-1)
+        objs.append(torch.where(good, obj, inf[:, None]))
+        us.append(u)
+    best, choice = torch.cat(objs, 1).min(1)
+    u_all = torch.cat(us, 1)  # (N, C_total, q)
+    u = u_all.gather(1, choice[:, None, None].expand(-1, 1, q))[:, 0]
     found = (best < math.inf) & zero_ok
     return torch.where(found[:, None], u, u0), found
 
@@ -289,10 +311,12 @@ def graph_qp(
         h_norm = torch.full_like(F64[:, 0], math.sqrt(q))
     else:
         H64 = H.to(f64)
-        H_inv, _ = _spd_solve(H64, eye_q)
+        H_inv = _spd_solve(H64, eye_q)
         h_norm = H64.flatten(1).square().sum(-1).sqrt()
     u, found = _enumerate(H_inv, F64, A64, b64)
-    if m == 0:
+    if m <= 1:
+        # one row is infeasible only when a = 0 and b < 0: the least violation then leaves u
+        # free, and its optimum is u0, which _enumerate returns where nothing is found
         return u.to(F.dtype), found
     # least violation over (u, s): Hessian blockdiag(H/ρ, I), linear (F/ρ, 1)
     rho = RELAX_WEIGHT * (1 + h_norm + F64.square().sum(-1).sqrt())

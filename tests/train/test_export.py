@@ -1,0 +1,221 @@
+import json
+import math
+
+import pytest
+import torch
+
+from abnet.cli import main
+from abnet.data import NormStats
+from abnet.qp import solve_qp
+from abnet.train import TrainedPolicy, build_policy, get_task, load_policy, save_checkpoint
+from abnet.train._export import SafePolicyGraph, export_policy, graph_qp, load_exported
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A robot2d ABNet (2 heads) trained 1 epoch on 2 generated expert trajectories."""
+    out = tmp_path_factory.mktemp("export") / "run"
+    assert main(["train", "robot2d", "--model", "abnet", "--heads", "2", "--epochs", "1",
+                 "--trajectories", "2", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(run_dir):
+    tp = load_policy(run_dir)
+    tp.policy.double()  # compare in float64
+    return tp
+
+
+def _robot_states(count, seed):
+    """States near the obstacle (40, 15, R = 6): approaching it, inside it, and at its centre.
+
+    At the centre L_g psi_1 = 0 and the HOCBF row reads 0 <= 2 v^2 - p1 p2 R^2: the QP is
+    infeasible for small speeds. Approaching states make the constraint active.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    rand = lambda *s: torch.rand(*s, generator=gen, dtype=F64)  # noqa: E731
+    k = count // 4
+    c = torch.tensor([40.0, 15.0], dtype=F64)
+    phi = 2 * math.pi * rand(k)
+    dist = 6.0 + 4.0 * rand(k)
+    pos = c + dist[:, None] * torch.stack([phi.cos(), phi.sin()], -1)
+    theta = phi + math.pi + (rand(k) - 0.5)  # heading roughly towards the centre
+    near = torch.cat([pos, theta[:, None], 1 + 7 * rand(k, 1)], -1)
+    inside = torch.cat([c + 12 * (rand(k, 2) - 0.5), 2 * math.pi * rand(k, 1), 6 * rand(k, 1)],
+                       -1)
+    centre = torch.cat([c.expand(k, 2), 2 * math.pi * rand(k, 1), 2 * rand(k, 1)], -1)
+    rest = count - 3 * k
+    wide = torch.cat([torch.tensor([0.0, 0.0], dtype=F64) + torch.tensor([70.0, 30.0]) *
+                      rand(rest, 2), 2 * math.pi * rand(rest, 1) - math.pi, 6 * rand(rest, 1)],
+                     -1)
+    states = torch.cat([near, inside, centre, wide])
+    goals = 20 * rand(count, 1) - 10
+    return states, goals
+
+
+def _library_info(tp, states, goals):
+    env = tp.task.make_env()
+    z = tp.stats.normalize(env.observation(states, goals))
+    with torch.no_grad():
+        _, info = tp.policy.net(states, z, return_info=True)
+    return info
+
+
+def test_control_is_the_policy_on_normalised_observations(trained):
+    states, goals = _robot_states(64, 1)
+    env = trained.task.make_env()
+    u = trained.control(states, goals)
+    assert u.shape == (64, 2) and u.dtype == F64
+    z = trained.stats.normalize(env.observation(states, goals))
+    with torch.no_grad():
+        expected = trained.policy(states, z)
+    assert torch.equal(u, expected)
+    u2, info = trained.control(states, goals, return_info=True)
+    assert torch.equal(u2, u) and info.feasible.shape == (64,)
+    with pytest.raises(ValueError, match=r"state must have shape \(B, 4\)"):
+        trained.control(states[:, :3], goals)
+    with pytest.raises(ValueError, match="same batch size"):
+        trained.control(states, goals[:3])
+    with pytest.raises(TypeError, match="goal must be a floating-point tensor"):
+        trained.control(states, [0.0])
+
+
+def _random_qps(n, m, q, seed, with_h):
+    gen = torch.Generator().manual_seed(seed)
+    A = torch.randn(n, m, q, generator=gen, dtype=F64)
+    b = torch.randn(n, m, generator=gen, dtype=F64)
+    F = 3 * torch.randn(n, q, generator=gen, dtype=F64)
+    # a third infeasible: row 1 = -row 0 with b_0 + b_1 < 0 (m = 1: a zero row, b < 0)
+    bad = torch.arange(n) % 3 == 0
+    gap = 1.0 + torch.rand(int(bad.sum()), generator=gen, dtype=F64)
+    if m == 1:
+        A[bad, 0], b[bad, 0] = 0.0, -gap
+    else:
+        A[bad, 1], b[bad, 1] = -A[bad, 0], -b[bad, 0] - gap
+    A[torch.arange(n) % 7 == 1, -1] = 0.0  # zero rows (infeasible where b < 0)
+    H = None
+    if with_h:
+        L = torch.randn(n, q, q, generator=gen, dtype=F64)
+        H = L @ L.mT + 0.5 * torch.eye(q, dtype=F64)
+    return H, F, A, b
+
+
+@pytest.mark.parametrize("with_h", [False, True])
+@pytest.mark.parametrize("m", [1, 3])
+def test_graph_qp_is_solve_qp_including_infeasible(with_h, m):
+    H, F, A, b = _random_qps(600, m, 2, seed=m, with_h=with_h)
+    u_ref, info = solve_qp(H, F, A, b, return_info=True)
+    u, feasible = graph_qp(H, F, A, b)
+    assert torch.equal(feasible, info.feasible)
+    err = (u - u_ref).abs().amax(-1)
+    assert (err[feasible] <= 1e-9 * (1 + u_ref[feasible].abs().amax(-1))).all()
+    # least-violation controls: their penalty ρ ~ 1e6 leaves u determined to ~1e-8
+    assert err[~feasible].max() <= 1e-6
+    assert int((~feasible).sum()) >= 150 and int(info.active.any(-1).sum()) >= 150
+
+
+@pytest.mark.parametrize("task, model, options", [
+    ("robot2d", "abnet", {"learn_H": True}),
+    ("robot2d", "dfb", None),
+    ("robot2d", "e2e-dr", None),
+    ("robot2d", "abnet-sc", None),
+    ("manipulator", "bnet", {"learn_H": True}),
+])
+def test_graph_module_is_the_library_for_each_model(task, model, options):
+    t = get_task(task)
+    env = t.make_env()
+    torch.manual_seed(0)
+    heads = None if model in ("dfb", "bnet") else 3
+    policy = build_policy(model, t.hocbf(env), env.obs_dim, hidden=(16, 8), heads=heads,
+                          options=options).double().eval()
+    mean, std = torch.zeros(env.obs_dim, dtype=F64), torch.ones(env.obs_dim, dtype=F64)
+    if task == "robot2d":
+        mean, std = torch.tensor([40.0, 15, 0, 3, 0], dtype=F64), torch.tensor([15.0, 6, 2, 2, 6])
+        states, goals = _robot_states(2000, 3)
+    else:
+        gen = torch.Generator().manual_seed(3)
+        states = 4 * torch.rand(2000, 4, generator=gen, dtype=F64) - 2
+        goals = 10 * torch.rand(2000, 2, generator=gen, dtype=F64) - 5
+    tp = TrainedPolicy(policy, t, NormStats(mean, std.to(F64)), {})
+    u_ref, info = tp.control(states, goals, return_info=True)
+    u, feasible = SafePolicyGraph(tp)(states, goals)
+    assert torch.equal(feasible, info.feasible)
+    assert (u - u_ref).abs().max() <= 1e-9
+    if task == "robot2d" and model != "e2e-dr":
+        assert int((~feasible).sum()) >= 50  # the centre states
+
+
+def _compare(run, trained, states, goals):
+    u, ok = run(states, goals)
+    u_ref, info = trained.control(states, goals, return_info=True)
+    assert u.shape == u_ref.shape and u.dtype == F64 and ok.dtype == torch.bool
+    assert torch.equal(ok, info.feasible)
+    return float((u - u_ref).abs().max())
+
+
+def test_onnx_export_matches_pytorch_on_10000_states(trained, tmp_path):
+    pytest.importorskip("onnxruntime", reason="ONNX Runtime (abnet[export]) not installed")
+    onnx = pytest.importorskip("onnx", reason="onnx (abnet[export]) not installed")
+    path, info = export_policy(trained, tmp_path / "p.onnx", format="onnx", check=200)
+    assert info.checked == 200 and info.max_error <= 1e-6 and info.flag_mismatches == 0
+    graph = onnx.load(str(path)).graph
+    assert [i.name for i in graph.input] == ["state", "goal"]
+    assert [o.name for o in graph.output][0] == "u" and len(graph.output) == 2
+    for value in (*graph.input, *graph.output):
+        dim0 = value.type.tensor_type.shape.dim[0]
+        assert dim0.dim_param and not dim0.HasField("dim_value")  # symbolic batch
+    run = load_exported(path)
+    states, goals = _robot_states(10_000, 7)
+    lib = _library_info(trained, states, goals)
+    assert int((~lib.qp.feasible.all(0)).sum()) >= 1000  # infeasible samples
+    assert int(lib.qp.active.any(-1).any(0).sum()) >= 1000  # active constraints
+    assert _compare(run, trained, states, goals) <= 1e-6
+    for batch in (1, 3):
+        assert _compare(run, trained, states[:batch], goals[:batch]) <= 1e-6
+
+
+def test_cli_export_pt2_round_trip(run_dir, trained, tmp_path, capsys):
+    out = tmp_path / "policy.pt2"
+    assert main(["export", "--checkpoint", str(run_dir), "--format", "pt2", "--out",
+                 str(out), "--check", "100"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["format"] == "pt2" and report["model"] == "abnet"
+    assert report["checked_states"] == 100 and report["max_error"] <= 1e-6
+    run = load_exported(out)
+    states, goals = _robot_states(10_000, 8)
+    assert _compare(run, trained, states, goals) <= 1e-6
+    assert _compare(run, trained, states[:1], goals[:1]) <= 1e-6
+
+
+def test_cli_export_errors(run_dir, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["export", "--checkpoint", str(run_dir), "--format", "tflite", "--out",
+              str(tmp_path / "p.x")])
+    assert exc.value.code == 2
+    assert "invalid choice: 'tflite'" in capsys.readouterr().err
+    assert main(["export", "--checkpoint", str(tmp_path / "none"), "--format", "pt2",
+                 "--out", str(tmp_path / "p.pt2")]) == 2
+    assert "no checkpoint at" in capsys.readouterr().err
+    from abnet.train._driving import _FORMAT
+
+    save_checkpoint({"format": _FORMAT, "config": {}}, tmp_path / "drive")
+    assert main(["export", "--checkpoint", str(tmp_path / "drive"), "--format", "onnx",
+                 "--out", str(tmp_path / "d.onnx")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "driving model" in err and "not supported yet" in err
+    assert not (tmp_path / "p.pt2").exists() and not (tmp_path / "d.onnx").exists()
+    with pytest.raises(ValueError, match="format must be one of onnx, pt2"):
+        export_policy(run_dir, tmp_path / "p.x", format="tflite")
+
+
+def test_stochastic_model_is_refused(tmp_path):
+    t = get_task("robot2d")
+    env = t.make_env()
+    policy = build_policy("e2e-mcd", t.hocbf(env), env.obs_dim, hidden=(8,), heads=2)
+    tp = TrainedPolicy(policy, t, NormStats(torch.zeros(5, dtype=F64),
+                                            torch.ones(5, dtype=F64)), {})
+    with pytest.raises(ValueError, match="random dropout"):
+        export_policy(tp, tmp_path / "p.pt2", format="pt2")
