@@ -156,11 +156,19 @@ def _compare(run, trained, states, goals):
     return float((u - u_ref).abs().max())
 
 
-def test_onnx_export_matches_pytorch_on_10000_states(trained, tmp_path):
+@pytest.fixture(scope="module")
+def onnx_file(trained, tmp_path_factory):
     pytest.importorskip("onnxruntime", reason="ONNX Runtime (abnet[export]) not installed")
-    onnx = pytest.importorskip("onnx", reason="onnx (abnet[export]) not installed")
-    path, info = export_policy(trained, tmp_path / "p.onnx", format="onnx", check=200)
+    pytest.importorskip("onnxscript", reason="onnxscript (abnet[export]) not installed")
+    path, info = export_policy(trained, tmp_path_factory.mktemp("onnx") / "p.onnx",
+                               format="onnx", check=200)
     assert info.checked == 200 and info.max_error <= 1e-6 and info.flag_mismatches == 0
+    return path
+
+
+def test_onnx_export_matches_pytorch_on_10000_states(trained, onnx_file):
+    onnx = pytest.importorskip("onnx", reason="onnx (abnet[export]) not installed")
+    path = onnx_file
     graph = onnx.load(str(path)).graph
     assert [i.name for i in graph.input] == ["state", "goal"]
     assert [o.name for o in graph.output][0] == "u" and len(graph.output) == 2
@@ -219,3 +227,22 @@ def test_stochastic_model_is_refused(tmp_path):
                                             torch.ones(5, dtype=F64)), {})
     with pytest.raises(ValueError, match="random dropout"):
         export_policy(tp, tmp_path / "p.pt2", format="pt2")
+
+
+def test_control_loop_example_drives_the_gym_env(onnx_file, monkeypatch, capsys):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).parents[2] / "examples" / "control_loop.py"
+    monkeypatch.setattr(sys, "argv", [str(example), "--policy", str(onnx_file), "--steps",
+                                      "20", "--rate", "1000"])
+    runpy.run_path(str(example), run_name="__main__")
+    out = capsys.readouterr().out
+    import re
+
+    steps = re.search(r"(\d+) steps at 1000 Hz", out)
+    assert steps is not None and 1 <= int(steps.group(1)) <= 20
+    p50, p90, p99 = (float(v) for v in re.search(
+        r"p50 ([\d.]+) ms \| p90 ([\d.]+) ms \| p99 ([\d.]+) ms", out).groups())
+    assert 0 < p50 <= p90 <= p99
