@@ -7,8 +7,16 @@ import torch
 from abnet.cli import main
 from abnet.data import NormStats
 from abnet.qp import solve_qp
-from abnet.train import TrainedPolicy, build_policy, get_task, load_policy, save_checkpoint
-from abnet.train._export import SafePolicyGraph, export_policy, graph_qp, load_exported
+from abnet.train import (
+    TrainedPolicy,
+    build_policy,
+    export_policy,
+    get_task,
+    load_exported,
+    load_policy,
+    save_checkpoint,
+)
+from abnet.train._export import SafePolicyGraph, graph_qp
 
 F64 = torch.float64
 
@@ -146,6 +154,22 @@ def test_graph_module_is_the_library_for_each_model(task, model, options):
     assert (u - u_ref).abs().max() <= 1e-9
     if task == "robot2d" and model != "e2e-dr":
         assert int((~feasible).sum()) >= 50  # the centre states
+
+
+def test_float32_graph_is_the_float32_library():
+    t = get_task("robot2d")
+    env = t.make_env()
+    torch.manual_seed(1)
+    policy = build_policy("abnet", t.hocbf(env), env.obs_dim, hidden=(16, 8), heads=3).eval()
+    stats = NormStats(torch.tensor([40.0, 15, 0, 3, 0], dtype=F64),
+                      torch.tensor([15.0, 6, 2, 2, 6], dtype=F64))
+    tp = TrainedPolicy(policy, t, stats, {})
+    states, goals = _robot_states(2000, 4)
+    u_ref, info = tp.control(states.float(), goals.float(), return_info=True)
+    u, feasible = SafePolicyGraph(tp, torch.float32)(states.float(), goals.float())
+    assert u.dtype == torch.float32 and torch.equal(feasible, info.feasible)
+    assert (u - u_ref).abs().max() <= 1e-5 * (1 + u_ref.abs().max())
+    assert int((~feasible).sum()) >= 50
 
 
 def _compare(run, trained, states, goals):

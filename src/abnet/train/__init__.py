@@ -10,6 +10,10 @@ from ._api import to_split as to_split
 from ._api import train as train
 from ._checkpoint import load_checkpoint as load_checkpoint
 from ._checkpoint import save_checkpoint as save_checkpoint
+from ._export import ControlInfo as ControlInfo
+from ._export import ExportInfo as ExportInfo
+from ._export import export_policy as export_policy
+from ._export import load_exported as load_exported
 from ._kde import kde_density as kde_density
 from ._kde import kde_mode as kde_mode
 from ._kde import scott_bandwidth as scott_bandwidth

@@ -291,7 +291,9 @@ def graph_qp(
     (``ρ = 1e6 (1 + |H|_F + |F|)``), both solved exactly by enumerating active sets (the
     second one over ``(u, s)``), so it traces into one graph for ``torch.export`` and ONNX.
     Its cost grows with the number of candidate sets: meant for the few rows of a CBF layer.
-    Inputs are not checked (shapes are the caller's; ``H`` must be positive definite).
+    Inputs are not checked (shapes are the caller's; ``H`` must be positive definite). It is
+    for inference: gradients through it are not defined (the rejected candidates can carry
+    infinities into the backward pass); train with :func:`abnet.qp.solve_qp`.
 
     Args:
         H: ``(N, q, q)`` or ``None`` (identity).
