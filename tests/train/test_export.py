@@ -130,6 +130,7 @@ def test_graph_qp_is_solve_qp_including_infeasible(with_h, m):
     ("robot2d", "dfb", None),
     ("robot2d", "e2e-dr", None),
     ("robot2d", "abnet-sc", None),
+    ("robot2d", "bnet-up", None),
     ("manipulator", "bnet", {"learn_H": True}),
 ])
 def test_graph_module_is_the_library_for_each_model(task, model, options):
@@ -270,3 +271,24 @@ def test_control_loop_example_drives_the_gym_env(onnx_file, monkeypatch, capsys)
     p50, p90, p99 = (float(v) for v in re.search(
         r"p50 ([\d.]+) ms \| p90 ([\d.]+) ms \| p99 ([\d.]+) ms", out).groups())
     assert 0 < p50 <= p90 <= p99
+
+
+def test_export_refuses_a_file_that_differs_from_pytorch(tmp_path, monkeypatch):
+    import abnet.train._export as export
+
+    t = get_task("robot2d")
+    env = t.make_env()
+    policy = build_policy("e2e", t.hocbf(env), env.obs_dim, hidden=(8,))
+    tp = TrainedPolicy(policy.eval(), t, NormStats(torch.zeros(5, dtype=F64),
+                                                   torch.ones(5, dtype=F64)), {})
+    path, info = export_policy(tp, tmp_path / "ok.pt2", format="pt2", check=50)
+    assert info.checked == 50 and info.max_error == 0.0 and info.model == "e2e"
+    run = export._run_file
+
+    def off(*args):
+        u, ok = run(*args)
+        return u + 1e-5, ok
+
+    monkeypatch.setattr(export, "_run_file", off)
+    with pytest.raises(ValueError, match=r"differs from PyTorch at 50 check states"):
+        export_policy(tp, tmp_path / "bad.pt2", format="pt2", check=50)

@@ -48,12 +48,9 @@ EXPORT_FORMATS = ("onnx", "pt2")
 INPUT_NAMES = ("state", "goal")
 OUTPUT_NAMES = ("u", "feasible")
 # Models whose test-time control is one deterministic function of (state, goal).
-_EXPORTABLE = ("e2e", "e2e-dr", "dfb", "bnet", "abnet", "abnet-sc")
-_NOT_EXPORTABLE = {
-    "e2e-mcd": "its test-time control averages random dropout samples",
-    "bnet-up": "its KDE-mode fusion is not exported yet",
-}
-_ABNET_MODELS = ("bnet", "abnet", "abnet-sc")
+_EXPORTABLE = ("e2e", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-sc")
+_NOT_EXPORTABLE = {"e2e-mcd": "its test-time control averages random dropout samples"}
+_ABNET_MODELS = ("bnet", "bnet-up", "abnet", "abnet-sc")
 
 
 @dataclass(frozen=True)
@@ -137,6 +134,8 @@ def policy_control(
         if policy.name in _ABNET_MODELS:
             u, info = policy.net(x, z, return_info=True)
             feasible = info.qp.feasible.all(0)
+            if policy.name == "bnet-up":  # KDE-mode fusion of the heads' controls
+                u = policy.act(x, z).u
         elif policy.name == "dfb":
             from ..qp import solve_qp
 
@@ -344,7 +343,7 @@ class SafePolicyGraph(nn.Module):
 
     Args:
         trained: a :class:`abnet.train.TrainedPolicy` of an exportable model (``e2e``,
-            ``e2e-dr``, ``dfb``, ``bnet``, ``abnet``, ``abnet-sc``).
+            ``e2e-dr``, ``dfb``, ``bnet``, ``bnet-up``, ``abnet``, ``abnet-sc``).
         dtype: dtype of the inputs, the weights and ``u``.
     """
 
@@ -361,8 +360,9 @@ class SafePolicyGraph(nn.Module):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         self.policy = copy.deepcopy(trained.policy).to(dtype).eval()
         self.env = trained.task.make_env()
-        self.register_buffer("mean", trained.stats.mean.to(torch.float64))
-        self.register_buffer("std", trained.stats.std.to(torch.float64))
+        # (names that no intermediate value of the graph takes: ONNX needs unique names)
+        self.register_buffer("input_mean", trained.stats.mean.to(torch.float64))
+        self.register_buffer("input_std", trained.stats.std.to(torch.float64))
         self.name = name
         self.eval()
 
@@ -378,11 +378,20 @@ class SafePolicyGraph(nn.Module):
         """
         dtype = state.dtype
         obs = self.env.observation(state.to(torch.float64), goal.to(torch.float64))
-        z = ((obs - self.mean) / self.std).to(dtype)
+        z = ((obs - self.input_mean) / self.input_std).to(dtype)
         x = state
         policy = self.policy
         if self.name in _ABNET_MODELS:
-            return self._abnet(policy.net, x, z)
+            u_heads, feasible = self._abnet(policy.net, x, z)
+            if self.name != "bnet-up":
+                u = torch.einsum("h,hbq->bq", policy.net.weights, u_heads)  # eq. (9)
+            elif policy.heads == 1:
+                u = u_heads[0]
+            else:
+                from ._kde import kde_mode
+
+                u = kde_mode(u_heads, grid=int(policy.options["grid"]))
+            return u, feasible
         if self.name == "dfb":
             u_net = policy.net(z)[0]
             lower, top = policy._penalties(x)
@@ -393,7 +402,11 @@ class SafePolicyGraph(nn.Module):
 
     @staticmethod
     def _abnet(net: Any, x: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-        """The forward pass of :class:`abnet.nn.ABNet` (eqs. 7-9) with :func:`graph_qp`."""
+        """The heads of :class:`abnet.nn.ABNet` (eqs. 7-8) with :func:`graph_qp`.
+
+        Returns:
+            ``u_heads (h, B, q)`` and ``feasible (B,)`` (every head's QP feasible).
+        """
         from ..nn._abnet import _tril_from_vector
 
         q, nc, h = net.control_dim, net.num_constraints, net.heads
@@ -416,9 +429,7 @@ class SafePolicyGraph(nn.Module):
             None if H is None else H.reshape(h * batch, q, q), F.reshape(h * batch, q), A,
             b.reshape(h * batch, -1),
         )
-        u_heads = u_flat.reshape(h, batch, q)
-        u = torch.einsum("h,hbq->bq", net.weights, u_heads)  # eq. (9)
-        return u, ok.reshape(h, batch).all(0)
+        return u_flat.reshape(h, batch, q), ok.reshape(h, batch).all(0)
 
 
 # ------------------------------------------------------------------------------ export
