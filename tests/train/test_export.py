@@ -292,3 +292,12 @@ def test_export_refuses_a_file_that_differs_from_pytorch(tmp_path, monkeypatch):
     monkeypatch.setattr(export, "_run_file", off)
     with pytest.raises(ValueError, match=r"differs from PyTorch at 50 check states"):
         export_policy(tp, tmp_path / "bad.pt2", format="pt2", check=50)
+
+
+def test_softplus_of_the_onnx_graph_is_torchs():
+    from abnet.train._export import _softplus
+
+    x = torch.linspace(-700, 40, 100_001, dtype=F64)
+    ref = torch.nn.functional.softplus(x)
+    assert ((_softplus(x) - ref).abs() / ref).max() <= 1e-11
+    assert torch.equal(_softplus(x[x > 20]), x[x > 20])

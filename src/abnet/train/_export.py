@@ -558,8 +558,8 @@ def export_policy(
                                                                        dtype=dtype))
     batch = torch.export.Dim("batch", min=1)
     shapes = {"state": {0: batch}, "goal": {0: batch}}
+    program = torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
     if format == "pt2":
-        program = torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
         torch.export.save(program, str(path))
     else:
         for module in ("onnx", "onnxscript"):
@@ -570,13 +570,15 @@ def export_policy(
                                   "'abnet[export]'") from err
         import warnings
 
+        # ONNX Runtime has no float64 Softplus (the learned H's diagonal): plain ops instead
+        program = program.run_decompositions({torch.ops.aten.softplus.default: _softplus})
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            program = torch.onnx.export(
-                graph, example, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
-                dynamic_shapes=shapes, dynamo=True, verbose=False, optimize=True,
+            onnx_program = torch.onnx.export(
+                program, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
+                dynamo=True, verbose=False, optimize=True,
             )
-        program.save(str(path))
+        onnx_program.save(str(path))
     checked, max_error, mismatches = 0, math.nan, 0
     if check > 0 and not (format == "onnx" and not _has_onnxruntime()):
         state, goal = _check_states(trained, check, seed)
@@ -597,6 +599,19 @@ def export_policy(
                           dtype=str(dtype).removeprefix("torch."), checked=checked,
                           max_error=max_error, flag_mismatches=mismatches)
     return path, info_out
+
+
+def _softplus(x: Tensor, beta: float = 1.0, threshold: float = 20.0) -> Tensor:
+    """``torch.nn.functional.softplus`` from exp, log and polynomials (full relative accuracy).
+
+    ``log(1 + e)`` loses the relative accuracy of small ``e = exp(βx)``; below ``1e-4`` the
+    series ``e (1 - e/2 + e²/3)`` is used (relative error below ``3e-13``).
+    """
+    bx = x * beta
+    e = torch.exp(bx.clamp(max=threshold))
+    small = e * (1 - e * (0.5 - e / 3))
+    log1p = torch.where(e < 1e-4, small, torch.log(1 + e))
+    return torch.where(bx > threshold, x, log1p / beta)
 
 
 def _has_onnxruntime() -> bool:
