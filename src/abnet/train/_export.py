@@ -570,10 +570,10 @@ def export_policy(
                                   "'abnet[export]'") from err
         import warnings
 
-        # ONNX Runtime has no float64 Softplus (the learned H's diagonal): plain ops instead
-        program = program.run_decompositions({torch.ops.aten.softplus.default: _softplus})
-        with warnings.catch_warnings():
+        with warnings.catch_warnings():  # torch's own deprecation notices of its exporter
             warnings.simplefilter("ignore")
+            # ONNX Runtime has no float64 Softplus (the learned H's diagonal): plain ops
+            program = program.run_decompositions({torch.ops.aten.softplus.default: _softplus})
             onnx_program = torch.onnx.export(
                 program, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
                 dynamo=True, verbose=False, optimize=True,
