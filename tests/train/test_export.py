@@ -7,8 +7,16 @@ import torch
 from abnet.cli import main
 from abnet.data import NormStats
 from abnet.qp import solve_qp
-from abnet.train import TrainedPolicy, build_policy, get_task, load_policy, save_checkpoint
-from abnet.train._export import SafePolicyGraph, export_policy, graph_qp, load_exported
+from abnet.train import (
+    TrainedPolicy,
+    build_policy,
+    export_policy,
+    get_task,
+    load_exported,
+    load_policy,
+    save_checkpoint,
+)
+from abnet.train._export import SafePolicyGraph, graph_qp
 
 F64 = torch.float64
 
@@ -122,6 +130,7 @@ def test_graph_qp_is_solve_qp_including_infeasible(with_h, m):
     ("robot2d", "dfb", None),
     ("robot2d", "e2e-dr", None),
     ("robot2d", "abnet-sc", None),
+    ("robot2d", "bnet-up", None),
     ("manipulator", "bnet", {"learn_H": True}),
 ])
 def test_graph_module_is_the_library_for_each_model(task, model, options):
@@ -148,6 +157,22 @@ def test_graph_module_is_the_library_for_each_model(task, model, options):
         assert int((~feasible).sum()) >= 50  # the centre states
 
 
+def test_float32_graph_is_the_float32_library():
+    t = get_task("robot2d")
+    env = t.make_env()
+    torch.manual_seed(1)
+    policy = build_policy("abnet", t.hocbf(env), env.obs_dim, hidden=(16, 8), heads=3).eval()
+    stats = NormStats(torch.tensor([40.0, 15, 0, 3, 0], dtype=F64),
+                      torch.tensor([15.0, 6, 2, 2, 6], dtype=F64))
+    tp = TrainedPolicy(policy, t, stats, {})
+    states, goals = _robot_states(2000, 4)
+    u_ref, info = tp.control(states.float(), goals.float(), return_info=True)
+    u, feasible = SafePolicyGraph(tp, torch.float32)(states.float(), goals.float())
+    assert u.dtype == torch.float32 and torch.equal(feasible, info.feasible)
+    assert (u - u_ref).abs().max() <= 1e-5 * (1 + u_ref.abs().max())
+    assert int((~feasible).sum()) >= 50
+
+
 def _compare(run, trained, states, goals):
     u, ok = run(states, goals)
     u_ref, info = trained.control(states, goals, return_info=True)
@@ -156,11 +181,19 @@ def _compare(run, trained, states, goals):
     return float((u - u_ref).abs().max())
 
 
-def test_onnx_export_matches_pytorch_on_10000_states(trained, tmp_path):
+@pytest.fixture(scope="module")
+def onnx_file(trained, tmp_path_factory):
     pytest.importorskip("onnxruntime", reason="ONNX Runtime (abnet[export]) not installed")
-    onnx = pytest.importorskip("onnx", reason="onnx (abnet[export]) not installed")
-    path, info = export_policy(trained, tmp_path / "p.onnx", format="onnx", check=200)
+    pytest.importorskip("onnxscript", reason="onnxscript (abnet[export]) not installed")
+    path, info = export_policy(trained, tmp_path_factory.mktemp("onnx") / "p.onnx",
+                               format="onnx", check=200)
     assert info.checked == 200 and info.max_error <= 1e-6 and info.flag_mismatches == 0
+    return path
+
+
+def test_onnx_export_matches_pytorch_on_10000_states(trained, onnx_file):
+    onnx = pytest.importorskip("onnx", reason="onnx (abnet[export]) not installed")
+    path = onnx_file
     graph = onnx.load(str(path)).graph
     assert [i.name for i in graph.input] == ["state", "goal"]
     assert [o.name for o in graph.output][0] == "u" and len(graph.output) == 2
@@ -219,3 +252,52 @@ def test_stochastic_model_is_refused(tmp_path):
                                             torch.ones(5, dtype=F64)), {})
     with pytest.raises(ValueError, match="random dropout"):
         export_policy(tp, tmp_path / "p.pt2", format="pt2")
+
+
+def test_control_loop_example_drives_the_gym_env(onnx_file, monkeypatch, capsys):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).parents[2] / "examples" / "control_loop.py"
+    monkeypatch.setattr(sys, "argv", [str(example), "--policy", str(onnx_file), "--steps",
+                                      "20", "--rate", "1000"])
+    runpy.run_path(str(example), run_name="__main__")
+    out = capsys.readouterr().out
+    import re
+
+    steps = re.search(r"(\d+) steps at 1000 Hz", out)
+    assert steps is not None and 1 <= int(steps.group(1)) <= 20
+    p50, p90, p99 = (float(v) for v in re.search(
+        r"p50 ([\d.]+) ms \| p90 ([\d.]+) ms \| p99 ([\d.]+) ms", out).groups())
+    assert 0 < p50 <= p90 <= p99
+
+
+def test_export_refuses_a_file_that_differs_from_pytorch(tmp_path, monkeypatch):
+    import abnet.train._export as export
+
+    t = get_task("robot2d")
+    env = t.make_env()
+    policy = build_policy("e2e", t.hocbf(env), env.obs_dim, hidden=(8,))
+    tp = TrainedPolicy(policy.eval(), t, NormStats(torch.zeros(5, dtype=F64),
+                                                   torch.ones(5, dtype=F64)), {})
+    path, info = export_policy(tp, tmp_path / "ok.pt2", format="pt2", check=50)
+    assert info.checked == 50 and info.max_error == 0.0 and info.model == "e2e"
+    run = export._run_file
+
+    def off(*args):
+        u, ok = run(*args)
+        return u + 1e-5, ok
+
+    monkeypatch.setattr(export, "_run_file", off)
+    with pytest.raises(ValueError, match=r"differs from PyTorch at 50 check states"):
+        export_policy(tp, tmp_path / "bad.pt2", format="pt2", check=50)
+
+
+def test_softplus_of_the_onnx_graph_is_torchs():
+    from abnet.train._export import _softplus
+
+    x = torch.linspace(-700, 40, 100_001, dtype=F64)
+    ref = torch.nn.functional.softplus(x)
+    assert ((_softplus(x) - ref).abs() / ref).max() <= 1e-11
+    assert torch.equal(_softplus(x[x > 20]), x[x > 20])

@@ -48,12 +48,9 @@ EXPORT_FORMATS = ("onnx", "pt2")
 INPUT_NAMES = ("state", "goal")
 OUTPUT_NAMES = ("u", "feasible")
 # Models whose test-time control is one deterministic function of (state, goal).
-_EXPORTABLE = ("e2e", "e2e-dr", "dfb", "bnet", "abnet", "abnet-sc")
-_NOT_EXPORTABLE = {
-    "e2e-mcd": "its test-time control averages random dropout samples",
-    "bnet-up": "its KDE-mode fusion is not exported yet",
-}
-_ABNET_MODELS = ("bnet", "abnet", "abnet-sc")
+_EXPORTABLE = ("e2e", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-sc")
+_NOT_EXPORTABLE = {"e2e-mcd": "its test-time control averages random dropout samples"}
+_ABNET_MODELS = ("bnet", "bnet-up", "abnet", "abnet-sc")
 
 
 @dataclass(frozen=True)
@@ -137,6 +134,8 @@ def policy_control(
         if policy.name in _ABNET_MODELS:
             u, info = policy.net(x, z, return_info=True)
             feasible = info.qp.feasible.all(0)
+            if policy.name == "bnet-up":  # KDE-mode fusion of the heads' controls
+                u = policy.act(x, z).u
         elif policy.name == "dfb":
             from ..qp import solve_qp
 
@@ -291,7 +290,9 @@ def graph_qp(
     (``ρ = 1e6 (1 + |H|_F + |F|)``), both solved exactly by enumerating active sets (the
     second one over ``(u, s)``), so it traces into one graph for ``torch.export`` and ONNX.
     Its cost grows with the number of candidate sets: meant for the few rows of a CBF layer.
-    Inputs are not checked (shapes are the caller's; ``H`` must be positive definite).
+    Inputs are not checked (shapes are the caller's; ``H`` must be positive definite). It is
+    for inference: gradients through it are not defined (the rejected candidates can carry
+    infinities into the backward pass); train with :func:`abnet.qp.solve_qp`.
 
     Args:
         H: ``(N, q, q)`` or ``None`` (identity).
@@ -342,7 +343,7 @@ class SafePolicyGraph(nn.Module):
 
     Args:
         trained: a :class:`abnet.train.TrainedPolicy` of an exportable model (``e2e``,
-            ``e2e-dr``, ``dfb``, ``bnet``, ``abnet``, ``abnet-sc``).
+            ``e2e-dr``, ``dfb``, ``bnet``, ``bnet-up``, ``abnet``, ``abnet-sc``).
         dtype: dtype of the inputs, the weights and ``u``.
     """
 
@@ -359,8 +360,9 @@ class SafePolicyGraph(nn.Module):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         self.policy = copy.deepcopy(trained.policy).to(dtype).eval()
         self.env = trained.task.make_env()
-        self.register_buffer("mean", trained.stats.mean.to(torch.float64))
-        self.register_buffer("std", trained.stats.std.to(torch.float64))
+        # (names that no intermediate value of the graph takes: ONNX needs unique names)
+        self.register_buffer("input_mean", trained.stats.mean.to(torch.float64))
+        self.register_buffer("input_std", trained.stats.std.to(torch.float64))
         self.name = name
         self.eval()
 
@@ -376,11 +378,20 @@ class SafePolicyGraph(nn.Module):
         """
         dtype = state.dtype
         obs = self.env.observation(state.to(torch.float64), goal.to(torch.float64))
-        z = ((obs - self.mean) / self.std).to(dtype)
+        z = ((obs - self.input_mean) / self.input_std).to(dtype)
         x = state
         policy = self.policy
         if self.name in _ABNET_MODELS:
-            return self._abnet(policy.net, x, z)
+            u_heads, feasible = self._abnet(policy.net, x, z)
+            if self.name != "bnet-up":
+                u = torch.einsum("h,hbq->bq", policy.net.weights, u_heads)  # eq. (9)
+            elif policy.heads == 1:
+                u = u_heads[0]
+            else:
+                from ._kde import kde_mode
+
+                u = kde_mode(u_heads, grid=int(policy.options["grid"]))
+            return u, feasible
         if self.name == "dfb":
             u_net = policy.net(z)[0]
             lower, top = policy._penalties(x)
@@ -391,7 +402,11 @@ class SafePolicyGraph(nn.Module):
 
     @staticmethod
     def _abnet(net: Any, x: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-        """The forward pass of :class:`abnet.nn.ABNet` (eqs. 7-9) with :func:`graph_qp`."""
+        """The heads of :class:`abnet.nn.ABNet` (eqs. 7-8) with :func:`graph_qp`.
+
+        Returns:
+            ``u_heads (h, B, q)`` and ``feasible (B,)`` (every head's QP feasible).
+        """
         from ..nn._abnet import _tril_from_vector
 
         q, nc, h = net.control_dim, net.num_constraints, net.heads
@@ -414,9 +429,7 @@ class SafePolicyGraph(nn.Module):
             None if H is None else H.reshape(h * batch, q, q), F.reshape(h * batch, q), A,
             b.reshape(h * batch, -1),
         )
-        u_heads = u_flat.reshape(h, batch, q)
-        u = torch.einsum("h,hbq->bq", net.weights, u_heads)  # eq. (9)
-        return u, ok.reshape(h, batch).all(0)
+        return u_flat.reshape(h, batch, q), ok.reshape(h, batch).all(0)
 
 
 # ------------------------------------------------------------------------------ export
@@ -545,8 +558,8 @@ def export_policy(
                                                                        dtype=dtype))
     batch = torch.export.Dim("batch", min=1)
     shapes = {"state": {0: batch}, "goal": {0: batch}}
+    program = torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
     if format == "pt2":
-        program = torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
         torch.export.save(program, str(path))
     else:
         for module in ("onnx", "onnxscript"):
@@ -557,13 +570,15 @@ def export_policy(
                                   "'abnet[export]'") from err
         import warnings
 
-        with warnings.catch_warnings():
+        with warnings.catch_warnings():  # torch's own deprecation notices of its exporter
             warnings.simplefilter("ignore")
-            program = torch.onnx.export(
-                graph, example, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
-                dynamic_shapes=shapes, dynamo=True, verbose=False, optimize=True,
+            # ONNX Runtime has no float64 Softplus (the learned H's diagonal): plain ops
+            program = program.run_decompositions({torch.ops.aten.softplus.default: _softplus})
+            onnx_program = torch.onnx.export(
+                program, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
+                dynamo=True, verbose=False, optimize=True,
             )
-        program.save(str(path))
+        onnx_program.save(str(path))
     checked, max_error, mismatches = 0, math.nan, 0
     if check > 0 and not (format == "onnx" and not _has_onnxruntime()):
         state, goal = _check_states(trained, check, seed)
@@ -584,6 +599,19 @@ def export_policy(
                           dtype=str(dtype).removeprefix("torch."), checked=checked,
                           max_error=max_error, flag_mismatches=mismatches)
     return path, info_out
+
+
+def _softplus(x: Tensor, beta: float = 1.0, threshold: float = 20.0) -> Tensor:
+    """``torch.nn.functional.softplus`` from exp, log and polynomials (full relative accuracy).
+
+    ``log(1 + e)`` loses the relative accuracy of small ``e = exp(βx)``; below ``1e-4`` the
+    series ``e (1 - e/2 + e²/3)`` is used (relative error below ``3e-13``).
+    """
+    bx = x * beta
+    e = torch.exp(bx.clamp(max=threshold))
+    small = e * (1 - e * (0.5 - e / 3))
+    log1p = torch.where(e < 1e-4, small, torch.log(1 + e))
+    return torch.where(bx > threshold, x, log1p / beta)
 
 
 def _has_onnxruntime() -> bool:
