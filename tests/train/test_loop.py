@@ -396,3 +396,14 @@ def test_run_lock_is_reentrant_and_runs_unlocked_where_there_are_no_locks(tmp_pa
     with pytest.warns(RuntimeWarning, match="offers no file locks"), ckpt.run_lock(tmp_path):
         pass
     assert (tmp_path / ".checkpoint.pt.abcdefgh.tmp").exists()  # not removed without a lock
+
+
+def test_driving_training_stops_on_a_non_finite_loss(tmp_path, driving_episodes):
+    from abnet._errors import NonFiniteLossError
+    from abnet.train._driving import train_driving
+
+    out = tmp_path / "inf"
+    with pytest.raises(NonFiniteLossError, match="parameters after the optimizer step .*epoch 1"):
+        train_driving("bnet", out=out, data=driving_episodes, heads=1, epochs=1, batch_size=2,
+                      chunk=4, lr=float("inf"), progress=False)
+    assert not (out / "checkpoint.pt").exists()

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from ..envs.driving import DrivingConfig, DrivingEnv, driving_metrics, obstacle_barrier
+from ..train._checkpoint import atomic_write_text
 from ..train._driving import load_driving_model
 from ..train._driving_models import DRIVING_MODELS, DrivingModel
 from ._metrics import control_uncertainty, crash_rate, diverged_runs
@@ -214,5 +215,5 @@ def evaluate_driving(
     if json_path is not None:
         path = Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result.metrics, indent=2) + "\n")
+        atomic_write_text(path, json.dumps(result.metrics, indent=2) + "\n")
     return result

@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from .._errors import CheckpointError
+from .._errors import CheckpointError, NonFiniteLossError
 from ..data import DrivingDataset, generate_driving_dataset
 from ._checkpoint import (
     CHECKPOINT_NAME,
@@ -298,9 +298,16 @@ def _fit_driving(
                 u_star = dataset.controls[idx]
                 output = net(frames, x, scenario, state)
                 loss = net.loss(output, u_star)
+                if not bool(torch.isfinite(loss)):
+                    raise NonFiniteLossError("training loss", float(loss.detach()), epoch + 1)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
+                bad = next((float(p.detach().sum()) for p in net.parameters()
+                            if not bool(torch.isfinite(p.detach().sum()))), None)
+                if bad is not None:  # the next forward would fail inside the QP's input check
+                    raise NonFiniteLossError("model parameters after the optimizer step", bad,
+                                             epoch + 1)
                 state = (output.state[0].detach(), output.state[1].detach())  # truncated BPTT
                 total += float(loss.detach()) * b * c
                 count += b * c
