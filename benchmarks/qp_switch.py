@@ -14,7 +14,6 @@ explicit method below that point (``abnet.qp._check.AUTO_MAX_M``).
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 
@@ -22,6 +21,7 @@ import torch
 
 from abnet.qp import solve_qp
 from abnet.qp._check import EXPLICIT_MAX_CANDIDATES, num_candidates
+from qp import cbf_batch  # benchmarks/qp.py: the same random CBF-QP family
 
 f64 = torch.float64
 GRID = {
@@ -31,18 +31,6 @@ GRID = {
     4: [4, 6, 8, 10, 12],
     5: [5, 6, 7, 8, 10],
 }
-
-
-def cbf_batch(n: int, m: int, q: int, seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    Q, _ = torch.linalg.qr(torch.randn(n, q, q, generator=g, dtype=f64))
-    eig = torch.exp(torch.rand(n, q, generator=g, dtype=f64) * math.log(10.0))
-    H = Q @ torch.diag_embed(eig) @ Q.mT
-    A = torch.randn(n, m, q, generator=g, dtype=f64)
-    u_f = torch.randn(n, q, generator=g, dtype=f64)
-    b = (A @ u_f[..., None])[..., 0] + torch.rand(n, m, generator=g, dtype=f64)
-    F = -(H @ (3 * torch.randn(n, q, generator=g, dtype=f64))[..., None])[..., 0]
-    return H, F, A, b
 
 
 def timed(method: str, problem, repeats: int) -> float:
@@ -72,7 +60,7 @@ def main() -> None:
         for m in GRID.get(q, range(q, 4 * q)):
             if num_candidates(m, q) > EXPLICIT_MAX_CANDIDATES:
                 break
-            problem = cbf_batch(args.batch, m, q)
+            problem = cbf_batch(args.batch, m, 0, q=q)
             t_e = timed("explicit", problem, args.repeats)
             t_g = timed("general", problem, args.repeats)
             print(f"{m:4d}  {num_candidates(m, q):10d}  {1e3 * t_e:8.2f}  {1e3 * t_g:8.2f}")

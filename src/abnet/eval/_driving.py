@@ -25,6 +25,7 @@ from ..train._checkpoint import atomic_write_text
 from ..train._driving import load_driving_model
 from ..train._driving_models import DRIVING_MODELS, DrivingModel
 from ._metrics import control_uncertainty, crash_rate, diverged_runs
+from ._noise import check_level
 
 __all__ = ["DrivingEvalResult", "closed_loop_driving", "evaluate_driving", "image_noise"]
 
@@ -46,13 +47,7 @@ def image_noise(frames: Tensor, level: float, copies: int,
     Returns:
         ``(copies, N, 3, H, W)``.
     """
-    if (
-        not isinstance(level, (int, float))
-        or isinstance(level, bool)
-        or (isinstance(level, float) and not math.isfinite(level))
-        or level < 0
-    ):
-        raise ValueError(f"level must be a non-negative number and finite, got {level!r}")
+    check_level(level)
     if level == 0:
         return frames.unsqueeze(0).expand(copies, *frames.shape)
     draws = 1 if shared else copies

@@ -38,6 +38,17 @@ class NoiseMode(str, enum.Enum):
             raise ValueError(f"noise mode must be one of {choices}, got {value!r}") from None
 
 
+def check_level(level: object) -> None:
+    """Raise ``ValueError`` unless ``level`` is a finite real number ``>= 0`` (not a bool)."""
+    if (
+        not isinstance(level, (int, float))
+        or isinstance(level, bool)
+        or (isinstance(level, float) and not math.isfinite(level))
+        or level < 0
+    ):
+        raise ValueError(f"level must be a non-negative number and finite, got {level!r}")
+
+
 @dataclass(frozen=True)
 class InputNoise:
     """Noise applied to the model input at every closed-loop step.
@@ -55,14 +66,7 @@ class InputNoise:
     shared: bool = False
 
     def __post_init__(self) -> None:
-        level = self.level
-        if (
-            not isinstance(level, (int, float))
-            or isinstance(level, bool)
-            or (isinstance(level, float) and not math.isfinite(level))
-            or level < 0
-        ):
-            raise ValueError(f"level must be a non-negative number and finite, got {level!r}")
+        check_level(self.level)
         object.__setattr__(self, "mode", NoiseMode.resolve(self.mode))
 
     def apply(
