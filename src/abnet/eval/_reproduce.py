@@ -292,13 +292,12 @@ def reproduce(
             raise FileNotFoundError(f"no data file {data}")
         data_key = _data_key(train_data)
     else:
+        from ..experts import generation_settings
+
         cached = out / DATA_NAME
         train_data = _cached_dataset(cached, task)
         wanted = {"n_trajectories": plan.trajectories, "seed": seed, "explore": plan.explore}
-        if train_data is not None and any(
-            train_data.metadata.get(k, 0.0 if k == "explore" else None) != v
-            for k, v in wanted.items()
-        ):
+        if train_data is not None and generation_settings(train_data) != wanted:
             _say(f"{cached} was generated with other settings; generating it again")
             train_data = None
         if train_data is None:

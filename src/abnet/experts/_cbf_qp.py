@@ -32,6 +32,7 @@ __all__ = [
     "TaskSpaceGoalController",
     "UnicycleGoalController",
     "generate_dataset",
+    "generation_settings",
 ]
 
 Nominal = Callable[[BatchedEnv, Tensor, Tensor], Tensor]
@@ -475,3 +476,14 @@ def generate_dataset(
         margin=torch.stack(margins),
         active=torch.stack(actives),
     )
+
+
+def generation_settings(data: TrajectoryDataset) -> dict[str, object]:
+    """``n_trajectories``, ``seed`` and ``explore`` of data made by :func:`generate_dataset`.
+
+    Missing entries are ``None``, except ``explore``: data written before exploration existed
+    followed the expert exactly (0.0).
+    """
+    meta = data.metadata
+    return {"n_trajectories": meta.get("n_trajectories"), "seed": meta.get("seed"),
+            "explore": meta.get("explore", 0.0)}

@@ -300,12 +300,13 @@ def _generated(
     """Expert data for a run without ``data``: the copy kept in ``out`` when it matches."""
     cached = None if out_path is None else out_path / DATA_NAME
     if cached is not None and cached.is_file():
+        from ..experts import generation_settings
+
         dataset = load_dataset(cached, task)
-        meta = dataset.metadata
         wanted = {"n_trajectories": trajectories, "seed": seed, "explore": explore}
-        have = {**meta, "explore": meta.get("explore", 0.0)}  # older data did not explore
-        differ = {k: (have.get(k), v) for k, v in wanted.items()
-                  if v is not None and k in have and have.get(k) != v}
+        have = generation_settings(dataset)
+        differ = {k: (have[k], v) for k, v in wanted.items()
+                  if v is not None and have[k] is not None and have[k] != v}
         if not differ:
             _say(f"using the generated data in {cached}", show)
             return dataset, str(cached)
