@@ -22,17 +22,19 @@ __all__ = ["ClosedLoopResult", "evaluate"]
 class ClosedLoopResult:
     """Trajectories and metrics of a batch of closed-loop runs.
 
+    ``T`` is the compared horizon (``settings["steps"]``, the labelled steps of the MSE and
+    uncertainty) and ``T'`` the whole run (``settings["run_steps"]``, ``T`` plus the
+    overtime), over which safety and the goal are measured.
+
     Attributes:
         metrics: the Appendix B metrics.
-        states: ``(T + 1, N, n)`` states, initial state included.
-        controls: ``(T, N, q)`` applied controls.
-        barrier: ``(T + 1, N, J)`` ``b_j(x(t))`` at the control steps.
-        substep_barrier: ``(T, N, J)`` min of ``b_j`` over each step's integrator sub-steps.
+        states: ``(T' + 1, N, n)`` states, initial state included.
+        controls: ``(T', N, q)`` applied controls.
+        barrier: ``(T' + 1, N, J)`` ``b_j(x(t))`` at the control steps.
+        substep_barrier: ``(T', N, J)`` min of ``b_j`` over each step's integrator sub-steps.
         labels: ``(T, q)`` the test trajectory's labels.
         reference_states: ``(T, n)`` the test trajectory's expert states.
         goal_distance: ``(N,)`` closest approach of each run to its goal.
-        controls, states and barriers cover the whole run (``settings["run_steps"]``
-        steps); ``labels`` and the MSE / uncertainty cover the first ``settings["steps"]``.
         seconds: wall time of the simulation.
         settings: JSON-ready description of the test (noise, runs, steps, trajectory,
             ``reference_step_error``: median gap between the expert's next state and one
