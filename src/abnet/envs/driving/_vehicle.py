@@ -231,10 +231,12 @@ def driving_hocbf(
     *,
     lane_margin: float | None = 1.0,
     class_k="linear",
+    barrier_margin: float = 0.01,
 ):
     """HOCBF of the driving task: the obstacle (relative degree 2) and optional lane edges.
 
-    The constraints are ``b = (s - s0)² + (d - d0)² - R²`` (Appendix B.3) and, when
+    The constraints are ``b - barrier_margin >= 0`` with ``b = (s - s0)² + (d - d0)² - R²``
+    (Appendix B.3) and, when
     ``lane_margin`` is not ``None``, ``w/2 - margin - d >= 0`` and ``d + w/2 - margin >= 0``
     (both relative degree 2: ``d`` reaches ``u`` through ``v`` and ``δ``). The functions
     close over per-run tensors (N,), so states are (N, ..., 5), run axis first, as passed to
@@ -247,6 +249,11 @@ def driving_hocbf(
         params: vehicle geometry and control bounds.
         lane_margin: distance kept from each road edge [m], or ``None`` for no lane rows.
         class_k: passed to :class:`abnet.cbf.HOCBF`.
+        barrier_margin: the obstacle row keeps ``b >= barrier_margin`` [m²] (``>= 0``).
+            Where the lane edge and the obstacle leave no room (``|d0| >= w/2 - margin - R``
+            on the side the car chose) the car stops against the obstacle with ``b -> 0``
+            from above; float32 rounding of the state then takes ``b`` a few 1e-6 below 0.
+            The default 0.01 (2.5 mm of clearance at R = 2 m) keeps ``b > 0``.
 
     Returns:
         An :class:`abnet.cbf.HOCBF` with J = 1 or 3 constraints and the control bounds.
@@ -254,9 +261,12 @@ def driving_hocbf(
     from abnet.cbf import HOCBF, SafetyConstraint
 
     params = params if params is not None else VehicleParams()
+    if not (isinstance(barrier_margin, int | float) and barrier_margin >= 0):
+        raise ValueError(f"barrier_margin must be a number >= 0, got {barrier_margin!r}")
+    margin = float(barrier_margin)
     cons = [
         SafetyConstraint(
-            lambda x: obstacle_barrier(x, obstacle), relative_degree=2, name="obstacle"
+            lambda x: obstacle_barrier(x, obstacle) - margin, relative_degree=2, name="obstacle"
         )
     ]
     if lane_margin is not None:
