@@ -89,11 +89,12 @@ def infeasible_instances(n: int, gen: torch.Generator, q: int = 2, m: int = 4):
     return H, F, A, b
 
 
-def strict_instances(n: int, q: int, m: int, k: int, gen: torch.Generator):
+def strict_instances(n: int, q: int, m: int, k: int, gen: torch.Generator, cond: float = 10.0):
     """Known-answer QPs with strict complementarity: rows ``< k`` active with λ in [0.5, 1.5],
-    the others inactive with slack in [0.5, 1.5]. Returns ``(H, F, A, b, u_star, lam_star)``.
+    the others inactive with slack in [0.5, 1.5]; eigenvalues of H in ``[1, cond]``. Returns
+    ``(H, F, A, b, u_star, lam_star)``.
     """
-    H = random_spd(n, q, gen)
+    H = random_spd(n, q, gen, cond=cond)
     A = torch.randn(n, m, q, generator=gen, dtype=f64)
     u = torch.randn(n, q, generator=gen, dtype=f64)
     slack = torch.zeros(n, m, dtype=f64)

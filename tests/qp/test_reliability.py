@@ -5,7 +5,13 @@ import math
 import numpy as np
 import pytest
 import torch
-from qp_problems import cbf_instances, infeasible_instances, random_spd, reference_solve
+from qp_problems import (
+    cbf_instances,
+    infeasible_instances,
+    random_spd,
+    reference_solve,
+    strict_instances,
+)
 
 from abnet._errors import InfeasibleQPError
 from abnet.qp import solve_qp
@@ -179,17 +185,8 @@ def test_float32_relative_error(family, method):
 def ill_conditioned_sets(n_draw=20000, seed=0):
     """q = 5, m = 8, cond(H) = 1e5, five active rows whose reduced KKT matrix has a Hadamard
     ratio below 1e-12; returns ``(H, F, A, b, u_star)`` for those draws."""
-    g = gen(seed)
     q, m, k = 5, 8, 5
-    H = random_spd(n_draw, q, g, cond=1e5)
-    A = torch.randn(n_draw, m, q, generator=g, dtype=f64)
-    u = torch.randn(n_draw, q, generator=g, dtype=f64)
-    slack = torch.zeros(n_draw, m, dtype=f64)
-    slack[:, k:] = 0.5 + torch.rand(n_draw, m - k, generator=g, dtype=f64)
-    b = (A @ u[..., None])[..., 0] + slack
-    lam = torch.zeros(n_draw, m, dtype=f64)
-    lam[:, :k] = 0.5 + torch.rand(n_draw, k, generator=g, dtype=f64)
-    F = -(H @ u[..., None])[..., 0] - (A.mT @ lam[..., None])[..., 0]
+    H, F, A, b, u, _ = strict_instances(n_draw, q, m, k, gen(seed), cond=1e5)
     M = A[:, :k] @ torch.linalg.inv(H) @ A[:, :k].mT
     ratio = torch.linalg.det(M) / torch.diagonal(M, dim1=-2, dim2=-1).prod(-1)
     pick = ratio < 1e-12
