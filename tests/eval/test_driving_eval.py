@@ -5,7 +5,6 @@ import json
 import pytest
 import torch
 
-from abnet.data import generate_driving_dataset
 from abnet.eval._driving import evaluate_driving, image_noise
 from abnet.train._driving import load_driving_model, train_driving
 
@@ -13,22 +12,14 @@ KEYS = ("crash_rate", "pass_rate", "safety", "conservativeness_mean", "conservat
         "u1_uncertainty", "u2_uncertainty")
 
 
-@pytest.fixture(scope="module")
-def episodes(tmp_path_factory):
-    pytest.importorskip("casadi")
-    root = tmp_path_factory.mktemp("driving") / "data"
-    generate_driving_dataset(root, episodes=2, steps=12, seed=0, workers=1)
-    return root
-
-
-def test_train_then_closed_loop(episodes, tmp_path):
+def test_train_then_closed_loop(driving_episodes, tmp_path):
     out = tmp_path / "abnet"
-    res = train_driving("abnet", out=out, heads=2, data=episodes, epochs=1, batch_size=2,
+    res = train_driving("abnet", out=out, heads=2, data=driving_episodes, epochs=1, batch_size=2,
                         chunk=6, progress=False)
     assert len(res.history) == 1 and res.history[0]["train_loss"] > 0
     assert res.checkpoint.is_file()
     # A rerun finds the finished checkpoint and trains nothing more.
-    again = train_driving("abnet", out=out, heads=2, data=episodes, epochs=1, batch_size=2,
+    again = train_driving("abnet", out=out, heads=2, data=driving_episodes, epochs=1, batch_size=2,
                           chunk=6, progress=False)
     assert again.history == res.history
     for a, b in zip(again.model.parameters(), res.model.parameters(), strict=True):

@@ -334,16 +334,6 @@ def test_resume_may_grow_epochs_and_records_them(tmp_path, toy_hocbf, toy_split)
     assert state["train_config"]["epochs"] == 3 and state["epoch"] == 3
 
 
-@pytest.fixture(scope="module")
-def driving_episodes(tmp_path_factory):
-    pytest.importorskip("casadi")
-    from abnet.data import generate_driving_dataset
-
-    root = tmp_path_factory.mktemp("driving") / "data"
-    generate_driving_dataset(root, episodes=2, steps=8, seed=0, workers=1)
-    return root
-
-
 def test_driving_checkpoints_resume_only_the_same_run(tmp_path, driving_episodes):
     import shutil
 
