@@ -230,3 +230,69 @@ def test_input_errors(robot_hocbf, make_states):
         ABNet(robot_hocbf, 5, heads=0)
     with pytest.raises(TypeError, match=r"hocbf must be an abnet.cbf.HOCBF"):
         ABNet(object(), 5)
+
+
+def test_reference_tensor_replaces_network_reference(robot_hocbf_bounded, make_states):
+    hocbf = robot_hocbf_bounded
+    model = scramble(ABNet(hocbf, 5, hidden=(16, 8), heads=3, dtype=DT), seed=71)
+    x, z = make_states(10, seed=72), observations(10, seed=73)
+    ref = 3.0 * torch.randn(10, 2, dtype=DT, generator=torch.Generator().manual_seed(74))
+    _, plain = model(x, z, return_info=True)
+    u, info = model(x, z, reference=ref, return_info=True)
+    # the raw outputs are the network's, the QP reference is the given one
+    torch.testing.assert_close(info.outputs, model.trunk(z)[..., :2], rtol=0, atol=0)
+    torch.testing.assert_close(info.outputs, plain.u_ref, rtol=0, atol=0)
+    torch.testing.assert_close(info.u_ref, ref.expand(3, 10, 2), rtol=0, atol=0)
+    assert not torch.allclose(info.u_heads, plain.u_heads)
+    A, b = hocbf.rows(hocbf.terms(x, info.lower), info.top)
+    active = 0
+    for k in range(3):
+        for i in range(10):
+            if not bool(info.qp.feasible[k, i]):
+                continue
+            r = ref[i].numpy()
+            sol = quadprog_solve(np.eye(2), -r, A[i].detach().numpy(), b[k, i].detach().numpy())
+            np.testing.assert_allclose(info.u_heads[k, i].detach().numpy(), sol, atol=1e-8)
+            active += int(not np.allclose(sol, r, atol=1e-6))
+    assert active >= 3
+    # per-head reference (h, B, q)
+    per_head = torch.stack([ref, -ref, 0.5 * ref])
+    _, info_h = model(x, z, reference=per_head, return_info=True)
+    torch.testing.assert_close(info_h.u_ref, per_head, rtol=0, atol=0)
+    torch.testing.assert_close(info_h.u_heads[0], info.u_heads[0], rtol=0, atol=1e-12)
+    # teacher forcing: the fused control's gradient does not reach the reference outputs
+    model.zero_grad()
+    u.square().sum().backward()
+    # last layer columns: [u_ref (q = 2) | raw p_m (J = 1)]
+    for g in (model.trunk.weights[-1].grad, model.trunk.biases[-1].grad):
+        assert g[..., :2].abs().max() == 0 and g[..., 2:].abs().max() > 0
+
+
+def test_reference_callable_and_none(robot_hocbf, make_states):
+    torch.manual_seed(81)
+    model = ABNet(robot_hocbf, 5, hidden=(8,), heads=2, dtype=DT)
+    x, z = make_states(6, seed=82), observations(6, seed=83)
+    u0, info0 = model(x, z, return_info=True)
+    torch.testing.assert_close(info0.outputs, info0.u_ref, rtol=0, atol=0)
+    u1, info1 = model(x, z, reference=lambda o: 2.0 * o + 1.0, return_info=True)
+    torch.testing.assert_close(info1.outputs, info0.u_ref, rtol=0, atol=0)
+    torch.testing.assert_close(info1.u_ref, 2.0 * info0.u_ref + 1.0, rtol=0, atol=0)
+    # the identity callable is the default reference
+    u2 = model(x, z, reference=lambda o: o)
+    torch.testing.assert_close(u2, u0, rtol=0, atol=0)
+    assert not torch.allclose(u1, u0)
+
+
+def test_reference_errors(robot_hocbf, make_states):
+    model = ABNet(robot_hocbf, 5, hidden=(8,), heads=2, dtype=DT)
+    x, z = make_states(4, seed=1), observations(4, seed=2)
+    with pytest.raises(ValueError, match=r"reference must have shape \(4, 2\) or \(2, 4, 2\)"):
+        model(x, z, reference=torch.zeros(3, 2, dtype=DT))
+    with pytest.raises(ValueError, match=r"shape \(2, 4, 2\) from the callable"):
+        model(x, z, reference=lambda o: o[0])
+    with pytest.raises(TypeError, match="reference must have the model's dtype torch.float64"):
+        model(x, z, reference=torch.zeros(4, 2))
+    with pytest.raises(TypeError, match="reference must be None, a torch.Tensor or a callable"):
+        model(x, z, reference=[[0.0, 0.0]] * 4)
+    with pytest.raises(TypeError, match="reference callable must return a torch.Tensor"):
+        model(x, z, reference=lambda o: 0.0)

@@ -31,8 +31,8 @@ class ABNetInfo:
 
     Attributes:
         u_heads: ``(h, B, q)`` each head's QP solution ``u_k`` (eq. 7).
-        u_ref: ``(h, B, q)`` each head's reference control ``-H_k^{-1} F_k`` (the network
-            output before the QP).
+        u_ref: ``(h, B, q)`` each head's reference control ``-H_k^{-1} F_k``: the network
+            output before the QP, or the ``reference`` passed to :meth:`ABNet.forward`.
         top: ``(h, B, J)`` top-order penalties ``p_{m,k}`` per head and constraint (eq. 8).
         lower: lower-order penalties ``p_1..p_{m-1}`` (eq. 8, the cross connection):
             ``(B, J, M_low)`` when shared by the heads, ``(h, B, J, M_low)`` for
@@ -50,6 +50,8 @@ class ABNetInfo:
             ``certify(hocbf, x, u, lower, fused_top, qp_feasible=qp.feasible.all(0))``
             returns), or ``None`` for ``lower="per_head"`` (no common ``psi`` to certify) and
             for an HOCBF whose terms carry no ``psi_all``; ``certified`` is False then.
+        outputs: ``(h, B, q)`` the heads' raw first ``q`` network outputs; equal to
+            ``u_ref`` unless a ``reference`` replaced them in the QP.
     """
 
     u_heads: Tensor
@@ -61,6 +63,7 @@ class ABNetInfo:
     qp: QPInfo
     certified: bool
     certificate: Certificate | None = None
+    outputs: Tensor | None = None
 
     @property
     def fused_top(self) -> Tensor:
@@ -332,6 +335,7 @@ class ABNet(nn.Module):
         *,
         z_lower: Tensor | None = None,
         hocbf: Any | None = None,
+        reference: Tensor | Callable[[Tensor], Tensor] | None = None,
         return_info: bool = False,
     ) -> Tensor | tuple[Tensor, ABNetInfo]:
         """Fused safe control for a batch of states.
@@ -346,6 +350,12 @@ class ABNet(nn.Module):
                 from per-run scenario tensors (driving: each run has its own road and
                 obstacle). It must have the same state / control sizes, constraint count
                 and relative degrees as ``self.hocbf``.
+            reference: the QP reference control instead of the heads' first ``q`` outputs.
+                ``None``: those outputs (eq. 7). A tensor ``(B, q)`` (shared by the heads) or
+                ``(h, B, q)``: a given reference, e.g. the expert's control (teacher forcing);
+                the outputs then reach the loss only through ``info.outputs``. A callable:
+                maps the outputs ``(h, B, q)`` to the reference ``(h, B, q)`` (a reference
+                derived from the outputs and the state, e.g. targets and a time constant).
             return_info: also return an :class:`ABNetInfo`.
 
         Returns:
@@ -355,7 +365,8 @@ class ABNet(nn.Module):
         hocbf = self._batch_hocbf(hocbf)
         q, nc = self.control_dim, self.num_constraints
         out = self.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
-        u_ref = out[..., :q]
+        outputs = out[..., :q]
+        u_ref = outputs if reference is None else self._reference(reference, outputs)
         top = self._penalty_map(out[..., q:q + nc])  # eq. (8): p_{m,k} >= 0
         if self.learn_H:
             ltri = _tril_from_vector(out[..., q + nc:], q)
@@ -386,9 +397,40 @@ class ABNet(nn.Module):
         certified = certificate is not None and bool(certificate.holds.all())
         info = ABNetInfo(
             u_heads=u_heads, u_ref=u_ref, top=top, lower=lower, weights=w, H=H, qp=qp,
-            certified=certified, certificate=certificate,
+            certified=certified, certificate=certificate, outputs=outputs,
         )
         return u, info
+
+    def _reference(self, reference: Tensor | Callable[[Tensor], Tensor], outputs: Tensor
+                   ) -> Tensor:
+        """The QP reference ``(h, B, q)`` from a ``reference`` argument of :meth:`forward`."""
+        h, batch, q = outputs.shape
+        if isinstance(reference, Tensor):
+            ref, shapes = reference, f"({batch}, {q}) or ({h}, {batch}, {q})"
+            if ref.dtype != outputs.dtype or ref.device != outputs.device:
+                raise TypeError(
+                    f"reference must have the model's dtype {outputs.dtype} and device "
+                    f"{outputs.device}, got dtype {ref.dtype} on {ref.device}"
+                )
+            if ref.shape == (batch, q):
+                ref = ref.expand(h, batch, q)
+        elif callable(reference):
+            ref, shapes = reference(outputs), f"({h}, {batch}, {q}) from the callable"
+            if not isinstance(ref, Tensor):
+                raise TypeError(
+                    f"reference callable must return a torch.Tensor, got {type(ref).__name__}"
+                )
+        else:
+            raise TypeError(
+                "reference must be None, a torch.Tensor or a callable, got "
+                f"{type(reference).__name__}"
+            )
+        if ref.shape != (h, batch, q):
+            raise ValueError(
+                f"reference must have shape {shapes} (h heads, B from x, q controls), got "
+                f"{tuple(ref.shape)}"
+            )
+        return ref
 
     # ------------------------------------------------------------------ fusion-weight helpers
     def set_weights_from_losses(self, losses: Tensor | Sequence[float]) -> Tensor:
