@@ -20,7 +20,7 @@ def test_generation_resumes_only_missing_episodes(tmp_path):
     assert torch.equal(again["states"], first["states"])  # same seed -> same episode
     assert not list(tmp_path.glob("*.tmp"))
 
-    ds = DrivingDataset(tmp_path)
+    ds = DrivingDataset(tmp_path, cache_bytes=0)  # rendered on every read: exact frames
     assert len(ds) == 8
     item = ds[5]
     assert item["image"].shape == (3, 45, 155) and item["control"].shape == (2,)
@@ -42,3 +42,88 @@ def test_generation_errors(tmp_path):
         generate_driving_dataset(tmp_path, episodes=1, workers=0)
     with pytest.raises(ValueError, match="no episode files"):
         DrivingDataset(tmp_path)
+
+
+def _copy_episodes(source, target):
+    import shutil
+
+    target.mkdir()
+    for f in sorted(source.glob("episode_*.pt")):
+        shutil.copy(f, target / f.name)
+    return target
+
+
+def _spoil(path, **changes):
+    record = torch.load(path, weights_only=True)
+    for key, edit in changes.items():
+        record[key] = edit(record[key].clone())
+    torch.save(record, path)
+
+
+@pytest.mark.parametrize("spoil, reason", [
+    ({"solver_success": lambda v: v.index_fill(0, torch.tensor([3, 5]), False)},
+     "2 failed NMPC solves"),
+    ({"min_barrier": lambda v: v.index_fill(0, torch.tensor([4]), -0.25)},
+     "min barrier -0.25 < 0"),
+    ({"states": lambda v: v.index_fill(0, torch.tensor([6]), 0.0).index_put_(
+        (torch.tensor([6]), torch.tensor([1])), torch.tensor([4.5]))},
+     r"left the road \(\|d\| = 4.5 > 4 m\)"),
+])
+def test_failed_expert_episodes_are_dropped_and_named(tmp_path, driving_episodes, spoil, reason):
+    from abnet.data._driving import DrivingDataset, episode_path
+
+    root = _copy_episodes(driving_episodes, tmp_path / "data")
+    _spoil(episode_path(root, 1), **spoil)
+    ds = DrivingDataset(root)
+    assert ds.episode_ids == (0,) and len(ds) == 12 and list(ds.dropped) == [1]
+    assert __import__("re").search(reason, ds.dropped[1])
+    assert ds.scenario.num_runs == 1 and bool((ds.episode_of == 0).all())
+    kept = DrivingDataset(root, drop_failed=False)
+    assert kept.episode_ids == (0, 1) and len(kept) == 24 and kept.dropped == {}
+    _spoil(episode_path(root, 0), **spoil)
+    with pytest.raises(ValueError, match=r"every episode .* failed NMPC run \(2 dropped\)"):
+        DrivingDataset(root)
+
+
+def test_unspoiled_generated_episodes_are_all_kept(driving_episodes):
+    from abnet.data._driving import DrivingDataset
+
+    ds = DrivingDataset(driving_episodes)
+    assert ds.dropped == {} and ds.episode_ids == (0, 1)
+
+
+def test_speed_and_steering_targets_of_each_frame(driving_episodes):
+    from abnet.data._driving import DrivingDataset
+
+    ds = DrivingDataset(driving_episodes, cache_bytes=0)
+    ep = ds.episode(1)["states"]  # (T + 1, 5)
+    rows = torch.nonzero(ds.episode_of == 1).squeeze(1)
+    torch.testing.assert_close(ds.targets("next")[rows], ep[1:, 3:5], rtol=0, atol=0)
+    torch.testing.assert_close(ds.targets("current")[rows], ep[:-1, 3:5], rtol=0, atol=0)
+    assert ds.targets().shape == (24, 2) and torch.equal(ds.targets(), ds.targets("next"))
+    assert not torch.equal(ds.targets("next"), ds.targets("current"))
+    with pytest.raises(ValueError, match="which must be 'next' or 'current', got 'previous'"):
+        ds.targets("previous")
+
+
+def test_frame_cache_serves_rendered_frames_within_one_level(driving_episodes):
+    from abnet.data._driving import DrivingDataset
+
+    exact = DrivingDataset(driving_episodes, cache_bytes=0)
+    every = torch.arange(len(exact))
+    truth = exact.render(every)
+    cached = DrivingDataset(driving_episodes)
+    assert cached.cached_frames == 24 and exact.cached_frames == 0
+    served = cached.render(every.flip(0)).flip(0)
+    assert served.dtype == torch.float32 and served.shape == truth.shape
+    assert float((served - truth).abs().max()) <= 0.5 / 255 + 1e-6
+    assert not torch.equal(served, truth)  # it is the quantised copy, not a fresh render
+    frame = 3 * 45 * 155
+    part = DrivingDataset(driving_episodes, cache_bytes=10 * frame + frame // 2)
+    assert part.cached_frames == 10  # the first 10 frames, the rest rendered when read
+    mixed = part.render(torch.tensor([23, 2, 11, 9]))
+    torch.testing.assert_close(mixed[[0, 2]], truth[[23, 11]], rtol=0, atol=0)
+    assert float((mixed[[1, 3]] - truth[[2, 9]]).abs().max()) <= 0.5 / 255 + 1e-6
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="cache_bytes must be an int >= 0"):
+            DrivingDataset(driving_episodes, cache_bytes=bad)

@@ -6,10 +6,12 @@ own file through a temporary file and ``os.replace``, so a killed generation lea
 complete episodes and a rerun skips them. Episode ``i`` is seeded by ``(seed, i)`` alone, so a
 regenerated episode is identical to the lost one.
 
-Only states, controls and the scenario are stored; :class:`DrivingDataset` renders the camera
-frames when they are read (the renderer is deterministic and runs at thousands of frames per
-second, while 20k RGB frames of 3 x 45 x 155 floats would take 1.7 GB). The paper's dataset
-has 0.4M image-control pairs from VISTA; ``full=True`` asks for the same count here
+Only states, controls and the scenario are stored. :class:`DrivingDataset` renders the camera
+frames of the episodes it loads once, in batches, and keeps them as ``uint8`` (20k frames of
+3 x 45 x 155 take 0.42 GB that way, 1.7 GB as float32) up to a memory bound, beyond which it
+renders on the fly. Episodes in which the NMPC expert itself failed (a barrier below zero, the
+road left, or solver failures) are not training data and are skipped by default. The paper's
+dataset has 0.4M image-control pairs from VISTA; ``full=True`` asks for the same count here
 (4000 episodes x 100 steps).
 """
 
@@ -26,15 +28,18 @@ import torch
 from ..envs.driving import Camera, DrivingConfig, DrivingEnv, Scenario, render_frames
 
 __all__ = [
+    "DEFAULT_CACHE_BYTES",
     "DEFAULT_EPISODES",
     "FULL_EPISODES",
     "DrivingDataset",
     "GenerationReport",
     "generate_driving_dataset",
+    "episode_failure",
     "episode_path",
 ]
 
 DEFAULT_EPISODES = 200  # x 100 steps = 20k frames
+DEFAULT_CACHE_BYTES = 2 * 1024**3  # uint8 frames kept in memory: about 100k frames
 FULL_EPISODES = 4000  # x 100 steps = 0.4M frames, the size of the paper's VISTA dataset
 _FORMAT = "abnet.driving_episode/1"
 
@@ -188,6 +193,32 @@ def generate_driving_dataset(
     return GenerationReport(root, tuple(todo), tuple(done))
 
 
+def episode_failure(record: dict) -> str | None:
+    """Why the NMPC expert's episode ``record`` is no demonstration, or ``None`` if it is one.
+
+    An episode fails when the obstacle barrier went below zero (a crash), the ego left the
+    road (``|d| > width / 2``) or the NMPC solver failed at some step.
+
+    Args:
+        record: an episode as :func:`generate_driving_dataset` writes it.
+
+    Returns:
+        A short reason (e.g. ``"41 failed NMPC solves, min barrier -1.57"``) or ``None``.
+    """
+    reasons = []
+    fails = int((~record["solver_success"].bool()).sum())
+    if fails:
+        reasons.append(f"{fails} failed NMPC solve{'s' if fails > 1 else ''}")
+    low = float(record["min_barrier"].min())
+    if low < 0:
+        reasons.append(f"min barrier {low:.3g} < 0")
+    half = 0.5 * float(record["scenario"]["road.width"].reshape(-1)[0])
+    off = float(record["states"][:, 1].abs().max())
+    if off > half:
+        reasons.append(f"left the road (|d| = {off:.3g} > {half:.3g} m)")
+    return ", ".join(reasons) if reasons else None
+
+
 class DrivingDataset(torch.utils.data.Dataset):
     """Frames of saved driving episodes as (image, state, control) samples.
 
@@ -195,17 +226,31 @@ class DrivingDataset(torch.utils.data.Dataset):
     frame and the NMPC control. ``__getitems__`` renders a whole batch at once, which
     :class:`torch.utils.data.DataLoader` uses automatically.
 
+    Frames are rendered once, on the first :meth:`render`, in batches, and kept as ``uint8``
+    (``round(255 x)``, so a served frame is within ``0.5 / 255`` of the rendered one) for the
+    first frames that fit in ``cache_bytes``; any others are rendered when read.
+
     Args:
         root: folder written by :func:`generate_driving_dataset`.
         camera: camera for rendering; default :class:`~abnet.envs.driving.Camera`.
         episodes: indices to load; default every episode file in ``root``.
+        drop_failed: skip the episodes :func:`episode_failure` rejects (listed in
+            :attr:`dropped`).
+        cache_bytes: memory bound of the ``uint8`` frame cache [bytes]; 0 renders every read.
 
     Attributes:
         states: (F, 5) states of all F frames.
+        next_states: (F, 5) the state after each frame's control.
         controls: (F, 2) NMPC controls (labels).
         episode_of: (F,) episode position (into :attr:`episode_ids`) of each frame.
         step_of: (F,) time step of each frame within its episode.
         scenario: the scenarios of the loaded episodes, one run per episode.
+        episode_ids: file index of each loaded episode.
+        dropped: ``{file index: reason}`` of the episodes skipped by ``drop_failed``.
+
+    Raises:
+        ValueError: no episode files, a file that is no driving episode, every episode
+            dropped, or a bad ``cache_bytes``.
     """
 
     def __init__(
@@ -214,7 +259,11 @@ class DrivingDataset(torch.utils.data.Dataset):
         *,
         camera: Camera | None = None,
         episodes: Sequence[int] | None = None,
+        drop_failed: bool = True,
+        cache_bytes: int = DEFAULT_CACHE_BYTES,
     ) -> None:
+        if isinstance(cache_bytes, bool) or not isinstance(cache_bytes, int) or cache_bytes < 0:
+            raise ValueError(f"cache_bytes must be an int >= 0, got {cache_bytes!r}")
         root = Path(root)
         if episodes is None:
             files = sorted(root.glob("episode_*.pt"))
@@ -227,22 +276,83 @@ class DrivingDataset(torch.utils.data.Dataset):
         for f, r in zip(files, records, strict=True):
             if r.get("format") != _FORMAT:
                 raise ValueError(f"{f} is not a driving episode (format {r.get('format')!r})")
+        self.dropped: dict[int, str] = {}
+        if drop_failed:
+            kept = []
+            for r in records:
+                reason = episode_failure(r)
+                if reason is None:
+                    kept.append(r)
+                else:
+                    self.dropped[int(r["index"])] = reason
+            if not kept:
+                raise ValueError(f"every episode in {str(root)!r} is a failed NMPC run "
+                                 f"({len(records)} dropped): nothing to train on")
+            records = kept
         self.episode_ids = tuple(int(r["index"]) for r in records)
         self.scenario = Scenario.concat([Scenario.from_dict(r["scenario"]) for r in records])
         self.states = torch.cat([r["states"][:-1] for r in records])
+        self.next_states = torch.cat([r["states"][1:] for r in records])
         self.controls = torch.cat([r["controls"] for r in records])
         lengths = [r["controls"].shape[0] for r in records]
         self.episode_of = torch.repeat_interleave(torch.arange(len(records)), torch.tensor(lengths))
         self.step_of = torch.cat([torch.arange(n) for n in lengths])
         self._records = records
+        frame_bytes = 3 * self.camera.height * self.camera.width
+        self._cache_frames = min(len(self), cache_bytes // frame_bytes)
+        self._cache: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.states.shape[0]
 
-    def render(self, indices: torch.Tensor) -> torch.Tensor:
-        """Camera frames (B, 3, H, W) of the frames ``indices`` (B,)."""
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """``(3, H, W)`` of the frames."""
+        return (3, self.camera.height, self.camera.width)
+
+    @property
+    def cached_frames(self) -> int:
+        """How many frames (the first ones) are served from the ``uint8`` cache."""
+        return self._cache_frames
+
+    def targets(self, which: str = "next") -> torch.Tensor:
+        """Speed and steering-angle labels ``(v, δ)`` of every frame, ``(F, 2)``.
+
+        Args:
+            which: ``"next"``: the state after the frame's control; ``"current"``: the
+                frame's own state.
+        """
+        if which == "next":
+            return self.next_states[:, 3:5]
+        if which == "current":
+            return self.states[:, 3:5]
+        raise ValueError(f"which must be 'next' or 'current', got {which!r}")
+
+    def _render_now(self, indices: torch.Tensor) -> torch.Tensor:
         sc = self.scenario.index(self.episode_of[indices])
         return render_frames(self.states[indices], sc.road, sc.obstacle, sc.appearance, self.camera)
+
+    def _fill_cache(self, batch: int = 1024) -> torch.Tensor:
+        cache = torch.empty(self._cache_frames, *self.frame_shape, dtype=torch.uint8)
+        for first in range(0, self._cache_frames, batch):
+            idx = torch.arange(first, min(first + batch, self._cache_frames))
+            cache[idx] = self._render_now(idx).mul_(255).round_().clamp_(0, 255).to(torch.uint8)
+        return cache
+
+    def render(self, indices: torch.Tensor) -> torch.Tensor:
+        """Camera frames (B, 3, H, W) in [0, 1] of the frames ``indices`` (B,)."""
+        indices = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
+        if self._cache_frames == 0:
+            return self._render_now(indices)
+        if self._cache is None:
+            self._cache = self._fill_cache()
+        cached = indices < self._cache_frames
+        if bool(cached.all()):
+            return self._cache[indices].float().div_(255)
+        out = torch.empty(indices.shape[0], *self.frame_shape)
+        out[cached] = self._cache[indices[cached]].float().div_(255)
+        out[~cached] = self._render_now(indices[~cached])
+        return out
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         return self.__getitems__([index])[0]
