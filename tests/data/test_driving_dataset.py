@@ -20,7 +20,7 @@ def test_generation_resumes_only_missing_episodes(tmp_path):
     assert torch.equal(again["states"], first["states"])  # same seed -> same episode
     assert not list(tmp_path.glob("*.tmp"))
 
-    ds = DrivingDataset(tmp_path, cache_bytes=0)  # rendered on every read: exact frames
+    ds = DrivingDataset(tmp_path)
     assert len(ds) == 8
     item = ds[5]
     assert item["image"].shape == (3, 45, 155) and item["control"].shape == (2,)
@@ -28,7 +28,7 @@ def test_generation_resumes_only_missing_episodes(tmp_path):
     assert ep["images"].shape == (4, 3, 45, 155) and ep["states"].shape == (5, 5)
     sc = ds.scenario.index(1)
     direct = render_frames(ep["states"][1:2], sc.road, sc.obstacle, sc.appearance)
-    torch.testing.assert_close(ds[5]["image"], direct[0])
+    torch.testing.assert_close(ds[5]["image"], direct[0], rtol=0, atol=0.5 / 255 + 1e-6)
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
     assert batch["image"].shape == (3, 3, 45, 155)
 
@@ -109,21 +109,25 @@ def test_speed_and_steering_targets_of_each_frame(driving_episodes):
 def test_frame_cache_serves_rendered_frames_within_one_level(driving_episodes):
     from abnet.data._driving import DrivingDataset
 
-    exact = DrivingDataset(driving_episodes, cache_bytes=0)
-    every = torch.arange(len(exact))
-    truth = exact.render(every)
-    cached = DrivingDataset(driving_episodes)
-    assert cached.cached_frames == 24 and exact.cached_frames == 0
-    served = cached.render(every.flip(0)).flip(0)
+    ds = DrivingDataset(driving_episodes)
+    every = torch.arange(len(ds))
+    sc = ds.scenario.index(ds.episode_of)
+    truth = render_frames(ds.states, sc.road, sc.obstacle, sc.appearance)
+    assert ds.cached_frames == 24
+    served = ds.render(every.flip(0)).flip(0)
     assert served.dtype == torch.float32 and served.shape == truth.shape
     assert float((served - truth).abs().max()) <= 0.5 / 255 + 1e-6
-    assert not torch.equal(served, truth)  # it is the quantised copy, not a fresh render
+    torch.testing.assert_close(served * 255, (served * 255).round(), rtol=0, atol=1e-3)
+    assert not torch.equal(served, truth)  # 8-bit levels, not the float render
+    # the cache bound changes where frames come from, never their values
     frame = 3 * 45 * 155
     part = DrivingDataset(driving_episodes, cache_bytes=10 * frame + frame // 2)
-    assert part.cached_frames == 10  # the first 10 frames, the rest rendered when read
-    mixed = part.render(torch.tensor([23, 2, 11, 9]))
-    torch.testing.assert_close(mixed[[0, 2]], truth[[23, 11]], rtol=0, atol=0)
-    assert float((mixed[[1, 3]] - truth[[2, 9]]).abs().max()) <= 0.5 / 255 + 1e-6
+    none = DrivingDataset(driving_episodes, cache_bytes=0)
+    assert part.cached_frames == 10 and none.cached_frames == 0
+    pick = torch.tensor([23, 2, 11, 9, 2])
+    assert torch.equal(part.render(pick), served[pick])
+    assert torch.equal(none.render(pick), served[pick])
+    assert none._cache is None and part._cache.shape == (10, 3, 45, 155)
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="cache_bytes must be an int >= 0"):
             DrivingDataset(driving_episodes, cache_bytes=bad)

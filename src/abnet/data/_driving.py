@@ -226,9 +226,11 @@ class DrivingDataset(torch.utils.data.Dataset):
     frame and the NMPC control. ``__getitems__`` renders a whole batch at once, which
     :class:`torch.utils.data.DataLoader` uses automatically.
 
-    Frames are rendered once, on the first :meth:`render`, in batches, and kept as ``uint8``
-    (``round(255 x)``, so a served frame is within ``0.5 / 255`` of the rendered one) for the
-    first frames that fit in ``cache_bytes``; any others are rendered when read.
+    Frames are served at 8-bit precision, ``round(255 x) / 255`` of the rendered ``x`` (within
+    ``0.5 / 255`` of it, as a camera's 8-bit image): rendered once, on the first
+    :meth:`render`, in batches, and kept as ``uint8`` for the first frames that fit in
+    ``cache_bytes``; any others are rendered (and rounded alike) when read, so the cache
+    changes speed and memory, never a value.
 
     Args:
         root: folder written by :func:`generate_driving_dataset`.
@@ -237,6 +239,7 @@ class DrivingDataset(torch.utils.data.Dataset):
         drop_failed: skip the episodes :func:`episode_failure` rejects (listed in
             :attr:`dropped`).
         cache_bytes: memory bound of the ``uint8`` frame cache [bytes]; 0 renders every read.
+            It changes no frame's value.
 
     Attributes:
         states: (F, 5) states of all F frames.
@@ -328,31 +331,34 @@ class DrivingDataset(torch.utils.data.Dataset):
             return self.states[:, 3:5]
         raise ValueError(f"which must be 'next' or 'current', got {which!r}")
 
-    def _render_now(self, indices: torch.Tensor) -> torch.Tensor:
+    def _render_levels(self, indices: torch.Tensor) -> torch.Tensor:
+        """``uint8`` frames ``round(255 x)`` of the frames ``indices``."""
         sc = self.scenario.index(self.episode_of[indices])
-        return render_frames(self.states[indices], sc.road, sc.obstacle, sc.appearance, self.camera)
+        frames = render_frames(self.states[indices], sc.road, sc.obstacle, sc.appearance,
+                               self.camera)
+        return frames.mul_(255).round_().clamp_(0, 255).to(torch.uint8)
 
-    def _fill_cache(self, batch: int = 1024) -> torch.Tensor:
+    def _fill_cache(self, batch: int = 256) -> torch.Tensor:
         cache = torch.empty(self._cache_frames, *self.frame_shape, dtype=torch.uint8)
         for first in range(0, self._cache_frames, batch):
             idx = torch.arange(first, min(first + batch, self._cache_frames))
-            cache[idx] = self._render_now(idx).mul_(255).round_().clamp_(0, 255).to(torch.uint8)
+            cache[idx] = self._render_levels(idx)
         return cache
 
     def render(self, indices: torch.Tensor) -> torch.Tensor:
         """Camera frames (B, 3, H, W) in [0, 1] of the frames ``indices`` (B,)."""
         indices = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
         if self._cache_frames == 0:
-            return self._render_now(indices)
+            return self._render_levels(indices).float().div_(255)
         if self._cache is None:
             self._cache = self._fill_cache()
         cached = indices < self._cache_frames
         if bool(cached.all()):
             return self._cache[indices].float().div_(255)
-        out = torch.empty(indices.shape[0], *self.frame_shape)
-        out[cached] = self._cache[indices[cached]].float().div_(255)
-        out[~cached] = self._render_now(indices[~cached])
-        return out
+        levels = torch.empty(indices.shape[0], *self.frame_shape, dtype=torch.uint8)
+        levels[cached] = self._cache[indices[cached]]
+        levels[~cached] = self._render_levels(indices[~cached])
+        return levels.float().div_(255)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         return self.__getitems__([index])[0]
