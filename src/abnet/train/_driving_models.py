@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from ..cbf import HOCBFTerms
-from ..envs.driving import Camera, Obstacle, Road, Scenario, driving_hocbf
+from ..envs.driving import Camera, Obstacle, Road, Scenario, VehicleParams, driving_hocbf
 from ..nn import ABNet, StackedMLP, merge
 from ..qp import solve_qp
 from ._kde import kde_mode
@@ -67,6 +67,16 @@ DRIVING_MODELS: dict[str, tuple[str, int, bool, bool]] = {
     "abnet-sc": ("ABNet-sc", 20, False, True),
 }
 _E2E = ("v-e2e", "e2e-mcd", "e2e-dr", "dfb")
+_ABNETS = ("abnet", "abnet-att", "abnet-sc")
+# kinds that may share one CNN trunk between their heads (bnet: a one-head sub-model)
+_SHARED_KINDS = ("bnet", *_ABNETS)
+FORMULATIONS = ("targets", "direct")
+REFERENCES = ("expert", "derived")
+LABELS = ("next", "current")
+POOLS = ("max", "width", "flatten")
+TRUNKS = ("per_head", "shared")
+# what a configuration dictionary without these keys was built with (older checkpoints)
+_LEGACY = {"formulation": "direct", "pool": "flatten", "trunk": "per_head"}
 
 
 def attention_masks(
@@ -133,11 +143,17 @@ class GroupedCNN(nn.Module):
     weight ``conv_i.weight[k * out_i:(k + 1) * out_i]`` would. Inputs are kept in channels-last
     memory order, where the CPU grouped-convolution kernels are several times faster.
 
+    The last feature map ``(C, H', W')`` of each head is pooled to its features by ``pool``:
+    ``"max"`` over height and width (``C`` features, as the authors' driving CNN),
+    ``"width"`` over height only (``C * W'``, column order kept), ``"flatten"`` none
+    (``C * H' * W'``).
+
     Args:
         heads: number of CNNs.
         layers: ``(in, out, kernel, stride, padding)`` per layer.
         dropout: dropout after every ReLU.
         image_shape: ``(H, W)`` of the input frames.
+        pool: ``"max"``, ``"width"`` or ``"flatten"``.
     """
 
     def __init__(
@@ -147,11 +163,15 @@ class GroupedCNN(nn.Module):
         layers: Sequence[Sequence[int]] = CNN_LAYERS,
         dropout: float = DROPOUT,
         image_shape: tuple[int, int] = (45, 155),
+        pool: str = "flatten",
     ) -> None:
         super().__init__()
         if isinstance(heads, bool) or not isinstance(heads, int) or heads < 1:
             raise ValueError(f"heads must be a positive int, got {heads!r}")
+        if pool not in POOLS:
+            raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
         self.heads = heads
+        self.pool = pool
         self.layers = tuple(tuple(int(v) for v in layer) for layer in layers)
         self.convs = nn.ModuleList(
             nn.Conv2d(heads * i, heads * o, k, s, p, groups=heads)
@@ -163,21 +183,27 @@ class GroupedCNN(nn.Module):
         for _, _, k, s, p in self.layers:
             h, w = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
         self.out_shape = (self.layers[-1][1], h, w)
+        self.stride = math.prod(layer[3] for layer in self.layers)
 
     @property
     def out_features(self) -> int:
-        """Flattened feature size per head (64 x 6 x 20 for 45 x 155 frames)."""
-        c, h, w = self.out_shape
-        return c * h * w
+        """Feature size per head after ``pool``.
 
-    def forward(self, images: Tensor) -> Tensor:
-        """Features of every head.
+        For 45 x 155 frames: 64 for ``"max"``, 64 x 20 for ``"width"``, 64 x 6 x 20 for
+        ``"flatten"``.
+        """
+        c, h, w = self.out_shape
+        return {"max": c, "width": c * w, "flatten": c * h * w}[self.pool]
+
+    def feature_map(self, images: Tensor) -> Tensor:
+        """The last feature map of every head, before pooling.
 
         Args:
             images: ``(heads, B, 3, H, W)``, head ``k`` sees ``images[k]``.
 
         Returns:
-            ``(heads, B, out_features)``.
+            ``(B, heads * C, H', W')`` (channels-last memory), head ``k``'s channels are
+            ``[k * C, (k + 1) * C)``.
         """
         if images.dim() != 5 or images.shape[0] != self.heads:
             raise ValueError(
@@ -188,6 +214,23 @@ class GroupedCNN(nn.Module):
         x = x.contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             x = self.drop(self.act(conv(x)))
+        return x
+
+    def forward(self, images: Tensor) -> Tensor:
+        """Pooled features of every head.
+
+        Args:
+            images: ``(heads, B, 3, H, W)``, head ``k`` sees ``images[k]``.
+
+        Returns:
+            ``(heads, B, out_features)``.
+        """
+        x = self.feature_map(images)
+        b, h = x.shape[0], self.heads
+        if self.pool == "max":
+            x = x.amax(dim=(2, 3))
+        elif self.pool == "width":
+            x = x.amax(dim=2)
         return x.reshape(b, h, -1).transpose(0, 1)
 
 
@@ -310,13 +353,34 @@ class DrivingModelConfig:
     Attributes:
         kind: a key of :data:`DRIVING_MODELS`.
         members: heads / ensemble members / dropout samples.
-        regions: attention region of each CNN (default from ``kind``).
+        regions: attention region of each CNN (``trunk="shared"``: of each head; default
+            from ``kind``).
         dropout: dropout of the CNN and FC layers.
         penalty_scale: HOCBF penalties are ``penalty_scale * sigmoid(raw)``.
         dfb_penalty: the fixed penalties of DFB.
         aux: weight of ABNet's auxiliary per-head losses (Sec. 3.2).
         lane_margin: lane-edge constraints of the HOCBF (``None``: obstacle only).
         image_shape: ``(H, W)`` of the frames.
+        camera: :class:`abnet.envs.driving.Camera` fields (the attention regions' geometry).
+        formulation: ``"targets"``: every member outputs the desired speed and steering
+            angle ``(v*, delta*)`` and the reference control is derived from them and the
+            measured state, ``((v* - v) / tau, (delta* - delta) / tau)`` (clamped to the
+            vehicle's control bounds in eval mode); ``"direct"``: the members output the
+            controls (acceleration, steering rate) themselves.
+        tau: time constant of the derived reference [s].
+        reference: the BarrierNet QP reference in training under ``"targets"``:
+            ``"expert"`` (the expert's control, teacher forcing: only the penalties learn
+            through the QP, the targets through their own loss terms) or ``"derived"``.
+            Evaluation always uses the derived reference.
+        labels: which state's ``(v, delta)`` label each frame's targets in training:
+            ``"next"`` (the state after the frame's control) or ``"current"`` (the frame's
+            own state).
+        pool: pooling of the last CNN feature map, see :class:`GroupedCNN`.
+        trunk: ``"per_head"`` (every member its own CNN on its masked image) or
+            ``"shared"`` (``bnet`` / ABNets: one CNN pass on the whole frame; head ``k``
+            pools the feature-map columns of its attention band).
+        trunk_of: under ``trunk="shared"``, the CNN of each head (default: all ``0``;
+            :func:`merge_driving` of two shared-trunk models keeps both CNNs).
     """
 
     kind: str
@@ -329,20 +393,48 @@ class DrivingModelConfig:
     lane_margin: float | None = 1.0
     image_shape: tuple[int, int] = (45, 155)
     camera: dict[str, Any] = field(default_factory=dict)
+    formulation: str = "targets"
+    tau: float = 0.1
+    reference: str = "expert"
+    labels: str = "next"
+    pool: str = "max"
+    trunk: str = "per_head"
+    trunk_of: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name, choices in (("formulation", FORMULATIONS), ("reference", REFERENCES),
+                              ("labels", LABELS), ("pool", POOLS), ("trunk", TRUNKS)):
+            value = getattr(self, name)
+            if value not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+        if isinstance(self.tau, bool) or not isinstance(self.tau, (int, float)) or not (
+            self.tau > 0
+        ):
+            raise ValueError(f"tau must be a positive number, got {self.tau!r}")
+        if self.trunk_of and self.trunk != "shared":
+            raise ValueError(f"trunk_of is only defined for trunk='shared', got trunk="
+                             f"{self.trunk!r} with trunk_of={self.trunk_of}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary."""
         out = asdict(self)
         out["regions"] = list(self.regions)
         out["image_shape"] = list(self.image_shape)
+        out["trunk_of"] = list(self.trunk_of)
         return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DrivingModelConfig:
-        """Inverse of :meth:`to_dict`."""
-        data = dict(data)
+        """Inverse of :meth:`to_dict`.
+
+        A dictionary from before the ``formulation``, ``pool`` and ``trunk`` fields existed
+        rebuilds the model it was saved from: direct controls, flattened CNN features, one
+        CNN per member.
+        """
+        data = {**_LEGACY, **data}
         data["regions"] = tuple(data["regions"])
         data["image_shape"] = tuple(data["image_shape"])
+        data["trunk_of"] = tuple(data.get("trunk_of", ()))
         return cls(**data)
 
 
@@ -353,11 +445,15 @@ class DrivingOutput:
     Attributes:
         u: ``(B, T, 2)`` applied controls.
         members: ``(M, B, T, 2)`` every member's control, or ``None`` for one member.
-        u_ref: ``(M, B, T, 2)`` the network outputs before any QP.
+        u_ref: ``(M, B, T, 2)`` the reference controls before any QP: the network outputs
+            (``"direct"``) or the control derived from the targets; the expert's control in
+            teacher-forced training of the BarrierNet models.
         state: LSTM state to pass to the next call.
         info: the :class:`abnet.nn.ABNetInfo` of the BarrierNet models (``(h, B * T)``
             leading shape), else ``None``.
         hocbf: the HOCBF used (BarrierNet models and DFB), else ``None``.
+        targets: ``(M, B, T, 2)`` every member's ``(v*, delta*)`` under the ``"targets"``
+            formulation, else ``None``.
     """
 
     u: Tensor
@@ -366,6 +462,7 @@ class DrivingOutput:
     state: tuple[Tensor, Tensor]
     info: Any = None
     hocbf: Any = None
+    targets: Tensor | None = None
 
 
 class DrivingModel(nn.Module):
@@ -388,6 +485,12 @@ class DrivingModel(nn.Module):
     The shared lower-order branch (eq. 8 cross connection) of the ABNets reads member 0's
     features (the full image).
 
+    Under ``trunk="shared"`` the heads of ``bnet`` / the ABNets share one CNN pass on the
+    unmasked frame; head ``k`` max-pools the feature-map columns of its attention band (the
+    band's image columns divided by the CNN's total stride, at least one column; ``"full"``:
+    all columns), then has its own LSTM and BarrierNet head. Such a model takes ONE camera
+    image per call (:attr:`input_copies` is 1): per-member image noise is not defined for it.
+
     Args:
         config: a :class:`DrivingModelConfig`.
     """
@@ -403,21 +506,41 @@ class DrivingModel(nn.Module):
         single = ("v-e2e", "dfb", "bnet")
         if config.kind in single and config.members != 1:
             raise ValueError(f"members must be 1 for {config.kind!r}, got {config.members}")
+        shared = config.trunk == "shared"
+        if shared and config.kind not in _SHARED_KINDS:
+            raise ValueError(f"trunk='shared' is defined for {_SHARED_KINDS}, got kind "
+                             f"{config.kind!r}")
+        if shared:
+            trunk_of = config.trunk_of or (0,) * config.members
+            if len(trunk_of) != config.members or min(trunk_of) < 0 or (
+                set(trunk_of) != set(range(max(trunk_of) + 1))
+            ):
+                raise ValueError(f"trunk_of must give each of the {config.members} heads a CNN "
+                                 f"index, using every index 0..n-1, got {config.trunk_of}")
+            config = DrivingModelConfig(**{**asdict(config), "trunk_of": tuple(trunk_of)})
         cnns = 1 if config.kind == "e2e-mcd" else config.members
+        cnns = max(config.trunk_of) + 1 if shared else cnns
+        # regions: one per CNN, or one per head on a shared trunk
+        regions = config.members if shared else cnns
         if not config.regions:
             config = DrivingModelConfig(**{**asdict(config),
-                                           "regions": head_regions(config.kind, cnns)})
+                                           "regions": head_regions(config.kind, regions)})
         self.config = config
         kind = config.kind
-        if len(config.regions) != cnns:
-            raise ValueError(f"regions must name one region per CNN ({cnns}), got "
+        if len(config.regions) != regions:
+            what = "head" if shared else "CNN"
+            raise ValueError(f"regions must name one region per {what} ({regions}), got "
                              f"{len(config.regions)}")
         camera = Camera(**config.camera) if config.camera else Camera()
         self.register_buffer(
             "masks", attention_masks(camera, regions=config.regions), persistent=False
         )
-        self.cnn = GroupedCNN(cnns, dropout=config.dropout, image_shape=config.image_shape)
-        self.lstm = StackedLSTM(cnns, self.cnn.out_features, LSTM_SIZE)
+        self.cnn = GroupedCNN(cnns, dropout=config.dropout, image_shape=config.image_shape,
+                              pool=config.pool)
+        if shared:
+            self.register_buffer("columns", self._band_columns(), persistent=False)
+        self.lstm = StackedLSTM(config.members if shared else cnns, self.cnn.out_features,
+                                LSTM_SIZE)
         if kind in _E2E:
             self.fc: StackedMLP | None = StackedMLP(
                 LSTM_SIZE, FC_HIDDEN, 2, heads=cnns, dropout=config.dropout
@@ -430,6 +553,20 @@ class DrivingModel(nn.Module):
                 heads=config.members, lower="per_head" if kind == "bnet-up" else "shared",
                 penalty_scale=config.penalty_scale, dropout=config.dropout,
             )
+        vehicle = VehicleParams()
+        self.register_buffer("u_min", torch.tensor(vehicle.u_min), persistent=False)
+        self.register_buffer("u_max", torch.tensor(vehicle.u_max), persistent=False)
+
+    def _band_columns(self) -> Tensor:
+        """``(M, W')`` bool: the last feature map's columns in each head's attention band."""
+        width = self.cnn.out_shape[2]
+        cols = torch.zeros(len(self.config.regions), width, dtype=torch.bool)
+        for k, region in enumerate(self.config.regions):
+            image_cols = torch.nonzero(self.masks[k, 0] > 0).squeeze(1)
+            if image_cols.numel() == 0:
+                raise ValueError(f"region {region!r} has no image column for this camera")
+            cols[k, (image_cols // self.cnn.stride).clamp(max=width - 1)] = True
+        return cols
 
     # ------------------------------------------------------------------------ properties
     @property
@@ -443,22 +580,47 @@ class DrivingModel(nn.Module):
         return self.config.members
 
     @property
+    def shared_trunk(self) -> bool:
+        """Whether the heads share CNN passes (``trunk="shared"``)."""
+        return self.config.trunk == "shared"
+
+    @property
     def input_copies(self) -> int:
-        """Noisy image copies one call takes along dim 0 (one per member)."""
-        return self.members
+        """Noisy image copies one call takes along dim 0 (one per member; 1 shared trunk)."""
+        return 1 if self.shared_trunk else self.members
 
     # --------------------------------------------------------------------------- forward
     def _images(self, frames: Tensor) -> Tensor:
-        """``(B, T, 3, H, W)`` or ``(M, B, T, 3, H, W)`` -> masked ``(M, B, T, 3, H, W)``."""
+        """``(B, T, 3, H, W)`` or ``(C, B, T, 3, H, W)`` -> masked ``(C, B, T, 3, H, W)``.
+
+        ``C`` is :attr:`input_copies`.
+        """
         m = self.input_copies
         if frames.dim() == 5:
             frames = frames.unsqueeze(0).expand(m, *frames.shape)
         if frames.dim() != 6 or frames.shape[0] != m:
             raise ValueError(f"frames must have shape (B, T, 3, H, W) or ({m}, B, T, 3, H, W), "
                              f"got {tuple(frames.shape)}")
-        if self.kind == "e2e-mcd":
-            return frames  # one CNN, no masks
+        if self.kind == "e2e-mcd" or self.shared_trunk:
+            return frames  # one CNN pass on the whole frame
         return frames * self.masks[:, None, None, None]
+
+    def _shared_features(self, images: Tensor) -> Tensor:
+        """``(1, N, 3, H, W)`` -> ``(M, N, out_features)``: each head pools its band."""
+        n = images.shape[1]
+        trunks = self.cnn.heads
+        fmap = self.cnn.feature_map(images.expand(trunks, *images.shape[1:]))
+        c = self.cnn.out_shape[0]
+        fmap = fmap.reshape(n, trunks, c, *fmap.shape[2:]).transpose(0, 1)  # (trunks, N, C, H', W')
+        fmap = fmap[list(self.config.trunk_of)]  # (M, N, C, H', W')
+        inside = self.columns[:, None, None, None, :]  # (M, 1, 1, 1, W')
+        if self.config.pool == "max":
+            return fmap.masked_fill(~inside, -math.inf).amax(dim=(-2, -1))
+        # "width" / "flatten": the columns outside the band are zero
+        fmap = fmap * inside
+        if self.config.pool == "width":
+            fmap = fmap.amax(dim=-2)
+        return fmap.reshape(*fmap.shape[:2], -1)
 
     def features(
         self, frames: Tensor, state: tuple[Tensor, Tensor] | None = None
@@ -474,8 +636,29 @@ class DrivingModel(nn.Module):
                 state = (state[0].reshape(1, m * b, -1), state[1].reshape(1, m * b, -1))
             out, (h, c) = self.lstm(feats, state)
             return out.reshape(m, b, t, -1), (h.reshape(m, b, -1), c.reshape(m, b, -1))
+        if self.shared_trunk:
+            feats = self._shared_features(images.reshape(1, b * t, *images.shape[3:]))
+            return self.lstm(feats.reshape(self.members, b, t, -1), state)
         feats = self.cnn(images.reshape(m, b * t, *images.shape[3:])).reshape(m, b, t, -1)
         return self.lstm(feats, state)
+
+    def derived_control(self, targets: Tensor, x: Tensor) -> Tensor:
+        """Reference control of the targets formulation.
+
+        ``((v* - v) / tau, (delta* - delta) / tau)``, clamped to the vehicle's control bounds
+        in eval mode.
+
+        Args:
+            targets: ``(..., N, 2)`` desired ``(v*, delta*)``.
+            x: ``(N, 5)`` measured states ``(x, y, theta, v, delta)``.
+
+        Returns:
+            ``(..., N, 2)`` (acceleration, steering rate).
+        """
+        u = (targets - x[:, 3:5]) / self.config.tau
+        if not self.training:
+            u = torch.clamp(u, self.u_min.to(u.dtype), self.u_max.to(u.dtype))
+        return u
 
     def forward(
         self,
@@ -483,20 +666,39 @@ class DrivingModel(nn.Module):
         x: Tensor,
         scenario: Scenario,
         state: tuple[Tensor, Tensor] | None = None,
+        *,
+        u_expert: Tensor | None = None,
     ) -> DrivingOutput:
         """Controls for a batch of frame sequences.
 
         Args:
             frames: ``(B, T, 3, H, W)`` camera frames in ``[0, 1]``, or
-                ``(M, B, T, 3, H, W)`` one (noisy) copy per member.
-            x: ``(B, T, 5)`` true states (used by the HOCBF only).
+                ``(C, B, T, 3, H, W)`` one (noisy) copy per member (``C`` =
+                :attr:`input_copies`).
+            x: ``(B, T, 5)`` true states (the HOCBF's, and the measured ``v, delta`` of the
+                derived reference).
             scenario: the ``B`` runs' roads and obstacles.
             state: LSTM state from the previous call (``None`` at the episode start).
+            u_expert: ``(B, T, 2)`` the expert's controls: the QP reference of the
+                BarrierNet models in training under ``formulation="targets"`` with
+                ``reference="expert"`` (required then, unused otherwise).
 
         Returns:
             A :class:`DrivingOutput`.
         """
+        if x.dim() != 3 or x.shape[-1] != 5:
+            raise ValueError(f"x must have shape (B, T, 5), got {tuple(x.shape)}")
         b, t = x.shape[:2]
+        targets_form = self.config.formulation == "targets"
+        teacher = (targets_form and self.barrier is not None and self.training
+                   and self.config.reference == "expert")
+        if teacher:
+            if u_expert is None:
+                raise ValueError("u_expert (B, T, 2) is required in training with "
+                                 "formulation='targets' and reference='expert'")
+            if tuple(u_expert.shape) != (b, t, 2):
+                raise ValueError(f"u_expert must have shape ({b}, {t}, 2) from x, got "
+                                 f"{tuple(u_expert.shape)}")
         if self.kind == "e2e-mcd":
             self.cnn.drop.train(True)  # MC dropout: masks active at test time too
             assert self.fc is not None
@@ -505,10 +707,13 @@ class DrivingModel(nn.Module):
         m = feats.shape[0]
         flat = feats.reshape(m, b * t, -1)
         xs = x.reshape(b * t, -1)
+        targets = None
         if self.fc is not None:
             net = self.fc
             u_ref = net(flat if self.kind != "e2e-mcd" else flat.reshape(1, m * b * t, -1))
             u_ref = u_ref.reshape(m, b * t, 2)
+            if targets_form:
+                targets, u_ref = u_ref, self.derived_control(u_ref, xs)
             info, hocbf = None, None
             if self.kind == "dfb":
                 hocbf = batch_hocbf(scenario, t, lane_margin=self.config.lane_margin)
@@ -527,8 +732,17 @@ class DrivingModel(nn.Module):
             hocbf = batch_hocbf(scenario, t, lane_margin=self.config.lane_margin)
             z = flat[0] if m == 1 else flat
             z_lower = None if m == 1 or self.kind == "bnet-up" else flat[0]
-            u, info = self.barrier(xs, z, z_lower=z_lower, hocbf=hocbf, return_info=True)
+            reference: Any = None
+            if teacher:
+                assert u_expert is not None
+                reference = u_expert.reshape(b * t, 2).to(xs.dtype)
+            elif targets_form:
+                def reference(out: Tensor) -> Tensor:
+                    return self.derived_control(out, xs)
+            u, info = self.barrier(xs, z, z_lower=z_lower, hocbf=hocbf, reference=reference,
+                                   return_info=True)
             u_ref = info.u_ref
+            targets = info.outputs if targets_form else None
             members = info.u_heads if m > 1 else None
             if self.kind == "bnet-up" and m > 1:
                 u = kde_mode(info.u_heads)
@@ -537,32 +751,76 @@ class DrivingModel(nn.Module):
             u.reshape(shape),
             None if members is None else members.reshape(m, *shape),
             u_ref.reshape(m, *shape), state, info, hocbf,
+            None if targets is None else targets.reshape(m, *shape),
         )
 
-    def loss(self, out: DrivingOutput, u_star: Tensor) -> Tensor:
+    def loss(self, out: DrivingOutput, u_star: Tensor, targets: Tensor | None = None) -> Tensor:
         """Training loss (MSE family, Appendix B.3) of an output against labels ``(B, T, 2)``.
 
-        v-e2e / e2e-mcd / bnet: MSE of ``u``; dfb: MSE of the network output (trained without
-        the QP); e2e-dr / bnet-up: sum of the members' MSEs (independent training in one
-        batch); abnet / abnet-att: ``MSE(u) + aux (mean_k MSE(u_k) + mean_k MSE(u_ref,k))``.
-        """
-        def mse(pred: Tensor) -> Tensor:
-            return (pred - u_star).square().mean(dim=(-3, -2, -1))
+        ``"direct"``: v-e2e / e2e-mcd / bnet: MSE of ``u``; dfb: MSE of the network output
+        (trained without the QP); e2e-dr / bnet-up: sum of the members' MSEs (independent
+        training in one batch); abnet / abnet-att: ``MSE(u) + aux (mean_k MSE(u_k) +
+        mean_k MSE(u_ref,k))``.
 
+        ``"targets"``: the same structure with every MSE replaced by
+        ``0.25 (MSE v* + MSE delta* + MSE a + MSE omega)`` (equal weights, as the authors):
+        the member's targets against ``targets`` and its control against ``u_star``. The
+        control is the QP output (the derived control for the E2E models and DFB); the
+        fused term of the ABNets uses the fused targets ``sum_k w_k (v*, delta*)_k``.
+
+        Args:
+            out: a :class:`DrivingOutput` of this model.
+            u_star: ``(B, T, 2)`` the expert's controls.
+            targets: ``(B, T, 2)`` the label ``(v, delta)``; required under ``"targets"``.
+
+        Returns:
+            The scalar loss.
+        """
         kind = self.kind
+        if self.config.formulation == "direct":
+            def mse(pred: Tensor) -> Tensor:
+                return (pred - u_star).square().mean(dim=(-3, -2, -1))
+
+            if kind == "dfb":
+                return mse(out.u_ref[0])
+            if kind == "e2e-dr":
+                return mse(out.u_ref).sum()
+            if kind == "bnet-up":
+                return mse(out.u if out.members is None else out.members).sum()
+            if kind in _ABNETS:
+                total = mse(out.u)
+                if self.config.aux > 0 and out.members is not None:
+                    total = total + self.config.aux * (mse(out.members).mean()
+                                                       + mse(out.u_ref).mean())
+                return total
+            return mse(out.u)
+        if targets is None:
+            raise ValueError("targets (B, T, 2), the label (v, delta), is required by the "
+                             "loss under formulation='targets'")
+        if targets.shape != u_star.shape or out.targets is None:
+            raise ValueError(f"targets must have the shape of u_star {tuple(u_star.shape)}, "
+                             f"got {tuple(targets.shape)}")
+
+        def term(control: Tensor, goal: Tensor) -> Tensor:
+            # 0.25 (MSE v* + MSE delta* + MSE a + MSE omega); (..., B, T, 2) -> (...)
+            per = ((goal - targets).square().mean(dim=(-3, -2))
+                   + (control - u_star).square().mean(dim=(-3, -2)))
+            return 0.25 * per.sum(-1)
+
+        goals = out.targets
         if kind == "dfb":
-            return mse(out.u_ref[0])
+            return term(out.u_ref[0], goals[0])
         if kind == "e2e-dr":
-            return mse(out.u_ref).sum()
+            return term(out.u_ref, goals).sum()
         if kind == "bnet-up":
-            return mse(out.u if out.members is None else out.members).sum()
-        if kind in ("abnet", "abnet-att", "abnet-sc"):
-            total = mse(out.u)
-            if self.config.aux > 0 and out.members is not None:
-                total = total + self.config.aux * (mse(out.members).mean()
-                                                   + mse(out.u_ref).mean())
+            return term(out.u if out.members is None else out.members, goals).sum()
+        if kind in _ABNETS and out.members is not None:
+            fused = torch.einsum("h,hbtq->btq", out.info.weights, goals)
+            total = term(out.u, fused)
+            if self.config.aux > 0:
+                total = total + self.config.aux * term(out.members, goals).mean()
             return total
-        return mse(out.u)
+        return term(out.u, goals.mean(0))  # one member, or e2e-mcd's averaged samples
 
 
 def _copy_parts(model: DrivingModel, cnn: list[Tensor], lstm: list[Tensor]) -> None:
@@ -577,15 +835,20 @@ def _copy_parts(model: DrivingModel, cnn: list[Tensor], lstm: list[Tensor]) -> N
             p.copy_(v)
 
 
-def _member_params(model: DrivingModel, index: Tensor) -> tuple[list[Tensor], list[Tensor]]:
-    """Conv weights/biases and LSTM tensors of the members ``index`` (copies)."""
+def _member_params(model: DrivingModel, index: Tensor,
+                   cnn_index: Tensor | None = None) -> tuple[list[Tensor], list[Tensor]]:
+    """Copies of the conv weights/biases of CNNs ``cnn_index`` and LSTMs of members ``index``.
+
+    ``cnn_index`` defaults to ``index`` (one CNN per member).
+    """
     cnn = []
+    lstm_index, index = index, index if cnn_index is None else cnn_index
     for conv in model.cnn.convs:
         out_per = conv.weight.shape[0] // model.cnn.heads
         rows = (index[:, None] * out_per + torch.arange(out_per)).reshape(-1)
         assert conv.bias is not None
         cnn += [conv.weight.detach()[rows].clone(), conv.bias.detach()[rows].clone()]
-    lstm = [p.detach()[index].clone() for p in
+    lstm = [p.detach()[lstm_index].clone() for p in
             (model.lstm.weight_ih, model.lstm.weight_hh, model.lstm.bias)]
     return cnn, lstm
 
@@ -595,7 +858,10 @@ def merge_driving(a: DrivingModel, b: DrivingModel) -> DrivingModel:
 
     The CNN and LSTM members are concatenated (``a``'s first), the BarrierNet heads merged by
     :func:`abnet.nn.merge` with ``tie="first"``: the lower-order branch is ``a``'s, and it
-    keeps reading member 0 (``a``'s first head) as in ``a``.
+    keeps reading member 0 (``a``'s first head) as in ``a``. Two shared-trunk models give a
+    shared-trunk model that keeps every CNN of both (``trunk_of`` says which CNN each head
+    pools), so every head computes what it did before; a shared-trunk model and a per-head
+    one are not merged.
 
     Args:
         a: an ``abnet`` or ``abnet-att`` model.
@@ -608,17 +874,21 @@ def merge_driving(a: DrivingModel, b: DrivingModel) -> DrivingModel:
         if not isinstance(m, DrivingModel) or m.barrier is None or m.kind == "bnet-up":
             raise TypeError(f"{name} must be a driving ABNet (abnet, abnet-att, abnet-sc, bnet), "
                             f"got {getattr(m, 'kind', type(m).__name__)!r}")
-    if a.config.lane_margin != b.config.lane_margin:
-        raise ValueError("merge_driving needs the same lane_margin, got "
-                         f"{a.config.lane_margin} and {b.config.lane_margin}")
+    for name in ("lane_margin", "formulation", "tau", "pool", "trunk"):
+        va, vb = getattr(a.config, name), getattr(b.config, name)
+        if va != vb:
+            raise ValueError(f"merge_driving needs the same {name}, got {va!r} and {vb!r}")
+    extra: dict[str, Any] = {}
+    if a.shared_trunk:
+        extra["trunk_of"] = a.config.trunk_of + tuple(i + a.cnn.heads for i in b.config.trunk_of)
     cfg = DrivingModelConfig(**{
         **asdict(a.config), "kind": "abnet-sc", "members": a.members + b.members,
-        "regions": a.config.regions + b.config.regions,
+        "regions": a.config.regions + b.config.regions, **extra,
     })
     with torch.random.fork_rng(devices=[]):
         out = DrivingModel(cfg)
-    ca, la = _member_params(a, torch.arange(a.members))
-    cb, lb = _member_params(b, torch.arange(b.members))
+    ca, la = _member_params(a, torch.arange(a.members), torch.arange(a.cnn.heads))
+    cb, lb = _member_params(b, torch.arange(b.members), torch.arange(b.cnn.heads))
     _copy_parts(out, [torch.cat(p) for p in zip(ca, cb, strict=True)],
                 [torch.cat(p) for p in zip(la, lb, strict=True)])
     assert a.barrier is not None and b.barrier is not None
@@ -641,13 +911,20 @@ def select_heads(model: DrivingModel, index: Sequence[int]) -> DrivingModel:
         raise ValueError(f"index must list distinct heads in [0, {model.members}) starting with "
                          f"0, got {list(index)}")
     kind = "abnet-sc" if model.kind == "abnet-sc" else model.kind
+    extra: dict[str, Any] = {}
+    cnn_idx = None
+    if model.shared_trunk:  # keep the CNNs the selected heads pool, renumbered
+        of = [model.config.trunk_of[i] for i in idx.tolist()]
+        used = sorted(set(of))
+        extra["trunk_of"] = tuple(used.index(i) for i in of)
+        cnn_idx = torch.as_tensor(used, dtype=torch.long)
     cfg = DrivingModelConfig(**{
         **asdict(model.config), "kind": kind if idx.numel() > 1 else "bnet",
-        "members": idx.numel(), "regions": tuple(model.config.regions[i] for i in idx),
+        "members": idx.numel(), "regions": tuple(model.config.regions[i] for i in idx), **extra,
     })
     with torch.random.fork_rng(devices=[]):
         out = DrivingModel(cfg)
-    cnn, lstm = _member_params(model, idx)
+    cnn, lstm = _member_params(model, idx, cnn_idx)
     _copy_parts(out, cnn, lstm)
     state = {}
     for key, value in model.barrier.state_dict().items():
