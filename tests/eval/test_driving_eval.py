@@ -15,12 +15,12 @@ KEYS = ("crash_rate", "pass_rate", "safety", "conservativeness_mean", "conservat
 def test_train_then_closed_loop(driving_episodes, tmp_path):
     out = tmp_path / "abnet"
     res = train_driving("abnet", out=out, heads=2, data=driving_episodes, epochs=1, batch_size=2,
-                        chunk=6, progress=False)
+                        seq_len=6, progress=False)
     assert len(res.history) == 1 and res.history[0]["train_loss"] > 0
     assert res.checkpoint.is_file()
     # A rerun finds the finished checkpoint and trains nothing more.
     again = train_driving("abnet", out=out, heads=2, data=driving_episodes, epochs=1, batch_size=2,
-                          chunk=6, progress=False)
+                          seq_len=6, progress=False)
     assert again.history == res.history
     for a, b in zip(again.model.parameters(), res.model.parameters(), strict=True):
         assert torch.equal(a, b)
@@ -47,8 +47,8 @@ def test_train_then_closed_loop(driving_episodes, tmp_path):
 def test_train_errors(tmp_path):
     with pytest.raises(ValueError, match="abnet-sc is merged"):
         train_driving("abnet-sc", out=tmp_path)
-    with pytest.raises(ValueError, match="chunk must be a positive int"):
-        train_driving("bnet", out=tmp_path, chunk=0)
+    with pytest.raises(ValueError, match="seq_len must be a positive int"):
+        train_driving("bnet", out=tmp_path, seq_len=0)
 
 
 def test_image_noise():

@@ -22,15 +22,30 @@ import numpy as np
 import torch
 
 from ..data import DrivingDataset, generate_driving_dataset
+from ..envs.driving import Camera, DrivingConfig
 from ..train._checkpoint import CHECKPOINT_NAME, atomic_write, atomic_write_text
 from ..train._driving import save_driving_model, train_driving
-from ..train._driving_models import DRIVING_MODELS, attention_masks, merge_driving, select_heads
+from ..train._driving_models import (
+    DRIVING_MODELS,
+    REGIONS,
+    attention_masks,
+    merge_driving,
+    select_heads,
+)
 from ..train._loop import parameter_digest
 from ._driving import DrivingEvalResult, closed_loop_driving
 from ._paper import DRIVING_KEYS, DRIVING_PAPER
 from ._reproduce import read_cached_json
 
-__all__ = ["DrivingPlan", "driving_plan", "reproduce_driving"]
+__all__ = [
+    "DrivingPlan",
+    "attention_columns",
+    "attention_figure",
+    "control_profiles",
+    "controls_figure",
+    "driving_plan",
+    "reproduce_driving",
+]
 
 _ORDER = ("v-e2e", "e2e-mcd", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-att",
           "abnet-sc")
@@ -44,8 +59,9 @@ class DrivingPlan:
         episodes: NMPC training episodes.
         steps: steps per training episode.
         epochs: training epochs (the paper: 5).
-        batch_size: episodes per batch.
-        chunk: truncated-BPTT length.
+        seq_len: frames per training window (the authors: 32).
+        batch_size: windows per batch (the authors: 64 on a GPU; 16 here, the training loop's
+            default, for enough optimiser steps per epoch on a CPU).
         runs: closed-loop runs per model and noise level (the paper: 100).
         eval_steps: steps per closed-loop run.
         members: ``{kind: members}``.
@@ -56,8 +72,8 @@ class DrivingPlan:
     episodes: int = 200
     steps: int = 100
     epochs: int = 5
-    batch_size: int = 8
-    chunk: int = 10
+    seq_len: int = 32
+    batch_size: int = 16
     runs: int = 100
     eval_steps: int = 100
     members: dict[str, int] = field(default_factory=lambda: {
@@ -65,21 +81,49 @@ class DrivingPlan:
     noises: tuple[float, float] = (0.0, 0.5)
     curve_heads: tuple[int, ...] = (1, 2, 5, 10, 20)
 
+    def __post_init__(self) -> None:
+        for name in ("episodes", "steps", "epochs", "seq_len", "batch_size", "runs",
+                     "eval_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        unknown = sorted(set(self.members) - set(DRIVING_MODELS))
+        if unknown:
+            raise ValueError(f"members names unknown kind(s) {unknown}; kinds are "
+                             f"{', '.join(DRIVING_MODELS)}")
+
 
 def driving_plan(quick: bool) -> DrivingPlan:
-    """The full plan (paper sizes where CPU-feasible) or the ``--quick`` one."""
+    """The full plan or the ``--quick`` one.
+
+    Full: 200 NMPC episodes x 100 steps, 5 epochs of windows of 32 frames (the authors'
+    length) in batches of 16, the paper's member counts, 100 closed-loop runs of 100 steps per
+    model and table.
+
+    ``--quick``: 60 episodes x 100 steps, 2 epochs, 3 members for the ensembles E2Es-MCD,
+    E2Es-DR and BNet-UP (the ABNets keep their 10 heads), and the same 100 closed-loop runs of
+    100 steps per table. Estimate on 2 CPU cores, from measured CNN rates of one thread
+    (about 330 frames/s forward + backward and 1,000 frames/s forward for one 45 x 155 CNN,
+    measured on a shared machine): training costs 6,000 frames x 2 epochs per CNN trained,
+    14 CNN-equivalents (ABNets on one shared trunk) -> about 6 min; testing 10,000 frames per
+    member and table, 16 member-equivalents x 2 tables plus the head-scaling curve -> about
+    6 min; NMPC data generation 2 to 3 min. With per-head CNNs for the ABNets (each head its
+    own CNN) the training and testing of ABNet, ABNet-att and ABNet-sc grow about tenfold
+    and ``--quick`` exceeds 15 minutes.
+    """
     full = DrivingPlan()
     if not quick:
         return full
     members = dict(full.members)
-    members.update({"e2e-mcd": 5, "e2e-dr": 5, "bnet-up": 5})
-    return replace(full, episodes=24, steps=80, epochs=3, batch_size=4, runs=20,
-                   eval_steps=80, members=members)
+    members.update({"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3})
+    return replace(full, episodes=60, steps=100, epochs=2, runs=100, eval_steps=100,
+                   members=members)
 
 
 def _reductions(full: DrivingPlan, plan: DrivingPlan) -> list[str]:
     notes = []
-    for name in ("episodes", "steps", "epochs", "runs", "eval_steps"):
+    for name in ("episodes", "steps", "epochs", "seq_len", "batch_size", "runs",
+                 "eval_steps"):
         a, b = getattr(full, name), getattr(plan, name)
         if a != b:
             notes.append(f"{name} {a} -> {b}")
@@ -177,11 +221,13 @@ def reproduce_driving(
     seed: int = 0,
     models: list[str] | None = None,
     workers: int = 2,
+    plan: DrivingPlan | None = None,
 ) -> dict[str, Any]:
     """Reproduce Tables 3 and 4 (``abnet reproduce driving [--quick]``).
 
     Args:
-        quick: reduced sizes (printed) that end within about 20 minutes on 2 CPU cores.
+        quick: reduced sizes (printed, see :func:`driving_plan`) that aim at 15 minutes on
+            2 CPU cores.
         out: output folder (default ``runs/driving``).
         data: an episode folder to train on (default: generated into ``out/data``).
         epochs: override the plan's epochs.
@@ -190,6 +236,8 @@ def reproduce_driving(
         models: subset of kinds (e.g. ``["bnet", "abnet"]``); ``abnet-sc`` needs ``abnet``
             and ``abnet-att``.
         workers: data-generation processes.
+        plan: the sizes to run (default :func:`driving_plan` of ``quick``); ``epochs`` and
+            ``runs`` override it.
 
     Returns:
         The content of ``results.json``.
@@ -197,7 +245,10 @@ def reproduce_driving(
     started = time.perf_counter()
     out = Path("runs") / "driving" if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    plan = driving_plan(quick)
+    if plan is None:
+        plan = driving_plan(quick)
+    elif not isinstance(plan, DrivingPlan):
+        raise TypeError(f"plan must be a DrivingPlan, got {type(plan).__name__}")
     if epochs is not None:
         plan = replace(plan, epochs=epochs)
     if runs is not None:
@@ -229,8 +280,9 @@ def reproduce_driving(
             continue
         folder = out / "models" / kind
         t1 = time.perf_counter()
-        res = train_driving(kind, out=folder, heads=plan.members[kind], data=root,
-                            epochs=plan.epochs, batch_size=plan.batch_size, chunk=plan.chunk,
+        heads = plan.members.get(kind, DRIVING_MODELS[kind][1])
+        res = train_driving(kind, out=folder, heads=heads, data=root,
+                            epochs=plan.epochs, batch_size=plan.batch_size, seq_len=plan.seq_len,
                             seed=seed, progress=True, overwrite=True)
         trained[kind] = res.model
         timing[kind] = {"train_seconds": res.seconds,
@@ -326,6 +378,127 @@ def reproduce_driving(
     return summary
 
 
+def control_profiles(controls: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray,
+                                                               np.ndarray]:
+    """Control profiles of closed-loop runs and their spread over runs (the paper's Fig. 9).
+
+    Runs with a non-finite control (diverged) are left out; the spread is the standard
+    deviation over runs (population, as the ``u_i`` UNCERTAINTY, which is its mean over time).
+
+    Args:
+        controls: ``(T, N, 2)`` applied controls of ``N`` runs.
+        dt: control period [s].
+
+    Returns:
+        ``t`` ``(T,)`` [s], ``mean`` ``(T, 2)`` and ``std`` ``(T, 2)`` over the runs (NaN
+        where every run diverged).
+    """
+    controls = np.asarray(controls, dtype=np.float64)
+    if controls.ndim != 3 or controls.shape[-1] != 2:
+        raise ValueError(f"controls must have shape (T, N, 2), got {controls.shape}")
+    if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and dt > 0):
+        raise ValueError(f"dt must be a positive number, got {dt!r}")
+    t = np.arange(controls.shape[0]) * float(dt)
+    finite = np.isfinite(controls).all(axis=(0, 2))
+    if not finite.any():
+        nan = np.full((controls.shape[0], 2), np.nan)
+        return t, nan, nan.copy()
+    kept = controls[:, finite]
+    return t, kept.mean(axis=1), kept.std(axis=1)
+
+
+def controls_figure(rollouts: dict[str, dict[str, np.ndarray]], dt: float) -> Any:
+    """Fig. 9: ``u1`` and ``u2`` over time per model, mean line and mean ± std band over runs.
+
+    Args:
+        rollouts: ``{label: {"controls": (T, N, 2), ...}}``.
+        dt: control period [s].
+
+    Returns:
+        A matplotlib figure with two axes (``u1``, ``u2``); on each, per model in the order
+        of ``rollouts``, one line (the mean) and one band (``fill_between`` of mean ± std).
+    """
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), layout="constrained")
+    for label, roll in rollouts.items():
+        t, mean, std = control_profiles(roll["controls"], dt)
+        for i, ax in enumerate(axes):
+            (line,) = ax.plot(t, mean[:, i], label=label, lw=1)
+            ax.fill_between(t, mean[:, i] - std[:, i], mean[:, i] + std[:, i],
+                            color=line.get_color(), alpha=0.15, lw=0)
+    axes[0].set_ylabel("u1 acceleration [m/s²]")
+    axes[1].set_ylabel("u2 steering rate [rad/s]")
+    for ax in axes:
+        ax.set_xlabel("t [s]")
+    axes[1].legend(fontsize=7, ncol=2)
+    fig.suptitle("control profiles: mean ± std over runs (Fig. 9)")
+    return fig
+
+
+def attention_columns(regions: tuple[str, ...] | list[str],
+                      camera: Camera | None = None) -> list[tuple[str, int, int]]:
+    """Image columns ``[first, last + 1)`` of each attention region (Fig. 8).
+
+    Args:
+        regions: names of :data:`abnet.train._driving_models.REGIONS` (repeats dropped).
+        camera: the models' camera (default :class:`abnet.envs.driving.Camera`).
+
+    Returns:
+        ``[(region, first, stop), ...]`` in the order of ``regions``; a region with no
+        column in the image is left out.
+    """
+    names = list(dict.fromkeys(regions))
+    masks = attention_masks(camera, regions=names)[:, 0] > 0  # (R, W): one row suffices
+    out = []
+    for name, cols in zip(names, masks, strict=True):
+        idx = torch.nonzero(cols).squeeze(1)
+        if idx.numel():
+            out.append((name, int(idx[0]), int(idx[-1]) + 1))
+    return out
+
+
+def attention_figure(frames: np.ndarray, bands: list[tuple[str, int, int]],
+                     steps: list[int], title: str) -> Any:
+    """Sample frames with the attention regions of ABNet-att drawn as column bands.
+
+    Each region (``"full"`` excepted: the whole frame) is a translucent rectangle over its
+    columns in a horizontal lane of its own, so overlapping regions stay visible.
+
+    Args:
+        frames: ``(K, 3, H, W)`` in ``[0, 1]``.
+        bands: :func:`attention_columns` of the regions.
+        steps: the time step of each frame (titles).
+        title: figure title.
+
+    Returns:
+        A matplotlib figure, one row per frame.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    shown = [b for b in bands if b[0] != "full"]
+    k, _, h, w = frames.shape
+    fig, axes = plt.subplots(k, 1, figsize=(7, 2.3 * k), squeeze=False, layout="constrained")
+    colours = plt.get_cmap("tab10")
+    for ax, frame, step in zip(axes[:, 0], frames, steps, strict=True):
+        ax.imshow(np.transpose(frame, (1, 2, 0)), extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+        lane = h / max(len(shown), 1)
+        for j, (name, first, stop) in enumerate(shown):
+            ax.add_patch(Rectangle((first - 0.5, j * lane - 0.5), stop - first, lane,
+                                   facecolor=colours(j), edgecolor=colours(j), alpha=0.35,
+                                   label=name.replace("_", " ")))
+        ax.set_xlim(-0.5, w - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
+        ax.set_title(f"step {step}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if shown:
+        axes[0, 0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
 def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]],
              curve: list[dict[str, Any]], trained: dict[str, Any]) -> list[str]:
     import matplotlib
@@ -337,6 +510,7 @@ def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]
 
     folder.mkdir(parents=True, exist_ok=True)
     written: list[str] = []
+    dt = DrivingConfig().dt
 
     def save(fig: Any, name: str) -> None:
         path = folder / name
@@ -365,24 +539,9 @@ def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]
             ax.axis("off")
         fig.suptitle("closed-loop trajectories relative to the obstacle (disc: b < 0)")
         save(fig, "trajectories.png")
+        save(controls_figure(rollouts, dt), "controls.png")
 
-        fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
-        for label in labels:
-            u = rollouts[label]["controls"]
-            t = np.arange(u.shape[0]) * 0.1
-            for i, ax in enumerate(axes):
-                mean, std = u[..., i].mean(1), u[..., i].std(1)
-                ax.plot(t, mean, label=label, lw=1)
-                ax.fill_between(t, mean - std, mean + std, alpha=0.15)
-        axes[0].set_ylabel("u1 acceleration [m/s²]")
-        axes[1].set_ylabel("u2 steering rate [rad/s]")
-        for ax in axes:
-            ax.set_xlabel("t [s]")
-        axes[1].legend(fontsize=7, ncol=2)
-        fig.suptitle("control profiles: mean ± std over runs")
-        save(fig, "controls.png")
-
-    data = DrivingDataset(root, episodes=[0])
+    data = DrivingDataset(root, cache_bytes=0)  # a few frames: render them when read
     frame = data.render(torch.tensor([min(20, len(data) - 1)]))[0]
     masks = attention_masks()
     fig, axes = plt.subplots(2, 3, figsize=(12, 3.4))
@@ -395,12 +554,32 @@ def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]
     fig.suptitle("ABNet-att attention images (Fig. 8)")
     save(fig, "attention.png")
 
+    # Attention regions of ABNet-att on frames of its own closed-loop run (else training
+    # frames), drawn where its heads look.
+    att = trained.get("abnet-att")
+    regions = att.config.regions if att is not None else REGIONS
+    camera = Camera(**att.config.camera) if att is not None and att.config.camera else None
+    roll = rollouts.get(DRIVING_MODELS["abnet-att"][0], {})
+    if "frames" in roll and len(roll["frames"]):
+        run_frames = roll["frames"]
+        steps = sorted({0, len(run_frames) // 3, 2 * len(run_frames) // 3})
+        shown, source = run_frames[steps], "ABNet-att closed-loop run 0"
+    else:
+        steps = sorted({0, (len(data) - 1) // 2, len(data) - 1})
+        shown, source = data.render(torch.tensor(steps)).numpy(), "training frames"
+    trunk = getattr(att.config, "trunk", "per_head") if att is not None else "per_head"
+    how = ("one shared CNN, each head max-pools the feature-map columns of its band"
+           if trunk == "shared" else "each head's CNN sees only the columns of its band")
+    save(attention_figure(shown, attention_columns(regions, camera), steps,
+                          f"ABNet-att attention regions ({how}); {source}"),
+         "attention_bands.png")
+
     idx = torch.linspace(0, len(data) - 1, 6).long()
     frames = data.render(idx)
     fig, axes = plt.subplots(2, 3, figsize=(12, 3.4))
     for ax, f, i in zip(axes.flat, frames, idx.tolist(), strict=True):
         ax.imshow(f.permute(1, 2, 0).numpy())
-        ax.set_title(f"training frame, step {i}", fontsize=9)
+        ax.set_title(f"training frame {i}", fontsize=9)
         ax.axis("off")
     save(fig, "sample_frames.png")
 

@@ -1,0 +1,136 @@
+"""``abnet reproduce driving``: plans, Fig. 9 control profiles, attention bands, figure files."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from abnet.envs.driving import Camera
+from abnet.eval._metrics import control_uncertainty
+from abnet.eval._reproduce_driving import (
+    DrivingPlan,
+    attention_columns,
+    control_profiles,
+    controls_figure,
+    driving_plan,
+    reproduce_driving,
+)
+
+
+def test_driving_plans():
+    full, quick = driving_plan(False), driving_plan(True)
+    assert (full.episodes, full.steps, full.epochs) == (200, 100, 5)
+    assert (full.seq_len, full.batch_size) == (32, 16)
+    assert full.runs == quick.runs == 100  # 100 closed-loop runs per table, --quick too
+    assert full.eval_steps == quick.eval_steps == 100
+    assert quick.episodes >= 60 and quick.steps == 100
+    assert quick.epochs < full.epochs
+    assert full.members["abnet"] == 10 and full.members["abnet-sc"] == 20
+    with pytest.raises(ValueError, match="runs must be a positive int, got 0"):
+        DrivingPlan(runs=0)
+    with pytest.raises(ValueError, match=r"members names unknown kind\(s\) \['e2e'\]"):
+        DrivingPlan(members={"e2e": 2})
+    with pytest.raises(TypeError, match="plan must be a DrivingPlan, got dict"):
+        reproduce_driving(plan={"runs": 3})
+
+
+def test_control_profiles_are_mean_and_std_over_runs():
+    gen = np.random.default_rng(0)
+    controls = gen.normal(size=(6, 5, 2))
+    controls[3, 2, 1] = np.nan  # run 2 diverged: left out of the profile
+    t, mean, std = control_profiles(controls, 0.1)
+    kept = controls[:, [0, 1, 3, 4]]
+    np.testing.assert_allclose(t, 0.1 * np.arange(6))
+    np.testing.assert_allclose(mean, kept.mean(axis=1))
+    np.testing.assert_allclose(std, kept.std(axis=1))
+    # the band's mean over time is the u_i UNCERTAINTY of the table
+    unc = control_uncertainty(torch.from_numpy(kept)).numpy()
+    np.testing.assert_allclose(std.mean(axis=0), unc)
+    _, mean0, std0 = control_profiles(np.full((3, 2, 2), np.nan), 0.1)
+    assert np.isnan(mean0).all() and np.isnan(std0).all()
+    with pytest.raises(ValueError, match=r"controls must have shape \(T, N, 2\), got \(4, 2\)"):
+        control_profiles(np.zeros((4, 2)), 0.1)
+    with pytest.raises(ValueError, match="dt must be a positive number, got 0"):
+        control_profiles(controls, 0)
+
+
+def test_controls_figure_band_is_mean_plus_minus_std():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gen = np.random.default_rng(1)
+    rollouts = {"BNet": {"controls": gen.normal(size=(7, 9, 2))},
+                "ABNet": {"controls": 0.1 * gen.normal(size=(7, 9, 2))}}
+    fig = controls_figure(rollouts, 0.1)
+    try:
+        for i, ax in enumerate(fig.axes[:2]):
+            assert [line.get_label() for line in ax.lines] == ["BNet", "ABNet"]
+            assert len(ax.collections) == 2
+            for line, band, roll in zip(ax.lines, ax.collections, rollouts.values(),
+                                        strict=True):
+                u = roll["controls"][..., i]
+                np.testing.assert_allclose(line.get_ydata(), u.mean(1))
+                verts = band.get_paths()[0].vertices
+                for k, tk in enumerate(0.1 * np.arange(7)):
+                    ys = verts[np.isclose(verts[:, 0], tk), 1]
+                    assert ys.min() == pytest.approx(u[k].mean() - u[k].std())
+                    assert ys.max() == pytest.approx(u[k].mean() + u[k].std())
+                # the band has the colour of its model's line
+                np.testing.assert_allclose(band.get_facecolor()[0][:3],
+                                           matplotlib.colors.to_rgb(line.get_color()))
+    finally:
+        plt.close(fig)
+
+
+def test_attention_columns_lay_the_regions_out_left_to_right():
+    camera = Camera()
+    bands = {name: (first, stop) for name, first, stop in
+             attention_columns(("full", "left_most", "left_lane", "centre", "right_lane",
+                                "right_most", "centre"), camera)}
+    assert list(bands) == ["full", "left_most", "left_lane", "centre", "right_lane",
+                           "right_most"]
+    assert bands["full"] == (0, camera.width)
+    centre = camera.width // 2
+    assert bands["centre"][0] < centre < bands["centre"][1]
+    # image left is the road's left: the bands run left to right in this order
+    assert bands["left_most"][0] == 0 and bands["right_most"][1] == camera.width
+    firsts = [bands[n][0] for n in ("left_lane", "centre", "right_lane")]
+    assert firsts == sorted(firsts) and len(set(firsts)) == 3
+    with pytest.raises(ValueError, match="regions must be among"):
+        attention_columns(("middle",))
+
+
+def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_path, capsys):
+    plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=3,
+                       eval_steps=4, members={"abnet": 2, "abnet-att": 2, "abnet-sc": 4},
+                       curve_heads=(1, 2, 4))
+    out = tmp_path / "repro"
+    summary = reproduce_driving(out=out, data=driving_episodes, plan=plan,
+                                models=["bnet", "abnet", "abnet-att", "abnet-sc"])
+    for kind in ("bnet", "abnet", "abnet-att", "abnet-sc"):
+        assert (out / "models" / kind / "checkpoint.pt").is_file()
+    names = sorted(p.split("/")[-1] for p in summary["figures"])
+    assert names == ["attention.png", "attention_bands.png", "closed_loop_abnet-sc.gif",
+                     "controls.png", "head_scaling.png", "sample_frames.png",
+                     "trajectories.png"]
+    for p in summary["figures"]:
+        assert (out / "figures" / p.split("/")[-1]).stat().st_size > 0
+    assert [p["heads"] for p in summary["head_scaling"]] == [1, 2, 4]
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["plan"]["runs"] == 3 and saved["plan"]["seq_len"] == 6
+    table = (out / "tables.md").read_text()
+    assert table.startswith("### Table 3 (image noise 0)")
+    assert "### Table 4 (image noise 0.5)" in table
+    assert "| model | CRASH | PASS | SAFETY | CONSER. | u1 UNC. | u2 UNC. |" in table
+    assert sum(line.startswith("| ABNet") for line in table.splitlines()) == 6
+    # the controls figure's band is the spread of the saved runs, whose mean over t is the
+    # table's u_i UNCERTAINTY
+    roll = np.load(out / "models" / "abnet" / "rollout_noise0.npz")
+    assert roll["controls"].shape == (4, 3, 2) and roll["frames"].shape[0] == 4
+    _, _, std = control_profiles(roll["controls"], 0.1)
+    m = saved["tables"]["table3"]["ABNet"]
+    assert std.mean(0) == pytest.approx([m["u1_uncertainty"], m["u2_uncertainty"]], rel=1e-5)
+    assert "ABNet noise 0.5" in capsys.readouterr().err
