@@ -114,7 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=_positive, default=None,
                     help="default 20 (robots), 5 (driving)")
     tr.add_argument("--batch-size", type=_positive, default=None,
-                    help="default 64 samples (robots), 8 episodes (driving)")
+                    help="default 64 samples (robots), 16 windows of --seq-len frames "
+                    "(driving)")
+    tr.add_argument("--seq-len", type=_positive, default=None,
+                    help="driving: frames per training window (default 32, the authors')")
+    tr.add_argument("--val-fraction", type=float, default=None,
+                    help="driving: share of the episodes held out for the validation loss "
+                    "(default 0.1)")
     tr.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
     tr.add_argument("--seed", type=int, default=None, help="default 0")
     tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
@@ -211,7 +217,8 @@ def _run_settings(args: argparse.Namespace) -> None:
         else:
             saved = {**dict(state.get("train_config") or {}),
                      "heads": dict(state.get("model") or {}).get("heads")}
-        for key in ("heads", "epochs", "batch_size", "lr", "seed", "episodes"):
+        for key in ("heads", "epochs", "batch_size", "lr", "seed", "episodes", "seq_len",
+                    "val_fraction"):
             if getattr(args, key) is None and saved.get(key) is not None:
                 setattr(args, key, saved[key])
         source = dict(state.get("metadata") or {}).get("data_source")
@@ -220,8 +227,8 @@ def _run_settings(args: argparse.Namespace) -> None:
                 and Path(source).resolve() != (args.out / "data.npz").resolve()):
             args.data = Path(source)  # the file the run was trained on (checked by content)
     robots = args.task != "driving"
-    defaults = {"epochs": 20 if robots else 5, "batch_size": 64 if robots else 8, "lr": 1e-3,
-                "seed": 0, "episodes": 200}
+    defaults = {"epochs": 20 if robots else 5, "batch_size": 64 if robots else 16, "lr": 1e-3,
+                "seed": 0, "episodes": 200, "seq_len": 32, "val_fraction": 0.1}
     for key, value in defaults.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
@@ -272,20 +279,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _train_driving(args: argparse.Namespace) -> int:
     from .train._driving import train_driving
 
-    if os.environ.get("WORLD_SIZE", "1") != "1":
-        raise ValueError("driving training runs in one process (no torchrun)")
     res = train_driving(
         args.model, out=args.out, heads=args.heads, data=args.data, episodes=args.episodes,
-        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-        seed=args.seed, options=dict(args.option), progress=not args.no_progress,
-        resume=args.resume, overwrite=args.overwrite,
+        epochs=args.epochs, batch_size=args.batch_size, seq_len=args.seq_len,
+        val_fraction=args.val_fraction, lr=args.lr, seed=args.seed, options=dict(args.option),
+        progress=not args.no_progress, resume=args.resume, overwrite=args.overwrite,
     )
-    last = res.history[-1] if res.history else {}
-    summary = {"task": "driving", "model": args.model, "heads": res.model.members,
-               "epochs": len(res.history), "train_loss": last.get("train_loss"),
-               "seconds": res.seconds, "checkpoint": str(res.checkpoint), "data": str(res.data)}
-    atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
-    print(json.dumps(summary))
+    if int(os.environ.get("RANK", "0")) == 0:
+        last = res.history[-1] if res.history else {}
+        summary = {"task": "driving", "model": args.model, "heads": res.model.members,
+                   "epochs": len(res.history), "train_loss": last.get("train_loss"),
+                   "val_loss": last.get("val_loss"), "world_size": res.world_size,
+                   "ranks_agree": res.ranks_agree, "seconds": res.seconds,
+                   "checkpoint": str(res.checkpoint), "data": str(res.data),
+                   "val_episodes": list(res.val_episodes),
+                   "dropped": {str(k): v for k, v in (res.dropped or {}).items()}}
+        atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
+        print(json.dumps(summary))
+    _shutdown_distributed()
+    if res.ranks_agree is False:
+        print("error: the data-parallel ranks ended with different parameters", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -341,7 +341,7 @@ def test_driving_checkpoints_resume_only_the_same_run(tmp_path, driving_episodes
     from abnet.train._driving import train_driving
 
     out = tmp_path / "bnet"
-    kw = dict(heads=1, epochs=1, batch_size=2, chunk=4, progress=False)
+    kw = dict(heads=1, epochs=1, batch_size=2, seq_len=4, progress=False)
     first = train_driving("bnet", out=out, data=driving_episodes, **kw)
     stamp = os.stat(out / "checkpoint.pt").st_mtime_ns
     # the same episodes in another folder are the same data: the finished run is returned
@@ -395,5 +395,5 @@ def test_driving_training_stops_on_a_non_finite_loss(tmp_path, driving_episodes)
     out = tmp_path / "inf"
     with pytest.raises(NonFiniteLossError, match="parameters after the optimizer step .*epoch 1"):
         train_driving("bnet", out=out, data=driving_episodes, heads=1, epochs=1, batch_size=2,
-                      chunk=4, lr=float("inf"), progress=False)
+                      seq_len=4, lr=float("inf"), progress=False)
     assert not (out / "checkpoint.pt").exists()

@@ -1,16 +1,21 @@
 """``train_driving``: fit one vision model of the driving benchmark on NMPC episodes.
 
-Training follows Appendix B.3 (Adam, learning rate 1e-3, MSE) on frame sequences: every batch
-holds ``batch_size`` whole episodes, cut into chunks of ``chunk`` steps that are fed in time
-order with the LSTM state carried from chunk to chunk and detached between them (truncated
-back-propagation through time). Frames are rendered from the stored states when a chunk is
-used. A checkpoint is written atomically after every epoch; a rerun with the same ``out``
-resumes, and a finished run is returned as it is.
+Training follows Appendix B.3 and the authors' driving code (Adam, learning rate 1e-3, MSE, 5
+epochs) on frame windows: every batch holds ``batch_size`` windows of ``seq_len`` consecutive
+frames drawn at random from all training episodes, the LSTM starting from zero at each window.
+Each epoch cuts every episode into ``ceil(T / seq_len)`` windows at a random phase, so it
+covers every frame at least once. A held-out share of the episodes (``val_fraction``, by
+episode) gives the validation loss of each epoch, computed in eval mode (test-time controls).
+Frames come from the dataset's ``uint8`` cache. A checkpoint is written atomically after every
+epoch; a rerun with the same ``out`` resumes, and a finished run is returned as it is. Under
+``torchrun`` (``WORLD_SIZE > 1``) it trains data parallel (gloo, ``DistributedDataParallel``):
+each batch's windows are split across the ranks and rank 0 writes the checkpoint.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import pickle
 import sys
@@ -21,9 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
+from torch import Tensor, nn
 
 from .._errors import CheckpointError, NonFiniteLossError
 from ..data import DrivingDataset, generate_driving_dataset
+from ..data._driving import DEFAULT_CACHE_BYTES
 from ._checkpoint import (
     CHECKPOINT_NAME,
     capture_rng,
@@ -33,6 +41,7 @@ from ._checkpoint import (
     save_checkpoint,
 )
 from ._driving_models import DRIVING_MODELS, DrivingModel, DrivingModelConfig, build_driving_model
+from ._loop import _distributed, _finite_parameters, parameter_digest
 
 __all__ = ["DrivingTrainResult", "load_driving_model", "train_driving"]
 
@@ -45,10 +54,15 @@ class DrivingTrainResult:
 
     Attributes:
         model: the :class:`DrivingModel` (eval mode).
-        history: per-epoch ``{"epoch", "train_loss", "seconds"}``.
+        history: per-epoch ``{"epoch", "train_loss", "val_loss", "seconds"}`` (``val_loss``
+            is ``None`` without validation episodes).
         seconds: total training wall time [s] over all (resumed) sessions.
         checkpoint: the checkpoint file.
         data: the dataset folder.
+        val_episodes: file indices of the held-out validation episodes.
+        dropped: ``{file index: reason}`` of the failed expert episodes left out.
+        world_size: number of data-parallel processes.
+        ranks_agree: under ``torchrun``, whether every rank ended with identical parameters.
     """
 
     model: DrivingModel
@@ -56,6 +70,10 @@ class DrivingTrainResult:
     seconds: float
     checkpoint: Path
     data: Path
+    val_episodes: tuple[int, ...] = ()
+    dropped: dict[int, str] | None = None
+    world_size: int = 1
+    ranks_agree: bool | None = None
 
 
 def _say(message: str, show: bool) -> None:
@@ -88,12 +106,66 @@ def save_driving_model(model: DrivingModel, path: str | os.PathLike[str],
     return save_checkpoint(payload, path)
 
 
-def _sequences(data: DrivingDataset) -> tuple[torch.Tensor, int]:
-    """``(E, T)`` frame indices of each episode (equal lengths) and ``T``."""
-    lengths = torch.bincount(data.episode_of)
-    t = int(lengths.min())
-    rows = [torch.nonzero(data.episode_of == e).squeeze(1)[:t] for e in range(len(lengths))]
-    return torch.stack(rows), t
+def split_episodes(count: int, fraction: float) -> tuple[Tensor, Tensor]:
+    """Training and validation episode positions: a fixed draw, the same for every model.
+
+    ``round(fraction * count)`` episodes (at least one when ``fraction > 0`` and there are two
+    or more) are held out, chosen by a permutation of seed 0 so that every model and training
+    seed of a dataset is validated on the same episodes.
+
+    Args:
+        count: number of episodes.
+        fraction: share held out, in ``[0, 1)``.
+
+    Returns:
+        Sorted ``(train, valid)`` positions, ``(E_t,)`` and ``(E_v,)``.
+    """
+    n_val = round(fraction * count)
+    if fraction > 0 and count >= 2:
+        n_val = max(1, n_val)
+    n_val = min(n_val, count - 1)
+    order = torch.randperm(count, generator=torch.Generator().manual_seed(0))
+    return order[n_val:].sort().values, order[:n_val].sort().values
+
+
+def episode_windows(
+    starts: Tensor, lengths: Tensor, seq_len: int, generator: torch.Generator | None = None
+) -> Tensor:
+    """Frame indices ``(N, seq_len)`` of windows that cover every frame of the episodes.
+
+    Episode ``e`` (frames ``starts[e] ... starts[e] + lengths[e] - 1``) gives
+    ``n = ceil(T / L)`` windows of ``L = seq_len`` frames starting at ``k L - o`` clamped to
+    ``[0, T - L]``, ``k = 0 ... n - 1``; the phase ``o`` is drawn from ``[0, n L - T]`` with
+    ``generator`` (``0`` without one: windows from the episode start). Windows in episode order.
+
+    Args:
+        starts: ``(E,)`` index of each episode's first frame.
+        lengths: ``(E,)`` frames of each episode, each ``>= seq_len``.
+        seq_len: window length ``L``.
+        generator: draws the phases; ``None`` for the fixed tiling.
+    """
+    rows = []
+    for first, t in zip(starts.tolist(), lengths.tolist(), strict=True):
+        n = -(-t // seq_len)
+        slack = n * seq_len - t
+        phase = 0 if generator is None or slack == 0 else int(
+            torch.randint(0, slack + 1, (), generator=generator))
+        offsets = (torch.arange(n) * seq_len - phase).clamp(0, t - seq_len)
+        rows.append(first + offsets[:, None] + torch.arange(seq_len))
+    return torch.cat(rows) if rows else torch.empty(0, seq_len, dtype=torch.long)
+
+
+class _StepLoss(nn.Module):
+    """One window batch's loss as ``forward``, so that DDP sees (and syncs) the step."""
+
+    def __init__(self, net: DrivingModel) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, frames: Tensor, x: Tensor, scenario: Any, u_star: Tensor,
+                targets: Tensor) -> Tensor:
+        out = self.net(frames, x, scenario, u_expert=u_star)
+        return self.net.loss(out, u_star, targets)
 
 
 def train_driving(
@@ -105,12 +177,14 @@ def train_driving(
     episodes: int = 200,
     steps: int | None = None,
     epochs: int = 5,
-    batch_size: int = 8,
-    chunk: int = 10,
+    batch_size: int = 16,
+    seq_len: int = 32,
+    val_fraction: float = 0.1,
     lr: float = 1e-3,
     seed: int = 0,
     workers: int = 2,
     options: dict[str, Any] | None = None,
+    cache_bytes: int = DEFAULT_CACHE_BYTES,
     progress: bool = True,
     resume: bool | None = None,
     overwrite: bool = False,
@@ -126,18 +200,22 @@ def train_driving(
             is ``out/../data`` and is generated (or completed) there first.
         episodes: episodes generated when ``data`` is ``None``.
         steps: steps per generated episode (default: the env's 100).
-        epochs: passes over the episodes (the paper: 5).
-        batch_size: episodes per batch.
-        chunk: truncated-BPTT length [steps].
+        epochs: passes over the training frames (the paper: 5).
+        batch_size: windows per batch (global, split across ranks under ``torchrun``). The
+            authors use 64 windows of 32 frames on a GPU; 16 keeps a 200-episode dataset at
+            about 45 optimiser steps per epoch on 2 CPU cores.
+        seq_len: frames per window (the authors' 32); the shortest episode if shorter.
+        val_fraction: share of the episodes held out for the validation loss, in ``[0, 1)``.
         lr: Adam learning rate (Appendix B.3: 1e-3).
-        seed: seed of initialisation, shuffling and dropout.
+        seed: seed of initialisation, window draws and dropout.
         workers: data-generation processes.
         options: :class:`DrivingModelConfig` fields (``dropout``, ``aux``, ...).
-        progress: tqdm bars and messages on stderr.
+        cache_bytes: memory bound of the dataset's ``uint8`` frame cache [bytes].
+        progress: tqdm bars and messages on stderr (rank 0).
         resume: ``None`` continues a checkpoint in ``out`` of the same run (model, heads,
-            epochs, batch size, chunk, lr, seed, options and the data by content) and
-            refuses one of another run; ``True`` requires such a checkpoint; ``False``
-            refuses any checkpoint in ``out``.
+            epochs, batch size, window length, validation share, lr, seed, options and the
+            data by content) and refuses one of another run; ``True`` requires such a
+            checkpoint; ``False`` refuses any checkpoint in ``out``.
         overwrite: replace the checkpoint that ``resume`` would refuse by a fresh run.
 
     Returns:
@@ -151,9 +229,13 @@ def train_driving(
         trainable = [k for k, v in DRIVING_MODELS.items() if v[2]]
         raise ValueError(f"model must be one of {', '.join(trainable)} (abnet-sc is merged, not "
                          f"trained), got {model!r}")
-    for name, value in (("epochs", epochs), ("batch_size", batch_size), ("chunk", chunk)):
+    for name, value in (("epochs", epochs), ("batch_size", batch_size), ("seq_len", seq_len)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
+    if isinstance(val_fraction, bool) or not isinstance(val_fraction, (int, float)) or not (
+        0 <= val_fraction < 1
+    ):
+        raise ValueError(f"val_fraction must be a number in [0, 1), got {val_fraction!r}")
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other: continue the run in out, "
                          "or replace it")
@@ -161,8 +243,9 @@ def train_driving(
     with run_lock(out):  # one writer per folder; also checks that out is a writable folder
         return _fit_driving(
             model, out, heads=heads, data=data, episodes=episodes, steps=steps, epochs=epochs,
-            batch_size=batch_size, chunk=chunk, lr=lr, seed=seed, workers=workers,
-            options=options, progress=progress, resume=resume, overwrite=overwrite,
+            batch_size=batch_size, seq_len=seq_len, val_fraction=float(val_fraction), lr=lr,
+            seed=seed, workers=workers, options=options, cache_bytes=cache_bytes,
+            progress=progress, resume=resume, overwrite=overwrite,
         )
 
 
@@ -212,34 +295,48 @@ def _plan_changes(saved: Any, want: dict[str, Any], legacy_data: str) -> list[st
 
 def _fit_driving(
     model: str, out: Path, *, heads: int | None, data: str | os.PathLike[str] | None,
-    episodes: int, steps: int | None, epochs: int, batch_size: int, chunk: int, lr: float,
-    seed: int, workers: int, options: dict[str, Any] | None, progress: bool,
-    resume: bool | None, overwrite: bool,
+    episodes: int, steps: int | None, epochs: int, batch_size: int, seq_len: int,
+    val_fraction: float, lr: float, seed: int, workers: int, options: dict[str, Any] | None,
+    cache_bytes: int, progress: bool, resume: bool | None, overwrite: bool,
 ) -> DrivingTrainResult:
+    rank, world = _distributed()
+    show = progress and rank == 0
     root = Path(data) if data is not None else out.parent / "data"
     if data is None:
-        report = generate_driving_dataset(root, episodes=episodes, steps=steps, seed=seed,
-                                          workers=workers, progress=progress)
-        if report.generated:
-            _say(f"generated {len(report.generated)} NMPC episodes in {root}", progress)
+        if rank == 0:
+            report = generate_driving_dataset(root, episodes=episodes, steps=steps, seed=seed,
+                                              workers=workers, progress=show)
+            if report.generated:
+                _say(f"generated {len(report.generated)} NMPC episodes in {root}", show)
+        if world > 1:
+            dist.barrier()
     try:
-        dataset = DrivingDataset(root)
+        dataset = DrivingDataset(root, cache_bytes=cache_bytes)
     except (RuntimeError, EOFError, KeyError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
         raise ValueError(f"cannot read the driving episodes in {root}: an episode file is "
                          f"truncated or not one ({type(err).__name__})") from err
-    seqs, length = _sequences(dataset)
+    if dataset.dropped:
+        _say(f"left out {len(dataset.dropped)} failed NMPC episodes: " + "; ".join(
+            f"{i}: {why}" for i, why in sorted(dataset.dropped.items())), show)
+    lengths = torch.bincount(dataset.episode_of)
+    starts = torch.cumsum(lengths, 0) - lengths
+    seq_len = min(seq_len, int(lengths.min()))
+    train_eps, val_eps = split_episodes(len(lengths), val_fraction)
+    val_windows = episode_windows(starts[val_eps], lengths[val_eps], seq_len)
     ckpt_path = out / CHECKPOINT_NAME
 
     torch.manual_seed(seed)
     net = build_driving_model(model, heads, **(options or {}))
+    net.to(memory_format=torch.channels_last)  # conv weights in the inputs' memory order
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     generator = torch.Generator().manual_seed(seed)
     history: list[dict[str, float]] = []
     seconds = 0.0
     start_epoch = 0
     want = {"model": model, "heads": net.members, "epochs": epochs, "batch_size": batch_size,
-            "chunk": chunk, "lr": lr, "seed": seed, "data": _content_digest(dataset),
-            "episodes": len(dataset.episode_ids), "options": dict(options or {})}
+            "seq_len": seq_len, "val_fraction": val_fraction, "lr": lr, "seed": seed,
+            "data": _content_digest(dataset), "episodes": len(dataset.episode_ids),
+            "options": dict(options or {})}
     if resume and not ckpt_path.is_file():
         raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
     if ckpt_path.is_file() and resume is False and not overwrite:
@@ -263,7 +360,7 @@ def _fit_driving(
                              + "): resume with that run's settings, or replace it with "
                              "--overwrite (overwrite=True)")
         if changes:
-            _say(f"replacing the checkpoint in {out} (" + "; ".join(changes) + ")", progress)
+            _say(f"replacing the checkpoint in {out} (" + "; ".join(changes) + ")", show)
         else:
             net.load_state_dict(payload["state_dict"])
             optimizer.load_state_dict(payload["optimizer"])
@@ -271,64 +368,115 @@ def _fit_driving(
             history = list(payload["history"])
             seconds = float(payload["seconds"])
             start_epoch = len(history)
-            _say(f"resuming {model} in {out} after epoch {start_epoch}", progress and
+            _say(f"resuming {model} in {out} after epoch {start_epoch}", show and
                  start_epoch < epochs)
+    val_ids = tuple(dataset.episode_ids[i] for i in val_eps.tolist())
+    labels = dataset.targets(getattr(net.config, "labels", "next"))
+    trainer: nn.Module = _StepLoss(net)
+    if world > 1:
+        trainer = nn.parallel.DistributedDataParallel(trainer, find_unused_parameters=True)
+    per_epoch = int(sum(-(-int(t) // seq_len) for t in lengths[train_eps].tolist()))
+    n_batches = -(-per_epoch // batch_size)
     bar = None
-    if progress and start_epoch < epochs:
+    if show and start_epoch < epochs:
         from tqdm import tqdm
 
-        n_batches = -(-seqs.shape[0] // batch_size) * -(-length // chunk)
         bar = tqdm(total=(epochs - start_epoch) * n_batches, desc=f"train {model}")
+
+    def batch(rows: Tensor) -> tuple[Tensor, Tensor, Any, Tensor, Tensor]:
+        frames = dataset.render(rows.reshape(-1)).reshape(*rows.shape, *dataset.frame_shape)
+        scenario = dataset.scenario.index(dataset.episode_of[rows[:, 0]])
+        return frames, dataset.states[rows], scenario, dataset.controls[rows], labels[rows]
+
     for epoch in range(start_epoch, epochs):
         t0 = time.perf_counter()
         net.train()
-        order = torch.randperm(seqs.shape[0], generator=generator)
-        total, count = 0.0, 0
-        for first in range(0, len(order), batch_size):
-            episodes_idx = order[first:first + batch_size]
-            rows = seqs[episodes_idx]  # (B, T) frame indices
-            scenario = dataset.scenario.index(episodes_idx)
-            state = None
-            for t in range(0, length, chunk):
-                idx = rows[:, t:t + chunk]
-                b, c = idx.shape
-                frames = dataset.render(idx.reshape(-1)).reshape(b, c, *dataset_frame_shape(
-                    dataset))
-                x = dataset.states[idx]
-                u_star = dataset.controls[idx]
-                output = net(frames, x, scenario, state)
-                loss = net.loss(output, u_star)
-                if not bool(torch.isfinite(loss)):
-                    raise NonFiniteLossError("training loss", float(loss.detach()), epoch + 1)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                bad = next((float(p.detach().sum()) for p in net.parameters()
-                            if not bool(torch.isfinite(p.detach().sum()))), None)
-                if bad is not None:  # the next forward would fail inside the QP's input check
-                    raise NonFiniteLossError("model parameters after the optimizer step", bad,
-                                             epoch + 1)
-                state = (output.state[0].detach(), output.state[1].detach())  # truncated BPTT
-                total += float(loss.detach()) * b * c
-                count += b * c
-                if bar is not None:
-                    bar.update()
-                    bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+        windows = episode_windows(starts[train_eps], lengths[train_eps], seq_len, generator)
+        windows = windows[torch.randperm(windows.shape[0], generator=generator)]
+        total = torch.zeros((), dtype=torch.float64)
+        count = 0
+        for step, first in enumerate(range(0, windows.shape[0], batch_size)):
+            rows = windows[first:first + batch_size]
+            if world > 1:
+                if rows.shape[0] < world:  # every rank needs a window for the collective
+                    continue
+                rows = rows[rank::world]
+            loss = trainer(*batch(rows))
+            if world == 1 and not bool(torch.isfinite(loss.detach())):
+                raise NonFiniteLossError("training loss", float(loss.detach()), epoch + 1,
+                                         step + 1)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if not _finite_parameters(net):  # the next forward would fail in the QP's check
+                bad = next(v.detach() for v in net.parameters() if not torch.isfinite(v).all())
+                raise NonFiniteLossError("model parameters after the optimizer step",
+                                         float(bad[~torch.isfinite(bad)][0]), epoch + 1, step + 1)
+            total += loss.detach().double() * rows.numel()
+            count += rows.numel()
+            if bar is not None:
+                bar.update()
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+        if world > 1:
+            stats = torch.stack([total, torch.tensor(float(count), dtype=torch.float64)])
+            dist.all_reduce(stats)
+            total, count = stats[0], int(stats[1])
+        if not bool(torch.isfinite(total)):
+            raise NonFiniteLossError("training loss", float(total), epoch + 1)
+        val_loss = _validate(net, val_windows, batch_size, batch)
+        if val_loss is not None and not math.isfinite(val_loss):
+            raise NonFiniteLossError("validation loss", val_loss, epoch + 1)
         seconds += time.perf_counter() - t0
-        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1),
-                        "seconds": time.perf_counter() - t0})
-        save_checkpoint({
-            "format": _FORMAT, "config": net.config.to_dict(), "state_dict": net.state_dict(),
-            "optimizer": optimizer.state_dict(), "rng": capture_rng(generator),
-            "history": history, "seconds": seconds, "plan": want,
-            "finished": epoch + 1 == epochs,
-        }, ckpt_path)
+        history.append({"epoch": epoch + 1, "train_loss": float(total) / max(count, 1),
+                        "val_loss": val_loss, "seconds": time.perf_counter() - t0})
+        if bar is not None:
+            bar.write(f"{model} epoch {epoch + 1}/{epochs}: train loss "
+                      f"{history[-1]['train_loss']:.4g}, val loss "
+                      f"{'-' if val_loss is None else f'{val_loss:.4g}'}", file=sys.stderr)
+        if rank == 0:
+            save_checkpoint({
+                "format": _FORMAT, "config": net.config.to_dict(),
+                "state_dict": _contiguous(net.state_dict()),
+                "optimizer": optimizer.state_dict(), "rng": capture_rng(generator),
+                "history": history, "seconds": seconds, "plan": want,
+                "finished": epoch + 1 == epochs, "val_episodes": list(val_ids),
+                "dropped": {str(k): v for k, v in dataset.dropped.items()},
+                "world_size": world,
+            }, ckpt_path)
+        if world > 1:
+            dist.barrier()
     if bar is not None:
         bar.close()
     net.eval()
-    return DrivingTrainResult(net, history, seconds, ckpt_path, root)
+    agree = None
+    if world > 1:
+        digest = parameter_digest(net)
+        digests: list[str | None] = [None] * world
+        dist.all_gather_object(digests, digest)
+        agree = all(d == digest for d in digests)
+    return DrivingTrainResult(net, history, seconds, ckpt_path, root, val_ids,
+                              dict(dataset.dropped), world, agree)
 
 
-def dataset_frame_shape(dataset: DrivingDataset) -> tuple[int, int, int]:
-    """``(3, H, W)`` of the dataset's frames."""
-    return (3, dataset.camera.height, dataset.camera.width)
+def _contiguous(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The state dict in the default memory order (checkpoints independent of the layout)."""
+    return {k: v.contiguous() for k, v in state.items()}
+
+
+@torch.no_grad()
+def _validate(net: DrivingModel, windows: Tensor, batch_size: int, batch: Any) -> float | None:
+    """Mean training-loss value of the validation windows in eval mode (``None``: none)."""
+    if windows.shape[0] == 0:
+        return None
+    net.eval()
+    total, count = 0.0, 0
+    try:
+        for first in range(0, windows.shape[0], batch_size):
+            rows = windows[first:first + batch_size]
+            frames, x, scenario, u_star, targets = batch(rows)
+            out = net(frames, x, scenario, u_expert=u_star)
+            total += float(net.loss(out, u_star, targets)) * rows.numel()
+            count += rows.numel()
+    finally:
+        net.train()
+    return total / count

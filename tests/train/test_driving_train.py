@@ -1,0 +1,141 @@
+import shutil
+
+import pytest
+import torch
+
+from abnet.train._driving import episode_windows, split_episodes, train_driving
+
+
+def test_windows_cover_every_frame_of_each_episode_at_a_random_phase():
+    starts, lengths = torch.tensor([0, 100, 200]), torch.tensor([100, 100, 64])
+    fixed = episode_windows(starts, lengths, 32)
+    assert fixed.shape == (4 + 4 + 2, 32)
+    assert torch.equal(fixed[:4, 0], torch.tensor([0, 32, 64, 68]))  # last one clamped
+    assert torch.equal(fixed[8:, 0], torch.tensor([200, 232]))  # T = 2 L: no slack, no overlap
+    assert bool((fixed.diff(dim=1) == 1).all())  # consecutive frames
+    gen = torch.Generator().manual_seed(0)
+    phases = set()
+    for _ in range(20):
+        w = episode_windows(starts, lengths, 32, gen)
+        assert w.shape == fixed.shape and bool((w.diff(dim=1) == 1).all())
+        episode = torch.bucketize(w, torch.tensor([100, 200]), right=True)
+        assert bool((episode == episode[:, :1]).all())  # a window stays in its episode
+        assert torch.equal(torch.unique(w), torch.arange(264))  # every frame, every epoch
+        phases.add(tuple(w[:4, 0].tolist()))
+    assert len(phases) > 5  # the cut moves from epoch to epoch
+    one = episode_windows(torch.tensor([5]), torch.tensor([8]), 8, gen)
+    assert torch.equal(one, torch.arange(5, 13)[None])
+    none = torch.tensor([], dtype=torch.long)
+    assert episode_windows(none, none, 8, gen).shape == (0, 8)  # no validation episodes
+
+
+def test_validation_episodes_are_a_fixed_share_held_out():
+    train, valid = split_episodes(200, 0.1)
+    assert valid.numel() == 20 and train.numel() == 180
+    assert torch.equal(torch.cat([train, valid]).sort().values, torch.arange(200))
+    again_train, again_valid = split_episodes(200, 0.1)
+    assert torch.equal(valid, again_valid) and torch.equal(train, again_train)
+    assert not torch.equal(valid, torch.arange(180, 200))  # drawn, not the last ids
+    assert split_episodes(2, 0.1)[1].numel() == 1  # at least one when asked for
+    assert split_episodes(1, 0.5)[1].numel() == 0 and split_episodes(5, 0.0)[1].numel() == 0
+
+
+@pytest.fixture()
+def four_episodes(tmp_path, driving_episodes):
+    """Episodes 0, 1 as generated, 2 = 1 moved 5 cm, 3 a copy of 1 whose expert crashed."""
+    root = tmp_path / "data"
+    root.mkdir()
+    for f in sorted(driving_episodes.glob("episode_*.pt")):
+        shutil.copy(f, root / f.name)
+    record = torch.load(root / "episode_00001.pt", weights_only=True)
+    moved = record["states"] + torch.tensor([0.0, 0.05, 0.0, 0.0, 0.0])  # 5 cm to the left
+    torch.save({**record, "index": 2, "states": moved}, root / "episode_00002.pt")
+    crashed = {**record, "index": 3,
+               "min_barrier": record["min_barrier"].index_fill(0, torch.tensor([7]), -0.5)}
+    torch.save(crashed, root / "episode_00003.pt")
+    return root
+
+
+def test_training_draws_zero_state_windows_with_expert_controls_and_labels(
+        tmp_path, four_episodes, monkeypatch):
+    from abnet.data import DrivingDataset
+    from abnet.train._driving_models import DrivingModel
+
+    seen, losses = [], []
+    forward, loss = DrivingModel.forward, DrivingModel.loss
+
+    def spy_forward(self, frames, x, scenario, state=None, *, u_expert=None):
+        seen.append({"training": self.training, "frames": frames, "x": x, "state": state,
+                     "u_expert": u_expert, "runs": scenario.num_runs})
+        return forward(self, frames, x, scenario, state, u_expert=u_expert)
+
+    def spy_loss(self, out, u_star, targets=None):
+        losses.append({"u_star": u_star, "targets": targets})
+        return loss(self, out, u_star, targets)
+
+    monkeypatch.setattr(DrivingModel, "forward", spy_forward)
+    monkeypatch.setattr(DrivingModel, "loss", spy_loss)
+    res = train_driving("bnet", out=tmp_path / "run", data=four_episodes, heads=1, epochs=2,
+                        batch_size=2, seq_len=5, val_fraction=0.34, progress=False)
+    assert set(res.dropped) == {3} and "min barrier" in res.dropped[3]
+    assert len(res.val_episodes) == 1 and res.val_episodes[0] in (0, 1, 2)
+    data = DrivingDataset(four_episodes)
+    labels = data.targets(res.model.config.labels)
+    by_state = {tuple(s.tolist()): k for k, s in enumerate(data.states)}
+    val_pos = data.episode_ids.index(res.val_episodes[0])
+    for epoch in range(2):
+        # per epoch: 2 training episodes x ceil(12 / 5) windows = 6 windows = 3 batches,
+        # then the held-out episode's 3 windows in 2 eval batches
+        calls = seen[epoch * 5:(epoch + 1) * 5]
+        assert [c["training"] for c in calls] == [True] * 3 + [False] * 2
+        covered = set()
+        for call, lab in zip(calls, losses[epoch * 5:(epoch + 1) * 5], strict=True):
+            assert call["state"] is None  # each window starts from a zero LSTM state
+            b = call["x"].shape[0]
+            assert call["frames"].shape == (b, 5, 3, 45, 155) and call["runs"] == b
+            rows = torch.tensor([[by_state[tuple(s.tolist())] for s in w] for w in call["x"]])
+            assert torch.equal(call["u_expert"], data.controls[rows])
+            assert torch.equal(lab["u_star"], data.controls[rows])
+            assert torch.equal(lab["targets"], labels[rows])
+            torch.testing.assert_close(call["frames"], data.render(rows.reshape(-1)).reshape(
+                call["frames"].shape), rtol=0, atol=0)
+            held_out = bool((data.episode_of[rows] == val_pos).all())
+            assert held_out == (not call["training"])  # no validation frame is trained on
+            if call["training"]:
+                covered |= set(rows.reshape(-1).tolist())
+        train_frames = set(torch.nonzero(data.episode_of != val_pos).squeeze(1).tolist())
+        assert covered == train_frames  # every training frame in every epoch
+    assert len(seen) == 10
+    assert [h["epoch"] for h in res.history] == [1, 2]
+    for h in res.history:
+        assert h["val_loss"] is not None and h["val_loss"] > 0 and h["train_loss"] > 0
+
+
+def test_history_holds_the_validation_loss_and_checkpoint_the_split(tmp_path, four_episodes):
+    from abnet.train._checkpoint import load_checkpoint
+    from abnet.train._driving import load_driving_model
+
+    kw = dict(heads=1, epochs=1, batch_size=4, seq_len=6, progress=False)
+    res = train_driving("bnet", out=tmp_path / "a", data=four_episodes, val_fraction=0.34, **kw)
+    state = load_checkpoint(tmp_path / "a")
+    assert state["val_episodes"] == list(res.val_episodes) and state["dropped"].keys() == {"3"}
+    assert state["plan"]["val_fraction"] == 0.34 and state["plan"]["seq_len"] == 6
+    assert state["history"][0]["val_loss"] == res.history[0]["val_loss"] > 0
+    model, _ = load_driving_model(tmp_path / "a")
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, res.model.state_dict()[name])
+    none = train_driving("bnet", out=tmp_path / "b", data=four_episodes, val_fraction=0.0, **kw)
+    assert none.history[0]["val_loss"] is None and none.val_episodes == ()
+    with pytest.raises(ValueError, match=r"val_fraction is 0.34 in the checkpoint, 0.0 in"):
+        train_driving("bnet", out=tmp_path / "a", data=four_episodes, val_fraction=0.0, **kw)
+
+
+@pytest.mark.parametrize("setting, message", [
+    ({"seq_len": 0}, "seq_len must be a positive int, got 0"),
+    ({"batch_size": 1.5}, "batch_size must be a positive int, got 1.5"),
+    ({"val_fraction": 1.0}, r"val_fraction must be a number in \[0, 1\), got 1.0"),
+    ({"val_fraction": -0.1}, r"val_fraction must be a number in \[0, 1\), got -0.1"),
+])
+def test_bad_training_settings_are_named(tmp_path, setting, message):
+    with pytest.raises(ValueError, match=message):
+        train_driving("bnet", out=tmp_path / "x", data=tmp_path, progress=False, **setting)
