@@ -166,8 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="train and evaluate the models of Table 1 / 2 / 3 and 4")
     rp.add_argument("task", choices=_TASKS)
     rp.add_argument("--quick", action="store_true",
-                    help="reduced run that ends within about 10 minutes (driving: 20) on 2 "
-                    "CPU cores")
+                    help="reduced run that ends within about 10 minutes (driving: aims at 15, "
+                    "100 closed-loop runs per table) on 2 CPU cores")
     rp.add_argument("--data", type=Path, default=None,
                     help="training data (.mat or .npz); default: generate with the expert")
     rp.add_argument("--out", type=Path, default=None, help="output folder (default runs/<task>)")

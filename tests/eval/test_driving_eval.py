@@ -66,3 +66,32 @@ def test_image_noise():
     assert torch.equal(image_noise(frames, 0.0, 2), frames.expand(2, *frames.shape))
     with pytest.raises(ValueError, match="level must be a non-negative number"):
         image_noise(frames, -0.1, 1)
+
+
+@pytest.mark.parametrize("kind", ["v-e2e", "bnet"])
+def test_closed_loop_derives_the_control_from_the_state_it_reaches(kind):
+    """Targets formulation: the model's (v*, delta*) minus the run's own current (v, delta)."""
+    from abnet.envs.driving import DrivingEnv
+    from abnet.eval._driving import closed_loop_driving
+    from abnet.train._driving_models import build_driving_model
+
+    torch.manual_seed(0)
+    model = build_driving_model(kind)
+    assert model.config.formulation == "targets"
+    res = closed_loop_driving(model, runs=3, steps=4, seed=5)
+    env = DrivingEnv()
+    _, scenario = env.reset(3, seed=5)
+    state = None
+    for k in range(4):
+        x = res.states[k]
+        with torch.no_grad():
+            out = model(env.render(x)[:, None], x[:, None], scenario, state)
+        state = out.state
+        derived = ((out.targets[0, :, 0] - x[:, 3:5]) / model.config.tau).clamp(
+            torch.tensor([-4.0, -1.0]), torch.tensor([4.0, 1.0]))
+        if kind == "v-e2e":
+            torch.testing.assert_close(res.controls[k], derived)
+        else:  # the QP's reference is the derived control
+            torch.testing.assert_close(out.u_ref[0, :, 0], derived)
+        torch.testing.assert_close(res.controls[k], out.u[:, 0])
+    assert not torch.equal(res.states[1][:, 3:5], res.states[0][:, 3:5])  # v, delta move
