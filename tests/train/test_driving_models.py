@@ -1,4 +1,7 @@
-"""Driving vision models: shapes, grouped heads, attention masks, merging, HOCBF margin."""
+"""Driving vision models: shapes, grouped heads, attention masks, merging, HOCBF margin,
+the targets formulation, pooled features and the shared CNN trunk."""
+
+import math
 
 import pytest
 import torch
@@ -10,6 +13,8 @@ from abnet.train._driving_models import (
     CNN_LAYERS,
     DRIVING_MODELS,
     REGIONS,
+    DrivingModel,
+    DrivingModelConfig,
     GroupedCNN,
     StackedLSTM,
     attention_masks,
@@ -33,21 +38,38 @@ def batch():
     return torch.stack(frames, 1), torch.stack(xs, 1), scenario  # (B, T, 3, H, W), (B, T, 5)
 
 
-@pytest.mark.parametrize("kind", [k for k in DRIVING_MODELS if k != "abnet-sc"])
-def test_output_shapes(kind, batch):
+_SHAPE_CASES = [
+    (kind, formulation, pool, trunk)
+    for kind in DRIVING_MODELS if kind != "abnet-sc"
+    for formulation in ("targets", "direct")
+    for pool in ("max", "width", "flatten")
+    for trunk in (("per_head", "shared") if kind in ("bnet", "abnet", "abnet-att")
+                  else ("per_head",))
+]
+
+
+@pytest.mark.parametrize(("kind", "formulation", "pool", "trunk"), _SHAPE_CASES)
+def test_output_shapes(kind, formulation, pool, trunk, batch):
     frames, x, scenario = batch
     members = {"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3, "abnet": 4, "abnet-att": 6}.get(kind)
     torch.manual_seed(0)
-    model = build_driving_model(kind, members)
-    out = model(frames, x, scenario)
+    model = build_driving_model(kind, members, formulation=formulation, pool=pool, trunk=trunk)
+    features = {"max": 64, "width": 64 * 20, "flatten": 64 * 6 * 20}[pool]
+    assert model.cnn.out_features == features and model.lstm.in_features == features
+    u_star = torch.zeros(B, T, 2)
+    out = model(frames, x, scenario, u_expert=u_star)
     m = model.members
     assert out.u.shape == (B, T, 2)
     assert out.u_ref.shape == (m, B, T, 2)
     assert (out.members is None) == (m == 1)
     if out.members is not None:
         assert out.members.shape == (m, B, T, 2)
+    assert (out.targets is None) == (formulation == "direct")
+    if out.targets is not None:
+        assert out.targets.shape == (m, B, T, 2)
     assert out.state[0].shape == (m, B, 64) and out.state[1].shape == (m, B, 64)
-    loss = model.loss(out, torch.zeros(B, T, 2))
+    assert model.input_copies == (1 if trunk == "shared" else m)
+    loss = model.loss(out, u_star, x[..., 3:5])
     assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
     assert all(p.grad is not None for p in model.cnn.parameters())
@@ -195,7 +217,7 @@ def test_vision_model_fits_one_batch(batch):
     # limit, not a broken gradient path.
     frames, x, scenario = batch
     torch.manual_seed(0)
-    model = build_driving_model("v-e2e", dropout=0.0)
+    model = build_driving_model("v-e2e", dropout=0.0, formulation="direct", pool="flatten")
     target = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(1)) * 0.3
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     first = None
@@ -206,3 +228,298 @@ def test_vision_model_fits_one_batch(batch):
         loss.backward()
         opt.step()
     assert loss.item() < 0.05 * first
+
+
+# ------------------------------------------------------------------ targets formulation
+U_LO, U_HI = torch.tensor([-4.0, -1.0]), torch.tensor([4.0, 1.0])  # VehicleParams bounds
+
+
+def _fc_targets(model, frames):
+    """(v*, delta*) recomputed from the model's parts: LSTM features -> FC."""
+    feats, _ = model.features(frames)
+    m = feats.shape[0]
+    return model.fc(feats.reshape(m, B * T, -1)).reshape(m, B, T, 2)
+
+
+def test_targets_derived_control_e2e(batch):
+    frames, x, scenario = batch
+    torch.manual_seed(5)
+    model = build_driving_model("e2e-dr", 2, dropout=0.0, tau=0.2)
+    out = model(frames, x, scenario)
+    targets = _fc_targets(model, frames)
+    torch.testing.assert_close(out.targets, targets, rtol=0, atol=0)
+    derived = (targets - x[..., 3:5]) / 0.2
+    torch.testing.assert_close(out.u_ref, derived, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(out.u, derived.mean(0), rtol=1e-6, atol=1e-6)
+    # eval mode: the applied control is the derived one clamped to the control bounds
+    model.eval()
+    with torch.no_grad():
+        out = model(frames, x, scenario)
+    assert ((derived < U_LO) | (derived > U_HI)).any()  # the clamp acts on this batch
+    clamped = torch.minimum(torch.maximum(derived, U_LO), U_HI)
+    torch.testing.assert_close(out.u_ref, clamped.detach(), rtol=1e-6, atol=1e-6)
+    assert (out.u_ref >= U_LO).all() and (out.u_ref <= U_HI).all()
+
+
+def test_targets_derived_reference_of_barriernet(batch):
+    frames, x, scenario = batch
+    torch.manual_seed(6)
+    model = build_driving_model("bnet", dropout=0.0, reference="derived")
+    u_exp = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(7))
+    out = model(frames, x, scenario, u_expert=u_exp)  # u_expert unused under "derived"
+    derived = (out.targets - x[..., 3:5]) / 0.1
+    torch.testing.assert_close(out.u_ref, derived, rtol=1e-6, atol=1e-6)
+    # eval: always the derived reference, clamped, even for a teacher-forced model
+    forced = build_driving_model("bnet", dropout=0.0).eval()
+    forced.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        out_e = forced(frames, x, scenario, u_expert=u_exp)
+    clamped = torch.minimum(torch.maximum(derived, U_LO), U_HI).detach()
+    torch.testing.assert_close(out_e.u_ref, clamped, rtol=1e-6, atol=1e-6)
+
+
+def test_teacher_forcing_uses_expert_control(batch):
+    frames, x, scenario = batch
+    u_exp = 0.5 * torch.randn(B, T, 2, generator=torch.Generator().manual_seed(9))
+    target_grad = {}
+    for reference in ("expert", "derived"):
+        torch.manual_seed(8)
+        # a long tau keeps the derived reference inside the control bounds (QP rows inactive)
+        model = build_driving_model("abnet", 3, dropout=0.0, reference=reference, tau=50.0)
+        u_in = u_exp.clone().requires_grad_(True)
+        out = model(frames, x, scenario, u_expert=u_in)
+        if reference == "expert":
+            torch.testing.assert_close(out.u_ref, u_exp.expand(3, B, T, 2), rtol=0, atol=0)
+        out.u.square().sum().backward(retain_graph=True)
+        w = model.barrier.trunk.weights[-1].grad  # columns [v*, delta* | raw penalties]
+        target_grad[reference] = w[..., :2].abs().max()
+        if reference == "expert":
+            assert u_in.grad.abs().max() > 0  # the QP output follows the expert reference
+            model.zero_grad()  # the loss still trains the targets through their own terms
+            model.loss(out, u_exp, x[..., 3:5]).backward()
+            assert model.barrier.trunk.weights[-1].grad[..., :2].abs().max() > 0
+        else:
+            assert u_in.grad is None
+    # teacher forcing: the QP output's gradient does not reach the targets outputs
+    assert target_grad["expert"] == 0 and target_grad["derived"] > 0
+
+
+def _by_hand(kind, out, u_star, labels, aux):
+    def mse(a, b, c):
+        return ((a[..., c] - b[..., c]) ** 2).mean()
+
+    def term(ctrl, goal):
+        return 0.25 * (mse(goal, labels, 0) + mse(goal, labels, 1)
+                       + mse(ctrl, u_star, 0) + mse(ctrl, u_star, 1))
+
+    g = out.targets
+    if kind == "dfb":
+        return term(out.u_ref[0], g[0])
+    if kind == "e2e-dr":
+        return sum(term(out.u_ref[k], g[k]) for k in range(g.shape[0]))
+    if kind == "bnet-up":
+        return sum(term(out.members[k], g[k]) for k in range(g.shape[0]))
+    if kind == "abnet":
+        w = out.info.weights
+        fused = sum(w[k] * g[k] for k in range(g.shape[0]))
+        heads = sum(term(out.members[k], g[k]) for k in range(g.shape[0])) / g.shape[0]
+        return term(out.u, fused) + aux * heads
+    return term(out.u, g.mean(0))
+
+
+@pytest.mark.parametrize("kind", ["v-e2e", "e2e-mcd", "e2e-dr", "dfb", "bnet", "bnet-up",
+                                  "abnet"])
+def test_targets_loss_is_equal_weight_mse(kind, batch):
+    frames, x, scenario = batch
+    gen = torch.Generator().manual_seed(10)
+    u_star, labels = torch.randn(B, T, 2, generator=gen), torch.randn(B, T, 2, generator=gen)
+    torch.manual_seed(11)
+    members = {"e2e-mcd": 2, "e2e-dr": 2, "bnet-up": 2, "abnet": 3}.get(kind)
+    model = build_driving_model(kind, members, aux=0.5, reference="derived")
+    with torch.no_grad():
+        if model.barrier is not None:  # unequal fusion weights
+            model.barrier.theta.copy_(torch.linspace(-1, 1, model.members))
+        out = model(frames, x, scenario)
+        loss = model.loss(out, u_star, labels)
+    torch.testing.assert_close(loss, _by_hand(kind, out, u_star, labels, 0.5))
+    with pytest.raises(ValueError, match="targets .* is required by the loss"):
+        model.loss(out, u_star)
+
+
+# Seeded values of the driving models before the targets formulation existed
+# (float64; u.sum(), |u|.sum(), |u_ref|.sum(), loss): the direct formulation is unchanged.
+_DIRECT_REFERENCE = {
+    "v-e2e": (-0.2350194923894055, 0.29197653225794323, 0.29197653225794323, 0.9930551248111829),
+    "e2e-mcd": (-0.33958141788389357, 0.3715672712611453, 1.2932769743457642,
+                0.9703640784450815),
+    "e2e-dr": (0.3174113439430812, 0.3958912157475181, 2.9730073124894187, 3.1360625634240074),
+    "dfb": (-5.51941150065756, 7.862805963541392, 0.29197653225794323, 0.9930551248111829),
+    "bnet": (-0.41692547700565885, 0.41692547700565885, 0.41692547700565885, 0.915483698451562),
+    "bnet-up": (0.7646050732608454, 0.7646050732608454, 2.411520771648865, 2.9374263985312603),
+    "abnet": (0.5627701953430861, 0.5627701953430861, 2.411520771648865, 2.932371204907276),
+    "abnet-att": (0.5624554109833887, 0.5624554109833887, 2.4105764185697733,
+                  2.931949543234764),
+    "abnet-sc": (0.5068667505859943, 0.5068667505859943, 2.3266583737658113,
+                 2.8348740931676844),
+}
+
+
+@pytest.mark.parametrize("kind", list(_DIRECT_REFERENCE))
+def test_direct_formulation_matches_seeded_reference(kind, batch):
+    frames, x, scenario = batch
+    frames, x = frames.double(), x.double()
+    u_star = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    direct = {"formulation": "direct", "pool": "flatten"}
+    members = {"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3, "abnet": 3, "abnet-att": 3}
+    torch.manual_seed(11)
+    if kind == "abnet-sc":
+        model = merge_driving(build_driving_model("abnet", 2, **direct),
+                              build_driving_model("abnet-att", 2, **direct))
+    else:
+        model = build_driving_model(kind, members.get(kind), **direct)
+    model = model.double().eval()
+    torch.manual_seed(12)
+    with torch.no_grad():
+        out = model(frames, x, scenario)
+        loss = model.loss(out, u_star)
+    got = (out.u.sum().item(), out.u.abs().sum().item(), out.u_ref.abs().sum().item(),
+           loss.item())
+    assert got == pytest.approx(_DIRECT_REFERENCE[kind], rel=1e-9, abs=1e-12)
+    assert out.targets is None
+
+
+def test_config_round_trip_and_old_dicts(batch):
+    frames, x, scenario = batch
+    cfg = DrivingModelConfig(kind="abnet-sc", members=3, regions=("full", "centre", "full"),
+                             tau=0.2, reference="derived", labels="current", pool="width",
+                             trunk="shared", trunk_of=(0, 1, 1))
+    assert DrivingModelConfig.from_dict(cfg.to_dict()) == cfg
+    import json
+
+    assert DrivingModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    defaults = DrivingModelConfig(kind="abnet", members=2)
+    assert (defaults.formulation, defaults.tau, defaults.reference, defaults.labels,
+            defaults.pool, defaults.trunk) == ("targets", 0.1, "expert", "next", "max",
+                                               "per_head")
+    # a configuration saved before these fields existed rebuilds the model it came from
+    torch.manual_seed(13)
+    old_model = build_driving_model("abnet", 2, formulation="direct", pool="flatten").eval()
+    old = old_model.config.to_dict()
+    for key in ("formulation", "tau", "reference", "labels", "pool", "trunk", "trunk_of"):
+        del old[key]
+    loaded = DrivingModelConfig.from_dict(old)
+    assert (loaded.formulation, loaded.pool, loaded.trunk) == ("direct", "flatten", "per_head")
+    model = DrivingModel(loaded).eval()
+    model.load_state_dict(old_model.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(model(frames, x, scenario).u, old_model(frames, x, scenario).u,
+                                   rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------ pooling and trunks
+def test_grouped_cnn_pools_the_last_feature_map():
+    torch.manual_seed(14)
+    images = torch.rand(2, 3, 3, 45, 155, dtype=torch.float64)
+    flat = GroupedCNN(2, dropout=0.0).double()
+    fmap = flat(images).reshape(2, 3, 64, 6, 20)
+    for pool, expected in (("max", fmap.amax(dim=(-2, -1))),
+                           ("width", fmap.amax(dim=-2).reshape(2, 3, 64 * 20))):
+        cnn = GroupedCNN(2, dropout=0.0, pool=pool).double()
+        cnn.load_state_dict(flat.state_dict())
+        assert cnn.out_features == expected.shape[-1]
+        torch.testing.assert_close(cnn(images), expected, rtol=0, atol=0)
+    assert flat.stride == 8
+    with pytest.raises(ValueError, match="pool must be one of"):
+        GroupedCNN(1, pool="mean")
+
+
+def _receptive_columns(j):
+    """Image columns that feed feature-map column j (Appendix B.3 layers)."""
+    lo = hi = j
+    for _, _, k, s, p in reversed(CNN_LAYERS):
+        lo, hi = lo * s - p, hi * s - p + k - 1
+    return max(lo, 0), hi
+
+
+def test_shared_trunk_heads_see_only_their_band(batch):
+    frames, _, _ = batch
+    torch.manual_seed(15)
+    model = build_driving_model("abnet-att", 6, trunk="shared", dropout=0.0).eval()
+    assert model.cnn.heads == 1 and model.input_copies == 1
+    masks = attention_masks(Camera())
+    width = frames.shape[-1]
+    with torch.no_grad():
+        base, _ = model.features(frames)
+    tested = 0
+    for k, region in enumerate(model.config.regions):
+        image_cols = torch.nonzero(masks[REGIONS.index(region), 0]).squeeze(1)
+        feat_cols = sorted({min(int(c) // 8, 19) for c in image_cols})
+        seen = torch.zeros(width, dtype=torch.bool)
+        for j in feat_cols:
+            lo, hi = _receptive_columns(j)
+            seen[lo:hi + 1] = True
+        if seen.all():
+            continue
+        noisy = frames.clone()
+        noisy[..., ~seen] = torch.rand_like(noisy[..., ~seen])
+        with torch.no_grad():
+            feats, _ = model.features(noisy)
+        torch.testing.assert_close(feats[k], base[k], rtol=0, atol=0)
+        assert not torch.allclose(feats[0], base[0])  # the "full" head sees the change
+        tested += 1
+    assert tested >= 4
+    # "full" heads (abnet) pool the whole feature map: the same features for every head
+    full = build_driving_model("abnet", 3, trunk="shared", dropout=0.0).eval()
+    images = frames.reshape(1, B * T, *frames.shape[2:])
+    with torch.no_grad():
+        pooled = full._shared_features(images)
+        torch.testing.assert_close(pooled, full.cnn(images).expand(3, -1, -1), rtol=0, atol=0)
+
+
+def test_shared_trunk_merge_and_select(batch):
+    frames, x, scenario = batch
+    torch.manual_seed(16)
+    a = build_driving_model("abnet", 2, trunk="shared").eval()
+    b = build_driving_model("abnet-att", 3, trunk="shared").eval()
+    merged = merge_driving(a, b).eval()
+    assert merged.config.trunk_of == (0, 0, 1, 1, 1) and merged.cnn.heads == 2
+    with torch.no_grad():
+        out_m, out_a, out_b = (m(frames, x, scenario) for m in (merged, a, b))
+    torch.testing.assert_close(out_m.targets[:2], out_a.targets, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out_m.targets[2:], out_b.targets, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out_m.members[:2], out_a.members, atol=1e-5, rtol=1e-5)
+    sub = select_heads(merged, [0, 3])
+    assert sub.config.trunk_of == (0, 1) and sub.config.regions == ("full", "left_most")
+    sub1 = select_heads(merged, [0, 1])
+    assert sub1.config.trunk_of == (0, 0) and sub1.cnn.heads == 1
+    with torch.no_grad():
+        out_s = sub(frames, x, scenario)
+    torch.testing.assert_close(out_s.targets, out_m.targets[[0, 3]], atol=1e-5, rtol=1e-5)
+    round_trip = DrivingModel(DrivingModelConfig.from_dict(merged.config.to_dict()))
+    round_trip.load_state_dict(merged.state_dict())
+    with pytest.raises(ValueError, match="merge_driving needs the same trunk"):
+        merge_driving(a, build_driving_model("abnet", 2))
+
+
+def test_new_option_errors(batch):
+    frames, x, scenario = batch
+    for name, value in (("formulation", "controls"), ("reference", "teacher"),
+                        ("labels", "previous"), ("pool", "mean"), ("trunk", "one")):
+        with pytest.raises(ValueError, match=f"{name} must be one of"):
+            DrivingModelConfig(kind="abnet", members=2, **{name: value})
+    with pytest.raises(ValueError, match="tau must be a positive number"):
+        DrivingModelConfig(kind="abnet", members=2, tau=0.0)
+    with pytest.raises(ValueError, match="trunk_of is only defined for trunk='shared'"):
+        DrivingModelConfig(kind="abnet", members=2, trunk_of=(0, 0))
+    with pytest.raises(ValueError, match="trunk='shared' is defined for"):
+        build_driving_model("e2e-dr", 2, trunk="shared")
+    with pytest.raises(ValueError, match="trunk_of must give each of the 2 heads"):
+        build_driving_model("abnet", 2, trunk="shared", trunk_of=(0, 2))
+    model = build_driving_model("abnet", 2)
+    with pytest.raises(ValueError, match=r"u_expert \(B, T, 2\) is required in training"):
+        model(frames, x, scenario)
+    with pytest.raises(ValueError, match=r"u_expert must have shape \(2, 2, 2\) from x"):
+        model(frames, x, scenario, u_expert=torch.zeros(B, 1, 2))
+    shared = build_driving_model("abnet", 2, trunk="shared")
+    with pytest.raises(ValueError, match=r"frames must have shape .* or \(1, B, T, 3, H, W\)"):
+        shared(frames.expand(2, *frames.shape), x, scenario, u_expert=torch.zeros(B, T, 2))
