@@ -1,8 +1,6 @@
 """Driving vision models: shapes, grouped heads, attention masks, merging, HOCBF margin,
 the targets formulation, pooled features and the shared CNN trunk."""
 
-import math
-
 import pytest
 import torch
 from torch import nn
