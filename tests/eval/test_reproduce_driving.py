@@ -16,6 +16,7 @@ from abnet.eval._reproduce_driving import (
     driving_plan,
     reproduce_driving,
 )
+from abnet.train._driving import load_driving_model
 
 
 def test_driving_plans():
@@ -31,6 +32,8 @@ def test_driving_plans():
         DrivingPlan(runs=0)
     with pytest.raises(ValueError, match=r"members names unknown kind\(s\) \['e2e'\]"):
         DrivingPlan(members={"e2e": 2})
+    with pytest.raises(ValueError, match=r"options names unknown kind\(s\) \['bnets'\]"):
+        DrivingPlan(options={"bnets": {}})
     with pytest.raises(TypeError, match="plan must be a DrivingPlan, got dict"):
         reproduce_driving(plan={"runs": 3})
 
@@ -103,15 +106,19 @@ def test_attention_columns_lay_the_regions_out_left_to_right():
         attention_columns(("middle",))
 
 
-def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_path, capsys):
+@pytest.mark.parametrize("trunk", ["per_head", "shared"])
+def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_path, capsys,
+                                                        trunk):
+    options = {k: {"trunk": trunk} for k in ("bnet", "abnet", "abnet-att")}
     plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=3,
                        eval_steps=4, members={"abnet": 2, "abnet-att": 2, "abnet-sc": 4},
-                       curve_heads=(1, 2, 4))
+                       curve_heads=(1, 2, 4), options=options)
     out = tmp_path / "repro"
     summary = reproduce_driving(out=out, data=driving_episodes, plan=plan,
                                 models=["bnet", "abnet", "abnet-att", "abnet-sc"])
     for kind in ("bnet", "abnet", "abnet-att", "abnet-sc"):
         assert (out / "models" / kind / "checkpoint.pt").is_file()
+    assert load_driving_model(out / "models" / "abnet-sc")[0].config.trunk == trunk
     names = sorted(p.split("/")[-1] for p in summary["figures"])
     assert names == ["attention.png", "attention_bands.png", "closed_loop_abnet-sc.gif",
                      "controls.png", "head_scaling.png", "sample_frames.png",

@@ -67,6 +67,8 @@ class DrivingPlan:
         members: ``{kind: members}``.
         noises: ``(Table 3 noise, Table 4 noise)``.
         curve_heads: head counts of the head-scaling curve (sub-ABNets of ABNet-sc).
+        options: ``{kind: DrivingModelConfig fields}`` of the trained models (e.g.
+            ``{"abnet": {"trunk": "shared"}}``); a kind not named gets the model defaults.
     """
 
     episodes: int = 200
@@ -80,6 +82,7 @@ class DrivingPlan:
         k: v[1] for k, v in DRIVING_MODELS.items()})
     noises: tuple[float, float] = (0.0, 0.5)
     curve_heads: tuple[int, ...] = (1, 2, 5, 10, 20)
+    options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("episodes", "steps", "epochs", "seq_len", "batch_size", "runs",
@@ -87,10 +90,11 @@ class DrivingPlan:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        unknown = sorted(set(self.members) - set(DRIVING_MODELS))
-        if unknown:
-            raise ValueError(f"members names unknown kind(s) {unknown}; kinds are "
-                             f"{', '.join(DRIVING_MODELS)}")
+        for name in ("members", "options"):
+            unknown = sorted(set(getattr(self, name)) - set(DRIVING_MODELS))
+            if unknown:
+                raise ValueError(f"{name} names unknown kind(s) {unknown}; kinds are "
+                                 f"{', '.join(DRIVING_MODELS)}")
 
 
 def driving_plan(quick: bool) -> DrivingPlan:
@@ -283,7 +287,8 @@ def reproduce_driving(
         heads = plan.members.get(kind, DRIVING_MODELS[kind][1])
         res = train_driving(kind, out=folder, heads=heads, data=root,
                             epochs=plan.epochs, batch_size=plan.batch_size, seq_len=plan.seq_len,
-                            seed=seed, progress=True, overwrite=True)
+                            seed=seed, options=plan.options.get(kind), progress=True,
+                            overwrite=True)
         trained[kind] = res.model
         timing[kind] = {"train_seconds": res.seconds,
                         "this_session_seconds": time.perf_counter() - t1}
