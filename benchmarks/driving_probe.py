@@ -1,15 +1,32 @@
-"""Can a CNN read the driving labels off single frames? A learnability probe.
+"""Can the driving CNN + LSTM read its labels off the images? Held-out R² per quantity.
 
 Usage::
 
-    .venv/bin/python benchmarks/driving_probe.py DATA_DIR [--steps 600]
+    .venv/bin/python benchmarks/driving_probe.py DATA_DIR [--epochs 8] [--separate]
 
 ``DATA_DIR`` is an episode folder of ``abnet.data.generate_driving_dataset`` (e.g. the
-``data`` folder of ``abnet reproduce driving``). Trains the Appendix B.3 CNN (no dropout)
-plus a 64-unit layer on single frames -> (u1, u2) with Adam 1e-3 on batches of 32 from 5/6 of
-the frames, and prints the held-out R² of each control every 100 steps. R² near 0 means the
-controls are not predictable from one frame at this data size: the acceleration and the
-steering *rate* depend on the speed and the steering angle, which a frame does not show.
+``data`` folder of ``abnet reproduce driving``). Every ``--holdout``-th episode (default: 1
+in 6) is held out. Three networks of the driving models' layers (Appendix B.3 CNN with its
+last feature map max-pooled to 64 features, as the authors' code, then LSTM(64) and FC
+``[32, 32]``, no dropout) predict, each from its own FC on one shared CNN + LSTM (or, with
+``--separate``, each with its own CNN and LSTM: three times the cost):
+
+- ``targets / next``: the desired speed and steering angle ``(v*, δ*)`` labelled with the
+  state after the frame's control (the ``labels="next"`` of the models);
+- ``targets / current``: the same with the frame's own state (the authors' data module);
+- ``direct``: the controls ``(a, ω)`` of the NMPC expert.
+
+Training follows the driving training loop: windows of ``--seq-len`` (32) consecutive frames
+drawn at random from the training episodes, ``--batch`` (16) windows per step, LSTM state
+from zeros at each window start, Adam 1e-3, MSE of the labels standardised by their training
+mean and std. The networks see images only (no state). After every epoch the held-out R²
+(``1 - SSE / SST`` over the frames of the held-out episodes' non-overlapping windows) of each
+quantity is printed; the last is the result, printed as a table.
+
+Cost, measured on a shared 2-core machine (other jobs running, 2 threads): on 200 episodes
+x 100 steps the frame cache takes 1.5 to 3 minutes to fill (rendering), an epoch (32 steps of
+16 x 32 frames) about 30 s shared and 85 s ``--separate``; the default 8 epochs end in about
+6 to 8 minutes.
 """
 
 from __future__ import annotations
@@ -18,41 +35,143 @@ import argparse
 import time
 
 import torch
+from torch import Tensor, nn
 
 from abnet.data import DrivingDataset
-from abnet.train._driving_models import GroupedCNN
+from abnet.nn import StackedMLP
+from abnet.train._driving_models import FC_HIDDEN, LSTM_SIZE, GroupedCNN, StackedLSTM
+
+# (formulation, labels, quantity names) of the networks trained side by side
+PROBES = (("targets", "next", ("v*", "δ*")), ("targets", "current", ("v*", "δ*")),
+          ("direct", "-", ("a", "ω")))
+
+
+class Probe(nn.Module):
+    """CNN (max-pooled) -> LSTM -> FC, ``heads`` FCs of two outputs each.
+
+    Args:
+        heads: FC heads (one per probed pair of quantities).
+        separate: each head its own CNN and LSTM (else one shared CNN + LSTM).
+    """
+
+    def __init__(self, heads: int, separate: bool) -> None:
+        super().__init__()
+        self.heads = heads
+        trunks = heads if separate else 1
+        self.cnn = GroupedCNN(trunks, dropout=0.0, pool="max")
+        self.lstm = StackedLSTM(trunks, self.cnn.out_features, LSTM_SIZE)
+        self.fc = StackedMLP(LSTM_SIZE, FC_HIDDEN, 2, heads=heads)
+
+    def forward(self, frames: Tensor) -> Tensor:
+        """``(B, T, 3, H, W)`` frames -> ``(heads, B, T, 2)`` predictions."""
+        b, t = frames.shape[:2]
+        k = self.cnn.heads
+        images = frames.reshape(1, b * t, *frames.shape[2:]).expand(k, -1, -1, -1, -1)
+        feats = self.cnn(images).reshape(k, b, t, -1)
+        out, _ = self.lstm(feats)
+        z = out.reshape(k, b * t, -1)
+        return self.fc(z[0] if k == 1 else z).reshape(self.heads, b, t, 2)
+
+
+def windows(rows: Tensor, seq_len: int) -> Tensor:
+    """Non-overlapping windows ``(E * K, seq_len)`` of the episodes' frame rows ``(E, T)``."""
+    starts = range(0, rows.shape[1] - seq_len + 1, seq_len)
+    return torch.cat([rows[:, s:s + seq_len] for s in starts])
+
+
+def r_squared(pred: Tensor, label: Tensor) -> Tensor:
+    """``1 - SSE / SST`` per column of ``(N, q)`` predictions and labels."""
+    sse = (pred - label).square().sum(0)
+    sst = (label - label.mean(0)).square().sum(0)
+    return 1 - sse / sst
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("data")
-    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--epochs", type=int, default=8)
+    parser.add_argument("--seq-len", type=int, default=32)
+    parser.add_argument("--batch", type=int, default=16, help="windows per step")
+    parser.add_argument("--holdout", type=int, default=6,
+                        help="hold out every HOLDOUT-th episode (default 6: 1/6)")
+    parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--separate", action="store_true",
+                        help="one CNN + LSTM per probed pair (default: one shared)")
     args = parser.parse_args()
+    for name in ("epochs", "seq_len", "batch", "threads"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.holdout < 2:
+        parser.error("--holdout must be >= 2")
+    torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    data = DrivingDataset(args.data)
-    n = len(data.controls)
-    frames, u = data.render(torch.arange(n)), data.controls
-    cnn = GroupedCNN(1, dropout=0.0)
-    head = torch.nn.Sequential(torch.nn.Linear(cnn.out_features, 64), torch.nn.ReLU(),
-                               torch.nn.Linear(64, 2))
-    opt = torch.optim.Adam([*cnn.parameters(), *head.parameters()], lr=1e-3)
-    perm = torch.randperm(n)
-    split = 5 * n // 6
-    train, test = perm[:split], perm[split:]
     start = time.perf_counter()
-    for step in range(args.steps):
-        batch = train[torch.randint(0, split, (32,))]
-        loss = (head(cnn(frames[batch][None])[0]) - u[batch]).square().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % 100 == 0 or step == args.steps - 1:
-            with torch.no_grad():
-                pred = head(cnn(frames[test][None])[0])
-            r2 = 1 - (pred - u[test]).square().mean(0) / u[test].var(0)
-            print(f"step {step:4d}  train loss {loss.item():.4f}  held-out R2 u1 {r2[0]:+.3f} "
-                  f"u2 {r2[1]:+.3f}  ({time.perf_counter() - start:.0f} s)")
+    data = DrivingDataset(args.data)
+    lengths = torch.bincount(data.episode_of)
+    steps = int(lengths.min())
+    if steps < args.seq_len:
+        parser.error(f"--seq-len {args.seq_len} is longer than the shortest episode ({steps})")
+    rows = torch.stack([torch.nonzero(data.episode_of == e).squeeze(1)[:steps]
+                        for e in range(len(lengths))])  # (E, T) frame indices
+    held = torch.arange(len(rows)) % args.holdout == args.holdout - 1
+    train_rows, test_rows = rows[~held], rows[held]
+    if len(test_rows) == 0:
+        parser.error(f"{len(rows)} episodes leave none held out with --holdout {args.holdout}")
+    labels = torch.stack([data.targets("next"), data.targets("current"), data.controls])
+    train_frames = train_rows.reshape(-1)
+    mean = labels[:, train_frames].mean(1, keepdim=True)  # (3, 1, 2)
+    std = labels[:, train_frames].std(1, keepdim=True)
+    scaled = (labels - mean) / std
+    test_win = windows(test_rows, args.seq_len)
+    data.render(test_win[:1].reshape(-1))  # fill the frame cache once
+    print(f"{len(data.episode_ids)} episodes ({len(data.dropped)} failed NMPC runs dropped), "
+          f"{len(train_rows)} train / {len(test_rows)} held out, {steps} steps; windows of "
+          f"{args.seq_len}, {args.batch} per step; frames ready in "
+          f"{time.perf_counter() - start:.0f} s", flush=True)
+
+    net = Probe(len(PROBES), args.separate)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    per_epoch = max(1, train_frames.numel() // (args.batch * args.seq_len))
+    generator = torch.Generator().manual_seed(args.seed)
+    r2 = torch.full((len(PROBES), 2), float("nan"))
+    for epoch in range(args.epochs):
+        net.train()
+        total = 0.0
+        for _ in range(per_epoch):
+            ep = torch.randint(0, len(train_rows), (args.batch,), generator=generator)
+            first = torch.randint(0, steps - args.seq_len + 1, (args.batch,),
+                                  generator=generator)
+            idx = train_rows[ep[:, None], first[:, None] + torch.arange(args.seq_len)]
+            frames = data.render(idx.reshape(-1)).reshape(*idx.shape, *data.frame_shape)
+            loss = (net(frames) - scaled[:, idx]).square().mean(dim=(1, 2, 3)).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach())
+        net.eval()
+        preds = []
+        with torch.no_grad():
+            for first in range(0, len(test_win), 64):
+                idx = test_win[first:first + 64]
+                frames = data.render(idx.reshape(-1)).reshape(*idx.shape, *data.frame_shape)
+                preds.append(net(frames).reshape(len(PROBES), -1, 2))
+        pred = torch.cat(preds, 1) * std + mean
+        truth = labels[:, test_win.reshape(-1)]
+        r2 = torch.stack([r_squared(p, y) for p, y in zip(pred, truth, strict=True)])
+        cells = "  ".join(f"{form}/{lab} {names[0]} {r[0]:+.3f} {names[1]} {r[1]:+.3f}"
+                          for (form, lab, names), r in zip(PROBES, r2, strict=True))
+        print(f"epoch {epoch + 1}: train loss {total / per_epoch:.4f} ({per_epoch} steps)  "
+              f"held-out R² {cells}  ({time.perf_counter() - start:.0f} s)", flush=True)
+    print()
+    print("| formulation | labels | quantity | held-out R² |")
+    print("|---|---|---|---|")
+    for (form, lab, names), r in zip(PROBES, r2, strict=True):
+        for name, value in zip(names, r.tolist(), strict=True):
+            print(f"| {form} | {lab} | {name} | {value:.3f} |")
+    print(f"\n{args.epochs} epochs of {per_epoch} steps, "
+          f"{'separate' if args.separate else 'shared'} CNN + LSTM, "
+          f"{time.perf_counter() - start:.0f} s, {args.threads} threads")
 
 
 if __name__ == "__main__":
