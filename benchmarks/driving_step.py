@@ -1,0 +1,182 @@
+"""One driving training step per model kind: frames/s of forward + loss + backward + Adam.
+
+A batch is what ``train_driving`` feeds by default: 16 windows of 32 frames (45 x 155 RGB;
+``--batch`` / ``--seq-len`` change it: the step cost is close to linear in the frames) from
+NMPC episodes (``--data``, served from the dataset's ``uint8`` frame cache as in
+training), the LSTM from zero at each window, the expert's controls as the teacher-forced QP
+reference and the next state's (v, delta) as target labels. Every trainable kind is built
+with its default members and options, its weights in channels-last order as in training.
+Each (threads, kind) is timed over ``--steps`` steps after one warm-up step on a batch of 2
+windows of 8 frames; the median step gives frames/s = batch x seq-len / step seconds.
+
+``--profile`` adds a breakdown of one step of ``bnet`` and ``abnet`` (10 heads): frame
+serving (cache) against rendering the same frames, the forward time spent in the CNN, the
+LSTM, the HOCBF rows and the QP (timed by wrapping those calls), the rest of the forward,
+the backward and the optimiser step.
+
+Run:  .venv/bin/python benchmarks/driving_step.py --data DIR [--threads 1 2] [--steps 3]
+      [--batch 16] [--seq-len 32] [--kinds bnet abnet] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+
+import torch
+
+import abnet.nn._abnet as abnet_layer
+from abnet.cbf import HOCBF
+from abnet.data import DrivingDataset
+from abnet.envs.driving import render_frames
+from abnet.train._driving import episode_windows
+from abnet.train._driving_models import DRIVING_MODELS, build_driving_model
+
+
+def make_batch(data: DrivingDataset, generator: torch.Generator, batch: int,
+               seq_len: int) -> tuple:
+    """One training batch of ``batch`` random windows of ``seq_len`` frames."""
+    lengths = torch.bincount(data.episode_of)
+    starts = torch.cumsum(lengths, 0) - lengths
+    windows = episode_windows(starts, lengths, seq_len, generator)
+    rows = windows[torch.randperm(windows.shape[0], generator=generator)[:batch]]
+    frames = data.render(rows.reshape(-1)).reshape(*rows.shape, *data.frame_shape)
+    scenario = data.scenario.index(data.episode_of[rows[:, 0]])
+    return rows, frames, data.states[rows], scenario, data.controls[rows], data.targets()[rows]
+
+
+def one_step(net, optimizer, batch) -> dict[str, float]:
+    """Forward + loss, backward and Adam step; seconds of each."""
+    _, frames, x, scenario, u_star, labels = batch
+    t0 = time.perf_counter()
+    out = net(frames, x, scenario, u_expert=u_star)
+    loss = net.loss(out, u_star, labels)
+    t1 = time.perf_counter()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    t2 = time.perf_counter()
+    optimizer.step()
+    t3 = time.perf_counter()
+    return {"forward": t1 - t0, "backward": t2 - t1, "optimizer": t3 - t2, "step": t3 - t0}
+
+
+def build(kind: str):
+    torch.manual_seed(0)
+    net = build_driving_model(kind).train()
+    net.to(memory_format=torch.channels_last)
+    return net, torch.optim.Adam(net.parameters(), lr=1e-3)
+
+
+def time_kinds(data, kinds, threads, steps, batch, seq_len) -> dict[tuple[int, str], float]:
+    """Median step seconds of each (threads, kind)."""
+    result = {}
+    for n in threads:
+        torch.set_num_threads(n)
+        for kind in kinds:
+            net, opt = build(kind)
+            gen = torch.Generator().manual_seed(1)
+            one_step(net, opt, make_batch(data, gen, 2, 8))  # warm-up
+            times = [one_step(net, opt, make_batch(data, gen, batch, seq_len))["step"]
+                     for _ in range(steps)]
+            result[n, kind] = statistics.median(times)
+            print(f"  {n} thread(s) {kind:9s} {result[n, kind]:7.3f} s/step", flush=True)
+    return result
+
+
+@contextmanager
+def timed(owner, name: str, into: dict[str, float], label: str):
+    """Add the wall time of every call of ``owner.name`` to ``into[label]``."""
+    original = getattr(owner, name)
+
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            into[label] += time.perf_counter() - t0
+
+    setattr(owner, name, wrapper)
+    try:
+        yield
+    finally:
+        setattr(owner, name, original)
+
+
+def profile(data, kind: str, steps: int, size: int, seq_len: int) -> dict[str, float]:
+    """Mean seconds per step of each part of one training step of ``kind``."""
+    net, opt = build(kind)
+    gen = torch.Generator().manual_seed(2)
+    one_step(net, opt, make_batch(data, gen, 2, 8))  # warm-up
+    parts: dict[str, float] = defaultdict(float)
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        batch = make_batch(data, gen, size, seq_len)
+        parts["frames from the cache"] += time.perf_counter() - t0
+        rows = batch[0].reshape(-1)
+        t0 = time.perf_counter()
+        sc = data.scenario.index(data.episode_of[rows])
+        render_frames(data.states[rows], sc.road, sc.obstacle, sc.appearance, data.camera)
+        parts["(rendering them instead)"] += time.perf_counter() - t0
+        with timed(net.cnn, "forward", parts, "forward: CNN"), \
+                timed(net.lstm, "forward", parts, "forward: LSTM"), \
+                timed(HOCBF, "rows", parts, "forward: HOCBF terms + rows"), \
+                timed(HOCBF, "terms", parts, "forward: HOCBF terms + rows"), \
+                timed(abnet_layer, "solve_qp", parts, "forward: QP"):
+            times = one_step(net, opt, batch)
+        for key in ("forward", "backward", "optimizer"):
+            parts[key] += times[key]
+    out = {k: v / steps for k, v in parts.items()}
+    inner = sum(v for k, v in out.items() if k.startswith("forward: "))
+    out["forward: rest (heads, loss, glue)"] = out["forward"] - inner
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True, help="episode folder of generate_driving_dataset")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=16, help="windows per step")
+    parser.add_argument("--seq-len", type=int, default=32, help="frames per window")
+    parser.add_argument("--kinds", nargs="+", default=[k for k, v in DRIVING_MODELS.items()
+                                                       if v[2]])
+    parser.add_argument("--profile", action="store_true")
+    args = parser.parse_args()
+    frames = args.batch * args.seq_len
+
+    t0 = time.perf_counter()
+    data = DrivingDataset(args.data)
+    data.render(torch.arange(1))  # fills the frame cache
+    print(f"{len(data)} frames of {len(data.episode_ids)} episodes ({len(data.dropped)} failed "
+          f"dropped), cache filled in {time.perf_counter() - t0:.1f} s "
+          f"({torch.get_num_threads()} threads)")
+    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch "
+          f"{torch.__version__}; batch {args.batch} windows x {args.seq_len} frames = "
+          f"{frames} frames")
+    result = time_kinds(data, args.kinds, args.threads, args.steps, args.batch, args.seq_len)
+    head = "| model | members | " + " | ".join(
+        f"{n} thread{'s' if n > 1 else ''}: s/step | frames/s" for n in args.threads) + " |"
+    print()
+    print(head)
+    print("|" + "---|" * (2 + 2 * len(args.threads)))
+    for kind in args.kinds:
+        cells = [f"{result[n, kind]:.2f} | {frames / result[n, kind]:.0f}"
+                 for n in args.threads]
+        print(f"| {kind} | {DRIVING_MODELS[kind][1]} | " + " | ".join(cells) + " |")
+    if args.profile:
+        torch.set_num_threads(args.threads[0])
+        for kind in ("bnet", "abnet"):
+            parts = profile(data, kind, args.steps, args.batch, args.seq_len)
+            print(f"\n{kind} step breakdown ({args.threads[0]} thread(s), mean of "
+                  f"{args.steps} steps):")
+            for key, value in parts.items():
+                print(f"  {key:38s} {value:7.3f} s")
+
+
+if __name__ == "__main__":
+    main()
