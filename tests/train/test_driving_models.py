@@ -518,6 +518,14 @@ def test_new_option_errors(batch):
         model(frames, x, scenario)
     with pytest.raises(ValueError, match=r"u_expert must have shape \(2, 2, 2\) from x"):
         model(frames, x, scenario, u_expert=torch.zeros(B, 1, 2))
+    direct = build_driving_model("v-e2e", formulation="direct")
+    targets_model = build_driving_model("v-e2e")
+    out = direct(frames, x, scenario)
+    with pytest.raises(ValueError, match="out has no targets"):
+        targets_model.loss(out, torch.zeros(B, T, 2), torch.zeros(B, T, 2))
+    with pytest.raises(ValueError, match=r"targets must have the shape of u_star \(2, 2, 2\)"):
+        targets_model.loss(targets_model(frames, x, scenario), torch.zeros(B, T, 2),
+                           torch.zeros(B, 2))
     shared = build_driving_model("abnet", 2, trunk="shared")
     with pytest.raises(ValueError, match=r"frames must have shape .* or \(1, B, T, 3, H, W\)"):
         shared(frames.expand(2, *frames.shape), x, scenario, u_expert=torch.zeros(B, T, 2))

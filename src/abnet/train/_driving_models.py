@@ -10,6 +10,11 @@ per-member CNNs are one grouped convolution (``groups = members``) over the memb
 The BarrierNet models put an :class:`abnet.nn.ABNet` on the LSTM features; its HOCBF is built
 per batch from the runs' scenarios (road and obstacle) and passed to ``ABNet.forward``, since
 the constraints use the simulator's true ego and obstacle states, as in the paper.
+
+As in the authors' released driving code, the members predict by default the desired speed and
+steering angle ``(v*, delta*)`` (``formulation="targets"``), the control is derived from them
+and the measured state with a time constant ``tau`` (0.1 s), and the last CNN feature map is
+max-pooled over height and width (64 features per CNN, ``pool="max"``).
 """
 
 from __future__ import annotations
@@ -485,6 +490,13 @@ class DrivingModel(nn.Module):
     The shared lower-order branch (eq. 8 cross connection) of the ABNets reads member 0's
     features (the full image).
 
+    Under ``formulation="targets"`` each member's first two outputs are ``(v*, delta*)``; the
+    derived control ``u_ref = ((v* - v) / tau, (delta* - delta) / tau)`` (clamped to the
+    vehicle's control bounds in eval mode) is what the E2E models apply, what DFB filters
+    with its fixed-penalty QP and, in eval mode (and in training with ``reference="derived"``),
+    the QP reference of the BarrierNet models; in their training with ``reference="expert"``
+    the QP reference is the expert's control (teacher forcing, ``u_expert``).
+
     Under ``trunk="shared"`` the heads of ``bnet`` / the ABNets share one CNN pass on the
     unmasked frame; head ``k`` max-pools the feature-map columns of its attention band (the
     band's image columns divided by the CNN's total stride, at least one column; ``"full"``:
@@ -797,7 +809,10 @@ class DrivingModel(nn.Module):
         if targets is None:
             raise ValueError("targets (B, T, 2), the label (v, delta), is required by the "
                              "loss under formulation='targets'")
-        if targets.shape != u_star.shape or out.targets is None:
+        if out.targets is None:
+            raise ValueError("out has no targets: it was not computed under "
+                             "formulation='targets'")
+        if targets.shape != u_star.shape:
             raise ValueError(f"targets must have the shape of u_star {tuple(u_star.shape)}, "
                              f"got {tuple(targets.shape)}")
 
