@@ -431,12 +431,12 @@ def test_grouped_cnn_pools_the_last_feature_map():
         GroupedCNN(1, pool="mean")
 
 
-def _receptive_columns(j):
+def _receptive_columns(j, clip=True):
     """Image columns that feed feature-map column j (Appendix B.3 layers)."""
     lo = hi = j
     for _, _, k, s, p in reversed(CNN_LAYERS):
         lo, hi = lo * s - p, hi * s - p + k - 1
-    return max(lo, 0), hi
+    return (max(lo, 0), hi) if clip else (lo, hi)
 
 
 def test_shared_trunk_heads_see_only_their_band(batch):
@@ -451,7 +451,10 @@ def test_shared_trunk_heads_see_only_their_band(batch):
     tested = 0
     for k, region in enumerate(model.config.regions):
         image_cols = torch.nonzero(masks[REGIONS.index(region), 0]).squeeze(1)
-        feat_cols = sorted({min(int(c) // 8, 19) for c in image_cols})
+        # each band column selects the feature column whose receptive field it is nearest the
+        # centre of
+        centres = torch.tensor([sum(_receptive_columns(j, clip=False)) / 2 for j in range(20)])
+        feat_cols = sorted({int((centres - c).abs().argmin()) for c in image_cols})
         seen = torch.zeros(width, dtype=torch.bool)
         for j in feat_cols:
             lo, hi = _receptive_columns(j)

@@ -498,10 +498,11 @@ class DrivingModel(nn.Module):
     the QP reference is the expert's control (teacher forcing, ``u_expert``).
 
     Under ``trunk="shared"`` the heads of ``bnet`` / the ABNets share one CNN pass on the
-    unmasked frame; head ``k`` max-pools the feature-map columns of its attention band (the
-    band's image columns divided by the CNN's total stride, at least one column; ``"full"``:
-    all columns), then has its own LSTM and BarrierNet head. Such a model takes ONE camera
-    image per call (:attr:`input_copies` is 1): per-member image noise is not defined for it.
+    unmasked frame; head ``k`` max-pools the feature-map columns of its attention band (those
+    centred nearest to the band's image columns, through the CNN's total stride; at least one
+    column; ``"full"``: all columns), then has its own LSTM and BarrierNet head. Such a model
+    takes ONE camera image per call (:attr:`input_copies` is 1): per-member image noise is not
+    defined for it.
 
     Args:
         config: a :class:`DrivingModelConfig`.
@@ -570,14 +571,18 @@ class DrivingModel(nn.Module):
         self.register_buffer("u_max", torch.tensor(vehicle.u_max), persistent=False)
 
     def _band_columns(self) -> Tensor:
-        """``(M, W')`` bool: the last feature map's columns in each head's attention band."""
-        width = self.cnn.out_shape[2]
+        """``(M, W')`` bool: the last feature map's columns in each head's attention band.
+
+        Feature column ``j`` is centred on image column ``stride * j`` (centred kernels), so
+        each image column of the band selects its nearest feature column (ties: the left).
+        """
+        width, stride = self.cnn.out_shape[2], self.cnn.stride
         cols = torch.zeros(len(self.config.regions), width, dtype=torch.bool)
         for k, region in enumerate(self.config.regions):
             image_cols = torch.nonzero(self.masks[k, 0] > 0).squeeze(1)
             if image_cols.numel() == 0:
                 raise ValueError(f"region {region!r} has no image column for this camera")
-            cols[k, (image_cols // self.cnn.stride).clamp(max=width - 1)] = True
+            cols[k, ((image_cols + (stride - 1) // 2) // stride).clamp(max=width - 1)] = True
         return cols
 
     # ------------------------------------------------------------------------ properties
