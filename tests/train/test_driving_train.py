@@ -139,3 +139,44 @@ def test_history_holds_the_validation_loss_and_checkpoint_the_split(tmp_path, fo
 def test_bad_training_settings_are_named(tmp_path, setting, message):
     with pytest.raises(ValueError, match=message):
         train_driving("bnet", out=tmp_path / "x", data=tmp_path, progress=False, **setting)
+
+
+@pytest.mark.slow
+def test_ddp_two_gloo_processes_train_what_one_process_trains(tmp_path, driving_episodes):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from abnet.train._checkpoint import load_checkpoint
+    from abnet.train._driving import load_driving_model
+
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
+    if torchrun is None:
+        pytest.skip("torchrun not installed")
+    # 1 training episode of 12 frames = 3 windows of 4: one batch a step, 2 windows on rank 0
+    # and 1 on rank 1; without dropout their weighted gradients are the whole batch's
+    flags = ["--model", "bnet", "--data", str(driving_episodes), "--epochs", "2",
+             "--batch-size", "4", "--seq-len", "4", "--val-fraction", "0.5",
+             "--option", "dropout=0.0", "--no-progress"]
+    out = tmp_path / "ddp"
+    cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "abnet", "train",
+           "driving", *flags, "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["ranks_agree"] is True
+    state = load_checkpoint(out)
+    assert state["world_size"] == 2 and state["finished"] and len(state["history"]) == 2
+    ddp, _ = load_driving_model(out)
+
+    single = train_driving("bnet", out=tmp_path / "one", data=driving_episodes, epochs=2,
+                           batch_size=4, seq_len=4, val_fraction=0.5,
+                           options={"dropout": 0.0}, progress=False)
+    assert single.world_size == 1 and single.ranks_agree is None
+    for name, value in single.model.state_dict().items():
+        torch.testing.assert_close(ddp.state_dict()[name], value, rtol=1e-4, atol=1e-5)
+    for a, b in zip(state["history"], single.history, strict=True):
+        assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
+        assert a["val_loss"] == pytest.approx(b["val_loss"], rel=1e-4)

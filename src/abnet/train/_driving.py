@@ -14,6 +14,7 @@ each batch's windows are split across the ranks and rank 0 writes the checkpoint
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
@@ -240,7 +241,9 @@ def train_driving(
         raise ValueError("resume and overwrite exclude each other: continue the run in out, "
                          "or replace it")
     out = Path(out)
-    with run_lock(out):  # one writer per folder; also checks that out is a writable folder
+    rank, _ = _distributed()
+    # one writer per folder (rank 0 under torchrun); also checks that out is a writable folder
+    with run_lock(out) if rank == 0 else contextlib.nullcontext(out):
         return _fit_driving(
             model, out, heads=heads, data=data, episodes=episodes, steps=steps, epochs=epochs,
             batch_size=batch_size, seq_len=seq_len, val_fraction=float(val_fraction), lr=lr,
@@ -371,7 +374,7 @@ def _fit_driving(
             _say(f"resuming {model} in {out} after epoch {start_epoch}", show and
                  start_epoch < epochs)
     val_ids = tuple(dataset.episode_ids[i] for i in val_eps.tolist())
-    labels = dataset.targets(getattr(net.config, "labels", "next"))
+    labels = dataset.targets(net.config.labels)
     trainer: nn.Module = _StepLoss(net)
     if world > 1:
         trainer = nn.parallel.DistributedDataParallel(trainer, find_unused_parameters=True)
@@ -397,16 +400,20 @@ def _fit_driving(
         count = 0
         for step, first in enumerate(range(0, windows.shape[0], batch_size)):
             rows = windows[first:first + batch_size]
+            share = 1.0
             if world > 1:
                 if rows.shape[0] < world:  # every rank needs a window for the collective
                     continue
+                # DDP averages the ranks' gradients: weighting each rank's mean loss by its
+                # share of the windows makes that the whole batch's mean, shards unequal or not
+                share = world * -(-(rows.shape[0] - rank) // world) / rows.shape[0]
                 rows = rows[rank::world]
             loss = trainer(*batch(rows))
             if world == 1 and not bool(torch.isfinite(loss.detach())):
                 raise NonFiniteLossError("training loss", float(loss.detach()), epoch + 1,
                                          step + 1)
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            (loss * share if share != 1.0 else loss).backward()
             optimizer.step()
             if not _finite_parameters(net):  # the next forward would fail in the QP's check
                 bad = next(v.detach() for v in net.parameters() if not torch.isfinite(v).all())
