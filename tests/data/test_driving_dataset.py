@@ -131,3 +131,42 @@ def test_frame_cache_serves_rendered_frames_within_one_level(driving_episodes):
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="cache_bytes must be an int >= 0"):
             DrivingDataset(driving_episodes, cache_bytes=bad)
+
+
+def test_rendered_cache_is_kept_beside_the_episodes_and_checked_on_load(
+        tmp_path, driving_episodes, monkeypatch):
+    import abnet.data._driving as driving
+
+    root = _copy_episodes(driving_episodes, tmp_path / "data")
+    first = driving.DrivingDataset(root).render(torch.arange(24))
+    files = list((root / ".frames").glob("*.u8"))
+    assert len(files) == 1 and files[0].stat().st_size == 24 * 3 * 45 * 155
+    rendered = []
+
+    def counting(x, *args, **kwargs):
+        rendered.append(x.shape[0])
+        return render_frames(x, *args, **kwargs)
+
+    monkeypatch.setattr(driving, "render_frames", counting)
+    again = driving.DrivingDataset(root).render(torch.arange(24))
+    assert torch.equal(again, first) and rendered == [2]  # mapped; first and last checked
+    raw = bytearray(files[0].read_bytes())
+    raw[:100] = bytes(100)  # a renderer that changed since (or a damaged file)
+    files[0].write_bytes(bytes(raw))
+    rendered.clear()
+    redone = driving.DrivingDataset(root).render(torch.arange(24))
+    assert torch.equal(redone, first) and sum(rendered) == 2 + 24
+    assert files[0].read_bytes()[:100] != bytes(100)  # rewritten
+    other = driving.DrivingDataset(root, episodes=[1]).render(torch.arange(12))
+    assert torch.equal(other, first[12:]) and len(list((root / ".frames").glob("*.u8"))) == 2
+    alone = _copy_episodes(driving_episodes, tmp_path / "alone")
+    driving.DrivingDataset(alone, persist=False).render(torch.arange(3))
+    assert not (alone / ".frames").exists()
+
+    def read_only(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(driving.tempfile, "mkstemp", read_only)
+    locked = _copy_episodes(driving_episodes, tmp_path / "locked")
+    assert torch.equal(driving.DrivingDataset(locked).render(torch.arange(24)), first)
+    assert not list(locked.glob(".frames/*"))

@@ -17,6 +17,8 @@ dataset has 0.4M image-control pairs from VISTA; ``full=True`` asks for the same
 
 from __future__ import annotations
 
+import hashlib
+import math
 import os
 import tempfile
 from collections.abc import Sequence
@@ -230,7 +232,11 @@ class DrivingDataset(torch.utils.data.Dataset):
     ``0.5 / 255`` of it, as a camera's 8-bit image): rendered once, on the first
     :meth:`render`, in batches, and kept as ``uint8`` for the first frames that fit in
     ``cache_bytes``; any others are rendered (and rounded alike) when read, so the cache
-    changes speed and memory, never a value.
+    changes speed and memory, never a value. With ``persist`` the cache is also written to
+    ``root/.frames/`` (named by a digest of the camera and the episodes' states and scenarios)
+    and later datasets of the same episodes map that file instead of rendering again; it is
+    re-rendered when its first or last frame no longer matches the renderer. A read-only
+    ``root`` keeps the cache in memory only.
 
     Args:
         root: folder written by :func:`generate_driving_dataset`.
@@ -240,6 +246,7 @@ class DrivingDataset(torch.utils.data.Dataset):
             :attr:`dropped`).
         cache_bytes: memory bound of the ``uint8`` frame cache [bytes]; 0 renders every read.
             It changes no frame's value.
+        persist: keep the rendered cache in ``root/.frames/`` for later loads.
 
     Attributes:
         states: (F, 5) states of all F frames.
@@ -264,6 +271,7 @@ class DrivingDataset(torch.utils.data.Dataset):
         episodes: Sequence[int] | None = None,
         drop_failed: bool = True,
         cache_bytes: int = DEFAULT_CACHE_BYTES,
+        persist: bool = True,
     ) -> None:
         if isinstance(cache_bytes, bool) or not isinstance(cache_bytes, int) or cache_bytes < 0:
             raise ValueError(f"cache_bytes must be an int >= 0, got {cache_bytes!r}")
@@ -304,6 +312,7 @@ class DrivingDataset(torch.utils.data.Dataset):
         frame_bytes = 3 * self.camera.height * self.camera.width
         self._cache_frames = min(len(self), cache_bytes // frame_bytes)
         self._cache: torch.Tensor | None = None
+        self._cache_path = root / ".frames" / f"{self._frames_digest()}.u8" if persist else None
 
     def __len__(self) -> int:
         return self.states.shape[0]
@@ -338,11 +347,55 @@ class DrivingDataset(torch.utils.data.Dataset):
                                self.camera)
         return frames.mul_(255).round_().clamp_(0, 255).to(torch.uint8)
 
+    def _frames_digest(self) -> str:
+        """SHA-256 of what the cached frames depend on: camera, count, states, scenarios."""
+        digest = hashlib.sha256(f"{_FORMAT} frames {self.camera!r} {self._cache_frames}".encode())
+        digest.update(self.states[:self._cache_frames].contiguous().numpy().tobytes())
+        for r in self._records:
+            for key in sorted(r["scenario"]):
+                digest.update(key.encode())
+                digest.update(r["scenario"][key].contiguous().numpy().tobytes())
+        return digest.hexdigest()[:32]
+
+    def _load_cache(self) -> torch.Tensor | None:
+        """The persisted cache, if it is there, complete and matches the renderer."""
+        path, n = self._cache_path, self._cache_frames
+        if path is None or not path.is_file():
+            return None
+        size = n * math.prod(self.frame_shape)
+        if path.stat().st_size != size:
+            return None
+        cache = torch.from_file(str(path), shared=False, size=size, dtype=torch.uint8)
+        cache = cache.view(n, *self.frame_shape)
+        probe = torch.tensor([0, n - 1])
+        return cache if torch.equal(cache[probe], self._render_levels(probe)) else None
+
+    def _save_cache(self, cache: torch.Tensor) -> None:
+        path = self._cache_path
+        if path is None:
+            return
+        try:
+            path.parent.mkdir(exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        except OSError:  # a read-only dataset: the cache stays in memory
+            return
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(cache.numpy().tobytes())
+            os.replace(tmp, path)
+        except OSError:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+
     def _fill_cache(self, batch: int = 256) -> torch.Tensor:
+        cache = self._load_cache()
+        if cache is not None:
+            return cache
         cache = torch.empty(self._cache_frames, *self.frame_shape, dtype=torch.uint8)
         for first in range(0, self._cache_frames, batch):
             idx = torch.arange(first, min(first + batch, self._cache_frames))
             cache[idx] = self._render_levels(idx)
+        self._save_cache(cache)
         return cache
 
     def render(self, indices: torch.Tensor) -> torch.Tensor:
