@@ -247,6 +247,118 @@ def _primal_ok(
     return (slack <= scale).all(0), (slack > scale.neg_()).sum(0)  # (zero rows never bind)
 
 
+@functools.cache
+def _small_tables(m: int, k: int, device: torch.device) -> dict[str, torch.Tensor]:
+    """Index tables of :func:`_select_small` for ``m`` rows and sets of at most ``k <= 2``.
+
+    Rows are laid out as ``0 ... m-1`` (constraints), ``m`` (a zero padding row with ``b = 0``)
+    and ``m + 1`` (the linear cost ``F``). Every candidate is a pair ``(j, l)`` of rows, padded
+    with row ``m``, in :func:`candidate_table` order (empty set, singles, pairs).
+    """
+    sets = [(m, m)] + [(j, m) for j in range(m)]
+    if k >= 2:
+        sets += list(itertools.combinations(range(m), 2))
+    pairs = torch.tensor(sets, dtype=torch.long).reshape(len(sets), 2)
+    rows = torch.arange(m + 1)
+    return {
+        "pairs": pairs.to(device),  # (C, 2)
+        "both": pairs.mT.flatten().to(device),  # (2C,): first rows, then second rows
+        "off": (pairs[:, 0] * (m + 2) + pairs[:, 1]).to(device),  # flat index of K[j, l]
+        "size": (pairs < m).sum(-1).to(device),  # (C,) rows in the set
+        "diag": (rows * (m + 3)).to(device),  # flat index of K[j, j], j <= m
+        "real": (rows < m)[:, None].to(device),  # (m + 1, 1)
+        "pad": (rows == m)[:, None].to(device, torch.float64),  # (m + 1, 1)
+    }
+
+
+# Stand-ins for infinity in _forward_small's arithmetic masks: _BIG² / (HADAMARD_TOL / 2)
+# stays finite (no NaN from inf - inf or 0 * inf), and _HUGE exceeds any such score.
+_BIG = 1e140
+_HUGE = 1e300
+
+
+def _solve_pair(diag_swap: torch.Tensor, off: torch.Tensor, det: torch.Tensor,
+                r: torch.Tensor) -> torch.Tensor:
+    """``M⁻¹ r`` for symmetric ``M = [[a, c], [c, d]]`` given ``(d, a)``, ``c``, ``det``; ``(2, N)``."""
+    return torch.addcmul(diag_swap * r, off, r.flip(0), value=-1).div_(det)
+
+
+def _forward_small(
+    H_t: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor, k: int
+) -> tuple[torch.Tensor, ...]:
+    """The dual selection and closed-form solve for sets of at most ``k <= 2`` rows (batch last).
+
+    The same selection as :func:`select_active_set` without ``check_primal`` (same scores, same
+    candidate order) and the same solve, refinement and verification as :class:`ExplicitQP`,
+    written over one Gram matrix ``K = Z H⁻¹ Zᵀ`` of the rows ``Z = (A; 0; F)`` so that a call
+    is a few dozen tensor operations whatever ``m``: ``K_jj = |a_j|²``, ``K_jl`` (metric
+    ``H⁻¹``) and ``-K_{j,F} = a_j·u0`` are entries of it, and every candidate is a pair of rows
+    padded with the zero row (``r = 0``, ``c = 0``: the pair formulas give the singles' and
+    the empty set's scores exactly).
+
+    Returns:
+        ``(u (q, N), found (N,), saved)`` with ``saved`` the tensors of the backward pass.
+    """
+    n, m, q = A.shape
+    tab = _small_tables(m, k, A.device)
+    tiny = torch.finfo(A.dtype).tiny
+    Z = torch.cat((A.permute(1, 2, 0), A.new_zeros(1, q, n), F.mT[None]), 0)  # (m + 2, q, N)
+    b_t = torch.cat((b.mT, b.new_zeros(1, n)), 0)  # (m + 1, N), b = 0 on the padding row
+    G = Z if H_t is None else dot(Z[:, :, None], H_t, 1)  # rows H⁻¹z_j
+    K = dot(G[:, None], Z, 2).view((m + 2) ** 2, n)
+    u0 = G[m + 1].neg()
+    d = K.index_select(0, tab["diag"])  # (m + 1, N), 0 on the padding row
+    rho = K[m + 1 : (m + 1) * (m + 2) : m + 2].add(b_t).neg_()  # a_j·u0 - b_j, (m + 1, N)
+    # selection in the metric of H (see select_active_set): unit rows, r = Ãv0 - b̃
+    # (masked_fill and where are slow per element on CPU: masks are arithmetic here)
+    nonzero = (d - tiny).clamp_(min=0).sign_()  # 1.0 where d > tiny (0 on zero rows)
+    s = d.clamp(min=tiny).rsqrt_().mul_(nonzero)
+    r = rho * s
+    neg_tol = r.abs().amax(0).mul_(-KKT_TOL[r.dtype])
+    # A zero row is never in the chosen set: r_j = -_BIG makes every set with it dual
+    # infeasible (with s_j = 0 its c is 0, so the other row's formula is unaffected).
+    r.addcmul_(nonzero.sub(1), tab["real"], value=_BIG)
+    r_j, r_l = r.index_select(0, tab["both"]).chunk(2)
+    s_j, s_l = s.index_select(0, tab["both"]).chunk(2)
+    c = K.index_select(0, tab["off"]).mul_(s_j).mul_(s_l)  # (C, N), 0 with the padding row
+    det = 1 - c * c
+    n_j = torch.addcmul(r_j, c, r_l, value=-1)
+    n_l = torch.addcmul(r_l, c, r_j, value=-1)
+    good = (n_j >= neg_tol) & (n_l >= neg_tol) & (det >= HADAMARD_TOL[r.dtype])
+    # Scores of rejected sets are finite (|r| <= _BIG, det clamped) and pushed below every
+    # accepted one (>= 0 up to round-off; the empty set always scores 0).
+    score = torch.addcmul(n_j * r_j, n_l, r_l).div_(det.clamp_(min=0.5 * HADAMARD_TOL[r.dtype]))
+    score = score.addcmul_(good.to(r.dtype).sub_(1), score.new_ones(()), value=_HUGE)
+    choice = score.max(0).indices  # (max(0) is much faster than argmax(0) on CPU)
+
+    idx = tab["pairs"].index_select(0, choice).mT  # (2, N), padding row m
+    rows = idx[:, None].expand(2, q, n)
+    A_s, G_s = Z.gather(0, rows), G.gather(0, rows)  # padding rows 0
+    # M_S = A_S H⁻¹ A_Sᵀ with a unit diagonal on padding rows (λ_pad = 0)
+    diag_swap = d.add(tab["pad"]).gather(0, idx.flip(0))
+    off = K.gather(0, tab["off"].index_select(0, choice)[None])  # (1, N)
+    det_s = torch.addcmul(diag_swap.prod(0), off[0], off[0], value=-1)
+    b_s = b_t.gather(0, idx)
+    lam = _solve_pair(diag_swap, off, det_s, rho.gather(0, idx))
+    u = u0 - dot(G_s, lam[:, None], 0)  # (q, N)
+    # One step of iterative refinement (see ExplicitQP.forward).
+    step = _solve_pair(diag_swap, off, det_s, dot(A_s, u, 1).sub_(b_s))
+    u = u.sub_(dot(G_s, step[:, None], 0))
+    lam = lam.add_(step)
+    # primal feasibility row by row (as _primal_ok)
+    A_t, b_r = Z[:m], b_t[:m]
+    slack = dot(A_t, u, 1).sub_(b_r)
+    uu = torch.stack((u, u0), 1)  # (q, 2, N)
+    size = dot(uu, uu, 0).sqrt_().sum(0)  # |u| + |u0|
+    scale = torch.addcmul(b_r.abs(), dot(A_t, A_t, 1).sqrt_(), size)
+    scale = scale.mul_(PRIMAL_TOL[u.dtype])
+    found = (slack - scale).amax(0) <= 0
+    if m > 1:  # a binding row outside the set: a near-tie (see ExplicitQP.forward)
+        binding = (slack > scale.neg_()).sum(0)
+        found = found & (binding <= tab["size"].index_select(0, choice))
+    return u, found, (A_s, G_s, diag_swap, off, det_s, lam, u, idx)
+
+
 class ExplicitQP(torch.autograd.Function):
     """Selection and closed-form solve of the QPs, as one autograd node.
 
@@ -274,11 +386,19 @@ class ExplicitQP(torch.autograd.Function):
         check_primal: bool,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         n, m, q = A.shape
+        H_t = None if H_inv is None else H_inv.permute(1, 2, 0).contiguous()
+        # Sets of at most two rows without check_primal (CBF layers): the same selection and
+        # solve in far fewer tensor operations.
+        ctx.small, ctx.m = not check_primal and m >= 2 and min(q, m) <= 2, m
+        if ctx.small:
+            u, found, saved = _forward_small(H_t, F, A, b, min(q, m))
+            ctx.save_for_backward(H_t, *saved)
+            ctx.mark_non_differentiable(found)
+            return u.mT.contiguous(), found
         A_t, F_t, b_t = A.permute(1, 2, 0).contiguous(), F.mT.contiguous(), b.mT.contiguous()
         if H_inv is None:
-            H_t, AH, u0 = None, A_t, -F_t
+            AH, u0 = A_t, -F_t
         else:
-            H_t = H_inv.permute(1, 2, 0).contiguous()
             AH = dot(A_t[:, :, None], H_t, 1)  # rows H⁻¹a_j (H symmetric), (m, q, N)
             u0 = dot(H_t, F_t, 1).neg_()
         if m == 1:
@@ -334,6 +454,8 @@ class ExplicitQP(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad_u: torch.Tensor, _: Any) -> tuple[Any, ...]:  # noqa: D102
+        if ctx.small:
+            return _backward_small(ctx, grad_u)
         H_t, A_s, G_s, M_s, lam, u, idx = ctx.saved_tensors
         k, q, n = A_s.shape
         g = grad_u.mT  # (q, N)
@@ -352,3 +474,26 @@ class ExplicitQP(torch.autograd.Function):
         if ctx.needs_input_grad[3]:
             grads[3] = w.new_zeros(ctx.m, n).scatter_add_(0, idx, w).mT
         return tuple(grads)
+
+
+def _backward_small(ctx: Any, grad_u: torch.Tensor) -> tuple[Any, ...]:
+    """:meth:`ExplicitQP.backward` of :func:`_forward_small` (sets padded with row ``m``)."""
+    H_t, A_s, G_s, diag_swap, off, det_s, lam, u, idx = ctx.saved_tensors
+    q, n = u.shape
+    g = grad_u.mT  # (q, N)
+    w = _solve_pair(diag_swap, off, det_s, dot(G_s, g, 1))  # (2, N); 0 on padding rows
+    Hg = g if H_t is None else dot(H_t, g, 1)
+    a = Hg - dot(G_s, w[:, None], 0)  # (q, N)
+    grads: list[torch.Tensor | None] = [None] * 6
+    if ctx.needs_input_grad[0]:
+        grads[0] = (a[:, None] * u).add_(u[:, None] * a).mul_(-0.5).permute(2, 0, 1)
+    if ctx.needs_input_grad[1]:
+        grads[1] = -a.mT
+    m = ctx.m
+    if ctx.needs_input_grad[2]:
+        g_As = torch.addcmul(lam[:, None] * a, w[:, None], u).neg_()  # (2, q, N)
+        g_A = g_As.new_zeros(m + 1, q, n).scatter_add_(0, idx[:, None].expand(2, q, n), g_As)
+        grads[2] = g_A[:m].permute(2, 0, 1)
+    if ctx.needs_input_grad[3]:
+        grads[3] = w.new_zeros(m + 1, n).scatter_add_(0, idx, w)[:m].mT
+    return tuple(grads)
