@@ -124,6 +124,11 @@ def test_history_holds_the_validation_loss_and_checkpoint_the_split(tmp_path, fo
     model, _ = load_driving_model(tmp_path / "a")
     for name, value in model.state_dict().items():
         assert torch.equal(value, res.model.state_dict()[name])
+    for saved in state["state_dict"].values():
+        assert saved.is_contiguous()  # checkpoints in the default layout
+    for net in (model, res.model):  # trained and loaded in the convolutions' fast layout
+        assert net.cnn.convs[0].weight.is_contiguous(memory_format=torch.channels_last)
+        assert not net.cnn.convs[0].weight.is_contiguous()
     none = train_driving("bnet", out=tmp_path / "b", data=four_episodes, val_fraction=0.0, **kw)
     assert none.history[0]["val_loss"] is None and none.val_episodes == ()
     with pytest.raises(ValueError, match=r"val_fraction is 0.34 in the checkpoint, 0.0 in"):
@@ -150,15 +155,21 @@ def test_ddp_two_gloo_processes_train_what_one_process_trains(tmp_path, driving_
 
     from abnet.train._checkpoint import load_checkpoint
     from abnet.train._driving import load_driving_model
+    from abnet.train._driving_models import DrivingModelConfig
 
     torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
     if torchrun is None:
         pytest.skip("torchrun not installed")
     # 1 training episode of 12 frames = 3 windows of 4: one batch a step, 2 windows on rank 0
-    # and 1 on rank 1; without dropout their weighted gradients are the whole batch's
+    # and 1 on rank 1; without dropout and batch statistics (per rank under DDP on CPU, where
+    # SyncBatchNorm is unsupported) their weighted gradients are the whole batch's
+    options = {"dropout": 0.0}
+    if "batch_norm" in DrivingModelConfig.__dataclass_fields__:
+        options["batch_norm"] = False
     flags = ["--model", "bnet", "--data", str(driving_episodes), "--epochs", "2",
-             "--batch-size", "4", "--seq-len", "4", "--val-fraction", "0.5",
-             "--option", "dropout=0.0", "--no-progress"]
+             "--batch-size", "4", "--seq-len", "4", "--val-fraction", "0.5", "--no-progress"]
+    for key, value in options.items():
+        flags += ["--option", f"{key}={json.dumps(value)}"]
     out = tmp_path / "ddp"
     cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "abnet", "train",
            "driving", *flags, "--out", str(out)]
@@ -173,7 +184,7 @@ def test_ddp_two_gloo_processes_train_what_one_process_trains(tmp_path, driving_
 
     single = train_driving("bnet", out=tmp_path / "one", data=driving_episodes, epochs=2,
                            batch_size=4, seq_len=4, val_fraction=0.5,
-                           options={"dropout": 0.0}, progress=False)
+                           options=options, progress=False)
     assert single.world_size == 1 and single.ranks_agree is None
     for name, value in single.model.state_dict().items():
         torch.testing.assert_close(ddp.state_dict()[name], value, rtol=1e-4, atol=1e-5)

@@ -86,7 +86,8 @@ def load_driving_model(path: str | os.PathLike[str]) -> tuple[DrivingModel, dict
     """Rebuild a driving model from its checkpoint (file or folder).
 
     Returns:
-        The model in eval mode and the checkpoint payload (without the optimizer state).
+        The model in eval mode, convolution weights in channels-last order, and the
+        checkpoint payload (without the optimizer state).
     """
     payload = load_checkpoint(path)
     if payload.get("format") != _FORMAT:
@@ -94,6 +95,7 @@ def load_driving_model(path: str | os.PathLike[str]) -> tuple[DrivingModel, dict
                          f"{payload.get('format')!r})")
     model = DrivingModel(DrivingModelConfig.from_dict(payload["config"]))
     model.load_state_dict(payload["state_dict"])
+    model.to(memory_format=torch.channels_last)  # the CPU convolutions' fast layout
     model.eval()
     payload = {k: v for k, v in payload.items() if k not in ("optimizer", "state_dict")}
     return model, payload
