@@ -250,9 +250,10 @@ def test_targets_derived_control_e2e(batch):
     torch.testing.assert_close(out.u_ref, derived, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(out.u, derived.mean(0), rtol=1e-6, atol=1e-6)
     # eval mode: the applied control is the derived one clamped to the control bounds
-    model.eval()
+    model.eval()  # batch norm now uses its running statistics: recompute the targets
     with torch.no_grad():
         out = model(frames, x, scenario)
+        derived = (_fc_targets(model, frames) - x[..., 3:5]) / 0.2
     assert ((derived < U_LO) | (derived > U_HI)).any()  # the clamp acts on this batch
     clamped = torch.minimum(torch.maximum(derived, U_LO), U_HI)
     torch.testing.assert_close(out.u_ref, clamped.detach(), rtol=1e-6, atol=1e-6)
@@ -367,7 +368,7 @@ def test_direct_formulation_matches_seeded_reference(kind, batch):
     frames, x, scenario = batch
     frames, x = frames.double(), x.double()
     u_star = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
-    direct = {"formulation": "direct", "pool": "flatten"}
+    direct = {"formulation": "direct", "pool": "flatten", "batch_norm": False}
     members = {"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3, "abnet": 3, "abnet-att": 3}
     torch.manual_seed(11)
     if kind == "abnet-sc":
@@ -532,3 +533,40 @@ def test_new_option_errors(batch):
     shared = build_driving_model("abnet", 2, trunk="shared")
     with pytest.raises(ValueError, match=r"frames must have shape .* or \(1, B, T, 3, H, W\)"):
         shared(frames.expand(2, *frames.shape), x, scenario, u_expert=torch.zeros(B, T, 2))
+
+
+def test_batch_norm_is_per_head_and_survives_merge_and_select(batch):
+    frames, x, scenario = batch
+    torch.manual_seed(17)
+    cnn = GroupedCNN(2, dropout=0.0, batch_norm=True, pool="max")
+    images = torch.rand(2, 6, 3, 45, 155)
+    cnn.train()
+    got = cnn(images)  # batch statistics, per head
+    for k in range(2):
+        single = GroupedCNN(1, dropout=0.0, batch_norm=True, pool="max").train()
+        with torch.no_grad():
+            for (c1, n1), (c2, n2) in zip(zip(single.convs, single.norms, strict=True),
+                                          zip(cnn.convs, cnn.norms, strict=True), strict=True):
+                o = c1.weight.shape[0]
+                c1.weight.copy_(c2.weight[k * o:(k + 1) * o])
+                c1.bias.copy_(c2.bias[k * o:(k + 1) * o])
+                n1.weight.copy_(n2.weight[k * o:(k + 1) * o])
+                n1.bias.copy_(n2.bias[k * o:(k + 1) * o])
+        torch.testing.assert_close(single(images[k:k + 1])[0], got[k], atol=1e-5, rtol=1e-5)
+    # running statistics move away from (0, 1) in training and are carried by merge/select
+    a, b = build_driving_model("abnet", 2), build_driving_model("abnet-att", 2)
+    for m in (a, b):
+        m.train()
+        with torch.no_grad():
+            m(frames, x, scenario, u_expert=torch.zeros(B, T, 2))
+        m.eval()
+    assert not torch.allclose(a.cnn.norms[0].running_mean, torch.zeros(1))
+    merged = merge_driving(a, b).eval()
+    sub = select_heads(merged, [0, 2])
+    with torch.no_grad():
+        out_m, out_a, out_b, out_s = (m(frames, x, scenario) for m in (merged, a, b, sub))
+    torch.testing.assert_close(out_m.targets[:2], out_a.targets, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out_m.targets[2:], out_b.targets, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out_s.targets, out_m.targets[[0, 2]], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="merge_driving needs the same batch_norm"):
+        merge_driving(a, build_driving_model("abnet", 2, batch_norm=False))

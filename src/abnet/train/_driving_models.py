@@ -81,7 +81,7 @@ LABELS = ("next", "current")
 POOLS = ("max", "width", "flatten")
 TRUNKS = ("per_head", "shared")
 # what a configuration dictionary without these keys was built with (older checkpoints)
-_LEGACY = {"formulation": "direct", "pool": "flatten", "trunk": "per_head"}
+_LEGACY = {"formulation": "direct", "pool": "flatten", "trunk": "per_head", "batch_norm": False}
 
 
 def attention_masks(
@@ -159,6 +159,10 @@ class GroupedCNN(nn.Module):
         dropout: dropout after every ReLU.
         image_shape: ``(H, W)`` of the input frames.
         pool: ``"max"``, ``"width"`` or ``"flatten"``.
+        batch_norm: a ``BatchNorm2d`` between every convolution and its ReLU (per head:
+            the normalised channels of a grouped convolution are its heads' channels), as
+            in the authors' driving CNN. Without it, dropout 0.3 after every layer keeps the
+            CNN from learning anything (``benchmarks/driving_probe.py``).
     """
 
     def __init__(
@@ -169,6 +173,7 @@ class GroupedCNN(nn.Module):
         dropout: float = DROPOUT,
         image_shape: tuple[int, int] = (45, 155),
         pool: str = "flatten",
+        batch_norm: bool = False,
     ) -> None:
         super().__init__()
         if isinstance(heads, bool) or not isinstance(heads, int) or heads < 1:
@@ -181,6 +186,10 @@ class GroupedCNN(nn.Module):
         self.convs = nn.ModuleList(
             nn.Conv2d(heads * i, heads * o, k, s, p, groups=heads)
             for i, o, k, s, p in self.layers
+        )
+        self.norms = nn.ModuleList(
+            nn.BatchNorm2d(heads * o) if batch_norm else nn.Identity()
+            for _, o, _, _, _ in self.layers
         )
         self.act = nn.ReLU()
         self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
@@ -217,8 +226,8 @@ class GroupedCNN(nn.Module):
         h, b = images.shape[:2]
         x = images.transpose(0, 1).reshape(b, h * images.shape[2], *images.shape[3:])
         x = x.contiguous(memory_format=torch.channels_last)
-        for conv in self.convs:
-            x = self.drop(self.act(conv(x)))
+        for conv, norm in zip(self.convs, self.norms, strict=True):
+            x = self.drop(self.act(norm(conv(x))))
         return x
 
     def forward(self, images: Tensor) -> Tensor:
@@ -386,6 +395,7 @@ class DrivingModelConfig:
             pools the feature-map columns of its attention band).
         trunk_of: under ``trunk="shared"``, the CNN of each head (default: all ``0``;
             :func:`merge_driving` of two shared-trunk models keeps both CNNs).
+        batch_norm: batch normalisation after every convolution (see :class:`GroupedCNN`).
     """
 
     kind: str
@@ -405,6 +415,7 @@ class DrivingModelConfig:
     pool: str = "max"
     trunk: str = "per_head"
     trunk_of: tuple[int, ...] = ()
+    batch_norm: bool = True
 
     def __post_init__(self) -> None:
         for name, choices in (("formulation", FORMULATIONS), ("reference", REFERENCES),
@@ -549,7 +560,7 @@ class DrivingModel(nn.Module):
             "masks", attention_masks(camera, regions=config.regions), persistent=False
         )
         self.cnn = GroupedCNN(cnns, dropout=config.dropout, image_shape=config.image_shape,
-                              pool=config.pool)
+                              pool=config.pool, batch_norm=config.batch_norm)
         if shared:
             self.register_buffer("columns", self._band_columns(), persistent=False)
         self.lstm = StackedLSTM(config.members if shared else cnns, self.cnn.out_features,
@@ -843,13 +854,26 @@ class DrivingModel(nn.Module):
         return term(out.u, goals.mean(0))  # one member, or e2e-mcd's averaged samples
 
 
+def _cnn_tensors(conv: nn.Module, norm: nn.Module) -> list[Tensor]:
+    """The per-output-channel tensors of one CNN layer.
+
+    Conv weight and bias, then (with batch norm) the norm's weight, bias, running mean and
+    running variance.
+    """
+    out = [conv.weight, conv.bias]
+    if isinstance(norm, nn.BatchNorm2d):
+        out += [norm.weight, norm.bias, norm.running_mean, norm.running_var]
+    return out
+
+
 def _copy_parts(model: DrivingModel, cnn: list[Tensor], lstm: list[Tensor]) -> None:
     with torch.no_grad():
-        for conv, (w, b) in zip(model.cnn.convs, zip(cnn[0::2], cnn[1::2], strict=True),
-                                strict=True):
-            conv.weight.copy_(w)
-            assert conv.bias is not None
-            conv.bias.copy_(b)
+        values = iter(cnn)
+        for conv, norm in zip(model.cnn.convs, model.cnn.norms, strict=True):
+            for target in _cnn_tensors(conv, norm):
+                target.copy_(next(values))
+        if next(values, None) is not None:
+            raise ValueError("more CNN tensors than the model's layers hold")
         for p, v in zip((model.lstm.weight_ih, model.lstm.weight_hh, model.lstm.bias), lstm,
                         strict=True):
             p.copy_(v)
@@ -857,17 +881,17 @@ def _copy_parts(model: DrivingModel, cnn: list[Tensor], lstm: list[Tensor]) -> N
 
 def _member_params(model: DrivingModel, index: Tensor,
                    cnn_index: Tensor | None = None) -> tuple[list[Tensor], list[Tensor]]:
-    """Copies of the conv weights/biases of CNNs ``cnn_index`` and LSTMs of members ``index``.
+    """Copies of the CNN tensors of CNNs ``cnn_index`` and the LSTMs of members ``index``.
 
-    ``cnn_index`` defaults to ``index`` (one CNN per member).
+    CNN tensors as :func:`_cnn_tensors` lists them; ``cnn_index`` defaults to ``index``
+    (one CNN per member).
     """
     cnn = []
     lstm_index, index = index, index if cnn_index is None else cnn_index
-    for conv in model.cnn.convs:
+    for conv, norm in zip(model.cnn.convs, model.cnn.norms, strict=True):
         out_per = conv.weight.shape[0] // model.cnn.heads
         rows = (index[:, None] * out_per + torch.arange(out_per)).reshape(-1)
-        assert conv.bias is not None
-        cnn += [conv.weight.detach()[rows].clone(), conv.bias.detach()[rows].clone()]
+        cnn += [t.detach()[rows].clone() for t in _cnn_tensors(conv, norm)]
     lstm = [p.detach()[lstm_index].clone() for p in
             (model.lstm.weight_ih, model.lstm.weight_hh, model.lstm.bias)]
     return cnn, lstm
@@ -894,7 +918,7 @@ def merge_driving(a: DrivingModel, b: DrivingModel) -> DrivingModel:
         if not isinstance(m, DrivingModel) or m.barrier is None or m.kind == "bnet-up":
             raise TypeError(f"{name} must be a driving ABNet (abnet, abnet-att, abnet-sc, bnet), "
                             f"got {getattr(m, 'kind', type(m).__name__)!r}")
-    for name in ("lane_margin", "formulation", "tau", "pool", "trunk"):
+    for name in ("lane_margin", "formulation", "tau", "pool", "trunk", "batch_norm"):
         va, vb = getattr(a.config, name), getattr(b.config, name)
         if va != vb:
             raise ValueError(f"merge_driving needs the same {name}, got {va!r} and {vb!r}")
