@@ -1,3 +1,5 @@
+import os
+
 import pytest
 import torch
 
@@ -141,6 +143,9 @@ def test_rendered_cache_is_kept_beside_the_episodes_and_checked_on_load(
     first = driving.DrivingDataset(root).render(torch.arange(24))
     files = list((root / ".frames").glob("*.u8"))
     assert len(files) == 1 and files[0].stat().st_size == 24 * 3 * 45 * 155
+    mask = os.umask(0)
+    os.umask(mask)
+    assert files[0].stat().st_mode & 0o777 == 0o666 & ~mask  # readable like the episodes
     rendered = []
 
     def counting(x, *args, **kwargs):

@@ -380,6 +380,9 @@ class DrivingDataset(torch.utils.data.Dataset):
         except OSError:  # a read-only dataset: the cache stays in memory
             return
         try:
+            mask = os.umask(0o022)  # mkstemp makes 0o600 files: give the usual mode
+            os.umask(mask)
+            os.fchmod(fd, 0o666 & ~mask)
             with os.fdopen(fd, "wb") as fh:
                 fh.write(cache.numpy().tobytes())
             os.replace(tmp, path)
