@@ -7,8 +7,10 @@ Usage::
 
 QPs have q = 2 controls and m CBF-like rows with a nonempty feasible set that is often active
 (the same construction as tests/qp/qp_problems.py). Everything runs on CPU in float64 (qpth's
-default). Times are medians over repeats, in milliseconds; "fwd+bwd" backpropagates a random
-linear loss of u to F, A and b. Errors are max |u - u_quadprog| over the batch.
+default). Every repeat calls each solver once, in turn (interleaved); times are medians over
+repeats, in milliseconds, and ratios come with their spread over repeats; "fwd+bwd"
+backpropagates a random linear loss of u to F, A and b. Errors are max |u - u_quadprog| over
+the batch.
 cvxpylayers is not benchmarked: it cannot be installed alongside qpth in this environment.
 """
 
@@ -29,6 +31,7 @@ import torch
 from abnet.qp import solve_qp
 
 f64 = torch.float64
+PAUSE = 0.05  # seconds between repeats (see interleaved)
 
 
 def cbf_batch(n: int, m: int, seed: int, q: int = 2):
@@ -77,14 +80,24 @@ def solvers():
     return out
 
 
-def timed(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Seconds of each call, ``{name: [repeats]}``: every repeat calls every solver once, in turn.
+
+    Interleaving exposes all solvers to the same host load, so the per-repeat ratios are
+    comparable; one warm-up call each first. Each repeat ends with an untimed pause of
+    ``PAUSE`` seconds: proxsuite's calls leave threads spinning for a while after they return,
+    which slowed whichever call came next by up to 5x on a 2-core machine.
+    """
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+        time.sleep(PAUSE)
+    return times
 
 
 def forward(solve, H, F, A, b):
@@ -107,33 +120,66 @@ def run(ms, batches, repeats):
             H, F, A, b = cbf_batch(n, m, seed=1000 * m + n)
             c = torch.randn(n, 2, generator=torch.Generator().manual_seed(0), dtype=f64)
             ref = reference(H, F, A, b)
-            times = {"fwd": {}, "fwd+bwd": {}}
             errs, far = {}, {}
             for name, solve in methods.items():
                 with torch.no_grad():
                     u = solve(H, F, A, b)
                 dev = np.abs(u.numpy() - ref).max(-1)
                 errs[name], far[name] = float(dev.max()), int((dev > 1e-3).sum())
-                times["fwd"][name] = timed(partial(forward, solve, H, F, A, b), repeats)
-                fb = partial(forward_backward, solve, H, F, A, b, c)
-                times["fwd+bwd"][name] = timed(fb, repeats)
-            for mode, t in times.items():
-                time_rows.append((m, n, mode, t))
+            for mode, call in (("fwd", forward), ("fwd+bwd", forward_backward)):
+                args = (H, F, A, b) if mode == "fwd" else (H, F, A, b, c)
+                raw = interleaved({k: partial(call, s, *args) for k, s in methods.items()}, repeats)
+                med = {k: 1e3 * statistics.median(v) for k, v in raw.items()}
+                spread = {
+                    k: (min(r), max(r))
+                    for k, v in raw.items()
+                    for r in [[t / e for t, e in zip(v, raw["explicit"], strict=True)]]
+                }
+                time_rows.append((m, n, mode, med, spread))
             err_rows.append((m, n, errs, far))
+            med, spread = time_rows[-1][3], time_rows[-1][4]
             print(
-                f"m={m} batch={n}: "
-                + ", ".join(f"{k} {v:.2f} ms" for k, v in times["fwd+bwd"].items())
+                f"m={m} batch={n} fwd+bwd: "
+                + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items())
+                + "".join(
+                    f"; {k}/explicit {med[k] / med['explicit']:.1f}x "
+                    f"(per repeat {spread[k][0]:.1f}x-{spread[k][1]:.1f}x)"
+                    for k in med if k not in ("explicit", "general")
+                )
             )
     return names, time_rows, err_rows
+
+
+def compiled_cost(m: int = 2, n: int = 1024, repeats: int = 11) -> str:
+    """What ``torch.compile(fullgraph=True)`` of ``solve_qp`` fwd+bwd costs and buys (one cell)."""
+    H, F, A, b = cbf_batch(n, m, seed=1000 * m + n)
+    c = torch.randn(n, 2, generator=torch.Generator().manual_seed(0), dtype=f64)
+    eager = partial(solve_qp, method="explicit")
+    compiled = torch.compile(eager, fullgraph=True, backend="aot_eager")
+    start = time.perf_counter()
+    forward_backward(compiled, H, F, A, b, c)  # trace (forward and backward graphs)
+    first = time.perf_counter() - start
+    fns = {k: partial(forward_backward, s, H, F, A, b, c) for k, s in
+           (("eager", eager), ("compiled", compiled))}
+    raw = interleaved(fns, repeats)
+    med = {k: 1e3 * statistics.median(v) for k, v in raw.items()}
+    return (
+        f"torch.compile(solve_qp, fullgraph=True, backend='aot_eager'), explicit, m = {m}, "
+        f"batch {n}, fwd+bwd: first call (tracing) {first:.0f} s; then {med['compiled']:.2f} ms "
+        f"vs eager {med['eager']:.2f} ms (interleaved, median of {repeats}; the traced graph "
+        f"solves every fallback for the whole batch, see abnet.qp._solve._solve_traced)"
+    )
 
 
 def table(names, time_rows, err_rows) -> str:
     others = [n for n in names if n not in ("explicit", "general")]
     head = ["m", "batch", "mode"] + [f"{n} [ms]" for n in names] + [f"{n}/explicit" for n in others]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for m, n, mode, t in time_rows:
+    for m, n, mode, t, spread in time_rows:
         cells = [str(m), str(n), mode] + [f"{t[k]:.2f}" for k in names]
-        cells += [f"{t[k] / t['explicit']:.1f}x" for k in others]
+        cells += [
+            f"{t[k] / t['explicit']:.1f}x ({spread[k][0]:.1f}-{spread[k][1]:.1f})" for k in others
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     head = ["m", "batch"] + [f"{n} max err" for n in names] + [f"{n} #>1e-3" for n in names]
     lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -149,6 +195,10 @@ def main():
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--out", type=Path, default=None, help="markdown file for the table")
+    parser.add_argument(
+        "--compile", action="store_true",
+        help="also time torch.compile(fullgraph=True) of solve_qp (tracing takes minutes)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
@@ -159,12 +209,16 @@ def main():
     out = args.out or (None if args.quick else Path(__file__).parent / "results" / "qp.md")
     names, time_rows, err_rows = run(ms, batches, repeats)
     text = table(names, time_rows, err_rows)
+    if args.compile:
+        text += "\n\n" + compiled_cost(repeats=repeats)
     header = (
         f"# abnet.qp benchmark (CBF-shaped QPs, q = 2, CPU float64)\n\n"
         f"`{' '.join(['benchmarks/qp.py'] + (['--quick'] if args.quick else []))}` — "
         f"{time.strftime('%Y-%m-%d %H:%M')}, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}, {args.threads} thread(s), "
-        f"median of {repeats} repeats; load average at the end "
+        f"median of {repeats} repeats, solvers interleaved within each repeat (ratio columns: "
+        f"ratio of the medians, in brackets the min-max of the per-repeat ratios); "
+        f"load average at the end "
         f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())} (above ~1 means other processes "
         f"shared the cores and absolute times are noisy; ratios from one row are more "
         f"stable).\n"

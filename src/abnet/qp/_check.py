@@ -235,6 +235,19 @@ def check_inputs(
         with torch.no_grad():
             H_inv, spd = spd_inverse(H)
         flags.append(spd.all().to(H.dtype)[None])
+    if torch.compiler.is_compiling():
+        # torch.compile: the value checks as tensor ops (asserts, a blended rescaling), so
+        # that the call is one graph without host synchronisation.
+        need = _traced_checks(named, flags, rows)
+        H_f, F_f, A_f, b_f = (
+            None if t is None else t.expand(*batch_shape, *t.shape[-k:]).reshape(n, *t.shape[-k:])
+            for t, k in ((H, 2), (F, 1), (A, 2), (b, 1))
+        )
+        return _traced_problem(
+            H_f, None if H_inv is None else H_inv.expand(*batch_shape, q, q).reshape(n, q, q),
+            None if H is None else spd.expand(batch_shape).reshape(n), F_f, A_f, b_f, need,
+            batch_shape, method, on_infeasible, dtype,
+        )
     ok = torch.cat([f.to(torch.float64) for f in flags]).tolist()
     for name, mag in zip(named, ok[: len(named)], strict=True):
         if not math.isfinite(mag):
@@ -288,6 +301,74 @@ def check_inputs(
         dtype=dtype,
         u_scale=u_scale,
         b_scale=b_scale,
+    )
+
+
+def _traced_checks(
+    named: dict[str, torch.Tensor], flags: list[torch.Tensor], rows: torch.Tensor | None
+) -> torch.Tensor:
+    """:func:`check_inputs`' value checks under ``torch.compile``; returns "rescale" (0-dim bool).
+
+    Failing checks raise ``RuntimeError`` (``torch._assert_async``) with the eager messages'
+    content; the checks that depend on the rescaling (``H`` positive definite) follow in
+    :func:`_traced_problem`.
+    """
+    mags = flags[0]
+    for i, name in enumerate(named):
+        torch._assert_async(
+            torch.isfinite(mags[i]),
+            f"{name} must be finite, received a tensor containing NaN or Inf",
+        )
+    if "H" in named:
+        torch._assert_async(flags[1][0] > 0, "H must be symmetric (max|H - H^T| above tolerance)")
+    mag = dict(zip(named, mags, strict=False))
+    data = torch.maximum(mag["F"], mag["b"])
+    need = (mags[: len(named)].amax() > SCALE_ABOVE) | ((data > 0) & (data < SCALE_BELOW))
+    if "H" in named:
+        need = need | ((mag["H"] > 0) & (mag["H"] < SCALE_BELOW))
+    if rows is not None:
+        smallest_row = torch.where(rows > 0, rows, torch.inf).amin()
+        need = need | (smallest_row < SCALE_BELOW)
+    return need
+
+
+def _traced_problem(
+    H: torch.Tensor | None,
+    H_inv: torch.Tensor | None,
+    spd: torch.Tensor | None,
+    F: torch.Tensor,
+    A: torch.Tensor,
+    b: torch.Tensor,
+    need: torch.Tensor,
+    batch_shape: torch.Size,
+    method: str,
+    on_infeasible: str,
+    dtype: torch.dtype,
+) -> Problem:
+    """The flat :class:`Problem` under ``torch.compile``: the rescaled problem where ``need``.
+
+    The rescaled tensors are computed always and selected by ``need``; the factors are 1
+    elsewhere, so the problem equals the eager one exactly (and so do its solutions).
+    """
+    H_r, F_r, A_r, b_r, u_scale, b_scale = _rescale(H, F, A, b)
+    pick = lambda x, y: torch.where(need, x, y)  # noqa: E731
+    if H is not None:
+        with torch.no_grad():
+            H_inv_r, spd_r = spd_inverse(H_r)
+        H, H_inv, spd = pick(H_r, H), pick(H_inv_r, H_inv), pick(spd_r, spd)
+        torch._assert_async(spd.all(), "H must be positive definite, received a matrix that is not")
+    return Problem(
+        H=H,
+        H_inv=H_inv,
+        F=pick(F_r, F),
+        A=pick(A_r, A),
+        b=pick(b_r, b),
+        batch_shape=batch_shape,
+        method=method,
+        on_infeasible=on_infeasible,
+        dtype=dtype,
+        u_scale=pick(u_scale, torch.ones_like(u_scale)),
+        b_scale=pick(b_scale, torch.ones_like(b_scale)),
     )
 
 

@@ -279,7 +279,7 @@ _HUGE = 1e300
 
 def _solve_pair(diag_swap: torch.Tensor, off: torch.Tensor, det: torch.Tensor,
                 r: torch.Tensor) -> torch.Tensor:
-    """``M⁻¹ r`` for symmetric ``M = [[a, c], [c, d]]`` given ``(d, a)``, ``c``, ``det``; ``(2, N)``."""
+    """``M⁻¹ r`` ``(2, N)`` for ``M = [[a, c], [c, d]]`` given ``(d, a)``, ``c`` and ``det``."""
     return torch.addcmul(diag_swap * r, off, r.flip(0), value=-1).div_(det)
 
 

@@ -38,6 +38,9 @@ def _spd_solver(K: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
     Newton matrices of late iterations are very ill-conditioned, so this uses a (backward
     stable) Cholesky factorisation rather than the closed-form inverse of ``_linalg``.
     """
+    if torch.compiler.is_compiling():  # (no exception inside a graph: same factor)
+        chol, _ = torch.linalg.cholesky_ex(K)
+        return lambda r: torch.cholesky_solve(r[..., None], chol)[..., 0]
     try:
         chol = torch.linalg.cholesky(K)
     except torch.linalg.LinAlgError:  # lost definiteness to round-off: those samples stall
@@ -148,7 +151,8 @@ def interior_point(
         prev_err = err
         iters = torch.where(newly, it, iters)
         done = done | newly
-        if it == IP_MAX_ITER or bool(done.all()):
+        # (under torch.compile every sample runs all iterations; done ones keep their iterate)
+        if it == IP_MAX_ITER or (not torch.compiler.is_compiling() and bool(done.all())):
             break
         direction = step_solver(Q, G, s, lam)
         mu = (s * lam).sum(-1, keepdim=True) / m

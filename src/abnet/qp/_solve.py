@@ -133,7 +133,9 @@ def solve_qp(
     u = v if prob.u_scale is None else v * prob.u_scale[:, None]
 
     shape = prob.batch_shape
-    if prob.on_infeasible == "raise" and not bool(feasible.all()):
+    if torch.compiler.is_compiling() and prob.on_infeasible == "raise":
+        torch._assert_async(feasible.all(), "some QPs are infeasible (on_infeasible='raise')")
+    elif prob.on_infeasible == "raise" and not bool(feasible.all()):
         bad = torch.nonzero(~feasible)[:, 0]
         raise InfeasibleQPError(
             tuple(_unravel(i, tuple(shape)) for i in bad.tolist()),
@@ -171,6 +173,8 @@ def _solve(prob: Problem) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tens
     dependent): it is solved again by the interior point, and stays flagged infeasible unless
     that solve is verified (the relaxed control is not accurate enough to call it solved).
     """
+    if torch.compiler.is_compiling():
+        return _solve_traced(prob)
     if prob.method == "explicit":
         u, found = _solve_explicit(prob)
         iterations = None
@@ -199,6 +203,34 @@ def _solve(prob: Problem) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tens
     if iterations is not None:
         iterations = iterations.index_copy(0, idx, iters_r)
     return u, iterations, found.index_copy(0, idx, ok_r)
+
+
+def _solve_traced(prob: Problem) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """:func:`_solve` without data-dependent control flow, for ``torch.compile``.
+
+    Every fallback of :func:`_solve` is computed for the whole batch and selected per sample
+    by ``torch.where`` where eager mode would run it on the missed samples only: the same
+    results (per sample, the same solves), at the cost of solving every fallback always.
+    """
+    pick = lambda mask, x, y: torch.where(mask[:, None], x, y)  # noqa: E731
+    if prob.method == "explicit":
+        u, found = _solve_explicit(prob)
+        iterations = None
+    else:
+        u, iterations, found = _solve_general(prob)
+        if _second_opinion_allowed(prob):
+            u_2, ok_2 = _solve_explicit(prob)
+            u = pick(~found & ok_2, u_2, u)
+            found = found | ok_2
+    u_r, iters_r = solve_relaxed(prob.H, prob.F, prob.A, prob.b)
+    ok_r = torch.zeros_like(found)
+    if prob.method == "explicit":
+        u_2, _, ok_2 = _solve_general(prob)
+        ok_r = _primal_ok(prob, u_r.detach()) & ok_2
+        u_r = pick(ok_r, u_2, u_r)
+    if iterations is not None:
+        iterations = torch.where(found, iterations, iters_r)
+    return pick(found, u, u_r), iterations, found | ok_r
 
 
 def _second_opinion_allowed(prob: Problem) -> bool:
@@ -249,6 +281,9 @@ def _solve_explicit(prob: Problem) -> tuple[torch.Tensor, torch.Tensor]:
     among the KKT points, which also decides feasibility.
     """
     u, found = ExplicitQP.apply(prob.H, prob.F, prob.A, prob.b, prob.H_inv, False)
+    if torch.compiler.is_compiling():  # the KKT selection for all, kept where it is needed
+        u_r, found_r = ExplicitQP.apply(prob.H, prob.F, prob.A, prob.b, prob.H_inv, True)
+        return torch.where(found[:, None], u, u_r), found | found_r
     if not bool(found.all()):
         idx = torch.nonzero(~found)[:, 0]
         H, H_inv = (None if t is None else t[idx] for t in (prob.H, prob.H_inv))
