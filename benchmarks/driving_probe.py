@@ -23,10 +23,13 @@ mean and std. The networks see images only (no state). After every epoch the hel
 (``1 - SSE / SST`` over the frames of the held-out episodes' non-overlapping windows) of each
 quantity is printed; the last is the result, printed as a table.
 
-Cost, measured on a shared 2-core machine (other jobs running, 2 threads): on 200 episodes
-x 100 steps the frame cache takes 1.5 to 3 minutes to fill (rendering), an epoch (32 steps of
-16 x 32 frames) about 30 s shared and 85 s ``--separate``; the default 8 epochs end in about
-6 to 8 minutes.
+Measured on a shared, loaded 2-core machine (2 threads), 200 episodes x 100 steps of seed 0
+(199 kept, 166 train / 33 held out): frame cache 20 s, an epoch (32 steps of 16 x 32 frames)
+60 to 180 s with one shared trunk (85 to 360 s ``--separate``), so the default 8 epochs take
+10 to 18 minutes under such load (under 10 on idle cores); R² stays near 0 for the first 3
+epochs and rises after (fewer epochs tell nothing). Held-out R² after 7 epochs: δ* 0.81
+(next) / 0.78 (current), ω 0.62, v* 0.04 / 0.02, a 0.00; the speed labels hardly vary (std
+0.07 m/s around 8 m/s), so R² of v* measures noise.
 """
 
 from __future__ import annotations
@@ -164,11 +167,12 @@ def main() -> None:
         print(f"epoch {epoch + 1}: train loss {total / per_epoch:.4f} ({per_epoch} steps)  "
               f"held-out R² {cells}  ({time.perf_counter() - start:.0f} s)", flush=True)
     print()
-    print("| formulation | labels | quantity | held-out R² |")
-    print("|---|---|---|---|")
-    for (form, lab, names), r in zip(PROBES, r2, strict=True):
-        for name, value in zip(names, r.tolist(), strict=True):
-            print(f"| {form} | {lab} | {name} | {value:.3f} |")
+    spread = truth.std(1)  # (3, 2) held-out label std: what R² is relative to
+    print("| formulation | labels | quantity | held-out label std | held-out R² |")
+    print("|---|---|---|---|---|")
+    for (form, lab, names), r, sd in zip(PROBES, r2, spread, strict=True):
+        for name, value, sdv in zip(names, r.tolist(), sd.tolist(), strict=True):
+            print(f"| {form} | {lab} | {name} | {sdv:.4f} | {value:.3f} |")
     print(f"\n{args.epochs} epochs of {per_epoch} steps, "
           f"{'separate' if args.separate else 'shared'} CNN + LSTM, "
           f"{time.perf_counter() - start:.0f} s, {args.threads} threads")

@@ -106,14 +106,17 @@ def driving_plan(quick: bool) -> DrivingPlan:
 
     ``--quick``: 60 episodes x 100 steps, 2 epochs, 3 members for the ensembles E2Es-MCD,
     E2Es-DR and BNet-UP (the ABNets keep their 10 heads), and the same 100 closed-loop runs of
-    100 steps per table. Estimate on 2 CPU cores, from measured CNN rates of one thread
-    (about 330 frames/s forward + backward and 1,000 frames/s forward for one 45 x 155 CNN,
-    measured on a shared machine): training costs 6,000 frames x 2 epochs per CNN trained,
-    14 CNN-equivalents (ABNets on one shared trunk) -> about 6 min; testing 10,000 frames per
-    member and table, 16 member-equivalents x 2 tables plus the head-scaling curve -> about
-    6 min; NMPC data generation 2 to 3 min. With per-head CNNs for the ABNets (each head its
-    own CNN) the training and testing of ABNet, ABNet-att and ABNet-sc grow about tenfold
-    and ``--quick`` exceeds 15 minutes.
+    100 steps per table.
+
+    Cost of the closed-loop tests, measured with 2 threads on a shared, loaded 2-core machine
+    (seconds per step of 100 runs at 50% noise, untrained models): rendering the 100 frames
+    0.8; V-E2E 0.85, E2Es-DR (3) 2.0, BNet-UP (3) 2.6, BNet 3.8, ABNet (10 heads) 5.7 with a
+    CNN per head and 1.9 on one shared trunk. The nine models' two tables of 100 x 100 steps
+    then take about an hour with per-head CNNs and about 40 minutes with shared ABNet trunks,
+    the head-scaling curve 10 to 40 minutes more, training (2 epochs of 6,000 frames, about
+    330 frames/s per CNN forward + backward on one thread) 5 to 15 minutes: ``--quick`` at
+    100 runs does not end within 15 minutes on 2 cores until the closed-loop step (rendering
+    and the QPs) is several times faster.
     """
     full = DrivingPlan()
     if not quick:
