@@ -95,3 +95,22 @@ def test_closed_loop_derives_the_control_from_the_state_it_reaches(kind):
             torch.testing.assert_close(out.u_ref[0, :, 0], derived)
         torch.testing.assert_close(res.controls[k], out.u[:, 0])
     assert not torch.equal(res.states[1][:, 3:5], res.states[0][:, 3:5])  # v, delta move
+
+
+def test_noise_draws_per_step_follow_the_trunk():
+    """Heads on one shared CNN trunk see one noisy image: the metrics say so."""
+    from abnet.eval._driving import closed_loop_driving
+    from abnet.train._driving_models import build_driving_model
+
+    torch.manual_seed(0)
+    per_head = build_driving_model("abnet", 2)
+    shared = build_driving_model("abnet", 2, trunk="shared")
+    draws = {
+        "per_head": closed_loop_driving(per_head, runs=2, steps=1, noise=0.5).metrics,
+        "per_head_shared": closed_loop_driving(per_head, runs=2, steps=1, noise=0.5,
+                                               shared_noise=True).metrics,
+        "shared_trunk": closed_loop_driving(shared, runs=2, steps=1, noise=0.5).metrics,
+        "clean": closed_loop_driving(per_head, runs=2, steps=1).metrics,
+    }
+    assert {k: m["noise_draws"] for k, m in draws.items()} == {
+        "per_head": 2, "per_head_shared": 1, "shared_trunk": 1, "clean": 1}

@@ -65,7 +65,9 @@ class DrivingEvalResult:
             (runs whose state, control or barrier became non-finite: counted as crashes, never
             as passes, with SAFETY ``-inf``), ``safety``,
             ``conservativeness_mean``, ``conservativeness_std``, ``u1_uncertainty``,
-            ``u2_uncertainty``, ``runs``, ``steps``, ``noise``, ``seconds``, ...).
+            ``u2_uncertainty``, ``runs``, ``steps``, ``noise``, ``noise_draws`` (independent
+            image-noise draws per step: 1 for shared noise or one shared CNN trunk, else one
+            per member), ``seconds``, ...).
         states: ``(T + 1, N, 5)`` trajectories.
         controls: ``(T, N, 2)`` applied controls.
         min_barrier: ``(T, N)`` obstacle barrier minimum over each step's substeps.
@@ -165,6 +167,9 @@ def closed_loop_driving(
         "u1_uncertainty": float(unc[0]), "u2_uncertainty": float(unc[1]),
         "safety_at_steps": float(step_b.amin()),
         "runs": runs, "steps": steps, "noise": float(noise), "shared_noise": bool(shared_noise),
+        # independent noise draws per step: a model on one shared CNN trunk takes one image
+        # copy, so its heads all see the same draw whatever shared_noise says
+        "noise_draws": 1 if shared_noise or noise == 0 else model.input_copies,
         "seed": seed, "seconds": seconds,
     }
     obstacle = torch.stack([scenario.obstacle.s0, scenario.obstacle.d0], -1)
