@@ -7,9 +7,10 @@ Usage::
 ``DATA_DIR`` is an episode folder of ``abnet.data.generate_driving_dataset`` (e.g. the
 ``data`` folder of ``abnet reproduce driving``). Every ``--holdout``-th episode (default: 1
 in 6) is held out. Three networks of the driving models' layers (Appendix B.3 CNN with its
-last feature map max-pooled to 64 features, as the authors' code, then LSTM(64) and FC
-``[32, 32]``, no dropout) predict, each from its own FC on one shared CNN + LSTM (or, with
-``--separate``, each with its own CNN and LSTM: three times the cost):
+last feature map max-pooled to 64 features and batch norm after every convolution, as the
+authors' code and the models' defaults, then LSTM(64) and FC ``[32, 32]``, no dropout)
+predict, each from its own FC on one shared CNN + LSTM (or, with ``--separate``, each with
+its own CNN and LSTM: three times the cost):
 
 - ``targets / next``: the desired speed and steering angle ``(v*, δ*)`` labelled with the
   state after the frame's control (the ``labels="next"`` of the models);
@@ -27,7 +28,8 @@ Measured on a shared, loaded 2-core machine (2 threads), 200 episodes x 100 step
 (199 kept, 166 train / 33 held out): frame cache 20 s, an epoch (32 steps of 16 x 32 frames)
 60 to 180 s with one shared trunk (85 to 360 s ``--separate``), so the default 8 epochs take
 10 to 18 minutes under such load (estimated 5 on idle cores); R² stays near 0 for the first 3
-epochs and rises after (fewer epochs tell nothing). Held-out R² after 7 epochs: δ* 0.81
+epochs and rises after (fewer epochs tell nothing). Held-out R² after 7 epochs, without
+batch norm (``--no-batch-norm``): δ* 0.81
 (next) / 0.78 (current), ω 0.62, v* 0.04 / 0.02, a 0.00; the speed labels hardly vary (std
 0.07 m/s around 8 m/s), so R² of v* measures noise.
 """
@@ -55,13 +57,14 @@ class Probe(nn.Module):
     Args:
         heads: FC heads (one per probed pair of quantities).
         separate: each head its own CNN and LSTM (else one shared CNN + LSTM).
+        batch_norm: batch norm after every convolution.
     """
 
-    def __init__(self, heads: int, separate: bool) -> None:
+    def __init__(self, heads: int, separate: bool, batch_norm: bool = True) -> None:
         super().__init__()
         self.heads = heads
         trunks = heads if separate else 1
-        self.cnn = GroupedCNN(trunks, dropout=0.0, pool="max")
+        self.cnn = GroupedCNN(trunks, dropout=0.0, pool="max", batch_norm=batch_norm)
         self.lstm = StackedLSTM(trunks, self.cnn.out_features, LSTM_SIZE)
         self.fc = StackedMLP(LSTM_SIZE, FC_HIDDEN, 2, heads=heads)
 
@@ -101,6 +104,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--separate", action="store_true",
                         help="one CNN + LSTM per probed pair (default: one shared)")
+    parser.add_argument("--no-batch-norm", action="store_true",
+                        help="CNN without batch norm (the models' batch_norm=False)")
     args = parser.parse_args()
     for name in ("epochs", "seq_len", "batch", "threads"):
         if getattr(args, name) < 1:
@@ -133,7 +138,7 @@ def main() -> None:
           f"{args.seq_len}, {args.batch} per step; frames ready in "
           f"{time.perf_counter() - start:.0f} s", flush=True)
 
-    net = Probe(len(PROBES), args.separate)
+    net = Probe(len(PROBES), args.separate, batch_norm=not args.no_batch_norm)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     per_epoch = max(1, train_frames.numel() // (args.batch * args.seq_len))
     generator = torch.Generator().manual_seed(args.seed)
