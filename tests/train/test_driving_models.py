@@ -570,3 +570,22 @@ def test_batch_norm_is_per_head_and_survives_merge_and_select(batch):
     torch.testing.assert_close(out_s.targets, out_m.targets[[0, 2]], atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="merge_driving needs the same batch_norm"):
         merge_driving(a, build_driving_model("abnet", 2, batch_norm=False))
+
+
+def test_targets_are_placed_by_loc_and_scale(batch):
+    frames, x, scenario = batch
+    torch.manual_seed(18)
+    plain = build_driving_model("bnet", dropout=0.0).eval()
+    placed = build_driving_model("bnet", dropout=0.0, target_loc=(8.0, 0.01),
+                                 target_scale=(0.2, 0.05)).eval()
+    placed.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        raw, out = plain(frames, x, scenario).targets, placed(frames, x, scenario)
+    want = torch.tensor([8.0, 0.01]) + torch.tensor([0.2, 0.05]) * raw
+    torch.testing.assert_close(out.targets, want)
+    derived = ((want - x[..., 3:5]) / 0.1).clamp(U_LO, U_HI)
+    torch.testing.assert_close(out.u_ref, derived, atol=1e-5, rtol=1e-5)
+    again = DrivingModelConfig.from_dict(placed.config.to_dict())
+    assert again == placed.config and again.target_scale == (0.2, 0.05)
+    with pytest.raises(ValueError, match="target_scale must be positive"):
+        DrivingModelConfig(kind="bnet", members=1, target_scale=(0.0, 1.0))

@@ -191,3 +191,24 @@ def test_ddp_two_gloo_processes_train_what_one_process_trains(tmp_path, driving_
     for a, b in zip(state["history"], single.history, strict=True):
         assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
         assert a["val_loss"] == pytest.approx(b["val_loss"], rel=1e-4)
+
+
+def test_targets_start_at_the_training_labels(tmp_path, four_episodes):
+    from abnet.data import DrivingDataset
+    from abnet.train._driving import split_episodes
+
+    kw = dict(heads=1, epochs=1, batch_size=4, seq_len=6, progress=False, val_fraction=0.34)
+    res = train_driving("v-e2e", out=tmp_path / "a", data=four_episodes, **kw)
+    data = DrivingDataset(four_episodes)
+    train_eps, _ = split_episodes(len(data.episode_ids), 0.34)
+    y = data.targets("next")[torch.isin(data.episode_of, train_eps)].double()
+    assert res.model.config.target_loc == pytest.approx(tuple(y.mean(0).tolist()), rel=1e-9)
+    assert res.model.config.target_scale == pytest.approx(tuple(y.std(0).tolist()), rel=1e-9)
+    assert res.model.config.target_loc[0] > 5.0  # the ~8 m/s of the expert's runs
+    # an explicit setting is kept; the direct formulation has no targets to place
+    given = train_driving("v-e2e", out=tmp_path / "b", data=four_episodes,
+                          options={"target_loc": (1.0, 0.0)}, **kw)
+    assert given.model.config.target_loc == (1.0, 0.0)
+    direct = train_driving("v-e2e", out=tmp_path / "c", data=four_episodes,
+                           options={"formulation": "direct"}, **kw)
+    assert direct.model.config.target_loc == (0.0, 0.0)

@@ -331,7 +331,17 @@ def _fit_driving(
     ckpt_path = out / CHECKPOINT_NAME
 
     torch.manual_seed(seed)
-    net = build_driving_model(model, heads, **(options or {}))
+    settings = dict(options or {})
+    probe = DrivingModelConfig(kind=model, members=1, **{
+        k: v for k, v in settings.items() if k in ("formulation", "labels")})
+    if probe.formulation == "targets" and "target_loc" not in settings:
+        # the targets head starts at the training labels' mean and spread
+        frames = torch.cat([torch.arange(int(starts[e]), int(starts[e] + lengths[e]))
+                            for e in train_eps.tolist()])
+        y = dataset.targets(probe.labels)[frames].double()
+        settings["target_loc"] = tuple(float(v) for v in y.mean(0))
+        settings.setdefault("target_scale", tuple(float(v) for v in y.std(0).clamp_min(1e-6)))
+    net = build_driving_model(model, heads, **settings)
     net.to(memory_format=torch.channels_last)  # conv weights in the inputs' memory order
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     generator = torch.Generator().manual_seed(seed)

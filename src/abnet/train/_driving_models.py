@@ -396,6 +396,13 @@ class DrivingModelConfig:
         trunk_of: under ``trunk="shared"``, the CNN of each head (default: all ``0``;
             :func:`merge_driving` of two shared-trunk models keeps both CNNs).
         batch_norm: batch normalisation after every convolution (see :class:`GroupedCNN`).
+        target_loc: offset of the targets: ``(v*, delta*) = target_loc + target_scale *
+            output``. :func:`abnet.train.train_driving` sets both to the mean and standard
+            deviation of the training labels, so that the network's outputs start near the
+            labels (a network initialised around 0 would otherwise need thousands of Adam
+            steps to move ``v*`` to the ~8 m/s of the data, with a derived acceleration
+            of -80 m/s^2 meanwhile).
+        target_scale: positive scale of the targets (see ``target_loc``).
     """
 
     kind: str
@@ -416,6 +423,8 @@ class DrivingModelConfig:
     trunk: str = "per_head"
     trunk_of: tuple[int, ...] = ()
     batch_norm: bool = True
+    target_loc: tuple[float, float] = (0.0, 0.0)
+    target_scale: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         for name, choices in (("formulation", FORMULATIONS), ("reference", REFERENCES),
@@ -427,6 +436,12 @@ class DrivingModelConfig:
             self.tau > 0
         ):
             raise ValueError(f"tau must be a positive number, got {self.tau!r}")
+        for name in ("target_loc", "target_scale"):
+            value = getattr(self, name)
+            if len(value) != 2 or not all(math.isfinite(float(v)) for v in value):
+                raise ValueError(f"{name} must be two finite numbers (v, delta), got {value!r}")
+        if not all(float(v) > 0 for v in self.target_scale):
+            raise ValueError(f"target_scale must be positive, got {self.target_scale!r}")
         if self.trunk_of and self.trunk != "shared":
             raise ValueError(f"trunk_of is only defined for trunk='shared', got trunk="
                              f"{self.trunk!r} with trunk_of={self.trunk_of}")
@@ -437,6 +452,8 @@ class DrivingModelConfig:
         out["regions"] = list(self.regions)
         out["image_shape"] = list(self.image_shape)
         out["trunk_of"] = list(self.trunk_of)
+        out["target_loc"] = list(self.target_loc)
+        out["target_scale"] = list(self.target_scale)
         return out
 
     @classmethod
@@ -451,6 +468,9 @@ class DrivingModelConfig:
         data["regions"] = tuple(data["regions"])
         data["image_shape"] = tuple(data["image_shape"])
         data["trunk_of"] = tuple(data.get("trunk_of", ()))
+        for name in ("target_loc", "target_scale"):
+            if name in data:
+                data[name] = tuple(float(v) for v in data[name])
         return cls(**data)
 
 
@@ -670,6 +690,11 @@ class DrivingModel(nn.Module):
         feats = self.cnn(images.reshape(m, b * t, *images.shape[3:])).reshape(m, b, t, -1)
         return self.lstm(feats, state)
 
+    def targets_of(self, outputs: Tensor) -> Tensor:
+        """``(v*, delta*) = target_loc + target_scale * outputs`` for outputs ``(..., 2)``."""
+        loc = outputs.new_tensor(self.config.target_loc)
+        return loc + outputs.new_tensor(self.config.target_scale) * outputs
+
     def derived_control(self, targets: Tensor, x: Tensor) -> Tensor:
         """Reference control of the targets formulation.
 
@@ -741,7 +766,8 @@ class DrivingModel(nn.Module):
             u_ref = net(flat if self.kind != "e2e-mcd" else flat.reshape(1, m * b * t, -1))
             u_ref = u_ref.reshape(m, b * t, 2)
             if targets_form:
-                targets, u_ref = u_ref, self.derived_control(u_ref, xs)
+                targets = self.targets_of(u_ref)
+                u_ref = self.derived_control(targets, xs)
             info, hocbf = None, None
             if self.kind == "dfb":
                 hocbf = batch_hocbf(scenario, t, lane_margin=self.config.lane_margin)
@@ -766,11 +792,11 @@ class DrivingModel(nn.Module):
                 reference = u_expert.reshape(b * t, 2).to(xs.dtype)
             elif targets_form:
                 def reference(out: Tensor) -> Tensor:
-                    return self.derived_control(out, xs)
+                    return self.derived_control(self.targets_of(out), xs)
             u, info = self.barrier(xs, z, z_lower=z_lower, hocbf=hocbf, reference=reference,
                                    return_info=True)
             u_ref = info.u_ref
-            targets = info.outputs if targets_form else None
+            targets = self.targets_of(info.outputs) if targets_form else None
             members = info.u_heads if m > 1 else None
             if self.kind == "bnet-up" and m > 1:
                 u = kde_mode(info.u_heads)
@@ -918,7 +944,8 @@ def merge_driving(a: DrivingModel, b: DrivingModel) -> DrivingModel:
         if not isinstance(m, DrivingModel) or m.barrier is None or m.kind == "bnet-up":
             raise TypeError(f"{name} must be a driving ABNet (abnet, abnet-att, abnet-sc, bnet), "
                             f"got {getattr(m, 'kind', type(m).__name__)!r}")
-    for name in ("lane_margin", "formulation", "tau", "pool", "trunk", "batch_norm"):
+    for name in ("lane_margin", "formulation", "tau", "pool", "trunk", "batch_norm", "target_loc",
+                 "target_scale"):
         va, vb = getattr(a.config, name), getattr(b.config, name)
         if va != vb:
             raise ValueError(f"merge_driving needs the same {name}, got {va!r} and {vb!r}")
