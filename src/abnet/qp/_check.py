@@ -215,7 +215,6 @@ def check_inputs(
     ]
     if rows is not None:
         mags.append(rows.amin())
-    flags = [torch.stack(mags)]
     # Everything below runs in float64: the systems are tiny, and float32 selection and
     # solves lose digits on nearly parallel rows (the result is cast back at the end).
     if F.dtype != torch.float64:
@@ -226,19 +225,18 @@ def check_inputs(
     if H is not None:
         # H^T through a flat gather: a strided transpose of (N, q, q) is slow on CPU.
         H_t = H.flatten(-2).index_select(-1, _transpose_index(q, H.device)).view(H.shape)
-        scale = H.detach().abs().amax()
-        asym = (H.detach() - H_t.detach()).abs().amax()
-        flags.append((asym <= SYMMETRY_TOL[dtype] * scale).to(H.dtype)[None])
+        asym = (H.detach() - H_t.detach()).abs().amax()  # against max|H| = mags[0]
         H = 0.5 * (H + H_t)
         # The SPD test also yields H⁻¹, which the explicit method reuses (as a constant: its
         # backward pass differentiates with respect to H directly).
         with torch.no_grad():
             H_inv, spd = spd_inverse(H)
-        flags.append(spd.all().to(H.dtype)[None])
+        mags += [asym, spd.all().to(asym.dtype)]
+    flags = torch.stack(mags)  # (float64 where H was converted; one transfer below)
     if torch.compiler.is_compiling():
         # torch.compile: the value checks as tensor ops (asserts, a blended rescaling), so
         # that the call is one graph without host synchronisation.
-        need = _traced_checks(named, flags, rows)
+        need = _traced_checks(named, flags, rows, dtype)
         H_f, F_f, A_f, b_f = (
             None if t is None else t.expand(*batch_shape, *t.shape[-k:]).reshape(n, *t.shape[-k:])
             for t, k in ((H, 2), (F, 1), (A, 2), (b, 1))
@@ -248,7 +246,7 @@ def check_inputs(
             None if H is None else spd.expand(batch_shape).reshape(n), F_f, A_f, b_f, need,
             batch_shape, method, on_infeasible, dtype,
         )
-    ok = torch.cat([f.to(torch.float64) for f in flags]).tolist()
+    ok = flags.tolist()
     for name, mag in zip(named, ok[: len(named)], strict=True):
         if not math.isfinite(mag):
             raise ValueError(f"{name} must be finite, received a tensor containing NaN or Inf")
@@ -266,10 +264,10 @@ def check_inputs(
         or (H is not None and 0 < mag["H"] < SCALE_BELOW)
     )
     if H is not None:
-        if not ok[-2]:
+        if not ok[-2] <= SYMMETRY_TOL[dtype] * ok[0]:
             raise ValueError(
-                f"H must be symmetric: received max|H - H^T| = {asym.item():.3g} > "
-                f"{SYMMETRY_TOL[dtype]:g} * max|H| = {SYMMETRY_TOL[dtype] * scale.item():.3g}"
+                f"H must be symmetric: received max|H - H^T| = {ok[-2]:.3g} > "
+                f"{SYMMETRY_TOL[dtype]:g} * max|H| = {SYMMETRY_TOL[dtype] * ok[0]:.3g}"
             )
         if not ok[-1] and not rescale:
             _not_spd(spd, H.shape[:-2])
@@ -305,7 +303,8 @@ def check_inputs(
 
 
 def _traced_checks(
-    named: dict[str, torch.Tensor], flags: list[torch.Tensor], rows: torch.Tensor | None
+    named: dict[str, torch.Tensor], flags: torch.Tensor, rows: torch.Tensor | None,
+    dtype: torch.dtype,
 ) -> torch.Tensor:
     """:func:`check_inputs`' value checks under ``torch.compile``; returns "rescale" (0-dim bool).
 
@@ -313,14 +312,17 @@ def _traced_checks(
     content; the checks that depend on the rescaling (``H`` positive definite) follow in
     :func:`_traced_problem`.
     """
-    mags = flags[0]
+    mags = flags
     for i, name in enumerate(named):
         torch._assert_async(
             torch.isfinite(mags[i]),
             f"{name} must be finite, received a tensor containing NaN or Inf",
         )
     if "H" in named:
-        torch._assert_async(flags[1][0] > 0, "H must be symmetric (max|H - H^T| above tolerance)")
+        torch._assert_async(
+            flags[-2] <= SYMMETRY_TOL[dtype] * flags[0],
+            "H must be symmetric (max|H - H^T| above tolerance)",
+        )
     mag = dict(zip(named, mags, strict=False))
     data = torch.maximum(mag["F"], mag["b"])
     need = (mags[: len(named)].amax() > SCALE_ABOVE) | ((data > 0) & (data < SCALE_BELOW))
