@@ -244,7 +244,9 @@ def _primal_ok(
     slack = dot(A, u, 1).sub_(b)
     size = dot(u, u, 0).sqrt_().add_(dot(u0, u0, 0).sqrt_())
     scale = dot(A, A, 1).sqrt_().mul_(size).add_(b.abs()).mul_(PRIMAL_TOL[u.dtype])
-    return (slack <= scale).all(0), (slack > scale.neg_()).sum(0)  # (zero rows never bind)
+    # (a float max: bool reductions over the leading dimension are slow on CPU)
+    ok = (slack - scale).amax(0) <= 0 if len(slack) else slack.new_ones(slack.shape[1:]).bool()
+    return ok, (slack > scale.neg_()).sum(0)  # (zero rows never bind)
 
 
 @functools.cache
