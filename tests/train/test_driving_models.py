@@ -56,7 +56,8 @@ def test_output_shapes(kind, formulation, pool, trunk, batch):
     assert model.cnn.out_features == features and model.lstm.in_features == features
     u_star = torch.zeros(B, T, 2)
     out = model(frames, x, scenario, u_expert=u_star)
-    m = model.members
+    # e2e-mcd trains on one dropout pass; its M samples are drawn in eval mode
+    m = 1 if kind == "e2e-mcd" else model.members
     assert out.u.shape == (B, T, 2)
     assert out.u_ref.shape == (m, B, T, 2)
     assert (out.members is None) == (m == 1)
@@ -66,11 +67,17 @@ def test_output_shapes(kind, formulation, pool, trunk, batch):
     if out.targets is not None:
         assert out.targets.shape == (m, B, T, 2)
     assert out.state[0].shape == (m, B, 64) and out.state[1].shape == (m, B, 64)
-    assert model.input_copies == (1 if trunk == "shared" else m)
+    assert model.input_copies == (1 if trunk == "shared" else model.members)
     loss = model.loss(out, u_star, x[..., 3:5])
     assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
     assert all(p.grad is not None for p in model.cnn.parameters())
+    if kind == "e2e-mcd":
+        model.eval()
+        with torch.no_grad():
+            samples = model(frames, x, scenario).members
+        assert samples.shape == (model.members, B, T, 2)
+        assert not torch.allclose(samples[0], samples[1])  # dropout stays on at test time
 
 
 def test_merged_shapes_and_heads_equal_originals(batch):

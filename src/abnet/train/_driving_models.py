@@ -677,6 +677,10 @@ class DrivingModel(nn.Module):
         images = self._images(frames)
         m, b, t = images.shape[:3]
         if self.kind == "e2e-mcd":
+            if self.training:
+                # Training is one dropout pass (dropout as a regulariser); the M samples
+                # of MC dropout are drawn at test time.
+                images, m = images[:1], 1
             # The dropout samples are extra batch entries of the single CNN.
             images = images.reshape(1, m * b * t, *images.shape[3:])
             feats = self.cnn(images).reshape(1, m * b, t, -1)
