@@ -84,17 +84,19 @@ def interleaved(fns: dict, repeats: int) -> dict:
     """Seconds of each call, ``{name: [repeats]}``: every repeat calls every solver once, in turn.
 
     Interleaving exposes all solvers to the same host load, so the per-repeat ratios are
-    comparable; one warm-up call each first. Each repeat ends with an untimed pause of
+    comparable; one warm-up call each first, and the order rotates between repeats. Each repeat ends with an untimed pause of
     ``PAUSE`` seconds: proxsuite's calls leave threads spinning for a while after they return,
     which slowed whichever call came next by up to 5x on a 2-core machine.
     """
     for fn in fns.values():
         fn()
     times = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
+    names = list(fns)
+    for i in range(repeats):
+        # the order rotates: the call after the pause (cold caches) is each solver's in turn
+        for name in names[i % len(names):] + names[: i % len(names)]:
             start = time.perf_counter()
-            fn()
+            fns[name]()
             times[name].append(time.perf_counter() - start)
         time.sleep(PAUSE)
     return times
