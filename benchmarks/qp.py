@@ -84,9 +84,10 @@ def interleaved(fns: dict, repeats: int) -> dict:
     """Seconds of each call, ``{name: [repeats]}``: every repeat calls every solver once, in turn.
 
     Interleaving exposes all solvers to the same host load, so the per-repeat ratios are
-    comparable; one warm-up call each first, and the order rotates between repeats. Each repeat ends with an untimed pause of
-    ``PAUSE`` seconds: proxsuite's calls leave threads spinning for a while after they return,
-    which slowed whichever call came next by up to 5x on a 2-core machine.
+    comparable; one warm-up call each first, and the order rotates between repeats. Each
+    repeat ends with an untimed pause of ``PAUSE`` seconds: proxsuite's calls leave threads
+    spinning for a while after they return, which slowed whichever call came next by up to 5x
+    on a 2-core machine.
     """
     for fn in fns.values():
         fn()
