@@ -25,13 +25,13 @@ mean and std. The networks see images only (no state). After every epoch the hel
 quantity is printed; the last is the result, printed as a table.
 
 Measured on a shared, loaded 2-core machine (2 threads), 200 episodes x 100 steps of seed 0
-(199 kept, 166 train / 33 held out): frame cache 20 s, an epoch (32 steps of 16 x 32 frames)
-60 to 180 s with one shared trunk (85 to 360 s ``--separate``), so the default 8 epochs take
-10 to 18 minutes under such load (estimated 5 on idle cores); R² stays near 0 for the first 3
-epochs and rises after (fewer epochs tell nothing). Held-out R² after 7 epochs, without
-batch norm (``--no-batch-norm``): δ* 0.81
-(next) / 0.78 (current), ω 0.62, v* 0.04 / 0.02, a 0.00; the speed labels hardly vary (std
-0.07 m/s around 8 m/s), so R² of v* measures noise.
+(199 kept, 166 train / 33 held out): an epoch (32 steps of 16 x 32 frames) takes 100 to 120 s
+with one shared trunk (``--separate`` about three times that), the default 8 epochs 865 s
+(14 min; estimated 5 to 8 on idle cores), the frame cache 20 s on its first fill. Held-out R²
+after 8 epochs: δ* 0.91 (next labels) / 0.91 (current), ω 0.85, v* 0.09 / 0.05, a 0.00
+(without batch norm, ``--no-batch-norm``, after 7 epochs: δ* 0.81 / 0.78, ω 0.62, v* 0.04,
+a 0.00). The speed labels hardly vary (held-out std 0.07 m/s around 8 m/s) and the
+acceleration is not visible in frames, so v* and a are not read off the images.
 """
 
 from __future__ import annotations
