@@ -114,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=_positive, default=None,
                     help="default 20 (robots), 5 (driving)")
     tr.add_argument("--batch-size", type=_positive, default=None,
-                    help="default 64 samples (robots), 16 windows of --seq-len frames "
+                    help="default 64 samples (robots), 4 windows of --seq-len frames "
                     "(driving)")
     tr.add_argument("--seq-len", type=_positive, default=None,
                     help="driving: frames per training window (default 32, the authors')")
@@ -227,7 +227,7 @@ def _run_settings(args: argparse.Namespace) -> None:
                 and Path(source).resolve() != (args.out / "data.npz").resolve()):
             args.data = Path(source)  # the file the run was trained on (checked by content)
     robots = args.task != "driving"
-    defaults = {"epochs": 20 if robots else 5, "batch_size": 64 if robots else 16, "lr": 1e-3,
+    defaults = {"epochs": 20 if robots else 5, "batch_size": 64 if robots else 4, "lr": 1e-3,
                 "seed": 0, "episodes": 200, "seq_len": 32, "val_fraction": 0.1}
     for key, value in defaults.items():
         if getattr(args, key) is None:

@@ -103,7 +103,7 @@ def test_noise_draws_per_step_follow_the_trunk():
     from abnet.train._driving_models import build_driving_model
 
     torch.manual_seed(0)
-    per_head = build_driving_model("abnet", 2)
+    per_head = build_driving_model("abnet", 2, trunk="per_head")
     shared = build_driving_model("abnet", 2, trunk="shared")
     draws = {
         "per_head": closed_loop_driving(per_head, runs=2, steps=1, noise=0.5).metrics,

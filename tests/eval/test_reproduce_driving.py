@@ -22,11 +22,11 @@ from abnet.train._driving import load_driving_model
 def test_driving_plans():
     full, quick = driving_plan(False), driving_plan(True)
     assert (full.episodes, full.steps, full.epochs) == (200, 100, 5)
-    assert (full.seq_len, full.batch_size) == (32, 16)
+    assert (full.seq_len, full.batch_size) == (32, 4)
     assert full.runs == quick.runs == 100  # 100 closed-loop runs per table, --quick too
     assert full.eval_steps == quick.eval_steps == 100
     assert quick.episodes >= 60 and quick.steps == 100
-    assert quick.epochs < full.epochs
+    assert quick.epochs <= full.epochs and quick.episodes < full.episodes
     assert full.members["abnet"] == 10 and full.members["abnet-sc"] == 20
     with pytest.raises(ValueError, match="runs must be a positive int, got 0"):
         DrivingPlan(runs=0)

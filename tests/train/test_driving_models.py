@@ -75,8 +75,9 @@ def test_output_shapes(kind, formulation, pool, trunk, batch):
     if kind == "e2e-mcd":
         model.eval()
         with torch.no_grad():
-            samples = model(frames, x, scenario).members
-        assert samples.shape == (model.members, B, T, 2)
+            out = model(frames, x, scenario)
+        assert out.members.shape == (model.members, B, T, 2)
+        samples = out.u_ref if out.targets is None else out.targets  # before any clamp
         assert not torch.allclose(samples[0], samples[1])  # dropout stays on at test time
 
 
@@ -164,7 +165,7 @@ def test_attention_masks_route_regions():
     # The road edge 10 m ahead (d = +4 m) lies in the left-lane band.
     assert int(round(cam.column_of(4.0, 10.0))) in cols["left_lane"].tolist()
     # ABNet-att head k receives exactly its region of the frame (regions cycle).
-    model = build_driving_model("abnet-att", 7)
+    model = build_driving_model("abnet-att", 7, trunk="per_head")
     assert model.config.regions == (*REGIONS, "full")
     frames = torch.rand(1, 1, 3, cam.height, cam.width)
     images = model._images(frames)
@@ -375,7 +376,8 @@ def test_direct_formulation_matches_seeded_reference(kind, batch):
     frames, x, scenario = batch
     frames, x = frames.double(), x.double()
     u_star = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
-    direct = {"formulation": "direct", "pool": "flatten", "batch_norm": False}
+    direct = {"formulation": "direct", "pool": "flatten", "batch_norm": False, "dropout": 0.3,
+              "trunk": "per_head"}
     members = {"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3, "abnet": 3, "abnet-att": 3}
     torch.manual_seed(11)
     if kind == "abnet-sc":
@@ -406,12 +408,18 @@ def test_config_round_trip_and_old_dicts(batch):
     defaults = DrivingModelConfig(kind="abnet", members=2)
     assert (defaults.formulation, defaults.tau, defaults.reference, defaults.labels,
             defaults.pool, defaults.trunk) == ("targets", 0.1, "expert", "next", "max",
-                                               "per_head")
+                                               "shared")
+    # the kinds' defaults: a CNN per member outside the ABNets; dropout only for MC dropout
+    assert DrivingModelConfig(kind="e2e-dr", members=2).trunk == "per_head"
+    assert DrivingModelConfig(kind="e2e-mcd", members=2).dropout == 0.1
+    assert DrivingModelConfig(kind="bnet", members=1).dropout == 0.0
     # a configuration saved before these fields existed rebuilds the model it came from
     torch.manual_seed(13)
-    old_model = build_driving_model("abnet", 2, formulation="direct", pool="flatten").eval()
+    old_model = build_driving_model("abnet", 2, formulation="direct", pool="flatten",
+                                    trunk="per_head", batch_norm=False, dropout=0.3).eval()
     old = old_model.config.to_dict()
-    for key in ("formulation", "tau", "reference", "labels", "pool", "trunk", "trunk_of"):
+    for key in ("formulation", "tau", "reference", "labels", "pool", "trunk", "trunk_of",
+                "batch_norm", "target_loc", "target_scale"):
         del old[key]
     loaded = DrivingModelConfig.from_dict(old)
     assert (loaded.formulation, loaded.pool, loaded.trunk) == ("direct", "flatten", "per_head")
@@ -507,7 +515,7 @@ def test_shared_trunk_merge_and_select(batch):
     round_trip = DrivingModel(DrivingModelConfig.from_dict(merged.config.to_dict()))
     round_trip.load_state_dict(merged.state_dict())
     with pytest.raises(ValueError, match="merge_driving needs the same trunk"):
-        merge_driving(a, build_driving_model("abnet", 2))
+        merge_driving(a, build_driving_model("abnet", 2, trunk="per_head"))
 
 
 def test_new_option_errors(batch):
@@ -519,7 +527,7 @@ def test_new_option_errors(batch):
     with pytest.raises(ValueError, match="tau must be a positive number"):
         DrivingModelConfig(kind="abnet", members=2, tau=0.0)
     with pytest.raises(ValueError, match="trunk_of is only defined for trunk='shared'"):
-        DrivingModelConfig(kind="abnet", members=2, trunk_of=(0, 0))
+        DrivingModelConfig(kind="abnet", members=2, trunk="per_head", trunk_of=(0, 0))
     with pytest.raises(ValueError, match="trunk='shared' is defined for"):
         build_driving_model("e2e-dr", 2, trunk="shared")
     with pytest.raises(ValueError, match="trunk_of must give each of the 2 heads"):

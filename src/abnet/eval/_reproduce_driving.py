@@ -60,7 +60,7 @@ class DrivingPlan:
         steps: steps per training episode.
         epochs: training epochs (the paper: 5).
         seq_len: frames per training window (the authors: 32).
-        batch_size: windows per batch (the authors: 64 on a GPU; 16 here, the training loop's
+        batch_size: windows per batch (the authors: 64 on a GPU; 4 here, the training loop's
             default, for enough optimiser steps per epoch on a CPU).
         runs: closed-loop runs per model and noise level (the paper: 100).
         eval_steps: steps per closed-loop run.
@@ -75,7 +75,7 @@ class DrivingPlan:
     steps: int = 100
     epochs: int = 5
     seq_len: int = 32
-    batch_size: int = 16
+    batch_size: int = 4
     runs: int = 100
     eval_steps: int = 100
     members: dict[str, int] = field(default_factory=lambda: {
@@ -101,10 +101,10 @@ def driving_plan(quick: bool) -> DrivingPlan:
     """The full plan or the ``--quick`` one.
 
     Full: 200 NMPC episodes x 100 steps, 5 epochs of windows of 32 frames (the authors'
-    length) in batches of 16, the paper's member counts, 100 closed-loop runs of 100 steps per
+    length) in batches of 4, the paper's member counts, 100 closed-loop runs of 100 steps per
     model and table.
 
-    ``--quick``: 60 episodes x 100 steps, 2 epochs, 3 members for the ensembles E2Es-MCD,
+    ``--quick``: 60 episodes x 100 steps, 5 epochs, 3 members for the ensembles E2Es-MCD,
     E2Es-DR and BNet-UP (the ABNets keep their 10 heads), and the same 100 closed-loop runs of
     100 steps per table.
 
@@ -113,7 +113,7 @@ def driving_plan(quick: bool) -> DrivingPlan:
     0.8; V-E2E 0.85, E2Es-DR (3) 2.0, BNet-UP (3) 2.6, BNet 3.8, ABNet (10 heads) 5.7 with a
     CNN per head and 1.9 on one shared trunk. The nine models' two tables of 100 x 100 steps
     then take about an hour with per-head CNNs and about 40 minutes with shared ABNet trunks,
-    the head-scaling curve 10 to 40 minutes more, training (2 epochs of 6,000 frames, about
+    the head-scaling curve 10 to 40 minutes more, training (5 epochs of 5,400 frames, about
     330 frames/s per CNN forward + backward on one thread) 5 to 15 minutes: ``--quick`` at
     100 runs does not end within 15 minutes on 2 cores until the closed-loop step (rendering
     and the QPs) is several times faster.
@@ -123,7 +123,7 @@ def driving_plan(quick: bool) -> DrivingPlan:
         return full
     members = dict(full.members)
     members.update({"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3})
-    return replace(full, episodes=60, steps=100, epochs=2, runs=100, eval_steps=100,
+    return replace(full, episodes=60, steps=100, epochs=5, runs=100, eval_steps=100,
                    members=members)
 
 

@@ -180,7 +180,7 @@ def train_driving(
     episodes: int = 200,
     steps: int | None = None,
     epochs: int = 5,
-    batch_size: int = 16,
+    batch_size: int = 4,
     seq_len: int = 32,
     val_fraction: float = 0.1,
     lr: float = 1e-3,
@@ -205,8 +205,9 @@ def train_driving(
         steps: steps per generated episode (default: the env's 100).
         epochs: passes over the training frames (the paper: 5).
         batch_size: windows per batch (global, split across ranks under ``torchrun``). The
-            authors use 64 windows of 32 frames on a GPU; 16 keeps a 200-episode dataset at
-            about 45 optimiser steps per epoch on 2 CPU cores.
+            authors use 64 windows of 32 frames on a GPU; 4 gives a 200-episode dataset
+            about 180 optimiser steps per epoch on 2 CPU cores (16 windows: 45), and the
+            models learn in steps, not frames, at this data size.
         seq_len: frames per window (the authors' 32); the shortest episode if shorter.
         val_fraction: share of the episodes held out for the validation loss, in ``[0, 1)``.
         lr: Adam learning rate (Appendix B.3: 1e-3).

@@ -55,7 +55,14 @@ CNN_LAYERS: tuple[tuple[int, int, int, int, int], ...] = (
 )
 LSTM_SIZE = 64
 FC_HIDDEN = (32, 32)
-DROPOUT = 0.3
+DROPOUT = 0.3  # Appendix B.3 and the authors' code
+# Default dropout per kind. Measured on 200 episodes (v-e2e, 2 epochs of windows, held-out
+# episodes): dropout 0.3 after every layer leaves delta* constant (R² 0.00), 0.1 gives
+# R² 0.54 and 0.0 gives 0.75; MC dropout needs some, so e2e-mcd keeps 0.1.
+KIND_DROPOUT = {"e2e-mcd": 0.1}
+# Default CNN trunk per kind: the ABNets share one CNN pass (their heads pool their own
+# attention bands of it), 7x cheaper per training step than a CNN per head with 10 heads.
+KIND_TRUNK = {"abnet": "shared", "abnet-att": "shared", "abnet-sc": "shared"}
 # Fig. 8: the attention images of ABNet-att.
 REGIONS = ("full", "left_most", "left_lane", "centre", "right_lane", "right_most")
 
@@ -369,7 +376,9 @@ class DrivingModelConfig:
         members: heads / ensemble members / dropout samples.
         regions: attention region of each CNN (``trunk="shared"``: of each head; default
             from ``kind``).
-        dropout: dropout of the CNN and FC layers.
+        dropout: dropout of the CNN and FC layers; ``None``: the kind's default
+            (:data:`KIND_DROPOUT`, else 0: at this data size the paper's 0.3 keeps the
+            networks from learning the steering target).
         penalty_scale: HOCBF penalties are ``penalty_scale * sigmoid(raw)``.
         dfb_penalty: the fixed penalties of DFB.
         aux: weight of ABNet's auxiliary per-head losses (Sec. 3.2).
@@ -390,7 +399,8 @@ class DrivingModelConfig:
             ``"next"`` (the state after the frame's control) or ``"current"`` (the frame's
             own state).
         pool: pooling of the last CNN feature map, see :class:`GroupedCNN`.
-        trunk: ``"per_head"`` (every member its own CNN on its masked image) or
+        trunk: ``None``: the kind's default (:data:`KIND_TRUNK`); ``"per_head"`` (every
+            member its own CNN on its masked image) or
             ``"shared"`` (``bnet`` / ABNets: one CNN pass on the whole frame; head ``k``
             pools the feature-map columns of its attention band).
         trunk_of: under ``trunk="shared"``, the CNN of each head (default: all ``0``;
@@ -408,7 +418,7 @@ class DrivingModelConfig:
     kind: str
     members: int
     regions: tuple[str, ...] = ()
-    dropout: float = DROPOUT
+    dropout: float | None = None
     penalty_scale: float = 4.0
     dfb_penalty: float = 1.0
     aux: float = 1.0
@@ -420,13 +430,17 @@ class DrivingModelConfig:
     reference: str = "expert"
     labels: str = "next"
     pool: str = "max"
-    trunk: str = "per_head"
+    trunk: str | None = None
     trunk_of: tuple[int, ...] = ()
     batch_norm: bool = True
     target_loc: tuple[float, float] = (0.0, 0.0)
     target_scale: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
+        if self.dropout is None:
+            object.__setattr__(self, "dropout", KIND_DROPOUT.get(self.kind, 0.0))
+        if self.trunk is None:
+            object.__setattr__(self, "trunk", KIND_TRUNK.get(self.kind, "per_head"))
         for name, choices in (("formulation", FORMULATIONS), ("reference", REFERENCES),
                               ("labels", LABELS), ("pool", POOLS), ("trunk", TRUNKS)):
             value = getattr(self, name)
