@@ -407,7 +407,7 @@ def test_config_round_trip_and_old_dicts(batch):
     assert DrivingModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     defaults = DrivingModelConfig(kind="abnet", members=2)
     assert (defaults.formulation, defaults.tau, defaults.reference, defaults.labels,
-            defaults.pool, defaults.trunk) == ("targets", 0.1, "expert", "next", "max",
+            defaults.pool, defaults.trunk) == ("targets", 0.1, "derived", "next", "max",
                                                "shared")
     # the kinds' defaults: a CNN per member outside the ABNets; dropout only for MC dropout
     assert DrivingModelConfig(kind="e2e-dr", members=2).trunk == "per_head"
@@ -532,7 +532,7 @@ def test_new_option_errors(batch):
         build_driving_model("e2e-dr", 2, trunk="shared")
     with pytest.raises(ValueError, match="trunk_of must give each of the 2 heads"):
         build_driving_model("abnet", 2, trunk="shared", trunk_of=(0, 2))
-    model = build_driving_model("abnet", 2)
+    model = build_driving_model("abnet", 2, reference="expert")
     with pytest.raises(ValueError, match=r"u_expert \(B, T, 2\) is required in training"):
         model(frames, x, scenario)
     with pytest.raises(ValueError, match=r"u_expert must have shape \(2, 2, 2\) from x"):

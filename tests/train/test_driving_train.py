@@ -212,3 +212,18 @@ def test_targets_start_at_the_training_labels(tmp_path, four_episodes):
     direct = train_driving("v-e2e", out=tmp_path / "c", data=four_episodes,
                            options={"formulation": "direct"}, **kw)
     assert direct.model.config.target_loc == (0.0, 0.0)
+
+
+def test_a_changed_model_default_is_a_changed_run(tmp_path, four_episodes):
+    from abnet.train._checkpoint import load_checkpoint, save_checkpoint
+
+    kw = dict(heads=1, epochs=1, batch_size=4, seq_len=6, progress=False, val_fraction=0.34)
+    train_driving("bnet", out=tmp_path / "a", data=four_episodes, **kw)
+    state = load_checkpoint(tmp_path / "a")
+    state["plan"]["config"]["reference"] = "expert"  # as if trained under another default
+    save_checkpoint(state, tmp_path / "a" / "checkpoint.pt")
+    with pytest.raises(ValueError, match=r"model settings differ \(reference: 'expert' -> "
+                                         r"'derived'\)"):
+        train_driving("bnet", out=tmp_path / "a", data=four_episodes, **kw)
+    again = train_driving("bnet", out=tmp_path / "a", data=four_episodes, overwrite=True, **kw)
+    assert again.model.config.reference == "derived"

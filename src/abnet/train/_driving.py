@@ -293,6 +293,13 @@ def _plan_changes(saved: Any, want: dict[str, Any], legacy_data: str) -> list[st
                 changes.append(f"the data differ (episode content sha256 "
                                f"{str(saved.get(key))[:12]} in the checkpoint, {want[key][:12]} "
                                "in this run)")
+            elif key == "config" and isinstance(saved.get(key), dict):
+                old, new = saved[key], want[key]
+                fields = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+                changes.append("the model settings differ (" + ", ".join(
+                    f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in fields) + ")")
+            elif key == "config":
+                changes.append("the checkpoint records no model settings")
             else:
                 changes.append(f"{key} is {saved.get(key)!r} in the checkpoint, {want[key]!r} "
                                "in this run")
@@ -352,7 +359,7 @@ def _fit_driving(
     want = {"model": model, "heads": net.members, "epochs": epochs, "batch_size": batch_size,
             "seq_len": seq_len, "val_fraction": val_fraction, "lr": lr, "seed": seed,
             "data": _content_digest(dataset), "episodes": len(dataset.episode_ids),
-            "options": dict(options or {})}
+            "options": dict(options or {}), "config": net.config.to_dict()}
     if resume and not ckpt_path.is_file():
         raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
     if ckpt_path.is_file() and resume is False and not overwrite:

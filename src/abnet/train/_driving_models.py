@@ -392,9 +392,16 @@ class DrivingModelConfig:
             controls (acceleration, steering rate) themselves.
         tau: time constant of the derived reference [s].
         reference: the BarrierNet QP reference in training under ``"targets"``:
-            ``"expert"`` (the expert's control, teacher forcing: only the penalties learn
-            through the QP, the targets through their own loss terms) or ``"derived"``.
-            Evaluation always uses the derived reference.
+            ``"derived"`` (the default: the same reference as at test time) or
+            ``"expert"`` (the expert's control, teacher forcing as in the authors' code:
+            only the penalties learn through the QP, the targets through their own loss
+            terms). Evaluation always uses the derived reference. Measured (``--quick``
+            data, BNet, 100 runs of seed 4242): teacher forcing crashes in 51% of the runs,
+            the derived reference in 0% (pass 49% vs 91%). The expert's control is already
+            safe, so with teacher forcing the QP's constraints are never active in
+            training and the lower-order penalty learns nothing about safety; at test time
+            it is too small near the obstacle, psi_1 < 0 (the state leaves the HOCBF's
+            safe set C_1) and the obstacle row never binds.
         labels: which state's ``(v, delta)`` label each frame's targets in training:
             ``"next"`` (the state after the frame's control) or ``"current"`` (the frame's
             own state).
@@ -427,7 +434,7 @@ class DrivingModelConfig:
     camera: dict[str, Any] = field(default_factory=dict)
     formulation: str = "targets"
     tau: float = 0.1
-    reference: str = "expert"
+    reference: str = "derived"
     labels: str = "next"
     pool: str = "max"
     trunk: str | None = None
