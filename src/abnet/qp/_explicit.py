@@ -458,32 +458,31 @@ class ExplicitQP(torch.autograd.Function):
     def backward(ctx: Any, grad_u: torch.Tensor, _: Any) -> tuple[Any, ...]:  # noqa: D102
         if ctx.small:
             return _backward_small(ctx, grad_u)
-        H_t, A_s, G_s, M_s, lam, u, idx = ctx.saved_tensors
-        k, q, n = A_s.shape
+        H_t, _, G_s, M_s, lam, u, idx = ctx.saved_tensors
         g = grad_u.mT  # (q, N)
         w, _ = solve_leading(M_s, dot(G_s, g, 1))  # (k, N); 0 on padding rows
-        Hg = g if H_t is None else dot(H_t, g, 1)
-        a = Hg - dot(G_s, w[:, None], 0)  # (q, N)
-        grads: list[torch.Tensor | None] = [None] * 6
-        if ctx.needs_input_grad[0]:
-            grads[0] = (a[:, None] * u).add_(u[:, None] * a).mul_(-0.5).permute(2, 0, 1)
-        if ctx.needs_input_grad[1]:
-            grads[1] = -a.mT
-        if ctx.needs_input_grad[2]:
-            g_As = torch.addcmul(lam[:, None] * a, w[:, None], u).neg_()  # (k, q, N)
-            g_A = g_As.new_zeros(ctx.m, q, n).scatter_add_(0, idx[:, None].expand(k, q, n), g_As)
-            grads[2] = g_A.permute(2, 0, 1)
-        if ctx.needs_input_grad[3]:
-            grads[3] = w.new_zeros(ctx.m, n).scatter_add_(0, idx, w).mT
-        return tuple(grads)
+        return _input_grads(ctx, g, H_t, G_s, w, lam, u, idx, ctx.m)
 
 
 def _backward_small(ctx: Any, grad_u: torch.Tensor) -> tuple[Any, ...]:
     """:meth:`ExplicitQP.backward` of :func:`_forward_small` (sets padded with row ``m``)."""
-    H_t, A_s, G_s, diag_swap, off, det_s, lam, u, idx = ctx.saved_tensors
-    q, n = u.shape
+    H_t, _, G_s, diag_swap, off, det_s, lam, u, idx = ctx.saved_tensors
     g = grad_u.mT  # (q, N)
     w = _solve_pair(diag_swap, off, det_s, dot(G_s, g, 1))  # (2, N); 0 on padding rows
+    return _input_grads(ctx, g, H_t, G_s, w, lam, u, idx, ctx.m + 1)
+
+
+def _input_grads(ctx: Any, g: torch.Tensor, H_t: torch.Tensor | None, G_s: torch.Tensor,
+                 w: torch.Tensor, lam: torch.Tensor, u: torch.Tensor, idx: torch.Tensor,
+                 rows: int) -> tuple[Any, ...]:
+    """Gradients of ``(H, F, A, b)`` from the active-set solve of a backward pass.
+
+    ``g`` ``(q, N)`` is the output gradient, ``w`` ``(k, N)`` the solved multiplier
+    directions of the ``k`` selected rows ``idx`` ``(k, N)`` (indices into ``rows`` slots;
+    ``rows > m`` holds the padding slot of the small path, dropped here).
+    """
+    q, n = u.shape
+    k, m = idx.shape[0], ctx.m
     Hg = g if H_t is None else dot(H_t, g, 1)
     a = Hg - dot(G_s, w[:, None], 0)  # (q, N)
     grads: list[torch.Tensor | None] = [None] * 6
@@ -491,11 +490,10 @@ def _backward_small(ctx: Any, grad_u: torch.Tensor) -> tuple[Any, ...]:
         grads[0] = (a[:, None] * u).add_(u[:, None] * a).mul_(-0.5).permute(2, 0, 1)
     if ctx.needs_input_grad[1]:
         grads[1] = -a.mT
-    m = ctx.m
     if ctx.needs_input_grad[2]:
-        g_As = torch.addcmul(lam[:, None] * a, w[:, None], u).neg_()  # (2, q, N)
-        g_A = g_As.new_zeros(m + 1, q, n).scatter_add_(0, idx[:, None].expand(2, q, n), g_As)
+        g_As = torch.addcmul(lam[:, None] * a, w[:, None], u).neg_()  # (k, q, N)
+        g_A = g_As.new_zeros(rows, q, n).scatter_add_(0, idx[:, None].expand(k, q, n), g_As)
         grads[2] = g_A[:m].permute(2, 0, 1)
     if ctx.needs_input_grad[3]:
-        grads[3] = w.new_zeros(m + 1, n).scatter_add_(0, idx, w)[:m].mT
+        grads[3] = w.new_zeros(rows, n).scatter_add_(0, idx, w)[:m].mT
     return tuple(grads)
