@@ -42,7 +42,7 @@ from ._checkpoint import (
     save_checkpoint,
 )
 from ._driving_models import DRIVING_MODELS, DrivingModel, DrivingModelConfig, build_driving_model
-from ._loop import _distributed, _finite_parameters, parameter_digest
+from ._loop import _distributed, _finite_parameters, _parameter_error, parameter_digest
 
 __all__ = ["DrivingTrainResult", "load_driving_model", "train_driving"]
 
@@ -342,11 +342,10 @@ def _fit_driving(
     settings = dict(options or {})
     probe = DrivingModelConfig(kind=model, members=1, **{
         k: v for k, v in settings.items() if k in ("formulation", "labels")})
+    labels = dataset.targets(probe.labels)  # (F, 2) label (v, delta) of every frame
     if probe.formulation == "targets" and "target_loc" not in settings:
         # the targets head starts at the training labels' mean and spread
-        frames = torch.cat([torch.arange(int(starts[e]), int(starts[e] + lengths[e]))
-                            for e in train_eps.tolist()])
-        y = dataset.targets(probe.labels)[frames].double()
+        y = labels[torch.isin(dataset.episode_of, train_eps)].double()
         settings["target_loc"] = tuple(float(v) for v in y.mean(0))
         settings.setdefault("target_scale", tuple(float(v) for v in y.std(0).clamp_min(1e-6)))
     net = build_driving_model(model, heads, **settings)
@@ -394,7 +393,6 @@ def _fit_driving(
             _say(f"resuming {model} in {out} after epoch {start_epoch}", show and
                  start_epoch < epochs)
     val_ids = tuple(dataset.episode_ids[i] for i in val_eps.tolist())
-    labels = dataset.targets(net.config.labels)
     trainer: nn.Module = _StepLoss(net)
     if world > 1:
         trainer = nn.parallel.DistributedDataParallel(trainer, find_unused_parameters=True)
@@ -436,9 +434,7 @@ def _fit_driving(
             (loss * share if share != 1.0 else loss).backward()
             optimizer.step()
             if not _finite_parameters(net):  # the next forward would fail in the QP's check
-                bad = next(v.detach() for v in net.parameters() if not torch.isfinite(v).all())
-                raise NonFiniteLossError("model parameters after the optimizer step",
-                                         float(bad[~torch.isfinite(bad)][0]), epoch + 1, step + 1)
+                raise _parameter_error(net, epoch + 1, step + 1)
             total += loss.detach().double() * rows.numel()
             count += rows.numel()
             if bar is not None:

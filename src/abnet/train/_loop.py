@@ -188,6 +188,13 @@ def _finite_parameters(module: nn.Module) -> bool:
     return bool(torch.isfinite(torch.stack(sums).sum())) if sums else True
 
 
+def _parameter_error(module: nn.Module, epoch: int, step: int) -> NonFiniteLossError:
+    """The error for a module with a non-finite parameter (its first non-finite value)."""
+    bad = next(v.detach() for v in module.parameters() if not torch.isfinite(v).all())
+    return NonFiniteLossError("model parameters after the optimizer step",
+                              float(bad[~torch.isfinite(bad)][0]), epoch, step)
+
+
 def _log(message: str, show: bool) -> None:
     if show:
         from tqdm.auto import tqdm
@@ -343,9 +350,7 @@ def fit(
             if not _finite_parameters(policy):  # the same on every rank (averaged gradients)
                 if bar is not None:
                     bar.close()
-                bad = next(v.detach() for v in policy.parameters() if not torch.isfinite(v).all())
-                raise NonFiniteLossError("model parameters after the optimizer step",
-                                         float(bad[~torch.isfinite(bad)][0]), epoch + 1, b + 1)
+                raise _parameter_error(policy, epoch + 1, b + 1)
             loss_sum += loss.detach().double() * index.numel()
             count += index.numel()
             if bar is not None:
