@@ -5,6 +5,7 @@ from ._class_k import LINEAR as LINEAR
 from ._class_k import ClassK as ClassK
 from ._feasibility import FeasibilityInfo as FeasibilityInfo
 from ._feasibility import check_feasibility as check_feasibility
+from ._feasibility import lower_penalty_floor as lower_penalty_floor
 from ._hocbf import HOCBF as HOCBF
 from ._hocbf import HOCBFTerms as HOCBFTerms
 from ._hocbf import detect_relative_degree as detect_relative_degree

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ._hocbf import HOCBF, _shape
 
-__all__ = ["FeasibilityInfo", "check_feasibility"]
+__all__ = ["FeasibilityInfo", "check_feasibility", "lower_penalty_floor"]
 
 
 @dataclass(frozen=True)
@@ -159,3 +159,91 @@ def check_feasibility(
         num_infeasible=num_bad, worst=x[idx], worst_violation=violation[idx],
     )
     return fraction, info
+
+
+def lower_penalty_floor(hocbf: HOCBF, states: Tensor) -> Tensor:
+    """Smallest constant lower-order penalties that put every given state in every ``C_i``.
+
+    Theorem 3.1's forward invariance starts from ``x(0)`` inside ``C_1 ∩ ... ∩ C_m``: the
+    safe set and every intermediate set ``ψ_{j,i}(x) >= 0``. With constant penalties
+    ``ψ_{j,i} = ψ̇_{j,i-1} + p_{j,i} α_{j,i}(ψ_{j,i-1})`` is affine in ``p_{j,i}`` with slope
+    ``α_{j,i}(ψ_{j,i-1}) >= 0``, so order by order (``p_{j,1}`` first, the later ones given
+    the floors found for the earlier) the smallest ``p_{j,i}`` with ``ψ_{j,i} >= 0`` at all
+    ``states`` is ``max(0, max_x -ψ_{j,i}(x; p_{j,i}=0) / α_{j,i}(ψ_{j,i-1}(x)))``. A model
+    whose lower penalties stay at or above it (``ABNet(lower_floor=...)``) starts inside
+    every intermediate set from each of these states; e.g. for the driving obstacle
+    ``p_1 >= -ḃ / b`` at the initial states: about ``2 v / (s0 - s)``.
+
+    Args:
+        hocbf: the HOCBF (at least one relative degree >= 2).
+        states: ``(N, n)`` finite states inside the safe set, e.g. samples of a task's
+            initial-state distribution (for per-run HOCBFs such as the driving one, row
+            ``i`` is run ``i``'s state).
+
+    Returns:
+        ``(J, M_low)`` float64 floors; entry ``[j, i]`` is 0 where constraint ``j`` has no
+        order ``i + 1`` below its relative degree.
+
+    Raises:
+        ValueError: if a state lies outside a set no penalty can reach (``b_j(x) < 0``, or
+            ``ψ_{j,i-1}(x) = 0`` with ``ψ̇_{j,i-1}(x) < 0``), naming how many and the first.
+
+    Example:
+        >>> def f(x):  # double integrator towards a wall at position 1
+        ...     return torch.stack([x[..., 1], torch.zeros_like(x[..., 0])], -1)
+        >>> def g(x):
+        ...     return torch.tensor([[0.0], [1.0]], dtype=x.dtype).expand(*x.shape[:-1], 2, 1)
+        >>> system = ControlAffineSystem(f, g, state_dim=2, control_dim=1)
+        >>> hocbf = HOCBF(system, SafetyConstraint(lambda x: 1 - x[..., 0]))
+        >>> x0 = torch.tensor([[0.0, 0.5], [0.5, 1.0]], dtype=torch.float64)
+        >>> lower_penalty_floor(hocbf, x0)  # b = 1 - pos, b' = -vel: p_1 >= vel / (1 - pos)
+        tensor([[2.]], dtype=torch.float64)
+    """
+    if not isinstance(hocbf, HOCBF):
+        raise TypeError(f"hocbf must be an abnet.cbf.HOCBF, received {type(hocbf).__name__}")
+    n, m_low, J = hocbf.system.state_dim, hocbf.num_lower, hocbf.num_constraints
+    if m_low == 0:
+        raise ValueError("lower_penalty_floor needs a constraint of relative degree >= 2; "
+                         f"relative degrees are {hocbf.relative_degrees}")
+    if not isinstance(states, Tensor) or not states.is_floating_point():
+        raise TypeError(
+            f"states must be a floating-point tensor of shape (N, {n}), received "
+            f"{type(states).__name__ if not isinstance(states, Tensor) else states.dtype}"
+        )
+    if states.ndim != 2 or states.shape[-1] != n or states.shape[0] == 0:
+        raise ValueError(f"states must have shape (N, {n}) with N >= 1, received "
+                         f"{_shape(states)}")
+    if not bool(states.isfinite().all()):
+        raise ValueError("states must be finite (some rows hold NaN or Inf)")
+    x = states.detach().to(torch.float64)
+    count = x.shape[0]
+    degrees = torch.tensor(hocbf.relative_degrees, device=x.device)
+    floor = torch.zeros(J, m_low, dtype=torch.float64, device=x.device)
+    with torch.no_grad():
+        b = hocbf.terms(x, torch.zeros(count, J, m_low, dtype=torch.float64,
+                                       device=x.device)).psi_all[..., 0]
+        outside = (b < 0).any(-1)
+        if bool(outside.any()):
+            raise ValueError(
+                f"states must lie inside the safe set (every b_j >= 0); {int(outside.sum())} of "
+                f"{count} do not (first: row {int(outside.nonzero()[0, 0])}), and no penalty "
+                "puts them in C_1"
+            )
+        for i in range(1, m_low + 1):
+            pen = floor.expand(count, J, m_low).clone()
+            pen[..., i - 1] = 0.0
+            at0 = hocbf.terms(x, pen).psi_all[..., i]  # (N, J), NaN where m_j <= i
+            pen[..., i - 1] = 1.0
+            slope = hocbf.terms(x, pen).psi_all[..., i] - at0  # alpha_i(psi_{i-1}) >= 0
+            short = (at0 < 0) & (degrees > i)
+            stuck = short & ~(slope > 0)
+            if bool(stuck.any()):
+                row = int(stuck.any(-1).nonzero()[0, 0])
+                raise ValueError(
+                    f"{int(stuck.any(-1).sum())} of {count} states lie on the boundary of an "
+                    f"intermediate set moving outward (psi_{i - 1} = 0, its derivative < 0; "
+                    f"first: row {row}): no constant p_{i} puts them in C_{i}"
+                )
+            need = torch.where(short, -at0 / torch.where(short, slope, 1.0), 0.0)
+            floor[:, i - 1] = need.amax(0)
+    return floor

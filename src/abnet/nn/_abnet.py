@@ -103,7 +103,16 @@ class ABNet(nn.Module):
     control is ``u = sum_k w_k u_k`` with ``w = softmax(theta)`` (eq. 9).
 
     Penalties are ``penalty_scale * sigmoid(raw)`` (``penalty="sigmoid"``, the default,
-    with scale 4 as in the authors' models) or ``penalty_scale * softplus(raw)``.
+    with scale 4 as in the authors' models) or ``penalty_scale * softplus(raw)``; the lower
+    ones get ``lower_floor`` added.
+
+    Theorem 3.1 keeps ``C_1 ∩ ... ∩ C_m`` forward invariant from a state inside it. A lower
+    penalty that is a function of ``z`` moves ``C_i`` with the observation (the derivative of
+    ``p_i`` is omitted from ``ψ̇_{i}``), and one that learns to be small leaves the initial
+    states outside ``C_1``: the top-order row then only pulls ``ψ_1`` back at rate ``p_m``.
+    ``constant_lower=True`` makes ``p_1..p_{m-1}`` learned constants per constraint (fixed
+    sets ``C_i``), and ``lower_floor`` (e.g. from :func:`abnet.cbf.lower_penalty_floor` on
+    the task's initial states) keeps them large enough for those states to start inside.
 
     All heads are evaluated by one :class:`StackedMLP` and all ``h * B`` QPs by one
     ``solve_qp`` call; the HOCBF terms are computed once per batch.
@@ -117,6 +126,11 @@ class ABNet(nn.Module):
             softplus diagonal, from ``q (q + 1) / 2`` extra head outputs. ``False``: ``H = I``.
         lower: ``"shared"`` or ``"per_head"`` lower-order penalty branch(es).
         lower_hidden: hidden sizes of the lower branch (default: ``hidden``).
+        constant_lower: the lower-order penalties are learned constants (one per constraint
+            and order, shared by the heads under ``lower="shared"``) instead of a function
+            of the observation; ``lower_hidden`` is then unused.
+        lower_floor: added to every lower-order penalty: a float, or ``(J, M_low)`` per
+            constraint and order (nonnegative, finite).
         lower_branches: number of stored lower branches. ``lower="per_head"``: must be
             ``heads`` (the default). ``lower="shared"``: default 1; ``n > 1`` averages the
             penalties of ``n`` branches (what :func:`merge` / :func:`tie_lower` with
@@ -143,6 +157,8 @@ class ABNet(nn.Module):
         lower: str = "shared",
         lower_hidden: Sequence[int] | None = None,
         lower_branches: int | None = None,
+        constant_lower: bool = False,
+        lower_floor: float | Sequence[Sequence[float]] | Tensor = 0.0,
         penalty: str = "sigmoid",
         penalty_scale: float = 4.0,
         h_eps: float = 1e-3,
@@ -177,6 +193,9 @@ class ABNet(nn.Module):
             raise ValueError(f"h_eps must be a positive number, got {h_eps!r}")
         if not isinstance(learn_H, bool):
             raise TypeError(f"learn_H must be a bool, got {type(learn_H).__name__}")
+        if not isinstance(constant_lower, bool):
+            raise TypeError(f"constant_lower must be a bool, got {type(constant_lower).__name__}")
+        floor = _lower_floor(lower_floor, int(hocbf.num_constraints), int(hocbf.num_lower))
         if isinstance(activation, nn.Module) or not callable(activation):
             raise TypeError(
                 "activation must be a callable that returns an nn.Module (a class such as "
@@ -203,6 +222,7 @@ class ABNet(nn.Module):
         self._config = {
             "hidden": tuple(hidden), "learn_H": self.learn_H,
             "lower_hidden": tuple(hidden if lower_hidden is None else lower_hidden),
+            "constant_lower": constant_lower, "lower_floor": floor,
             "penalty": penalty, "penalty_scale": self.penalty_scale, "h_eps": self.h_eps,
             "activation": activation, "dropout": dropout, "qp_method": qp_method,
             "on_infeasible": on_infeasible,
@@ -214,15 +234,22 @@ class ABNet(nn.Module):
             activation=activation, dropout=dropout, dtype=dtype, device=device,
         )
         n_low = self.num_constraints * self.num_lower
+        self.constant_lower = constant_lower
         if n_low > 0:
-            # eq. (8) cross connection: p_1..p_{m-1} per constraint, from z (not z_k).
+            # eq. (8) cross connection: p_1..p_{m-1} per constraint, from z (not z_k); a
+            # constant is the affine layer of the input 1.
             self.lower_branch: StackedMLP | None = StackedMLP(
-                in_features, self._config["lower_hidden"], n_low,
+                1 if constant_lower else in_features,
+                () if constant_lower else self._config["lower_hidden"], n_low,
                 heads=branches,
                 activation=activation, dropout=dropout, dtype=dtype, device=device,
             )
         else:
             self.lower_branch = None
+        self.register_buffer(
+            "lower_floor", torch.tensor(floor, dtype=dtype, device=device).reshape(
+                self.num_constraints, self.num_lower), persistent=False,
+        )
         # eq. (9): w = softmax(theta); zeros give uniform weights.
         self.theta = nn.Parameter(torch.zeros(heads, dtype=dtype, device=device))
 
@@ -246,7 +273,7 @@ class ABNet(nn.Module):
         return (
             f"heads={self.heads}, in_features={self.in_features}, q={self.control_dim}, "
             f"J={self.num_constraints}, M_low={self.num_lower}, lower={self.lower!r}, "
-            f"learn_H={self.learn_H}"
+            f"constant_lower={self.constant_lower}, learn_H={self.learn_H}"
         )
 
     # -------------------------------------------------------------------------------- forward
@@ -302,8 +329,9 @@ class ABNet(nn.Module):
                 "the shared lower-order branch needs one observation (B, in) for all heads; "
                 f"got z of shape {tuple(z.shape)} -- pass z_lower=... with per-head z"
             )
-        pen = self._penalty_map(self.lower_branch(z))  # (branches, B, J * M_low)
-        pen = pen.unflatten(-1, (self.num_constraints, self.num_lower))
+        source = z.new_ones(z.shape[-2], 1) if self.constant_lower else z
+        pen = self._penalty_map(self.lower_branch(source))  # (branches, B, J * M_low)
+        pen = pen.unflatten(-1, (self.num_constraints, self.num_lower)) + self.lower_floor
         if self.lower == "shared":
             return pen.mean(dim=0)  # one branch, or tie="mean" of several (Algorithm 1)
         return pen
@@ -498,6 +526,28 @@ class BarrierNet(ABNet):
             if name in kwargs:
                 raise TypeError(f"BarrierNet has one head and no '{name}' argument; use ABNet")
         super().__init__(hocbf, in_features, heads=1, lower="shared", **kwargs)
+
+
+def _lower_floor(value: object, num_constraints: int, num_lower: int) -> tuple[
+        tuple[float, ...], ...]:
+    """``lower_floor`` as a ``(J, M_low)`` nested tuple of nonnegative finite floats."""
+    if isinstance(value, bool):
+        raise TypeError("lower_floor must be a float or a (J, M_low) table, got a bool")
+    try:
+        t = torch.as_tensor(value.detach().cpu() if isinstance(value, Tensor) else value,
+                            dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TypeError(f"lower_floor must be a float or a (J, M_low) table, got "
+                        f"{type(value).__name__}") from err
+    shape = (num_constraints, num_lower)
+    if t.dim() == 0:
+        t = t.expand(shape)
+    if tuple(t.shape) != shape:
+        raise ValueError(f"lower_floor must be a float or of shape (J, M_low) = {shape}, got "
+                         f"{tuple(t.shape)}")
+    if not bool((t.isfinite() & (t >= 0)).all()):
+        raise ValueError(f"lower_floor must be nonnegative and finite, got {t.tolist()}")
+    return tuple(tuple(row) for row in t.tolist())
 
 
 def _tril_from_vector(vec: Tensor, q: int) -> Tensor:

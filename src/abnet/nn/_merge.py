@@ -11,7 +11,8 @@ __all__ = ["merge", "tie_lower"]
 
 _TIE_CHOICES = ("first", "mean")
 # ABNet options besides the sizes that merge compares (the result is rebuilt with a's).
-_REBUILT_OPTIONS = ("activation", "dropout", "h_eps", "qp_method", "on_infeasible")
+_REBUILT_OPTIONS = ("activation", "dropout", "h_eps", "qp_method", "on_infeasible",
+                    "constant_lower", "lower_floor")
 
 
 def _show(value: object) -> str:
