@@ -1,9 +1,10 @@
-"""Benchmark ``abnet.qp.solve_qp`` against qpth (and proxsuite) on CBF-shaped QPs.
+"""Benchmark ``abnet.qp.solve_qp`` against qpth, proxsuite, qpax and cvxpylayers on CBF QPs.
 
 Usage::
 
     .venv/bin/python benchmarks/qp.py            # full run, writes benchmarks/results/qp.md
     .venv/bin/python benchmarks/qp.py --quick    # small run (printed only unless --out given)
+    .venv/bin/python benchmarks/qp.py --peers-python /tmp/qp-peers/bin/python  # with JAX peers
 
 QPs have q = 2 controls and m CBF-like rows with a nonempty feasible set that is often active
 (the same construction as tests/qp/qp_problems.py). Everything runs on CPU in float64 (qpth's
@@ -11,15 +12,27 @@ default). Every repeat calls each solver once, in turn (interleaved); times are 
 repeats, in milliseconds, and ratios come with their spread over repeats; "fwd+bwd"
 backpropagates a random linear loss of u to F, A and b. Errors are max |u - u_quadprog| over
 the batch.
-cvxpylayers is not benchmarked: it cannot be installed alongside qpth in this environment.
+
+qpax and cvxpylayers (its JAX interface) need numpy >= 2 and qpth needs numpy < 2, so the two
+JAX peers run in their own virtual environment, in a worker process started from here
+(``benchmarks/qp_jax_peers.py``, which says how to build that environment and what exactly
+each peer computes). The worker receives the same problems, is pinned to one core with one
+XLA thread, takes part in the same interleaved repeats and times each of its calls itself
+(the pipe round trip is not counted). ``--peers-python`` names that environment's interpreter
+(default: ``$ABNET_QP_PEERS_PYTHON``, else this interpreter if it can import jax). A peer that
+cannot be imported is skipped with a one-line install hint.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 import warnings
 from functools import partial
@@ -32,6 +45,8 @@ from abnet.qp import solve_qp
 
 f64 = torch.float64
 PAUSE = 0.05  # seconds between repeats (see interleaved)
+WORKER = Path(__file__).with_name("qp_jax_peers.py")
+JAX_PEERS = ("qpax", "qpax-tight", "cvxpylayers")
 
 
 def cbf_batch(n: int, m: int, seed: int, q: int = 2):
@@ -80,6 +95,87 @@ def solvers():
     return out
 
 
+class JaxPeers:
+    """The JAX peers' worker (``benchmarks/qp_jax_peers.py``) running under ``python``."""
+
+    def __init__(self, python: str, only: list[str] | None = None):
+        self.proc = subprocess.Popen(
+            [python, str(WORKER)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        self.tmp = tempfile.TemporaryDirectory()
+        hello = self._read()
+        for name, hint in hello["missing"].items():
+            print(f"{name} not importable in {python}: {hint}")
+        self.names = [k for k in hello["ready"] if only is None or k in only]
+        self.wall = dict.fromkeys(self.names, 0.0)
+        self.cpu = dict.fromkeys(self.names, 0.0)
+
+    def _read(self) -> dict:
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"{WORKER.name} exited (code {self.proc.wait()})")
+        return json.loads(line)
+
+    def ask(self, **msg) -> dict:
+        self.proc.stdin.write(json.dumps(msg) + "\n")
+        self.proc.stdin.flush()
+        return self._read()
+
+    def load(self, H, F, A, b, c) -> list[str]:
+        """Send one cell's problems; returns the peers that run on it."""
+        path = Path(self.tmp.name) / "cell.npz"
+        np.savez(path, **{k: t.numpy() for k, t in zip("HFAbc", (H, F, A, b, c), strict=True)})
+        return self.ask(cmd="load", path=str(path), names=self.names)["loaded"]
+
+    def solve(self, name: str) -> np.ndarray:
+        path = Path(self.tmp.name) / "u.npy"
+        self.ask(cmd="solve", name=name, out=str(path))
+        return np.load(path)
+
+    def timer(self, name: str, mode: str):
+        """A call that runs one timed call in the worker and returns the seconds it measured."""
+
+        def call():
+            times = self.ask(cmd="time", name=name, mode=mode)
+            self.wall[name] += times["s"]
+            self.cpu[name] += times["cpu"]
+            return times["s"]
+
+        return call
+
+    def threads_note(self) -> str:
+        """Process CPU time / wall time of each peer's timed calls (~1: one thread)."""
+        ratios = ", ".join(
+            f"{k} {self.cpu[k] / self.wall[k]:.2f}" for k in self.names if self.wall[k] > 0
+        )
+        return f"JAX peers' CPU time / wall time over their timed calls: {ratios}"
+
+    def close(self):
+        if self.proc.poll() is None:  # still running (not after a crash)
+            self.proc.stdin.write(json.dumps({"cmd": "quit"}) + "\n")
+            self.proc.stdin.close()
+        self.proc.wait()
+        self.tmp.cleanup()
+
+
+def jax_peers(python: str | None, only: list[str] | None = None) -> JaxPeers | None:
+    """Start the JAX peers' worker, or print why they are skipped and return None."""
+    python = python or os.environ.get("ABNET_QP_PEERS_PYTHON")
+    if python is None:
+        try:
+            import jax  # noqa: F401
+
+            python = sys.executable
+        except ImportError:
+            for name in ("qpax", "cvxpylayers"):
+                print(
+                    f"{name} not importable: pip install {name} (needs numpy >= 2: in its own "
+                    f"venv, then --peers-python, see {WORKER.name})"
+                )
+            return None
+    return JaxPeers(python, only)
+
+
 def interleaved(fns: dict, repeats: int) -> dict:
     """Seconds of each call, ``{name: [repeats]}``: every repeat calls every solver once, in turn.
 
@@ -87,7 +183,8 @@ def interleaved(fns: dict, repeats: int) -> dict:
     comparable; one warm-up call each first, and the order rotates between repeats. Each
     repeat ends with an untimed pause of ``PAUSE`` seconds: proxsuite's calls leave threads
     spinning for a while after they return, which slowed whichever call came next by up to 5x
-    on a 2-core machine.
+    on a 2-core machine. A call that returns a number (a worker's call timed in the worker)
+    counts that number of seconds instead of its wall time here.
     """
     for fn in fns.values():
         fn()
@@ -97,10 +194,17 @@ def interleaved(fns: dict, repeats: int) -> dict:
         # the order rotates: the call after the pause (cold caches) is each solver's in turn
         for name in names[i % len(names):] + names[: i % len(names)]:
             start = time.perf_counter()
-            fns[name]()
-            times[name].append(time.perf_counter() - start)
+            own = fns[name]()
+            elapsed = time.perf_counter() - start
+            times[name].append(elapsed if own is None else own)
         time.sleep(PAUSE)
     return times
+
+
+def deviation(u: np.ndarray, ref: np.ndarray) -> tuple[float, int]:
+    """Max |u - ref| over the batch, and how many solutions are farther than 1e-3."""
+    dev = np.abs(u - ref).max(-1)
+    return float(dev.max()), int((dev > 1e-3).sum())
 
 
 def forward(solve, H, F, A, b):
@@ -114,24 +218,28 @@ def forward_backward(solve, H, F, A, b, c):
     (u * c).sum().backward()
 
 
-def run(ms, batches, repeats):
+def run(ms, batches, repeats, peers: JaxPeers | None = None):
     methods = solvers()
-    names = list(methods)
+    names = list(methods) + (peers.names if peers else [])
     time_rows, err_rows = [], []
     for m in ms:
         for n in batches:
             H, F, A, b = cbf_batch(n, m, seed=1000 * m + n)
             c = torch.randn(n, 2, generator=torch.Generator().manual_seed(0), dtype=f64)
             ref = reference(H, F, A, b)
+            remote = peers.load(H, F, A, b, c) if peers else []
             errs, far = {}, {}
             for name, solve in methods.items():
                 with torch.no_grad():
-                    u = solve(H, F, A, b)
-                dev = np.abs(u.numpy() - ref).max(-1)
-                errs[name], far[name] = float(dev.max()), int((dev > 1e-3).sum())
+                    u = solve(H, F, A, b).numpy()
+                errs[name], far[name] = deviation(u, ref)
+            for name in remote:
+                errs[name], far[name] = deviation(peers.solve(name), ref)
             for mode, call in (("fwd", forward), ("fwd+bwd", forward_backward)):
                 args = (H, F, A, b) if mode == "fwd" else (H, F, A, b, c)
-                raw = interleaved({k: partial(call, s, *args) for k, s in methods.items()}, repeats)
+                fns = {k: partial(call, s, *args) for k, s in methods.items()}
+                fns |= {k: peers.timer(k, mode) for k in remote}
+                raw = interleaved(fns, repeats)
                 med = {k: 1e3 * statistics.median(v) for k, v in raw.items()}
                 spread = {
                     k: (min(r), max(r))
@@ -179,15 +287,19 @@ def table(names, time_rows, err_rows) -> str:
     head = ["m", "batch", "mode"] + [f"{n} [ms]" for n in names] + [f"{n}/explicit" for n in others]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, n, mode, t, spread in time_rows:
-        cells = [str(m), str(n), mode] + [f"{t[k]:.2f}" for k in names]
+        # a peer skipped on a cell (cvxpylayers above its batch limit) shows "-"
+        cells = [str(m), str(n), mode] + [f"{t[k]:.2f}" if k in t else "-" for k in names]
         cells += [
-            f"{t[k] / t['explicit']:.1f}x ({spread[k][0]:.1f}-{spread[k][1]:.1f})" for k in others
+            f"{t[k] / t['explicit']:.1f}x ({spread[k][0]:.1f}-{spread[k][1]:.1f})"
+            if k in t else "-"
+            for k in others
         ]
         lines.append("| " + " | ".join(cells) + " |")
     head = ["m", "batch"] + [f"{n} max err" for n in names] + [f"{n} #>1e-3" for n in names]
     lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, n, errs, far in err_rows:
-        cells = [str(m), str(n)] + [f"{errs[k]:.1e}" for k in names] + [str(far[k]) for k in names]
+        cells = [str(m), str(n)] + [f"{errs[k]:.1e}" if k in errs else "-" for k in names]
+        cells += [str(far[k]) if k in far else "-" for k in names]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -199,6 +311,21 @@ def main():
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--out", type=Path, default=None, help="markdown file for the table")
     parser.add_argument(
+        "--peers-python", default=None,
+        help="interpreter of the venv with qpax and cvxpylayers (see qp_jax_peers.py); default "
+        "$ABNET_QP_PEERS_PYTHON, else this one if it can import jax",
+    )
+    parser.add_argument(
+        "--jax-peers", nargs="*", choices=JAX_PEERS, default=None,
+        help="which JAX peers to run (default: all; the flag alone: none)",
+    )
+    parser.add_argument(
+        "--ms", type=int, nargs="+", default=None, help="row counts m (overrides the mode's)"
+    )
+    parser.add_argument(
+        "--batches", type=int, nargs="+", default=None, help="batch sizes (overrides the mode's)"
+    )
+    parser.add_argument(
         "--compile", action="store_true",
         help="also time torch.compile(fullgraph=True) of solve_qp (tracing takes minutes)",
     )
@@ -209,14 +336,22 @@ def main():
         ms, batches, repeats = (2, 4), (1, 64, 1024), args.repeats or 3
     else:
         ms, batches, repeats = (1, 2, 4, 8), (1, 64, 1024, 6400), args.repeats or 11
+    ms, batches = args.ms or ms, args.batches or batches
     out = args.out or (None if args.quick else Path(__file__).parent / "results" / "qp.md")
-    names, time_rows, err_rows = run(ms, batches, repeats)
+    peers = None if args.jax_peers == [] else jax_peers(args.peers_python, args.jax_peers)
+    try:
+        names, time_rows, err_rows = run(ms, batches, repeats, peers)
+    finally:
+        if peers is not None:
+            peers.close()
     text = table(names, time_rows, err_rows)
+    if peers is not None:
+        text += "\n\n" + peers.threads_note()
     if args.compile:
         text += "\n\n" + compiled_cost(repeats=repeats)
     header = (
         f"# abnet.qp benchmark (CBF-shaped QPs, q = 2, CPU float64)\n\n"
-        f"`{' '.join(['benchmarks/qp.py'] + (['--quick'] if args.quick else []))}` — "
+        f"`{' '.join(['benchmarks/qp.py'] + sys.argv[1:])}` — "
         f"{time.strftime('%Y-%m-%d %H:%M')}, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}, {args.threads} thread(s), "
         f"median of {repeats} repeats, solvers interleaved within each repeat (ratio columns: "
@@ -226,7 +361,10 @@ def main():
         f"shared the cores and absolute times are noisy; ratios from one row are more "
         f"stable).\n"
         f"Errors: max |u - u_quadprog| over the batch; #>1e-3 counts solutions farther than "
-        f"1e-3 from quadprog. cvxpylayers is not installable alongside qpth here.\n\n"
+        f"1e-3 from quadprog. qpax (defaults: solver_tol 1e-5, max_iter 30), qpax-tight "
+        f"(solver_tol 1e-10, max_iter 100) and cvxpylayers (JAX, DIFFCP; skipped above batch "
+        f"1024, '-') run in their own venv's worker process (benchmarks/qp_jax_peers.py), "
+        f"interleaved with the others, each call timed in the worker.\n\n"
     )
     print(text)
     if out is not None:
