@@ -114,3 +114,50 @@ def test_noise_draws_per_step_follow_the_trunk():
     }
     assert {k: m["noise_draws"] for k, m in draws.items()} == {
         "per_head": 2, "per_head_shared": 1, "shared_trunk": 1, "clean": 1}
+
+
+def test_certificate_rates_count_runs_per_first_failure():
+    from abnet.eval._driving import _certificate_rates
+
+    codes = [torch.tensor([0, 2, 0, 3]), torch.tensor([0, 0, 4, 2])]  # (N=4) per step
+    assert _certificate_rates(codes, 2) == {
+        "certified_rate": 0.25, "outside_c_rate": 0.5, "relaxed_rate": 0.25}
+    assert _certificate_rates([], 2) == {
+        "certified_rate": None, "outside_c_rate": None, "relaxed_rate": None}
+
+
+def test_closed_loop_certificate_matches_certify_step_by_step():
+    """The per-step certificate of BNet equals abnet.nn.certify on the states it reached; the
+    lower-penalty floor puts the initial states inside C_1, a small penalty without it does
+    not; models without a certificate report None."""
+    from abnet.envs.driving import DrivingEnv
+    from abnet.eval._driving import closed_loop_driving
+    from abnet.nn import FAILURES, certify
+    from abnet.train._driving_models import build_driving_model
+
+    torch.manual_seed(0)
+    model = build_driving_model("bnet")
+    res = closed_loop_driving(model, runs=4, steps=3, seed=5)
+    env = DrivingEnv()
+    _, scenario = env.reset(4, seed=5)
+    state, codes = None, []
+    for k in range(3):
+        x = res.states[k]
+        with torch.no_grad():
+            out = model(env.render(x)[:, None], x[:, None], scenario, state)
+        state, info = out.state, out.info
+        cert = certify(out.hocbf, x, out.u[:, 0], info.lower, info.fused_top,
+                       qp_feasible=info.qp.feasible.all(0))
+        codes.append(cert.failed)
+        if k == 0:
+            assert (cert.psi[:, :, 1] >= 0).all()  # every initial state inside C_1
+    codes = torch.stack(codes)
+    assert res.metrics["certified_rate"] == float((codes == 0).all(0).double().mean())
+    assert res.metrics["outside_c_rate"] == float(
+        (codes == FAILURES.index("psi")).any(0).double().mean())
+    torch.manual_seed(0)
+    small = build_driving_model("bnet", lower_floor=0.0, penalty_scale=0.01)
+    low = closed_loop_driving(small, runs=4, steps=1, seed=5).metrics
+    assert low["outside_c_rate"] == 1.0 and low["certified_rate"] == 0.0
+    e2e = closed_loop_driving(build_driving_model("v-e2e"), runs=2, steps=1).metrics
+    assert e2e["certified_rate"] is None and e2e["outside_c_rate"] is None

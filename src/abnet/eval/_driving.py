@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from ..envs.driving import DrivingConfig, DrivingEnv, driving_metrics, obstacle_barrier
+from ..nn import FAILURES
 from ..train._checkpoint import atomic_write_text
 from ..train._driving import load_driving_model
 from ..train._driving_models import DRIVING_MODELS, DrivingModel
@@ -67,7 +68,13 @@ class DrivingEvalResult:
             ``conservativeness_mean``, ``conservativeness_std``, ``u1_uncertainty``,
             ``u2_uncertainty``, ``runs``, ``steps``, ``noise``, ``noise_draws`` (independent
             image-noise draws per step: 1 for shared noise or one shared CNN trunk, else one
-            per member), ``seconds``, ...).
+            per member), ``seconds``, ...). Models whose fused control carries a
+            certificate (BNet and the ABNets: :class:`abnet.nn.Certificate`, checked at
+            every control step; a step counts under the first condition it fails) add
+            ``certified_rate`` (runs whose every step held),
+            ``outside_c_rate`` (runs with a step outside an intermediate set,
+            ``ψ_{j,i} < 0``: the HOCBF no longer keeps ``b >= 0`` there) and
+            ``relaxed_rate`` (runs with an infeasible, relaxed QP); ``None`` for the others.
         states: ``(T + 1, N, 5)`` trajectories.
         controls: ``(T, N, 2)`` applied controls.
         min_barrier: ``(T, N)`` obstacle barrier minimum over each step's substeps.
@@ -123,7 +130,7 @@ def closed_loop_driving(
     generator = torch.Generator().manual_seed(seed + 7919)
     model.eval()
     t0 = time.perf_counter()
-    states, controls, lows, frames_rec = [x], [], [], []
+    states, controls, lows, frames_rec, failed = [x], [], [], [], []
     state = None
     loop = range(steps)
     if progress:
@@ -142,6 +149,9 @@ def closed_loop_driving(
             out = model(copies.unsqueeze(2), seen.unsqueeze(1), scenario, state)
             state = out.state
             u = out.u[:, 0]
+            cert = None if out.info is None else out.info.certificate
+            if cert is not None:
+                failed.append(cert.failed)
             x, info = env.step(x, u)
             states.append(x)
             controls.append(u)
@@ -166,6 +176,7 @@ def closed_loop_driving(
         "conservativeness_std": float(run_min.std(correction=0)),
         "u1_uncertainty": float(unc[0]), "u2_uncertainty": float(unc[1]),
         "safety_at_steps": float(step_b.amin()),
+        **_certificate_rates(failed, steps),
         "runs": runs, "steps": steps, "noise": float(noise), "shared_noise": bool(shared_noise),
         # independent noise draws per step: a model on one shared CNN trunk takes one image
         # copy, so its heads all see the same draw whatever shared_noise says
@@ -175,6 +186,18 @@ def closed_loop_driving(
     obstacle = torch.stack([scenario.obstacle.s0, scenario.obstacle.d0], -1)
     return DrivingEvalResult(metrics, states_t, controls_t, lows_t, obstacle,
                              torch.stack(frames_rec) if record_frames else None)
+
+
+def _certificate_rates(failed: list[Tensor], steps: int) -> dict[str, float | None]:
+    """Per-run rates of the per-step certificate failures (see :class:`DrivingEvalResult`)."""
+    if len(failed) != steps:  # no certificate (E2E, DFB, BNet-UP's per-member branches)
+        return {"certified_rate": None, "outside_c_rate": None, "relaxed_rate": None}
+    codes = torch.stack(failed)  # (T, N) index into FAILURES
+    return {
+        "certified_rate": float((codes == 0).all(0).double().mean()),
+        "outside_c_rate": float((codes == FAILURES.index("psi")).any(0).double().mean()),
+        "relaxed_rate": float((codes == FAILURES.index("qp")).any(0).double().mean()),
+    }
 
 
 def evaluate_driving(
