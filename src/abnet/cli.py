@@ -177,8 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robots: generated training trajectories (default: the paper's 100 / "
                     "1000, --quick 50 / 30)")
     rp.add_argument("--explore", type=_fraction, default=None,
-                    help="robots: exploration noise of the generated training data (default "
-                    "0.1 of the control bounds; 0: the expert's own trajectories)")
+                    help="exploration noise of the generated training data, a fraction of the "
+                    "control bounds (robots: default 0.1; driving: default 0, the expert's own "
+                    "episodes)")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
@@ -414,7 +415,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         if models is not None:
             models = [by_label.get(name.lower(), name.lower()) for name in models]
         reproduce_driving(quick=args.quick, out=args.out, data=args.data, epochs=args.epochs,
-                          runs=args.runs, seed=args.seed, models=models)
+                          runs=args.runs, seed=args.seed, models=models, explore=args.explore)
         return 0
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
               runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories,

@@ -175,3 +175,44 @@ def test_rendered_cache_is_kept_beside_the_episodes_and_checked_on_load(
     locked = _copy_episodes(driving_episodes, tmp_path / "locked")
     assert torch.equal(driving.DrivingDataset(locked).render(torch.arange(24)), first)
     assert not list(locked.glob(".frames/*"))
+
+
+def test_exploration_moves_the_car_and_keeps_the_expert_labels(tmp_path):
+    """DART data: the car follows the perturbed control, the label is the expert's control at
+    the state reached, and the next-step (v, delta) label follows the expert's control."""
+    pytest.importorskip("casadi")
+    from abnet.data._driving import DrivingDataset, episode_path, generate_driving_dataset
+    from abnet.envs.driving import DrivingConfig, DrivingEnv, Scenario
+
+    plain, noisy = tmp_path / "plain", tmp_path / "noisy"
+    generate_driving_dataset(plain, episodes=1, steps=6, workers=1, seed=3)
+    generate_driving_dataset(noisy, episodes=1, steps=6, workers=1, seed=3, explore=0.2)
+    p = torch.load(episode_path(plain, 0), weights_only=True)
+    r = torch.load(episode_path(noisy, 0), weights_only=True)
+    assert p["explore"] == 0.0 and torch.equal(p["applied"], p["controls"])
+    assert r["explore"] == 0.2 and not torch.allclose(r["applied"], r["controls"])
+    torch.testing.assert_close(r["states"][0], p["states"][0])  # same scenario and start
+    lo, hi = torch.tensor([-4.0, -1.0]), torch.tensor([4.0, 1.0])
+    assert ((r["applied"] >= lo) & (r["applied"] <= hi)).all()
+    # the stored states follow the applied controls through the simulator
+    env = DrivingEnv(DrivingConfig())
+    env.scenario = Scenario.from_dict(r["scenario"])
+    x = r["states"][:1]
+    for k in range(6):
+        x, _ = env.step(x, r["applied"][k:k + 1])
+        torch.testing.assert_close(x[0], r["states"][k + 1])
+    ds_p, ds_r = DrivingDataset(plain, persist=False), DrivingDataset(noisy, persist=False)
+    assert ds_p.explore == 0.0 and ds_r.explore == 0.2
+    torch.testing.assert_close(ds_p.targets("next"), ds_p.next_states[:, 3:5])
+    expected = ds_r.states[:, 3:5] + 0.1 * ds_r.controls  # v' = a, delta' = omega
+    torch.testing.assert_close(ds_r.targets("next"), expected)
+    assert not torch.allclose(ds_r.targets("next"), ds_r.next_states[:, 3:5])
+    # the same seed draws the same noise
+    again = tmp_path / "again"
+    generate_driving_dataset(again, episodes=1, steps=6, workers=1, seed=3, explore=0.2)
+    assert torch.equal(torch.load(episode_path(again, 0), weights_only=True)["applied"],
+                       r["applied"])
+    with pytest.raises(ValueError, match=r"explore=0.2, not explore=0.0: use another folder"):
+        generate_driving_dataset(noisy, episodes=2, steps=6, workers=1, seed=3)
+    with pytest.raises(ValueError, match="explore must be a finite number >= 0"):
+        generate_driving_dataset(tmp_path / "bad", episodes=1, explore=-0.1)

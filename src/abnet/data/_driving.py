@@ -83,18 +83,26 @@ def _init_worker(env_config: DrivingConfig, nmpc_config) -> None:
     _WORKER["key"] = (env_config, nmpc_config)
 
 
-def _run_episode(job: tuple[str, int, int, int]) -> int:
-    root, index, seed, steps = job
+def _run_episode(job: tuple[str, int, int, int, float]) -> int:
+    root, index, seed, steps, explore = job
     env: DrivingEnv = _WORKER["env"]  # type: ignore[assignment]
     expert = _WORKER["expert"]
     x, scenario = env.reset(1, seed=_episode_seed(seed, index))
     expert.reset(1)
-    states, controls, lows, success = [x[0]], [], [], []
+    noise = torch.Generator().manual_seed(_episode_seed(seed, index) + 1)
+    u_min = torch.tensor(env.config.vehicle.u_min, dtype=x.dtype)
+    u_max = torch.tensor(env.config.vehicle.u_max, dtype=x.dtype)
+    states, controls, applied, lows, success = [x[0]], [], [], [], []
     for _ in range(steps):
         u, info = expert(x, scenario)
-        x, step = env.step(x, u)
+        run = u
+        if explore > 0:  # the expert labels the state; a perturbed control moves it
+            kick = torch.randn(u.shape, generator=noise, dtype=u.dtype) * explore * u_max
+            run = torch.minimum(torch.maximum(u + kick, u_min), u_max)
+        x, step = env.step(x, run)
         states.append(x[0])
         controls.append(u[0])
+        applied.append(run[0])
         lows.append(step.min_barrier[0, 0])
         success.append(bool(info.success[0]))
     record = {
@@ -103,7 +111,9 @@ def _run_episode(job: tuple[str, int, int, int]) -> int:
         "seed": seed,
         "dt": env.config.dt,
         "states": torch.stack(states),  # (T+1, 5)
-        "controls": torch.stack(controls),  # (T, 2)
+        "controls": torch.stack(controls),  # (T, 2) the expert's (labels)
+        "applied": torch.stack(applied),  # (T, 2) what moved the car (== controls if explore 0)
+        "explore": float(explore),
         "min_barrier": torch.stack(lows),  # (T,)
         "solver_success": torch.tensor(success),  # (T,)
         "scenario": scenario.to_dict(),  # one run
@@ -134,6 +144,7 @@ def generate_driving_dataset(
     full: bool = False,
     env_config: DrivingConfig | None = None,
     nmpc_config=None,
+    explore: float = 0.0,
     progress: bool = False,
 ) -> GenerationReport:
     """Generate (or resume) NMPC driving episodes in ``root``, one file per episode.
@@ -147,10 +158,19 @@ def generate_driving_dataset(
         full: the paper-scale dataset (0.4M frames) when ``episodes`` is not given.
         env_config: scenario distribution; default :class:`DrivingConfig`.
         nmpc_config: :class:`abnet.experts.NMPCConfig`; default settings.
+        explore: the car is moved by the expert's control plus Gaussian noise of standard
+            deviation ``explore * u_max`` per component (clipped to the bounds), while the
+            label stays the expert's control at the state reached (the DART scheme): the
+            data then shows how the expert recovers from the drift an imitator makes.
+            0 (default): the expert's own trajectories.
         progress: show a tqdm bar.
 
     Returns:
         A :class:`GenerationReport` listing generated and skipped episode indices.
+
+    Raises:
+        ValueError: bad arguments, or an episode already in ``root`` that was generated
+            with another ``explore`` (a folder holds one data distribution).
     """
     env_config = env_config if env_config is not None else DrivingConfig()
     episodes = episodes if episodes is not None else (FULL_EPISODES if full else DEFAULT_EPISODES)
@@ -161,13 +181,23 @@ def generate_driving_dataset(
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if isinstance(explore, bool) or not isinstance(explore, (int, float)) or not (
+        0.0 <= float(explore) < math.inf
+    ):
+        raise ValueError(f"explore must be a finite number >= 0, got {explore!r}")
+    explore = float(explore)
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     for stale in root.glob("episode_*.tmp"):  # left by a killed run
         stale.unlink()
     done = [i for i in range(episodes) if episode_path(root, i).exists()]
     todo = [i for i in range(episodes) if not episode_path(root, i).exists()]
-    jobs = [(str(root), i, seed, steps) for i in todo]
+    if done:
+        old = float(torch.load(episode_path(root, done[0]), weights_only=True).get("explore", 0.0))
+        if old != explore:
+            raise ValueError(f"{str(root)!r} holds episodes generated with explore={old}, not "
+                             f"explore={explore}: use another folder")
+    jobs = [(str(root), i, seed, steps, explore) for i in todo]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -252,6 +282,8 @@ class DrivingDataset(torch.utils.data.Dataset):
         states: (F, 5) states of all F frames.
         next_states: (F, 5) the state after each frame's control.
         controls: (F, 2) NMPC controls (labels).
+        explore: the episodes' exploration noise (see :func:`generate_driving_dataset`;
+            0 for episodes written before it existed).
         episode_of: (F,) episode position (into :attr:`episode_ids`) of each frame.
         step_of: (F,) time step of each frame within its episode.
         scenario: the scenarios of the loaded episodes, one run per episode.
@@ -305,6 +337,17 @@ class DrivingDataset(torch.utils.data.Dataset):
         self.states = torch.cat([r["states"][:-1] for r in records])
         self.next_states = torch.cat([r["states"][1:] for r in records])
         self.controls = torch.cat([r["controls"] for r in records])
+        explores = {float(r.get("explore", 0.0)) for r in records}
+        if len(explores) > 1:
+            raise ValueError(f"the episodes in {str(root)!r} mix explore values "
+                             f"{sorted(explores)}")
+        self.explore = explores.pop()
+        dt = torch.tensor([float(r["dt"]) for r in records]).repeat_interleave(
+            torch.tensor([r["controls"].shape[0] for r in records]))[:, None]
+        # (v, delta) after the expert's control: v' = a, delta' = omega, so it is exact; under
+        # exploration the next stored state followed the perturbed control instead.
+        self._next_labels = (self.next_states[:, 3:5] if self.explore == 0 else
+                             self.states[:, 3:5] + dt.to(self.controls.dtype) * self.controls)
         lengths = [r["controls"].shape[0] for r in records]
         self.episode_of = torch.repeat_interleave(torch.arange(len(records)), torch.tensor(lengths))
         self.step_of = torch.cat([torch.arange(n) for n in lengths])
@@ -331,11 +374,12 @@ class DrivingDataset(torch.utils.data.Dataset):
         """Speed and steering-angle labels ``(v, δ)`` of every frame, ``(F, 2)``.
 
         Args:
-            which: ``"next"``: the state after the frame's control; ``"current"``: the
+            which: ``"next"``: the state after the frame's (expert's) control, also under
+                exploration, where the car moved by a perturbed control; ``"current"``: the
                 frame's own state.
         """
         if which == "next":
-            return self.next_states[:, 3:5]
+            return self._next_labels
         if which == "current":
             return self.states[:, 3:5]
         raise ValueError(f"which must be 'next' or 'current', got {which!r}")

@@ -58,6 +58,8 @@ class DrivingPlan:
     Attributes:
         episodes: NMPC training episodes.
         steps: steps per training episode.
+        explore: exploration noise of the generated episodes (see
+            :func:`abnet.data.generate_driving_dataset`; the closed-loop tests never explore).
         epochs: training epochs (the paper: 5).
         seq_len: frames per training window (the authors: 32).
         batch_size: windows per batch (the authors: 64 on a GPU; 4 here, the training loop's
@@ -73,6 +75,7 @@ class DrivingPlan:
 
     episodes: int = 200
     steps: int = 100
+    explore: float = 0.0
     epochs: int = 5
     seq_len: int = 32
     batch_size: int = 4
@@ -90,6 +93,10 @@ class DrivingPlan:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if isinstance(self.explore, bool) or not isinstance(self.explore, (int, float)) or not (
+            0.0 <= float(self.explore) < math.inf
+        ):
+            raise ValueError(f"explore must be a finite number >= 0, got {self.explore!r}")
         for name in ("members", "options"):
             unknown = sorted(set(getattr(self, name)) - set(DRIVING_MODELS))
             if unknown:
@@ -229,6 +236,7 @@ def reproduce_driving(
     models: list[str] | None = None,
     workers: int = 2,
     plan: DrivingPlan | None = None,
+    explore: float | None = None,
 ) -> dict[str, Any]:
     """Reproduce Tables 3 and 4 (``abnet reproduce driving [--quick]``).
 
@@ -243,8 +251,9 @@ def reproduce_driving(
         models: subset of kinds (e.g. ``["bnet", "abnet"]``); ``abnet-sc`` needs ``abnet``
             and ``abnet-att``.
         workers: data-generation processes.
-        plan: the sizes to run (default :func:`driving_plan` of ``quick``); ``epochs`` and
-            ``runs`` override it.
+        plan: the sizes to run (default :func:`driving_plan` of ``quick``); ``epochs``,
+            ``runs`` and ``explore`` override it.
+        explore: override the plan's exploration noise of the generated episodes.
 
     Returns:
         The content of ``results.json``.
@@ -260,6 +269,8 @@ def reproduce_driving(
         plan = replace(plan, epochs=epochs)
     if runs is not None:
         plan = replace(plan, runs=runs)
+    if explore is not None:
+        plan = replace(plan, explore=explore)
     kinds = list(_ORDER) if models is None else list(models)
     unknown = sorted(set(kinds) - set(_ORDER))
     if unknown:
@@ -274,7 +285,7 @@ def reproduce_driving(
     t0 = time.perf_counter()
     if data is None:
         rep = generate_driving_dataset(root, episodes=plan.episodes, steps=plan.steps, seed=seed,
-                                       workers=workers, progress=True)
+                                       workers=workers, explore=plan.explore, progress=True)
         _say(f"data: {len(rep.generated)} episodes generated, {len(rep.skipped)} reused "
              f"({time.perf_counter() - t0:.0f} s) in {root}")
     data_seconds = time.perf_counter() - t0
