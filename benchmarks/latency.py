@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import sys
 import tempfile
 import time
@@ -122,11 +121,13 @@ def onnx_session(path: Path):
 
 
 def stages(trained, state: torch.Tensor, goal: torch.Tensor, calls: int) -> dict[str, float]:
-    """Median milliseconds of each stage of the eager call, each stage timed on its own.
+    """Median milliseconds of each stage of the eager call, timed in sequence.
 
     The stages repeat what ``TrainedPolicy.control`` runs for an ABNet (``ABNet.forward``
-    with ``return_info=True``, which ``control`` uses for the feasibility flag), with the
-    inputs each stage gets in the real call.
+    with ``return_info=True``, which ``control`` uses for the feasibility flag), one after
+    the other as in the real call, with a clock read between two stages; ``calls`` passes.
+    (Timed one stage at a time in its own loop, each looked ~40% cheaper: the sum of such
+    loops was 1.3 ms against 2.1 ms for the whole call, 2026-12-16.)
     """
     from abnet.nn._abnet import _tril_from_vector
     from abnet.nn._certify import _certificate
@@ -135,51 +136,54 @@ def stages(trained, state: torch.Tensor, goal: torch.Tensor, calls: int) -> dict
 
     net = trained.policy.net
     q, nc = net.control_dim, net.num_constraints
-    parts = {}
+    certify = net.certifiable
 
-    def clock(name, fn):
-        fn()
-        times = []
-        for _ in range(calls):
-            start = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - start)
-        parts[name] = 1e3 * statistics.median(times)
-        return fn()
+    def cost(out):
+        if not net.learn_H:
+            return None, -out[..., :q]
+        ltri = _tril_from_vector(out[..., q + nc:], q)
+        H = ltri @ ltri.transpose(-1, -2) + net.h_eps * torch.eye(q, dtype=out.dtype)
+        return H, -(H @ out[..., :q].unsqueeze(-1)).squeeze(-1)
 
-    with torch.no_grad():
-        x, z = clock("observation and normalisation", lambda: _observation(trained, state, goal))
-        clock("input checks of ABNet.forward", lambda: net._check_inputs(x, z, None))
-        out = clock("heads (stacked MLP trunk)", lambda: net.trunk(z))
-
-        def penalties():
-            top = net._penalty_map(out[..., q:q + nc])
-            return top, net.lower_penalties(z)
-
-        top, lower = clock("penalties (top and lower order)", penalties)
-
-        def cost():
-            if not net.learn_H:
-                return None, -out[..., :q]
-            ltri = _tril_from_vector(out[..., q + nc:], q)
-            H = ltri @ ltri.transpose(-1, -2) + net.h_eps * torch.eye(q, dtype=out.dtype)
-            return H, -(H @ out[..., :q].unsqueeze(-1)).squeeze(-1)
-
-        H, F = clock("QP cost (H, F)", cost)
+    def one_pass():
+        marks = [time.perf_counter()]
+        x, z = _observation(trained, state, goal)
+        marks.append(time.perf_counter())
+        net._check_inputs(x, z, None)
+        marks.append(time.perf_counter())
+        out = net.trunk(z)
+        marks.append(time.perf_counter())
+        top = net._penalty_map(out[..., q:q + nc])
+        lower = net.lower_penalties(z)
+        marks.append(time.perf_counter())
+        H, F = cost(out)
+        marks.append(time.perf_counter())
         x_terms = x if lower is None or lower.dim() == 3 else x.expand(net.heads, -1, -1)
-        terms = clock("HOCBF terms (Lie derivatives, autograd)",
-                      lambda: net.hocbf.terms(x_terms, lower))
-        A, b = clock("HOCBF rows", lambda: net.hocbf.rows(terms, top))
-        u_heads, qp = clock("solve_qp (10 heads, one call)", lambda: solve_qp(
-            H, F, A, b, method=net.qp_method, on_infeasible=net.on_infeasible,
-            return_info=True))
+        terms = net.hocbf.terms(x_terms, lower)
+        marks.append(time.perf_counter())
+        A, b = net.hocbf.rows(terms, top)
+        marks.append(time.perf_counter())
+        u_heads, qp = solve_qp(H, F, A, b, method=net.qp_method,
+                               on_infeasible=net.on_infeasible, return_info=True)
+        marks.append(time.perf_counter())
         w = net.weights
-        u = clock("fusion (eq. 9)", lambda: torch.einsum("h,hbq->bq", w, u_heads))
-        if net.certifiable and getattr(terms, "psi_all", None) is not None:
-            clock("certificate (return_info)", lambda: _certificate(
-                net.hocbf, terms, u, torch.einsum("h,hbj->bj", w, top), qp.feasible.all(0),
-                None))
-    return parts
+        u = torch.einsum("h,hbq->bq", w, u_heads)
+        marks.append(time.perf_counter())
+        if certify and getattr(terms, "psi_all", None) is not None:
+            _certificate(net.hocbf, terms, u, torch.einsum("h,hbj->bj", w, top),
+                         qp.feasible.all(0), None)
+        marks.append(time.perf_counter())
+        return np.diff(marks)
+
+    names = ["observation and normalisation", "input checks of ABNet.forward",
+             "heads (stacked MLP trunk)", "penalties (top and lower order)", "QP cost (H, F)",
+             "HOCBF terms (Lie derivatives, autograd)", "HOCBF rows",
+             "solve_qp (all heads, one call)", "fusion (eq. 9)", "certificate (return_info)"]
+    with torch.no_grad():
+        for _ in range(20):
+            one_pass()
+        times = np.stack([one_pass() for _ in range(calls)])
+    return {name: 1e3 * float(np.median(t)) for name, t in zip(names, times.T, strict=True)}
 
 
 def main():
@@ -249,7 +253,8 @@ def main():
                      f"{p['p90']:.3f} | {p['p99']:.3f} | <= {target} ms: {met} |")
     if parts is not None:
         total = sum(parts.values())
-        lines += ["", "Eager stages (closed-loop state, each timed on its own, median):", "",
+        lines += ["", "Eager stages (one closed-loop state, timed in sequence, median per stage; "
+                  "the sum of medians is close to the whole call's):", "",
                   "| stage | ms | share of the sum |", "|---|---|---|"]
         lines += [f"| {k} | {v:.3f} | {v / total:.0%} |" for k, v in parts.items()]
         lines.append(f"| sum | {total:.3f} | |")
