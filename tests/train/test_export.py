@@ -301,3 +301,18 @@ def test_softplus_of_the_onnx_graph_is_torchs():
     ref = torch.nn.functional.softplus(x)
     assert ((_softplus(x) - ref).abs() / ref).max() <= 1e-11
     assert torch.equal(_softplus(x[x > 20]), x[x > 20])
+
+
+@pytest.mark.parametrize("with_h", [False, True])
+@pytest.mark.parametrize("q", [1, 2, 3])
+def test_one_row_graph_is_the_enumeration(with_h, q):
+    from abnet.train._export import _enumerate, _one_row
+
+    H, F, A, b = _random_qps(3000, 1, q, seed=10 + q, with_h=with_h)
+    on_row = torch.arange(3000) % 5 == 2  # u0 exactly on the row's boundary
+    b[on_row] = (A @ -F[..., None])[on_row, :, 0]
+    H_inv = None if H is None else torch.linalg.inv(H)
+    u, found = _one_row(H_inv, F, A[:, 0], b[:, 0])
+    u_ref, found_ref = _enumerate(H_inv, F, A, b)
+    assert torch.equal(found, found_ref) and torch.equal(u, u_ref)
+    assert 0 < int(found.sum()) < 3000
