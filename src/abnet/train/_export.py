@@ -131,6 +131,10 @@ def policy_control(
     x, z = _observation(trained, state, goal)
     policy = trained.policy
     with torch.no_grad():
+        if not return_info and policy.name in _ABNET_MODELS and policy.name != "bnet-up":
+            # the same u; without return_info the net skips its safety certificate and info
+            # record (~10% of a batch-1 call)
+            return policy.net(x, z)
         if policy.name in _ABNET_MODELS:
             u, info = policy.net(x, z, return_info=True)
             feasible = info.qp.feasible.all(0)
