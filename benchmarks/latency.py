@@ -124,19 +124,17 @@ def stages(trained, state: torch.Tensor, goal: torch.Tensor, calls: int) -> dict
     """Median milliseconds of each stage of the eager call, timed in sequence.
 
     The stages repeat what ``TrainedPolicy.control`` runs for an ABNet (``ABNet.forward``
-    with ``return_info=True``, which ``control`` uses for the feasibility flag), one after
-    the other as in the real call, with a clock read between two stages; ``calls`` passes.
+    without ``return_info``), one after the other as in the real call, with a clock read
+    between two stages; ``calls`` passes.
     (Timed one stage at a time in its own loop, each looked ~40% cheaper: the sum of such
     loops was 1.3 ms against 2.1 ms for the whole call, 2026-12-16.)
     """
     from abnet.nn._abnet import _tril_from_vector
-    from abnet.nn._certify import _certificate
     from abnet.qp import solve_qp
     from abnet.train._export import _observation
 
     net = trained.policy.net
     q, nc = net.control_dim, net.num_constraints
-    certify = net.certifiable
 
     def cost(out):
         if not net.learn_H:
@@ -163,22 +161,17 @@ def stages(trained, state: torch.Tensor, goal: torch.Tensor, calls: int) -> dict
         marks.append(time.perf_counter())
         A, b = net.hocbf.rows(terms, top)
         marks.append(time.perf_counter())
-        u_heads, qp = solve_qp(H, F, A, b, method=net.qp_method,
-                               on_infeasible=net.on_infeasible, return_info=True)
+        u_heads, _ = solve_qp(H, F, A, b, method=net.qp_method,
+                              on_infeasible=net.on_infeasible, return_info=True)
         marks.append(time.perf_counter())
-        w = net.weights
-        u = torch.einsum("h,hbq->bq", w, u_heads)
-        marks.append(time.perf_counter())
-        if certify and getattr(terms, "psi_all", None) is not None:
-            _certificate(net.hocbf, terms, u, torch.einsum("h,hbj->bj", w, top),
-                         qp.feasible.all(0), None)
+        torch.einsum("h,hbq->bq", net.weights, u_heads)
         marks.append(time.perf_counter())
         return np.diff(marks)
 
     names = ["observation and normalisation", "input checks of ABNet.forward",
              "heads (stacked MLP trunk)", "penalties (top and lower order)", "QP cost (H, F)",
              "HOCBF terms (Lie derivatives, autograd)", "HOCBF rows",
-             "solve_qp (all heads, one call)", "fusion (eq. 9)", "certificate (return_info)"]
+             "solve_qp (all heads, one call)", "fusion (eq. 9)"]
     with torch.no_grad():
         for _ in range(20):
             one_pass()
