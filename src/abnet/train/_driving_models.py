@@ -29,7 +29,15 @@ import torch
 from torch import Tensor, nn
 
 from ..cbf import HOCBFTerms
-from ..envs.driving import Camera, Obstacle, Road, Scenario, VehicleParams, driving_hocbf
+from ..envs.driving import (
+    Camera,
+    Obstacle,
+    Road,
+    Scenario,
+    VehicleParams,
+    driving_hocbf,
+    driving_lower_floor,
+)
 from ..nn import ABNet, StackedMLP, merge
 from ..qp import solve_qp
 from ._kde import kde_mode
@@ -88,7 +96,8 @@ LABELS = ("next", "current")
 POOLS = ("max", "width", "flatten")
 TRUNKS = ("per_head", "shared")
 # what a configuration dictionary without these keys was built with (older checkpoints)
-_LEGACY = {"formulation": "direct", "pool": "flatten", "trunk": "per_head", "batch_norm": False}
+_LEGACY = {"formulation": "direct", "pool": "flatten", "trunk": "per_head", "batch_norm": False,
+           "constant_lower": False, "lower_floor": 0.0}
 
 
 def attention_masks(
@@ -307,6 +316,11 @@ class StackedLSTM(nn.Module):
         return torch.stack(outs, dim=2), (h, c)
 
 
+@lru_cache(maxsize=8)
+def _default_floor(lane_margin: float | None) -> tuple[tuple[float, ...], ...]:
+    return driving_lower_floor(lane_margin=lane_margin)
+
+
 @lru_cache(maxsize=4)
 def _template_hocbf(lane_margin: float | None) -> Any:
     """One HOCBF object shared by all driving models of a process (``merge`` compares it)."""
@@ -420,6 +434,15 @@ class DrivingModelConfig:
             steps to move ``v*`` to the ~8 m/s of the data, with a derived acceleration
             of -80 m/s^2 meanwhile).
         target_scale: positive scale of the targets (see ``target_loc``).
+        constant_lower: the BarrierNet models' lower-order penalties ``p_1`` (one per
+            constraint) are learned constants, not functions of the image (see
+            :class:`abnet.nn.ABNet`): the sets ``C_1`` are then fixed, as Theorem 3.1
+            needs. Measured (``--quick``, 100 runs of seed 4242): with ``p_1`` from the
+            image, ABNet learned ``p_1 ≈ 0.05`` (BNet ``≈ 4``), every run started outside
+            ``C_1`` (``ψ_1 = ḃ + p_1 b < 0``) and 46% crashed.
+        lower_floor: added to the lower-order penalties, ``(J, 1)`` or a float; ``None``:
+            :func:`abnet.envs.driving.driving_lower_floor` for ``lane_margin`` (every
+            initial state of the task inside every ``C_1``).
     """
 
     kind: str
@@ -442,8 +465,15 @@ class DrivingModelConfig:
     batch_norm: bool = True
     target_loc: tuple[float, float] = (0.0, 0.0)
     target_scale: tuple[float, float] = (1.0, 1.0)
+    constant_lower: bool = True
+    lower_floor: float | tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.lower_floor is None:
+            object.__setattr__(self, "lower_floor", _default_floor(self.lane_margin))
+        elif not isinstance(self.lower_floor, (int, float)):
+            object.__setattr__(self, "lower_floor",
+                               tuple(tuple(float(v) for v in row) for row in self.lower_floor))
         if self.dropout is None:
             object.__setattr__(self, "dropout", KIND_DROPOUT.get(self.kind, 0.0))
         if self.trunk is None:
@@ -475,6 +505,8 @@ class DrivingModelConfig:
         out["trunk_of"] = list(self.trunk_of)
         out["target_loc"] = list(self.target_loc)
         out["target_scale"] = list(self.target_scale)
+        if not isinstance(self.lower_floor, (int, float)):
+            out["lower_floor"] = [list(row) for row in self.lower_floor]
         return out
 
     @classmethod
@@ -617,6 +649,7 @@ class DrivingModel(nn.Module):
                 _template_hocbf(config.lane_margin), LSTM_SIZE, hidden=FC_HIDDEN,
                 heads=config.members, lower="per_head" if kind == "bnet-up" else "shared",
                 penalty_scale=config.penalty_scale, dropout=config.dropout,
+                constant_lower=config.constant_lower, lower_floor=config.lower_floor,
             )
         vehicle = VehicleParams()
         self.register_buffer("u_min", torch.tensor(vehicle.u_min), persistent=False)

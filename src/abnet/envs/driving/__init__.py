@@ -6,6 +6,7 @@ from ._env import DrivingEnv as DrivingEnv
 from ._env import DrivingMetrics as DrivingMetrics
 from ._env import DrivingSimulator as DrivingSimulator
 from ._env import Scenario as Scenario
+from ._env import driving_lower_floor as driving_lower_floor
 from ._env import driving_metrics as driving_metrics
 from ._render import Appearance as Appearance
 from ._render import Camera as Camera

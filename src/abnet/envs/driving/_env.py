@@ -358,3 +358,45 @@ def driving_metrics(
     crash = b_min < 0
     passed = (states[..., 0] > obstacle.s0 + margin).any(0) & ~crash
     return DrivingMetrics(crash, passed, b_min)
+
+
+def driving_lower_floor(
+    config: DrivingConfig | None = None,
+    *,
+    lane_margin: float | None = 1.0,
+    samples: int = 4096,
+    seed: int = 0,
+    margin: float = 1.1,
+) -> tuple[tuple[float], ...]:
+    """Lower-order penalty floors that put the task's initial states inside every ``C_1``.
+
+    ``abnet.cbf.lower_penalty_floor`` of the driving HOCBF (:func:`driving_hocbf`) at
+    ``samples`` initial states drawn by :meth:`DrivingEnv.reset` (float64), times ``margin``
+    (the sampled maximum lies below the distribution's supremum). With the defaults: about
+    0.99 for the obstacle (``p_1 >= -ḃ / b ≈ 2 v / (s0 - s)``, largest for the nearest
+    obstacle, 20 m, at the highest speed, 9 m/s) and 0.19 for each lane edge.
+
+    Args:
+        config: the environment (default :class:`DrivingConfig`).
+        lane_margin: passed to :func:`driving_hocbf` (``None``: obstacle row only).
+        samples: number of initial states.
+        seed: seed of :meth:`DrivingEnv.reset`.
+        margin: factor ``>= 1`` on the sampled floor.
+
+    Returns:
+        ``(J, 1)`` floors as nested tuples (obstacle first, then the lane edges).
+    """
+    from abnet.cbf import lower_penalty_floor
+
+    from ._vehicle import driving_hocbf
+
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples must be a positive int, got {samples!r}")
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not margin >= 1:
+        raise ValueError(f"margin must be a number >= 1, got {margin!r}")
+    env = DrivingEnv(config, dtype=torch.float64)
+    x, scenario = env.reset(samples, seed=seed)
+    hocbf = driving_hocbf(scenario.road, scenario.obstacle, env.config.vehicle,
+                          lane_margin=lane_margin)
+    floor = lower_penalty_floor(hocbf, x) * float(margin)
+    return tuple(tuple(row) for row in floor.tolist())
