@@ -4,6 +4,7 @@ Usage::
 
     .venv/bin/python benchmarks/qp.py            # full run, writes benchmarks/results/qp.md
     .venv/bin/python benchmarks/qp.py --quick    # small run (printed only unless --out given)
+    .venv/bin/python benchmarks/qp.py --ms 2 --batches 1 1024   # any partial run: printed only
     .venv/bin/python benchmarks/qp.py --peers-python /tmp/qp-peers/bin/python  # with JAX peers
 
 QPs have q = 2 controls and m CBF-like rows with a nonempty feasible set that is often active
@@ -337,7 +338,9 @@ def main():
     else:
         ms, batches, repeats = (1, 2, 4, 8), (1, 64, 1024, 6400), args.repeats or 11
     ms, batches = args.ms or ms, args.batches or batches
-    out = args.out or (None if args.quick else Path(__file__).parent / "results" / "qp.md")
+    # the results file is the full default run's; a partial run prints only (unless --out)
+    partial = args.quick or args.ms or args.batches or args.jax_peers is not None
+    out = args.out or (None if partial else Path(__file__).parent / "results" / "qp.md")
     peers = None if args.jax_peers == [] else jax_peers(args.peers_python, args.jax_peers)
     try:
         names, time_rows, err_rows = run(ms, batches, repeats, peers)
