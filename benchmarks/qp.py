@@ -17,9 +17,10 @@ the batch.
 qpax and cvxpylayers (its JAX interface) need numpy >= 2 and qpth needs numpy < 2, so the two
 JAX peers run in their own virtual environment, in a worker process started from here
 (``benchmarks/qp_jax_peers.py``, which says how to build that environment and what exactly
-each peer computes). The worker receives the same problems, is pinned to one core with one
-XLA thread, takes part in the same interleaved repeats and times each of its calls itself
-(the pipe round trip is not counted). ``--peers-python`` names that environment's interpreter
+each peer computes). The worker receives the same problems, runs XLA with one intra-op
+thread (not pinned to a core, like this process), takes part in the same interleaved repeats
+and times each of its calls itself (the pipe round trip is not counted); the run ends with
+each peer's CPU time / wall time (at most ~1 when single-threaded). ``--peers-python`` names that environment's interpreter
 (default: ``$ABNET_QP_PEERS_PYTHON``, else this interpreter if it can import jax). A peer that
 cannot be imported is skipped with a one-line install hint.
 """
