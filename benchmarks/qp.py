@@ -20,9 +20,9 @@ JAX peers run in their own virtual environment, in a worker process started from
 each peer computes). The worker receives the same problems, runs XLA with one intra-op
 thread (not pinned to a core, like this process), takes part in the same interleaved repeats
 and times each of its calls itself (the pipe round trip is not counted); the run ends with
-each peer's CPU time / wall time (at most ~1 when single-threaded). ``--peers-python`` names that environment's interpreter
-(default: ``$ABNET_QP_PEERS_PYTHON``, else this interpreter if it can import jax). A peer that
-cannot be imported is skipped with a one-line install hint.
+each peer's CPU time / wall time (at most ~1 when single-threaded). ``--peers-python`` names
+that environment's interpreter (default: ``$ABNET_QP_PEERS_PYTHON``, else this interpreter if
+it can import jax). A peer that cannot be imported is skipped with a one-line install hint.
 """
 
 from __future__ import annotations
