@@ -281,7 +281,10 @@ def test_targets_derived_reference_of_barriernet(batch):
     forced.load_state_dict(model.state_dict())
     with torch.no_grad():
         out_e = forced(frames, x, scenario, u_expert=u_exp)
-    clamped = torch.minimum(torch.maximum(derived, U_LO), U_HI).detach()
+    # (from the eval-mode targets: batch norm uses its running statistics there)
+    derived_e = (out_e.targets - x[..., 3:5]) / 0.1
+    assert (derived_e.abs() > U_HI).any()  # the clamp is exercised
+    clamped = torch.minimum(torch.maximum(derived_e, U_LO), U_HI)
     torch.testing.assert_close(out_e.u_ref, clamped, rtol=1e-6, atol=1e-6)
 
 
@@ -407,7 +410,7 @@ def test_config_round_trip_and_old_dicts(batch):
     assert DrivingModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     defaults = DrivingModelConfig(kind="abnet", members=2)
     assert (defaults.formulation, defaults.tau, defaults.reference, defaults.labels,
-            defaults.pool, defaults.trunk) == ("targets", 0.1, "derived", "next", "max",
+            defaults.pool, defaults.trunk) == ("targets", 0.1, "derived", "next", "width",
                                                "shared")
     # the kinds' defaults: a CNN per member outside the ABNets; dropout only for MC dropout
     assert DrivingModelConfig(kind="e2e-dr", members=2).trunk == "per_head"

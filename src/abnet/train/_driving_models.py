@@ -419,7 +419,12 @@ class DrivingModelConfig:
         labels: which state's ``(v, delta)`` label each frame's targets in training:
             ``"next"`` (the state after the frame's control) or ``"current"`` (the frame's
             own state).
-        pool: pooling of the last CNN feature map, see :class:`GroupedCNN`.
+        pool: pooling of the last CNN feature map, see :class:`GroupedCNN`. Default
+            ``"width"`` (max over the height only, the columns kept): the authors' max over
+            height and width keeps no horizontal position, so the network cannot tell where
+            the parked car is. Measured (``--quick`` data, V-E2E, 100 runs of seed 4242):
+            with ``"max"`` the held-out δ* R² 5–25 m before the obstacle was 0.00 (the
+            swerve starts there) and 73% of the runs crashed; with ``"width"`` 0.67 and 10%.
         trunk: ``None``: the kind's default (:data:`KIND_TRUNK`); ``"per_head"`` (every
             member its own CNN on its masked image) or
             ``"shared"`` (``bnet`` / ABNets: one CNN pass on the whole frame; head ``k``
@@ -459,7 +464,7 @@ class DrivingModelConfig:
     tau: float = 0.1
     reference: str = "derived"
     labels: str = "next"
-    pool: str = "max"
+    pool: str = "width"
     trunk: str | None = None
     trunk_of: tuple[int, ...] = ()
     batch_norm: bool = True
