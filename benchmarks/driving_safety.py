@@ -12,6 +12,8 @@ records, per run:
 
 - whether every head's QP was feasible (a relaxed QP is flagged) and its largest violation;
 - which QP rows were active (obstacle, lane edges, control bounds);
+- the lower-order penalty p_1 of the obstacle row (the mean over BNet-UP's members) and the
+  certificate's first failing condition;
 - ψ_0 = b and ψ_1 of the obstacle constraint at the sample, and the HOCBF margin
   ``L_f ψ_1 + L_g ψ_1 u + p_2 α(ψ_1)`` of the applied control;
 - b at the sample, its minimum over the simulator's RK4 substeps, and its minimum over a
@@ -42,7 +44,7 @@ def run(model, runs: int, seed: int, noise: float, fine: int) -> dict:
     gen = torch.Generator().manual_seed(seed + 7919)
     cfg = env.config
     log = {k: [] for k in ("b", "b_sub", "b_fine", "feasible", "viol", "active", "psi",
-                           "margin", "u", "x")}
+                           "margin", "u", "x", "p1", "gap")}
     state = None
     model.eval()
     with torch.no_grad():
@@ -56,6 +58,9 @@ def run(model, runs: int, seed: int, noise: float, fine: int) -> dict:
             margin = terms.margin(u.to(terms.lf.dtype), fused_top.to(terms.lf.dtype))
             _, b_fine = rk4_step(x, u, sc.road, cfg.vehicle, cfg.dt, substeps=fine,
                                  barrier=lambda z: obstacle_barrier(z, sc.obstacle))
+            lower = info.lower if info.lower.dim() == 3 else info.lower.mean(0)
+            log["p1"].append(lower[:, 0, 0])
+            log["gap"].append(sc.obstacle.s0 - x[:, 0])
             log["b"].append(obstacle_barrier(x, sc.obstacle))
             log["feasible"].append(info.qp.feasible.all(0))
             log["viol"].append(info.qp.max_violation.amax(0))
@@ -111,6 +116,17 @@ def report(log: dict, seed: int, limit: int) -> dict[str, int]:
                   f"x (s {s:.2f}, d {d:+.2f}, mu {mu:+.3f}, v {v:.2f}, "
                   f"delta {delta:+.3f})")
     print(f"  at the first violating step of the {tally['crashes']} crashed runs: {tally}")
+    outside = (log["psi"][..., 1] < 0) & (log["b"] > 0)
+    print(f"  runs with psi_1 < 0 at some step while b > 0: {outside.any(0).float().mean():.0%}"
+          f" (at the first step: {outside[0].float().mean():.0%})")
+    for lo, hi in ((20, 50), (10, 20), (5, 10), (0, 5)):
+        near = (log["gap"] >= lo) & (log["gap"] < hi)
+        for name, runs in (("crashed", crashed_fine), ("safe", ~crashed_fine)):
+            sel = near & runs[None]
+            if sel.any():
+                p1 = log["p1"][sel]
+                print(f"  p_1 with the obstacle {lo}-{hi} m ahead, {name} runs: mean "
+                      f"{p1.mean():.3f}, min {p1.min():.3f}, max {p1.max():.3f}")
     return tally
 
 

@@ -106,15 +106,15 @@ def test_attention_columns_lay_the_regions_out_left_to_right():
         attention_columns(("middle",))
 
 
-@pytest.mark.parametrize("trunk", ["per_head", "shared"])
+@pytest.mark.parametrize(("trunk", "workers"), [("per_head", 1), ("shared", 2)])
 def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_path, capsys,
-                                                        trunk):
+                                                        trunk, workers):
     options = {k: {"trunk": trunk} for k in ("bnet", "abnet", "abnet-att")}
     plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=3,
                        eval_steps=4, members={"abnet": 2, "abnet-att": 2, "abnet-sc": 4},
                        curve_heads=(1, 2, 4), options=options)
     out = tmp_path / "repro"
-    summary = reproduce_driving(out=out, data=driving_episodes, plan=plan,
+    summary = reproduce_driving(out=out, data=driving_episodes, plan=plan, workers=workers,
                                 models=["bnet", "abnet", "abnet-att", "abnet-sc"])
     for kind in ("bnet", "abnet", "abnet-att", "abnet-sc"):
         assert (out / "models" / kind / "checkpoint.pt").is_file()
@@ -141,3 +141,24 @@ def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_pa
     m = saved["tables"]["table3"]["ABNet"]
     assert std.mean(0) == pytest.approx([m["u1_uncertainty"], m["u2_uncertainty"]], rel=1e-5)
     assert "ABNet noise 0.5" in capsys.readouterr().err
+
+
+def test_worker_processes_reproduce_the_single_process_tables(driving_episodes, tmp_path):
+    """Training and evaluation jobs in two worker processes give the tables of one process
+    (every job is seeded by itself), and the evaluation cache serves a rerun."""
+    plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=2,
+                       eval_steps=3, curve_heads=())
+    kinds = ["v-e2e", "bnet"]
+    one = reproduce_driving(out=tmp_path / "one", data=driving_episodes, plan=plan,
+                            models=kinds, workers=1)
+    two = reproduce_driving(out=tmp_path / "two", data=driving_episodes, plan=plan,
+                            models=kinds, workers=2)
+    for table in ("table3", "table4"):
+        for label in ("V-E2E", "BNet"):
+            a, b = one["tables"][table][label], two["tables"][table][label]
+            assert {k: v for k, v in a.items() if k != "seconds"} == {
+                k: v for k, v in b.items() if k != "seconds"}
+    again = reproduce_driving(out=tmp_path / "two", data=driving_episodes, plan=plan,
+                              models=kinds, workers=2)
+    assert again["tables"]["table3"]["BNet"]["seconds"] == two["tables"]["table3"]["BNet"][
+        "seconds"]  # read from the cache, not run again

@@ -24,7 +24,7 @@ import torch
 from ..data import DrivingDataset, generate_driving_dataset
 from ..envs.driving import Camera, DrivingConfig
 from ..train._checkpoint import CHECKPOINT_NAME, atomic_write, atomic_write_text
-from ..train._driving import save_driving_model, train_driving
+from ..train._driving import load_driving_model, save_driving_model, train_driving
 from ..train._driving_models import (
     DRIVING_MODELS,
     REGIONS,
@@ -172,6 +172,52 @@ def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
     return saved, roll
 
 
+# Training jobs start in this order (the longest first, so a pool's workers finish together):
+# --quick times on 2 cores, BNet-UP and E2Es-DR train one CNN per member.
+_LONGEST_FIRST = ("bnet-up", "e2e-dr", "abnet", "abnet-att", "e2e-mcd", "dfb", "bnet", "v-e2e",
+                  "abnet-sc")
+
+
+def _jobs(fn: Any, jobs: list[dict[str, Any]], workers: int) -> Any:
+    """Yield ``fn(job)`` for every job: in this process, or from a pool of ``workers``."""
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield fn(job)
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # fork + torch threads can deadlock
+    with ctx.Pool(min(workers, len(jobs))) as pool:
+        yield from pool.imap_unordered(fn, jobs)
+
+
+def _train_job(job: dict[str, Any]) -> dict[str, Any]:
+    """Train one model (a worker's job); the checkpoint lands in its folder."""
+    torch.set_num_threads(job["threads"])
+    res = train_driving(job["kind"], **job["kwargs"])
+    last = res.history[-1]["train_loss"] if res.history else float("nan")
+    return {"kind": job["kind"], "train_seconds": res.seconds, "last_loss": last}
+
+
+def _eval_job(job: dict[str, Any]) -> dict[str, Any]:
+    """One closed-loop table run (a worker's job), through the evaluation cache."""
+    torch.set_num_threads(job["threads"])
+    model = load_driving_model(job["checkpoint"])[0]
+    if job["heads"] is not None:
+        model = select_heads(model, job["heads"])
+    if parameter_digest(model) != job["digest"]:  # pragma: no cover - a checkpoint changed
+        raise RuntimeError(f"{job['checkpoint']} changed while the reproduction ran")
+
+    def run() -> DrivingEvalResult:
+        return closed_loop_driving(model, runs=job["runs"], noise=job["noise"],
+                                   seed=job["seed"], steps=job["steps"],
+                                   record_frames=job["record"], progress=job["progress"])
+
+    metrics, roll = _eval_cached(job["cache"], run, job["key"], job["noise"],
+                                 record=job["record"])
+    return {"id": job["id"], "metrics": metrics, "roll": roll if job["record"] else None}
+
+
 def _read_rollout(path: Path) -> dict[str, np.ndarray] | None:
     """The arrays of a cached rollout, or ``None`` (said on stderr) when it is unreadable."""
     try:
@@ -291,23 +337,23 @@ def reproduce_driving(
     data_seconds = time.perf_counter() - t0
 
     # ---------------------------------------------------------------- training
-    trained: dict[str, Any] = {}
+    # Every model trains (and every table run evaluates) in its own job: in this process for
+    # workers=1, else in a pool of worker processes of one torch thread-setting each.
+    threads = torch.get_num_threads()
+    pooled = workers > 1
+    jobs = [{"kind": kind, "threads": threads, "kwargs": {
+        "out": out / "models" / kind, "heads": plan.members.get(kind, DRIVING_MODELS[kind][1]),
+        "data": root, "epochs": plan.epochs, "batch_size": plan.batch_size,
+        "seq_len": plan.seq_len, "seed": seed, "options": plan.options.get(kind),
+        "progress": not pooled, "overwrite": True}}
+        for kind in sorted((k for k in kinds if k != "abnet-sc"), key=_LONGEST_FIRST.index)]
     timing: dict[str, dict[str, float]] = {}
-    for kind in kinds:
-        if kind == "abnet-sc":
-            continue
-        folder = out / "models" / kind
-        t1 = time.perf_counter()
-        heads = plan.members.get(kind, DRIVING_MODELS[kind][1])
-        res = train_driving(kind, out=folder, heads=heads, data=root,
-                            epochs=plan.epochs, batch_size=plan.batch_size, seq_len=plan.seq_len,
-                            seed=seed, options=plan.options.get(kind), progress=True,
-                            overwrite=True)
-        trained[kind] = res.model
-        timing[kind] = {"train_seconds": res.seconds,
-                        "this_session_seconds": time.perf_counter() - t1}
-        last = res.history[-1]["train_loss"] if res.history else float("nan")
-        _say(f"{DRIVING_MODELS[kind][0]}: trained {res.seconds:.0f} s, last loss {last:.4f}")
+    t_train = time.perf_counter()
+    for done in _jobs(_train_job, jobs, workers):
+        timing[done["kind"]] = {"train_seconds": done["train_seconds"]}
+        _say(f"{DRIVING_MODELS[done['kind']][0]}: trained {done['train_seconds']:.0f} s, last "
+             f"loss {done['last_loss']:.4f}")
+    trained = {kind: load_driving_model(out / "models" / kind)[0] for kind in timing}
     if "abnet-sc" in kinds:
         if not ("abnet" in trained and "abnet-att" in trained):
             raise ValueError("abnet-sc is merged from abnet and abnet-att; include both")
@@ -319,61 +365,67 @@ def reproduce_driving(
         timing["abnet-sc"] = {"train_seconds": timing["abnet"]["train_seconds"]
                               + timing["abnet-att"]["train_seconds"],
                               "merge_seconds": time.perf_counter() - t1}
+    train_wall = time.perf_counter() - t_train
 
-    # ------------------------------------------------------------- evaluation
+    # -------------------------------------- evaluation and the head-scaling curve
+    def eval_job(kind: str, noise: float, cache: Path, heads: list[int] | None,
+                 record: bool) -> dict[str, Any]:
+        model = trained[kind] if heads is None else select_heads(trained[kind], heads)
+        key = {"runs": plan.runs, "steps": plan.eval_steps, "noise": noise, "seed": seed,
+               "parameters": parameter_digest(trained[kind])}
+        if heads is not None:
+            key["heads"] = heads
+        return {"checkpoint": out / "models" / kind, "heads": heads, "cache": cache,
+                "key": key, "noise": noise, "record": record, "threads": threads,
+                "runs": plan.runs, "steps": plan.eval_steps, "seed": seed + 1,
+                "progress": not pooled, "digest": parameter_digest(model)}
+
+    evals: dict[tuple[str, str], dict[str, Any]] = {}
+    for kind in kinds:
+        for table, noise in zip(("table3", "table4"), plan.noises, strict=True):
+            evals[(kind, table)] = eval_job(kind, noise, out / "models" / kind, None, True)
+    curve_k: list[int] = []
+    if "abnet-sc" in trained:
+        sc = trained["abnet-sc"]
+        folder = out / "models" / "abnet-sc" / "curve"
+        for k in plan.curve_heads:
+            if k > sc.members:
+                continue
+            (folder / f"heads{k}").mkdir(parents=True, exist_ok=True)
+            idx = None if k == sc.members else _curve_index(k, trained["abnet"].members,
+                                                            sc.members)
+            job = eval_job("abnet-sc", plan.noises[1], folder / f"heads{k}", idx, False)
+            job["key"]["heads"] = _curve_index(k, trained["abnet"].members, sc.members)
+            evals[("curve", str(k))] = job
+            curve_k.append(k)
+    results: dict[tuple[str, str], dict[str, Any]] = {}
+    t_eval = time.perf_counter()
+    for done in _jobs(_eval_job, [{**job, "id": name} for name, job in evals.items()],
+                      workers):
+        results[done["id"]] = done
+        m = done["metrics"]
+        what, table = done["id"]
+        if what == "curve":
+            _say(f"head scaling {table} heads: u1 unc. {m['u1_uncertainty']:.3f}, u2 unc. "
+                 f"{m['u2_uncertainty']:.3f}, crash {m['crash_rate']:.0%}")
+        else:
+            _say(f"{DRIVING_MODELS[what][0]} noise {m['noise']:g}: crash {m['crash_rate']:.0%}, "
+                 f"pass {m['pass_rate']:.0%}, SAFETY {m['safety']:.3f}, CONSER. "
+                 f"{m['conservativeness_mean']:.3f}, u unc. "
+                 f"{m['u1_uncertainty']:.3f}/{m['u2_uncertainty']:.3f} ({m['seconds']:.0f} s)")
+    eval_wall = time.perf_counter() - t_eval
     tables: dict[str, dict[str, dict[str, Any]]] = {"table3": {}, "table4": {}}
     rollouts: dict[str, dict[str, np.ndarray]] = {}
     for kind in kinds:
         label = DRIVING_MODELS[kind][0]
-        folder = out / "models" / kind
-        digest = parameter_digest(trained[kind])
-        for table, noise in zip(("table3", "table4"), plan.noises, strict=True):
-            key = {"runs": plan.runs, "steps": plan.eval_steps, "noise": noise, "seed": seed,
-                   "parameters": digest}
-            model = trained[kind]
-
-            def run(model: Any = model, noise: float = noise) -> DrivingEvalResult:
-                return closed_loop_driving(model, runs=plan.runs, noise=noise, seed=seed + 1,
-                                           steps=plan.eval_steps, record_frames=True,
-                                           progress=True)
-
-            metrics, roll = _eval_cached(folder, run, key, noise, record=True)
-            tables[table][label] = metrics
+        for table in ("table3", "table4"):
+            done = results[(kind, table)]
+            tables[table][label] = done["metrics"]
+            timing[kind][f"eval_seconds_{table}"] = done["metrics"]["seconds"]
             if table == "table3":
-                rollouts[label] = roll
-            timing[kind][f"eval_seconds_{table}"] = metrics["seconds"]
-            _say(f"{label} noise {noise:g}: crash {metrics['crash_rate']:.0%}, pass "
-                 f"{metrics['pass_rate']:.0%}, SAFETY {metrics['safety']:.3f}, CONSER. "
-                 f"{metrics['conservativeness_mean']:.3f}, u unc. "
-                 f"{metrics['u1_uncertainty']:.3f}/{metrics['u2_uncertainty']:.3f} "
-                 f"({metrics['seconds']:.0f} s)")
-
-    # ------------------------------------------------------- head-scaling curve
-    curve: list[dict[str, Any]] = []
-    if "abnet-sc" in trained:
-        sc = trained["abnet-sc"]
-        a_heads = trained["abnet"].members
-        folder = out / "models" / "abnet-sc" / "curve"
-        folder.mkdir(parents=True, exist_ok=True)
-        digest = parameter_digest(sc)
-        for k in plan.curve_heads:
-            if k > sc.members:
-                continue
-            idx = _curve_index(k, a_heads, sc.members)
-            key = {"runs": plan.runs, "steps": plan.eval_steps, "noise": plan.noises[1],
-                   "seed": seed, "heads": idx, "parameters": digest}
-            sub = sc if k == sc.members else select_heads(sc, idx)
-
-            def run_sub(sub: Any = sub) -> DrivingEvalResult:
-                return closed_loop_driving(sub, runs=plan.runs, noise=plan.noises[1],
-                                           seed=seed + 1, steps=plan.eval_steps, progress=True)
-
-            sub_folder = folder / f"heads{k}"
-            sub_folder.mkdir(exist_ok=True)
-            metrics, _ = _eval_cached(sub_folder, run_sub, key, plan.noises[1], record=False)
-            curve.append({"heads": k, **{m: metrics[m] for m in DRIVING_KEYS}})
-            _say(f"head scaling {k} heads: u1 unc. {metrics['u1_uncertainty']:.3f}, u2 unc. "
-                 f"{metrics['u2_uncertainty']:.3f}, crash {metrics['crash_rate']:.0%}")
+                rollouts[label] = done["roll"]
+    curve = [{"heads": k, **{m: results[("curve", str(k))]["metrics"][m] for m in DRIVING_KEYS}}
+             for k in curve_k]
 
     # ----------------------------------------------------------------- outputs
     text = "\n\n".join([
@@ -389,6 +441,7 @@ def reproduce_driving(
         "task": "driving", "quick": quick, "plan": asdict(plan), "reductions": notes,
         "data": str(root), "data_seconds": data_seconds, "tables": tables,
         "paper": DRIVING_PAPER, "head_scaling": curve, "timing": timing,
+        "workers": workers, "train_wall_seconds": train_wall, "eval_wall_seconds": eval_wall,
         "figures": figures, "seconds": time.perf_counter() - started,
     }
     atomic_write_text(out / "results.json", json.dumps(summary, indent=2, default=str) + "\n")
