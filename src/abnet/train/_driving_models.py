@@ -71,6 +71,11 @@ KIND_DROPOUT = {"e2e-mcd": 0.1}
 # Default CNN trunk per kind: the ABNets share one CNN pass (their heads pool their own
 # attention bands of it), 7x cheaper per training step than a CNN per head with 10 heads.
 KIND_TRUNK = {"abnet": "shared", "abnet-att": "shared", "abnet-sc": "shared"}
+# Default pooling of the last CNN feature map per kind (measured, --quick data, 100 runs):
+# keeping the columns ("width") lets the imitators see where the parked car is (V-E2E 73% ->
+# 10% crashes); the BarrierNets passed less with it (BNet 87% -> 67%, ABNet 91% -> 69%), so
+# they keep the authors' max over height and width.
+KIND_POOL = {"v-e2e": "width", "e2e-mcd": "width", "e2e-dr": "width", "dfb": "width"}
 # Fig. 8: the attention images of ABNet-att.
 REGIONS = ("full", "left_most", "left_lane", "centre", "right_lane", "right_most")
 
@@ -419,12 +424,15 @@ class DrivingModelConfig:
         labels: which state's ``(v, delta)`` label each frame's targets in training:
             ``"next"`` (the state after the frame's control) or ``"current"`` (the frame's
             own state).
-        pool: pooling of the last CNN feature map, see :class:`GroupedCNN`. Default
-            ``"width"`` (max over the height only, the columns kept): the authors' max over
+        pool: pooling of the last CNN feature map, see :class:`GroupedCNN`; ``None``: the
+            kind's default (:data:`KIND_POOL`, else ``"max"``). ``"width"`` (max over the
+            height only, the columns kept) for the E2E models and DFB: the authors' max over
             height and width keeps no horizontal position, so the network cannot tell where
             the parked car is. Measured (``--quick`` data, V-E2E, 100 runs of seed 4242):
             with ``"max"`` the held-out δ* R² 5–25 m before the obstacle was 0.00 (the
             swerve starts there) and 73% of the runs crashed; with ``"width"`` 0.67 and 10%.
+            The BarrierNet models passed less often with ``"width"`` (``--quick``, 100 runs:
+            BNet 67% vs 87%, ABNet 69% vs 91%), so they keep ``"max"``.
         trunk: ``None``: the kind's default (:data:`KIND_TRUNK`); ``"per_head"`` (every
             member its own CNN on its masked image) or
             ``"shared"`` (``bnet`` / ABNets: one CNN pass on the whole frame; head ``k``
@@ -464,7 +472,7 @@ class DrivingModelConfig:
     tau: float = 0.1
     reference: str = "derived"
     labels: str = "next"
-    pool: str = "width"
+    pool: str | None = None
     trunk: str | None = None
     trunk_of: tuple[int, ...] = ()
     batch_norm: bool = True
@@ -483,6 +491,8 @@ class DrivingModelConfig:
             object.__setattr__(self, "dropout", KIND_DROPOUT.get(self.kind, 0.0))
         if self.trunk is None:
             object.__setattr__(self, "trunk", KIND_TRUNK.get(self.kind, "per_head"))
+        if self.pool is None:
+            object.__setattr__(self, "pool", KIND_POOL.get(self.kind, "max"))
         for name, choices in (("formulation", FORMULATIONS), ("reference", REFERENCES),
                               ("labels", LABELS), ("pool", POOLS), ("trunk", TRUNKS)):
             value = getattr(self, name)
