@@ -454,8 +454,10 @@ class DrivingModelConfig:
             image, ABNet learned ``p_1 ≈ 0.05`` (BNet ``≈ 4``), every run started outside
             ``C_1`` (``ψ_1 = ḃ + p_1 b < 0``) and 46% crashed.
         lower_floor: added to the lower-order penalties, ``(J, 1)`` or a float; ``None``:
-            :func:`abnet.envs.driving.driving_lower_floor` for ``lane_margin`` (every
-            initial state of the task inside every ``C_1``).
+            :func:`abnet.envs.driving.driving_lower_floor` of the default
+            :class:`~abnet.envs.driving.DrivingConfig` for ``lane_margin`` (every initial
+            state of that scenario distribution inside every ``C_1``; pass the floor of your
+            own distribution when it starts nearer or faster).
     """
 
     kind: str
