@@ -46,6 +46,28 @@ class FeasibilityInfo:
     worst_violation: Tensor
 
 
+def _checked_states(hocbf: object, states: object) -> Tensor:
+    """``states`` as detached float64 ``(N, n)`` after checking ``hocbf`` and them."""
+    if not isinstance(hocbf, HOCBF):
+        raise TypeError(f"hocbf must be an abnet.cbf.HOCBF, received {type(hocbf).__name__}")
+    n = hocbf.system.state_dim
+    if not isinstance(states, Tensor) or not states.is_floating_point():
+        raise TypeError(
+            f"states must be a floating-point tensor of shape (N, {n}), received "
+            f"{type(states).__name__ if not isinstance(states, Tensor) else states.dtype}"
+        )
+    if states.ndim != 2 or states.shape[-1] != n or states.shape[0] == 0:
+        raise ValueError(f"states must have shape (N, {n}) with N >= 1, received "
+                         f"{_shape(states)}")
+    finite = states.isfinite().all(-1)
+    if not bool(finite.all()):
+        raise ValueError(
+            f"states must be finite; {int((~finite).sum())} of {states.shape[0]} rows hold NaN "
+            f"or Inf (first: row {int((~finite).nonzero()[0, 0])})"
+        )
+    return states.detach().to(torch.float64)
+
+
 def _penalty(value: object, name: str) -> Tensor | None:
     if value is None or isinstance(value, Tensor):
         return value
@@ -102,26 +124,9 @@ def check_feasibility(
     """
     from ..qp import solve_qp  # cbf does not need the solver otherwise
 
-    if not isinstance(hocbf, HOCBF):
-        raise TypeError(f"hocbf must be an abnet.cbf.HOCBF, received {type(hocbf).__name__}")
-    n = hocbf.system.state_dim
-    if not isinstance(states, Tensor) or not states.is_floating_point():
-        raise TypeError(
-            f"states must be a floating-point tensor of shape (N, {n}), received "
-            f"{type(states).__name__ if not isinstance(states, Tensor) else states.dtype}"
-        )
-    if states.ndim != 2 or states.shape[-1] != n or states.shape[0] == 0:
-        raise ValueError(f"states must have shape (N, {n}) with N >= 1, received "
-                         f"{_shape(states)}")
-    finite = states.isfinite().all(-1)
-    if not bool(finite.all()):
-        raise ValueError(
-            f"states must be finite; {int((~finite).sum())} of {states.shape[0]} rows hold NaN "
-            f"or Inf (first: row {int((~finite).nonzero()[0, 0])})"
-        )
+    x = _checked_states(hocbf, states)
     if isinstance(worst, bool) or not isinstance(worst, int) or worst < 0:
         raise ValueError(f"worst must be a nonnegative int, received {worst!r}")
-    x = states.detach().to(torch.float64)
     top_t = _penalty(top, "top")
     lower_t = _penalty(lower, "lower")
     top_t = top_t.detach().to(x.device, torch.float64)
@@ -199,23 +204,11 @@ def lower_penalty_floor(hocbf: HOCBF, states: Tensor) -> Tensor:
         >>> lower_penalty_floor(hocbf, x0)  # b = 1 - pos, b' = -vel: p_1 >= vel / (1 - pos)
         tensor([[2.]], dtype=torch.float64)
     """
-    if not isinstance(hocbf, HOCBF):
-        raise TypeError(f"hocbf must be an abnet.cbf.HOCBF, received {type(hocbf).__name__}")
-    n, m_low, J = hocbf.system.state_dim, hocbf.num_lower, hocbf.num_constraints
+    x = _checked_states(hocbf, states)
+    m_low, J = hocbf.num_lower, hocbf.num_constraints
     if m_low == 0:
         raise ValueError("lower_penalty_floor needs a constraint of relative degree >= 2; "
                          f"relative degrees are {hocbf.relative_degrees}")
-    if not isinstance(states, Tensor) or not states.is_floating_point():
-        raise TypeError(
-            f"states must be a floating-point tensor of shape (N, {n}), received "
-            f"{type(states).__name__ if not isinstance(states, Tensor) else states.dtype}"
-        )
-    if states.ndim != 2 or states.shape[-1] != n or states.shape[0] == 0:
-        raise ValueError(f"states must have shape (N, {n}) with N >= 1, received "
-                         f"{_shape(states)}")
-    if not bool(states.isfinite().all()):
-        raise ValueError("states must be finite (some rows hold NaN or Inf)")
-    x = states.detach().to(torch.float64)
     count = x.shape[0]
     degrees = torch.tensor(hocbf.relative_degrees, device=x.device)
     floor = torch.zeros(J, m_low, dtype=torch.float64, device=x.device)
