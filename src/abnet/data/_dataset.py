@@ -18,6 +18,18 @@ __all__ = ["NormStats", "ReferenceTrajectory", "TrajectoryDataset", "select_test
 _FORMAT = "abnet.TrajectoryDataset/1"
 
 
+def check_explore(value: object) -> float:
+    """``explore`` as a float: a finite number ``>= 0``, else a ValueError.
+
+    ``explore`` is the exploration noise of generated data, a fraction of the control bounds.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+        0.0 <= float(value) < float("inf")
+    ):
+        raise ValueError(f"explore must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class NormStats:
     """Per-feature mean and standard deviation used to normalise model inputs.

@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 
 from ..envs.driving import Camera, DrivingConfig, DrivingEnv, Scenario, render_frames
+from ._dataset import check_explore
 
 __all__ = [
     "DEFAULT_CACHE_BYTES",
@@ -181,11 +182,7 @@ def generate_driving_dataset(
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}")
-    if isinstance(explore, bool) or not isinstance(explore, (int, float)) or not (
-        0.0 <= float(explore) < math.inf
-    ):
-        raise ValueError(f"explore must be a finite number >= 0, got {explore!r}")
-    explore = float(explore)
+    explore = check_explore(explore)
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     for stale in root.glob("episode_*.tmp"):  # left by a killed run
@@ -342,13 +339,14 @@ class DrivingDataset(torch.utils.data.Dataset):
             raise ValueError(f"the episodes in {str(root)!r} mix explore values "
                              f"{sorted(explores)}")
         self.explore = explores.pop()
-        dt = torch.tensor([float(r["dt"]) for r in records]).repeat_interleave(
-            torch.tensor([r["controls"].shape[0] for r in records]))[:, None]
+        lengths = [r["controls"].shape[0] for r in records]
         # (v, delta) after the expert's control: v' = a, delta' = omega, so it is exact; under
         # exploration the next stored state followed the perturbed control instead.
-        self._next_labels = (self.next_states[:, 3:5] if self.explore == 0 else
-                             self.states[:, 3:5] + dt.to(self.controls.dtype) * self.controls)
-        lengths = [r["controls"].shape[0] for r in records]
+        self._next_labels = self.next_states[:, 3:5]
+        if self.explore > 0:
+            dt = torch.tensor([float(r["dt"]) for r in records], dtype=self.controls.dtype)
+            dt = dt.repeat_interleave(torch.tensor(lengths))[:, None]
+            self._next_labels = self.states[:, 3:5] + dt * self.controls
         self.episode_of = torch.repeat_interleave(torch.arange(len(records)), torch.tensor(lengths))
         self.step_of = torch.cat([torch.arange(n) for n in lengths])
         self._records = records

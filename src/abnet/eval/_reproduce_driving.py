@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..data import DrivingDataset, generate_driving_dataset
+from ..data._dataset import check_explore
 from ..envs.driving import Camera, DrivingConfig
 from ..train._checkpoint import CHECKPOINT_NAME, atomic_write, atomic_write_text
 from ..train._driving import load_driving_model, save_driving_model, train_driving
@@ -93,10 +94,7 @@ class DrivingPlan:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if isinstance(self.explore, bool) or not isinstance(self.explore, (int, float)) or not (
-            0.0 <= float(self.explore) < math.inf
-        ):
-            raise ValueError(f"explore must be a finite number >= 0, got {self.explore!r}")
+        check_explore(self.explore)
         for name in ("members", "options"):
             unknown = sorted(set(getattr(self, name)) - set(DRIVING_MODELS))
             if unknown:
@@ -203,10 +201,10 @@ def _eval_job(job: dict[str, Any]) -> dict[str, Any]:
     """One closed-loop table run (a worker's job), through the evaluation cache."""
     torch.set_num_threads(job["threads"])
     model = load_driving_model(job["checkpoint"])[0]
+    if parameter_digest(model) != job["key"]["parameters"]:  # pragma: no cover
+        raise RuntimeError(f"{job['checkpoint']} changed while the reproduction ran")
     if job["heads"] is not None:
         model = select_heads(model, job["heads"])
-    if parameter_digest(model) != job["digest"]:  # pragma: no cover - a checkpoint changed
-        raise RuntimeError(f"{job['checkpoint']} changed while the reproduction ran")
 
     def run() -> DrivingEvalResult:
         return closed_loop_driving(model, runs=job["runs"], noise=job["noise"],
@@ -368,22 +366,26 @@ def reproduce_driving(
     train_wall = time.perf_counter() - t_train
 
     # -------------------------------------- evaluation and the head-scaling curve
-    def eval_job(kind: str, noise: float, cache: Path, heads: list[int] | None,
-                 record: bool) -> dict[str, Any]:
-        model = trained[kind] if heads is None else select_heads(trained[kind], heads)
+    digests = {kind: parameter_digest(model) for kind, model in trained.items()}
+
+    def eval_job(kind: str, noise: float, cache: Path, record: bool,
+                 heads: list[int] | None = None, curve: list[int] | None = None
+                 ) -> dict[str, Any]:
+        # a table run (curve None) or a head-scaling point (curve: its heads, the cache key;
+        # the model is the sub-ABNet of heads, or the whole model for heads None)
         key = {"runs": plan.runs, "steps": plan.eval_steps, "noise": noise, "seed": seed,
-               "parameters": parameter_digest(trained[kind])}
-        if heads is not None:
-            key["heads"] = heads
+               "parameters": digests[kind]}
+        if curve is not None:
+            key["heads"] = curve
         return {"checkpoint": out / "models" / kind, "heads": heads, "cache": cache,
                 "key": key, "noise": noise, "record": record, "threads": threads,
                 "runs": plan.runs, "steps": plan.eval_steps, "seed": seed + 1,
-                "progress": not pooled, "digest": parameter_digest(model)}
+                "progress": not pooled}
 
     evals: dict[tuple[str, str], dict[str, Any]] = {}
     for kind in kinds:
         for table, noise in zip(("table3", "table4"), plan.noises, strict=True):
-            evals[(kind, table)] = eval_job(kind, noise, out / "models" / kind, None, True)
+            evals[(kind, table)] = eval_job(kind, noise, out / "models" / kind, True)
     curve_k: list[int] = []
     if "abnet-sc" in trained:
         sc = trained["abnet-sc"]
@@ -392,11 +394,10 @@ def reproduce_driving(
             if k > sc.members:
                 continue
             (folder / f"heads{k}").mkdir(parents=True, exist_ok=True)
-            idx = None if k == sc.members else _curve_index(k, trained["abnet"].members,
-                                                            sc.members)
-            job = eval_job("abnet-sc", plan.noises[1], folder / f"heads{k}", idx, False)
-            job["key"]["heads"] = _curve_index(k, trained["abnet"].members, sc.members)
-            evals[("curve", str(k))] = job
+            idx = _curve_index(k, trained["abnet"].members, sc.members)
+            evals[("curve", str(k))] = eval_job(
+                "abnet-sc", plan.noises[1], folder / f"heads{k}", False,
+                heads=None if k == sc.members else idx, curve=idx)
             curve_k.append(k)
     results: dict[tuple[str, str], dict[str, Any]] = {}
     t_eval = time.perf_counter()

@@ -21,6 +21,7 @@ from torch import Tensor
 
 from ..cbf import HOCBF
 from ..data import TrajectoryDataset
+from ..data._dataset import check_explore
 from ..envs import BatchedEnv, Manipulator, Robot2D
 from ..qp import solve_qp
 
@@ -403,10 +404,7 @@ def generate_dataset(
         steps = sizes[1] if steps is None else steps
     n = env._check_count(n_trajectories, "n_trajectories")
     steps = env._check_count(steps, "steps")
-    if isinstance(explore, bool) or not isinstance(explore, (int, float)) or not (
-        0.0 <= float(explore) < float("inf")
-    ):
-        raise ValueError(f"explore must be a finite number >= 0, received {explore!r}")
+    check_explore(explore)
     gen = torch.Generator().manual_seed(int(seed))
     if goals is None:
         goals = env.sample_goals(n, generator=gen)
