@@ -308,6 +308,10 @@ def _shutdown_distributed() -> None:
     import torch.distributed as dist
 
     if dist.is_available() and dist.is_initialized():
+        # every rank reaches teardown together: a gloo rank that destroys its group while a peer
+        # is still writing the summary has aborted ("terminate called without an active
+        # exception") under load
+        dist.barrier()
         dist.destroy_process_group()
 
 
