@@ -314,13 +314,13 @@ def test_teacher_forcing_uses_expert_control(batch):
     assert target_grad["expert"] == 0 and target_grad["derived"] > 0
 
 
-def _by_hand(kind, out, u_star, labels, aux):
-    def mse(a, b, c):
-        return ((a[..., c] - b[..., c]) ** 2).mean()
+def _by_hand(kind, out, u_star, labels, aux, scale=(1.0, 1.0, 1.0, 1.0)):
+    def mse(a, b, c, s):
+        return ((a[..., c] - b[..., c]) ** 2).mean() / s**2
 
     def term(ctrl, goal):
-        return 0.25 * (mse(goal, labels, 0) + mse(goal, labels, 1)
-                       + mse(ctrl, u_star, 0) + mse(ctrl, u_star, 1))
+        return 0.25 * (mse(goal, labels, 0, scale[0]) + mse(goal, labels, 1, scale[1])
+                       + mse(ctrl, u_star, 0, scale[2]) + mse(ctrl, u_star, 1, scale[3]))
 
     g = out.targets
     if kind == "dfb":
@@ -354,6 +354,35 @@ def test_targets_loss_is_equal_weight_mse(kind, batch):
     torch.testing.assert_close(loss, _by_hand(kind, out, u_star, labels, 0.5))
     with pytest.raises(ValueError, match="targets .* is required by the loss"):
         model.loss(out, u_star)
+
+
+@pytest.mark.parametrize("kind", ["v-e2e", "bnet", "abnet"])
+def test_loss_scale_divides_each_quantity(kind, batch):
+    frames, x, scenario = batch
+    gen = torch.Generator().manual_seed(12)
+    u_star, labels = torch.randn(B, T, 2, generator=gen), torch.randn(B, T, 2, generator=gen)
+    scale = (0.5, 0.05, 2.0, 0.1)
+    torch.manual_seed(11)
+    model = build_driving_model(kind, 3 if kind == "abnet" else None, aux=0.5,
+                                loss_scale=scale)
+    with torch.no_grad():
+        out = model(frames, x, scenario)
+        loss = model.loss(out, u_star, labels)
+    torch.testing.assert_close(loss, _by_hand(kind, out, u_star, labels, 0.5, scale))
+    assert not torch.isclose(loss, _by_hand(kind, out, u_star, labels, 0.5))
+    direct = build_driving_model(kind, 3 if kind == "abnet" else None, aux=0.0,
+                                 formulation="direct", loss_scale=scale)
+    with torch.no_grad():
+        out = direct(frames, x, scenario)
+        err = (out.u - u_star) / torch.tensor(scale[2:])
+        torch.testing.assert_close(direct.loss(out, u_star), err.square().mean())
+
+
+@pytest.mark.parametrize("bad", [(1.0, 1.0, 1.0), (1.0, 0.0, 1.0, 1.0),
+                                 (1.0, float("nan"), 1.0, 1.0)])
+def test_bad_loss_scale_is_named(bad):
+    with pytest.raises(ValueError, match="loss_scale must be four positive numbers"):
+        DrivingModelConfig(kind="bnet", members=1, loss_scale=bad)
 
 
 # Seeded values of the driving models before the targets formulation existed

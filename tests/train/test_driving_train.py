@@ -214,6 +214,41 @@ def test_targets_start_at_the_training_labels(tmp_path, four_episodes):
     assert direct.model.config.target_loc == (0.0, 0.0)
 
 
+def test_loss_scale_and_lower_floor_come_from_the_training_frames(tmp_path, four_episodes):
+    from abnet.data import DrivingDataset
+    from abnet.envs.driving import driving_lower_floor
+    from abnet.train._driving import split_episodes
+
+    kw = dict(epochs=1, batch_size=4, seq_len=6, progress=False, val_fraction=0.34)
+    # episode 0 moved to end 2 m before its parked car: nearer than any initial state
+    path = four_episodes / "episode_00000.pt"
+    record = torch.load(path, weights_only=True)
+    states = record["states"].clone()
+    states[:, 0] += float(record["scenario"]["obstacle.s0"][0]) - 2.0 - float(states[-1, 0])
+    d0 = float(record["scenario"]["obstacle.d0"][0])
+    states[:, 1] = d0 - 2.5 if d0 > 0 else d0 + 2.5  # beside it, inside the lane rows
+    torch.save({**record, "states": states}, path)
+    data = DrivingDataset(four_episodes)
+    train_eps, _ = split_episodes(len(data.episode_ids), 0.34)
+    assert 0 in data.episode_of[torch.isin(data.episode_of, train_eps)].tolist()
+    rows = torch.isin(data.episode_of, train_eps)
+    spread = torch.cat([data.targets("next")[rows], data.controls[rows]], 1).double().std(0)
+    bnet = train_driving("bnet", out=tmp_path / "a", data=four_episodes, **kw)
+    assert bnet.model.config.loss_scale == pytest.approx(tuple(spread.tolist()), rel=1e-9)
+    # the floor admits every training frame of the expert (and the initial states)
+    floor = driving_lower_floor(states=data.states[rows],
+                                scenario=data.scenario.index(data.episode_of[rows]))
+    assert bnet.model.config.lower_floor == floor
+    assert bnet.model.config.lower_floor[0][0] > 2 * driving_lower_floor()[0][0]
+    # explicit settings are kept; the E2E models have no HOCBF floor to set
+    given = train_driving("bnet", out=tmp_path / "b", data=four_episodes, **kw,
+                          options={"loss_scale": (1.0, 1.0, 1.0, 1.0), "lower_floor": 0.5})
+    assert given.model.config.loss_scale == (1.0, 1.0, 1.0, 1.0)
+    assert given.model.config.lower_floor == 0.5
+    v = train_driving("v-e2e", out=tmp_path / "c", data=four_episodes, **kw)
+    assert v.model.config.lower_floor == driving_lower_floor()
+
+
 def test_a_changed_model_default_is_a_changed_run(tmp_path, four_episodes):
     from abnet.train._checkpoint import load_checkpoint, save_checkpoint
 

@@ -41,7 +41,13 @@ from ._checkpoint import (
     run_lock,
     save_checkpoint,
 )
-from ._driving_models import DRIVING_MODELS, DrivingModel, DrivingModelConfig, build_driving_model
+from ._driving_models import (
+    _E2E,
+    DRIVING_MODELS,
+    DrivingModel,
+    DrivingModelConfig,
+    build_driving_model,
+)
 from ._loop import _distributed, _finite_parameters, _parameter_error, parameter_digest
 
 __all__ = ["DrivingTrainResult", "load_driving_model", "train_driving"]
@@ -156,6 +162,14 @@ def episode_windows(
         offsets = (torch.arange(n) * seq_len - phase).clamp(0, t - seq_len)
         rows.append(first + offsets[:, None] + torch.arange(seq_len))
     return torch.cat(rows) if rows else torch.empty(0, seq_len, dtype=torch.long)
+
+
+def _demonstration_floor(states: Tensor, scenario: Any, lane_margin: float | None
+                         ) -> tuple[tuple[float, ...], ...]:
+    """The default ``lower_floor`` of a BarrierNet trained on ``states`` ``(N, 5)``."""
+    from ..envs.driving import driving_lower_floor
+
+    return driving_lower_floor(lane_margin=lane_margin, states=states, scenario=scenario)
 
 
 class _StepLoss(nn.Module):
@@ -348,6 +362,19 @@ def _fit_driving(
         y = labels[torch.isin(dataset.episode_of, train_eps)].double()
         settings["target_loc"] = tuple(float(v) for v in y.mean(0))
         settings.setdefault("target_scale", tuple(float(v) for v in y.std(0).clamp_min(1e-6)))
+    if "lower_floor" not in settings and model not in _E2E:
+        # the HOCBF admits every training frame of the expert, not only the initial states
+        # (see driving_lower_floor): otherwise the QP brakes against the demonstrations near
+        # the obstacle, those frames dominate the loss and the targets learn no steering
+        rows = torch.isin(dataset.episode_of, train_eps)
+        settings["lower_floor"] = _demonstration_floor(
+            dataset.states[rows], dataset.scenario.index(dataset.episode_of[rows]),
+            settings.get("lane_margin", DrivingModelConfig.lane_margin))
+    if "loss_scale" not in settings:
+        # every quantity's error in units of its spread over the training frames
+        rows = torch.isin(dataset.episode_of, train_eps)
+        spread = torch.cat((labels[rows], dataset.controls[rows]), 1).double().std(0)
+        settings["loss_scale"] = tuple(float(v) for v in spread.clamp_min(1e-6))
     net = build_driving_model(model, heads, **settings)
     net.to(memory_format=torch.channels_last)  # conv weights in the inputs' memory order
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)

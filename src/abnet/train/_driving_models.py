@@ -458,6 +458,14 @@ class DrivingModelConfig:
             :class:`~abnet.envs.driving.DrivingConfig` for ``lane_margin`` (every initial
             state of that scenario distribution inside every ``C_1``; pass the floor of your
             own distribution when it starts nearer or faster).
+        loss_scale: the error of each quantity ``(v*, delta*, a, omega)`` is divided by its
+            entry in the training loss (``"direct"``: the last two). The default ``1`` is the
+            authors' loss in raw units; :func:`abnet.train.train_driving` sets the standard
+            deviations of the training labels (the loss in standard units), unless given.
+            In raw units the steering angle's error (std 0.05 rad in the expert's data) was
+            drowned by the acceleration's (0.23 m/s², not visible in a frame). Measured
+            (``--quick`` data, V-E2E with max pooling): held-out δ* R² 0.89 in standard
+            units (see the README for raw units).
     """
 
     kind: str
@@ -482,6 +490,7 @@ class DrivingModelConfig:
     target_scale: tuple[float, float] = (1.0, 1.0)
     constant_lower: bool = True
     lower_floor: float | tuple[tuple[float, ...], ...] | None = None
+    loss_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
         if self.lower_floor is None:
@@ -510,6 +519,11 @@ class DrivingModelConfig:
                 raise ValueError(f"{name} must be two finite numbers (v, delta), got {value!r}")
         if not all(float(v) > 0 for v in self.target_scale):
             raise ValueError(f"target_scale must be positive, got {self.target_scale!r}")
+        if len(self.loss_scale) != 4 or not all(
+            math.isfinite(float(v)) and float(v) > 0 for v in self.loss_scale
+        ):
+            raise ValueError(f"loss_scale must be four positive numbers (v*, delta*, a, omega), "
+                             f"got {self.loss_scale!r}")
         if self.trunk_of and self.trunk != "shared":
             raise ValueError(f"trunk_of is only defined for trunk='shared', got trunk="
                              f"{self.trunk!r} with trunk_of={self.trunk_of}")
@@ -522,6 +536,7 @@ class DrivingModelConfig:
         out["trunk_of"] = list(self.trunk_of)
         out["target_loc"] = list(self.target_loc)
         out["target_scale"] = list(self.target_scale)
+        out["loss_scale"] = list(self.loss_scale)
         if not isinstance(self.lower_floor, (int, float)):
             out["lower_floor"] = [list(row) for row in self.lower_floor]
         return out
@@ -538,7 +553,7 @@ class DrivingModelConfig:
         data["regions"] = tuple(data["regions"])
         data["image_shape"] = tuple(data["image_shape"])
         data["trunk_of"] = tuple(data.get("trunk_of", ()))
-        for name in ("target_loc", "target_scale"):
+        for name in ("target_loc", "target_scale", "loss_scale"):
             if name in data:
                 data[name] = tuple(float(v) for v in data[name])
         return cls(**data)
@@ -892,7 +907,8 @@ class DrivingModel(nn.Module):
         mean_k MSE(u_ref,k))``.
 
         ``"targets"``: the same structure with every MSE replaced by
-        ``0.25 (MSE v* + MSE delta* + MSE a + MSE omega)`` (equal weights, as the authors):
+        ``0.25 (MSE v* + MSE delta* + MSE a + MSE omega)`` (equal weights, as the authors),
+        each quantity's error divided by its entry of ``config.loss_scale`` (see there):
         the member's targets against ``targets`` and its control against ``u_star``. The
         control is the QP output (the derived control for the E2E models and DFB); the
         fused term of the ABNets uses the fused targets ``sum_k w_k (v*, delta*)_k``.
@@ -906,9 +922,10 @@ class DrivingModel(nn.Module):
             The scalar loss.
         """
         kind = self.kind
+        scale = u_star.new_tensor(self.config.loss_scale)
         if self.config.formulation == "direct":
             def mse(pred: Tensor) -> Tensor:
-                return (pred - u_star).square().mean(dim=(-3, -2, -1))
+                return ((pred - u_star) / scale[2:]).square().mean(dim=(-3, -2, -1))
 
             if kind == "dfb":
                 return mse(out.u_ref[0])
@@ -935,8 +952,8 @@ class DrivingModel(nn.Module):
 
         def term(control: Tensor, goal: Tensor) -> Tensor:
             # 0.25 (MSE v* + MSE delta* + MSE a + MSE omega); (..., B, T, 2) -> (...)
-            per = ((goal - targets).square().mean(dim=(-3, -2))
-                   + (control - u_star).square().mean(dim=(-3, -2)))
+            per = (((goal - targets) / scale[:2]).square().mean(dim=(-3, -2))
+                   + ((control - u_star) / scale[2:]).square().mean(dim=(-3, -2)))
             return 0.25 * per.sum(-1)
 
         goals = out.targets

@@ -367,6 +367,8 @@ def driving_lower_floor(
     samples: int = 4096,
     seed: int = 0,
     margin: float = 1.1,
+    states: torch.Tensor | None = None,
+    scenario: Scenario | None = None,
 ) -> tuple[tuple[float], ...]:
     """Lower-order penalty floors that put the task's initial states inside every ``C_1``.
 
@@ -376,12 +378,20 @@ def driving_lower_floor(
     0.99 for the obstacle (``p_1 >= -ḃ / b ≈ 2 v / (s0 - s)``, largest for the nearest
     obstacle, 20 m, at the highest speed, 9 m/s) and 0.19 for each lane edge.
 
+    With ``states`` (e.g. every frame of the expert's demonstrations) the floor also puts
+    each of them (those inside the safe set) inside every ``C_1``, so that the HOCBF admits
+    the demonstrated approach instead of fighting it: the NMPC expert passes the parked car
+    at its clearance with ``-ḃ / b`` up to about 7.2 a few metres before it (every one of 60
+    ``--quick`` episodes needs 6.8 to 7.2), far above the initial states' 0.99.
+
     Args:
         config: the environment (default :class:`DrivingConfig`).
         lane_margin: passed to :func:`driving_hocbf` (``None``: obstacle row only).
         samples: number of initial states.
         seed: seed of :meth:`DrivingEnv.reset`.
         margin: factor ``>= 1`` on the sampled floor.
+        states: ``(N, 5)`` further states, or ``None``.
+        scenario: ``(N,)`` scenario of each row of ``states`` (required with them).
 
     Returns:
         ``(J, 1)`` floors as nested tuples (obstacle first, then the lane edges).
@@ -395,8 +405,30 @@ def driving_lower_floor(
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not margin >= 1:
         raise ValueError(f"margin must be a number >= 1, got {margin!r}")
     env = DrivingEnv(config, dtype=torch.float64)
-    x, scenario = env.reset(samples, seed=seed)
-    hocbf = driving_hocbf(scenario.road, scenario.obstacle, env.config.vehicle,
+    x, drawn = env.reset(samples, seed=seed)
+    hocbf = driving_hocbf(drawn.road, drawn.obstacle, env.config.vehicle,
                           lane_margin=lane_margin)
-    floor = lower_penalty_floor(hocbf, x) * float(margin)
+    floor = lower_penalty_floor(hocbf, x)
+    if states is not None:
+        if scenario is None:
+            raise ValueError("scenario (one per row of states) is required with states")
+        if not isinstance(states, torch.Tensor) or states.ndim != 2 or states.shape[-1] != 5:
+            raise ValueError(f"states must be a tensor of shape (N, 5), got "
+                             f"{getattr(states, 'shape', type(states).__name__)}")
+        if scenario.num_runs != len(states):
+            raise ValueError(f"scenario must hold one run per row of states ({len(states)}), "
+                             f"got {scenario.num_runs}")
+        x = states.to(torch.float64)
+        rows = driving_hocbf(scenario.road, scenario.obstacle, env.config.vehicle,
+                             lane_margin=lane_margin)
+        # only states strictly inside the safe set: a penalty cannot help the others
+        inside = (rows.terms(x, torch.zeros(len(x), rows.num_constraints, 1,
+                                            dtype=torch.float64)).psi_all[..., 0] > 0).all(-1)
+        if bool(inside.any()):
+            keep = scenario.index(inside.nonzero()[:, 0])
+            demo = driving_hocbf(keep.road, keep.obstacle, env.config.vehicle,
+                                 lane_margin=lane_margin)
+            x = x[inside]
+            floor = torch.maximum(floor, lower_penalty_floor(demo, x))
+    floor = floor * float(margin)
     return tuple(tuple(row) for row in floor.tolist())
