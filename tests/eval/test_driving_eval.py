@@ -39,6 +39,10 @@ def test_train_then_closed_loop(driving_episodes, tmp_path):
     assert saved["safety"] <= saved["conservativeness_mean"]
     u_std = result.controls.std(dim=1, correction=0).mean(0)
     assert saved["u1_uncertainty"] == pytest.approx(float(u_std[0]))
+    # the car centre's distance from the nearer road edge (the roads are 8 m wide)
+    edge = 4.0 - result.states[..., 1].abs()
+    assert saved["min_edge_distance"] == pytest.approx(float(edge.min()), rel=1e-6)
+    assert saved["off_road_rate"] == float((edge.amin(0) < 0).double().mean())
     # Deterministic given the seed.
     again = evaluate_driving(model, runs=4, steps=8, noise=0.5, progress=False)
     assert torch.equal(again.controls, result.controls)

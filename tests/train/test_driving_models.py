@@ -409,7 +409,8 @@ def test_direct_formulation_matches_seeded_reference(kind, batch):
     frames, x = frames.double(), x.double()
     u_star = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     direct = {"formulation": "direct", "pool": "flatten", "batch_norm": False, "dropout": 0.3,
-              "trunk": "per_head", "constant_lower": False, "lower_floor": 0.0}
+              "trunk": "per_head", "constant_lower": False, "lower_floor": 0.0,
+              "lane_margin": 1.0}
     members = {"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3, "abnet": 3, "abnet-att": 3}
     torch.manual_seed(11)
     if kind == "abnet-sc":

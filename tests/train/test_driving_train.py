@@ -234,19 +234,22 @@ def test_loss_scale_and_lower_floor_come_from_the_training_frames(tmp_path, four
     rows = torch.isin(data.episode_of, train_eps)
     spread = torch.cat([data.targets("next")[rows], data.controls[rows]], 1).double().std(0)
     bnet = train_driving("bnet", out=tmp_path / "a", data=four_episodes, **kw)
-    assert bnet.model.config.loss_scale == pytest.approx(tuple(spread.tolist()), rel=1e-9)
+    assert bnet.model.config.loss_scale == (1.0, 1.0, 1.0, 1.0)  # raw units by default
+    scaled = train_driving("bnet", out=tmp_path / "s", data=four_episodes, **kw,
+                           options={"loss_scale": "std"})
+    assert scaled.model.config.loss_scale == pytest.approx(tuple(spread.tolist()), rel=1e-9)
     # the floor admits every training frame of the expert (and the initial states)
-    floor = driving_lower_floor(states=data.states[rows],
+    floor = driving_lower_floor(states=data.states[rows], lane_margin=0.5,
                                 scenario=data.scenario.index(data.episode_of[rows]))
     assert bnet.model.config.lower_floor == floor
-    assert bnet.model.config.lower_floor[0][0] > 2 * driving_lower_floor()[0][0]
+    assert bnet.model.config.lower_floor[0][0] > 2 * driving_lower_floor(lane_margin=0.5)[0][0]
     # explicit settings are kept; the E2E models have no HOCBF floor to set
     given = train_driving("bnet", out=tmp_path / "b", data=four_episodes, **kw,
-                          options={"loss_scale": (1.0, 1.0, 1.0, 1.0), "lower_floor": 0.5})
-    assert given.model.config.loss_scale == (1.0, 1.0, 1.0, 1.0)
+                          options={"loss_scale": (2.0, 1.0, 1.0, 1.0), "lower_floor": 0.5})
+    assert given.model.config.loss_scale == (2.0, 1.0, 1.0, 1.0)
     assert given.model.config.lower_floor == 0.5
     v = train_driving("v-e2e", out=tmp_path / "c", data=four_episodes, **kw)
-    assert v.model.config.lower_floor == driving_lower_floor()
+    assert v.model.config.lower_floor == driving_lower_floor(lane_margin=0.5)
 
 
 def test_a_changed_model_default_is_a_changed_run(tmp_path, four_episodes):

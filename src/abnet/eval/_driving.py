@@ -66,7 +66,10 @@ class DrivingEvalResult:
             (runs whose state, control or barrier became non-finite: counted as crashes, never
             as passes, with SAFETY ``-inf``), ``safety``,
             ``conservativeness_mean``, ``conservativeness_std``, ``u1_uncertainty``,
-            ``u2_uncertainty``, ``runs``, ``steps``, ``noise``, ``noise_draws`` (independent
+            ``u2_uncertainty``, ``off_road_rate`` (runs whose car centre left the road,
+            ``|d|`` above half the road width, at some step), ``min_edge_distance`` (the
+            smallest distance of the car centre from a road edge over all runs and steps,
+            negative off the road), ``runs``, ``steps``, ``noise``, ``noise_draws`` (independent
             image-noise draws per step: 1 for shared noise or one shared CNN trunk, else one
             per member), ``seconds``, ...). Models whose fused control carries a
             certificate (BNet and the ABNets: :class:`abnet.nn.Certificate`, checked at
@@ -167,6 +170,9 @@ def closed_loop_driving(
     unc = control_uncertainty(controls_t)
     step_b = obstacle_barrier(states_t.transpose(0, 1), scenario.obstacle).transpose(0, 1)
     step_b = torch.where(diverged, torch.full_like(step_b, -math.inf), step_b)
+    # distance of the car's centre from the nearer road edge (< 0: off the road)
+    edge = 0.5 * scenario.road.width.to(states_t.dtype) - states_t[..., 1].abs()  # (T+1, N)
+    edge = torch.where(diverged, torch.full_like(edge, -math.inf), edge)
     metrics = {
         "model": model.kind, "label": DRIVING_MODELS[model.kind][0], "members": model.members,
         "crash_rate": crash_rate(run_min), "pass_rate": float(passed.float().mean()),
@@ -176,6 +182,8 @@ def closed_loop_driving(
         "conservativeness_std": float(run_min.std(correction=0)),
         "u1_uncertainty": float(unc[0]), "u2_uncertainty": float(unc[1]),
         "safety_at_steps": float(step_b.amin()),
+        "off_road_rate": float((edge.amin(0) < 0).double().mean()),
+        "min_edge_distance": float(edge.amin()),
         **_certificate_rates(failed, steps),
         "runs": runs, "steps": steps, "noise": float(noise), "shared_noise": bool(shared_noise),
         # independent noise draws per step: a model on one shared CNN trunk takes one image

@@ -370,7 +370,7 @@ def _fit_driving(
         settings["lower_floor"] = _demonstration_floor(
             dataset.states[rows], dataset.scenario.index(dataset.episode_of[rows]),
             settings.get("lane_margin", DrivingModelConfig.lane_margin))
-    if "loss_scale" not in settings:
+    if settings.get("loss_scale") == "std":
         # every quantity's error in units of its spread over the training frames
         rows = torch.isin(dataset.episode_of, train_eps)
         spread = torch.cat((labels[rows], dataset.controls[rows]), 1).double().std(0)

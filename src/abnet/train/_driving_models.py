@@ -401,7 +401,16 @@ class DrivingModelConfig:
         penalty_scale: HOCBF penalties are ``penalty_scale * sigmoid(raw)``.
         dfb_penalty: the fixed penalties of DFB.
         aux: weight of ABNet's auxiliary per-head losses (Sec. 3.2).
-        lane_margin: lane-edge constraints of the HOCBF (``None``: obstacle only).
+        lane_margin: lane-edge constraints of the HOCBF: the car's centre keeps this
+            distance [m] from each road edge (``None``: obstacle only). 0.5 m, half the NMPC
+            expert's 1 m (``DrivingConfig.lane_margin``), so that the demonstrations lie
+            inside the HOCBF's safe set rather than on its boundary (the authors likewise
+            give their obstacle barrier a radius of 7.9 m against their MPC's 8 m), and a
+            passage of at least R between the parked car (``|d0| <= 1.5`` m) and the road
+            edge stays open on both sides. Measured (``--quick`` data, 100 runs of seed 1,
+            crash / pass): BNet 0% / 89% with 1 m, 0% / 100% with 0.5 m; ABNet 0% / 91%
+            and 0% / 100%. With 1 m the runs that did not pass stopped at the lane edge in
+            front of a parked car that left less than R to it.
         image_shape: ``(H, W)`` of the frames.
         camera: :class:`abnet.envs.driving.Camera` fields (the attention regions' geometry).
         formulation: ``"targets"``: every member outputs the desired speed and steering
@@ -460,12 +469,13 @@ class DrivingModelConfig:
             own distribution when it starts nearer or faster).
         loss_scale: the error of each quantity ``(v*, delta*, a, omega)`` is divided by its
             entry in the training loss (``"direct"``: the last two). The default ``1`` is the
-            authors' loss in raw units; :func:`abnet.train.train_driving` sets the standard
-            deviations of the training labels (the loss in standard units), unless given.
-            In raw units the steering angle's error (std 0.05 rad in the expert's data) was
-            drowned by the acceleration's (0.23 m/s², not visible in a frame). Measured
-            (``--quick`` data, V-E2E with max pooling): held-out δ* R² 0.89 in standard
-            units (see the README for raw units).
+            authors' loss in raw units; :func:`abnet.train.train_driving` given ``"std"``
+            sets the standard deviations of the training labels (the loss in standard
+            units). Measured (``--quick`` data, 100 runs of seed 1, crash / pass): standard
+            units lift V-E2E's held-out δ* R² (0.65 -> 0.85 with ``"width"`` pooling) but not
+            its closed loop (10% / 90% -> 20% / 80%), and change no BarrierNet's use of
+            the image, so the default stays raw (README, "Why the BarrierNets do not read
+            the image").
     """
 
     kind: str
@@ -475,7 +485,7 @@ class DrivingModelConfig:
     penalty_scale: float = 4.0
     dfb_penalty: float = 1.0
     aux: float = 1.0
-    lane_margin: float | None = 1.0
+    lane_margin: float | None = 0.5
     image_shape: tuple[int, int] = (45, 155)
     camera: dict[str, Any] = field(default_factory=dict)
     formulation: str = "targets"
