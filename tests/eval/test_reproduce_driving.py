@@ -127,6 +127,11 @@ def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_pa
         assert (out / "figures" / p.split("/")[-1]).stat().st_size > 0
     assert [p["heads"] for p in summary["head_scaling"]] == [1, 2, 4]
     saved = json.loads((out / "results.json").read_text())
+    # the whole model's point is Table 4's ABNet-sc run (one evaluation, not two)
+    whole, row = saved["head_scaling"][-1], saved["tables"]["table4"]["ABNet-sc"]
+    assert all(whole[k] == row[k] for k in whole if k != "heads")
+    assert not (out / "models" / "abnet-sc" / "curve" / "heads4").exists()
+    assert (out / "models" / "abnet-sc" / "curve" / "heads2" / "eval_noise0.5.json").is_file()
     assert saved["plan"]["runs"] == 3 and saved["plan"]["seq_len"] == 6
     table = (out / "tables.md").read_text()
     assert table.startswith("### Table 3 (image noise 0)")

@@ -393,12 +393,13 @@ def reproduce_driving(
         for k in plan.curve_heads:
             if k > sc.members:
                 continue
+            curve_k.append(k)
+            if k == sc.members:  # the whole model under Table 4's noise: Table 4's own run
+                continue
             (folder / f"heads{k}").mkdir(parents=True, exist_ok=True)
             idx = _curve_index(k, trained["abnet"].members, sc.members)
             evals[("curve", str(k))] = eval_job(
-                "abnet-sc", plan.noises[1], folder / f"heads{k}", False,
-                heads=None if k == sc.members else idx, curve=idx)
-            curve_k.append(k)
+                "abnet-sc", plan.noises[1], folder / f"heads{k}", False, heads=idx, curve=idx)
     results: dict[tuple[str, str], dict[str, Any]] = {}
     t_eval = time.perf_counter()
     for done in _jobs(_eval_job, [{**job, "id": name} for name, job in evals.items()],
@@ -425,7 +426,10 @@ def reproduce_driving(
             timing[kind][f"eval_seconds_{table}"] = done["metrics"]["seconds"]
             if table == "table3":
                 rollouts[label] = done["roll"]
-    curve = [{"heads": k, **{m: results[("curve", str(k))]["metrics"][m] for m in DRIVING_KEYS}}
+    whole = trained["abnet-sc"].members if "abnet-sc" in trained else None
+    curve = [{"heads": k, **{m: results[("abnet-sc", "table4") if k == whole
+                                        else ("curve", str(k))]["metrics"][m]
+                             for m in DRIVING_KEYS}}
              for k in curve_k]
 
     # ----------------------------------------------------------------- outputs
