@@ -12,7 +12,17 @@ one ``solve_qp`` call per head. Both share the HOCBF terms computed once per bat
 favours the loop baseline) and the same weights (checked: same output). The two are timed
 alternately, step by step, so background load affects both alike.
 
+``--compile`` also times the ABNet step with forward + loss under
+``torch.compile(fullgraph=True, backend="aot_eager")`` (backward through the AOTAutograd
+graph, then the Adam step), at the first ``--threads`` value and every ``--heads``. The
+compiled model's HOCBF uses ``autodiff="forward"`` (the default reverse mode takes
+``torch.autograd.grad`` inside the forward pass, which Dynamo does not trace), so it is timed
+against eager steps of both the forward-mode model (the same computation) and the default
+reverse-mode one, all three with the same weights and interleaved step by step. The first
+compiled call (Dynamo tracing + AOTAutograd) is reported separately.
+
 Run:  .venv/bin/python benchmarks/abnet_step.py [--steps 20] [--heads 10 100] [--out PATH]
+      [--compile]
 """
 
 from __future__ import annotations
@@ -35,7 +45,7 @@ BATCH, IN, HIDDEN, Q = 64, 5, (128, 32, 32), 2
 DT = torch.float64
 
 
-def robot_hocbf() -> HOCBF:
+def robot_hocbf(autodiff: str = "reverse") -> HOCBF:
     def f(x):
         v, th = x[..., 3], x[..., 2]
         zero = torch.zeros_like(v)
@@ -50,7 +60,8 @@ def robot_hocbf() -> HOCBF:
         return (x[..., 0] - 40.0) ** 2 + (x[..., 1] - 15.0) ** 2 - 36.0
 
     system = ControlAffineSystem(f, g, state_dim=4, control_dim=2)
-    return HOCBF(system, [SafetyConstraint(b, relative_degree=2, name="obstacle")])
+    return HOCBF(system, [SafetyConstraint(b, relative_degree=2, name="obstacle")],
+                 autodiff=autodiff)
 
 
 def mlp(sizes: tuple[int, ...]) -> nn.Sequential:
@@ -153,6 +164,64 @@ def run(heads: int, steps: int, warmup: int) -> dict[str, float]:
             "ratio": med["loop"] / med["stacked"], "diff": diff}
 
 
+def compiled_cost(heads: int, steps: int, warmup: int) -> dict[str, float]:
+    """Eager vs ``torch.compile(fullgraph=True, backend="aot_eager")`` of one ABNet step.
+
+    Returns the first compiled call's time in s (``first``), the medians in ms/step of the
+    compiled step and of the eager steps with forward- and reverse-mode HOCBF autodiff, the
+    ratios eager / compiled and the max abs difference of the three first losses.
+    """
+    torch.manual_seed(0)
+    models = {"reverse": ABNet(robot_hocbf("reverse"), IN, hidden=HIDDEN, heads=heads, dtype=DT)}
+    for name in ("forward", "compiled"):
+        models[name] = ABNet(robot_hocbf("forward"), IN, hidden=HIDDEN, heads=heads, dtype=DT)
+        models[name].load_state_dict(models["reverse"].state_dict())
+    compiled_model = models["compiled"]
+
+    def loss_fn(x, z, target):
+        return nn.functional.mse_loss(compiled_model(x, z), target)
+
+    compiled = torch.compile(loss_fn, fullgraph=True, backend="aot_eager")
+    losses = {"compiled": lambda x, z, t: compiled(x, z, t)}
+    for name in ("reverse", "forward"):
+        losses[name] = lambda x, z, t, m=models[name]: nn.functional.mse_loss(m(x, z), t)
+    opts = {name: torch.optim.Adam(m.parameters(), lr=1e-3) for name, m in models.items()}
+
+    def one(name: str, x, z, target) -> tuple[float, float]:
+        t0 = time.perf_counter()
+        opts[name].zero_grad(set_to_none=True)
+        loss = losses[name](x, z, target)
+        loss.backward()
+        opts[name].step()
+        return time.perf_counter() - t0, loss.item()
+
+    x, z, target = batch(1)
+    first, loss_c = one("compiled", x, z, target)  # trace: forward and backward graphs
+    diff = max(abs(one(name, x, z, target)[1] - loss_c) for name in ("reverse", "forward"))
+    times: dict[str, list[float]] = {name: [] for name in models}
+    for i in range(warmup + steps):
+        x, z, target = batch(100 + i)
+        for name in ("reverse", "forward", "compiled"):  # alternate: load hits all alike
+            sec, _ = one(name, x, z, target)
+            if i >= warmup:
+                times[name].append(sec * 1e3)
+    med = {name: statistics.median(t) for name, t in times.items()}
+    return {"heads": heads, "first": first, **med,
+            "ratio_forward": med["forward"] / med["compiled"],
+            "ratio_reverse": med["reverse"] / med["compiled"], "diff": diff}
+
+
+def compiled_line(r: dict[str, float], threads: int, steps: int) -> str:
+    return (
+        f"threads={threads} heads={int(r['heads']):4d}  torch.compile(fullgraph=True, "
+        f"backend='aot_eager') of forward + loss: first call (tracing) {r['first']:.0f} s; "
+        f"then {r['compiled']:.1f} ms/step vs eager {r['forward']:.1f} ms/step (same "
+        f"forward-mode HOCBF, eager/compiled {r['ratio_forward']:.2f}x) and eager "
+        f"{r['reverse']:.1f} ms/step (default reverse mode, {r['ratio_reverse']:.2f}x); "
+        f"median of {steps} interleaved steps (max |first loss diff| {r['diff']:.1e})"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20)
@@ -160,6 +229,9 @@ def main() -> None:
     parser.add_argument("--heads", type=int, nargs="+", default=[10, 100])
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2],
                         help="torch intra-op thread counts to measure with")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time the step under torch.compile(fullgraph=True) "
+                             "(tracing takes minutes per heads value)")
     parser.add_argument("--out", type=Path,
                         default=Path(__file__).parent / "results" / "abnet_step.md")
     args = parser.parse_args()
@@ -173,6 +245,13 @@ def main() -> None:
             print(f"threads={threads} heads={h:4d}  ABNet (stacked, one solve_qp) "
                   f"{r['stacked']:8.1f} ms/step   loop of BarrierNets {r['loop']:8.1f} ms/step"
                   f"   speed-up {r['ratio']:5.1f}x   (max |u diff| {r['diff']:.1e})")
+    compiled_rows = []
+    if args.compile:
+        torch.set_num_threads(args.threads[0])
+        for h in args.heads:
+            compiled_rows.append(compiled_line(compiled_cost(h, args.steps, args.warmup),
+                                               args.threads[0], args.steps))
+            print(compiled_rows[-1])
     load = os.getloadavg()
     lines = [
         "# ABNet training step: stacked heads vs a Python loop over BarrierNets",
@@ -191,6 +270,10 @@ def main() -> None:
             f"| {r['threads']} | {r['heads']} | {r['stacked']:.1f} (min {r['stacked_min']:.1f})"
             f" | {r['loop']:.1f} (min {r['loop_min']:.1f}) | {r['ratio']:.1f}x | {r['diff']:.1e} |"
         )
+    if compiled_rows:
+        lines += ["", "Compiled step (`--compile`; one step = forward + MSE loss + backward + "
+                  "Adam step as above, weights shared by the three variants):", ""]
+        lines += [f"- {row}" for row in compiled_rows]
     lines += [
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
