@@ -33,6 +33,7 @@ from torch import Tensor, nn
 from .._errors import CheckpointError, NonFiniteLossError
 from ..data import DrivingDataset, generate_driving_dataset
 from ..data._driving import DEFAULT_CACHE_BYTES
+from ..envs.driving import driving_lower_floor
 from ._checkpoint import (
     CHECKPOINT_NAME,
     capture_rng,
@@ -162,14 +163,6 @@ def episode_windows(
         offsets = (torch.arange(n) * seq_len - phase).clamp(0, t - seq_len)
         rows.append(first + offsets[:, None] + torch.arange(seq_len))
     return torch.cat(rows) if rows else torch.empty(0, seq_len, dtype=torch.long)
-
-
-def _demonstration_floor(states: Tensor, scenario: Any, lane_margin: float | None
-                         ) -> tuple[tuple[float, ...], ...]:
-    """The default ``lower_floor`` of a BarrierNet trained on ``states`` ``(N, 5)``."""
-    from ..envs.driving import driving_lower_floor
-
-    return driving_lower_floor(lane_margin=lane_margin, states=states, scenario=scenario)
 
 
 class _StepLoss(nn.Module):
@@ -365,11 +358,11 @@ def _fit_driving(
     if "lower_floor" not in settings and model not in _E2E:
         # the HOCBF admits every training frame of the expert, not only the initial states
         # (see driving_lower_floor): otherwise the QP brakes against the demonstrations near
-        # the obstacle, those frames dominate the loss and the targets learn no steering
+        # the obstacle (339 of the 6,000 --quick frames lay outside C_1 at p_1 ≈ 3.4)
         rows = torch.isin(dataset.episode_of, train_eps)
-        settings["lower_floor"] = _demonstration_floor(
-            dataset.states[rows], dataset.scenario.index(dataset.episode_of[rows]),
-            settings.get("lane_margin", DrivingModelConfig.lane_margin))
+        settings["lower_floor"] = driving_lower_floor(
+            lane_margin=settings.get("lane_margin", DrivingModelConfig.lane_margin),
+            states=dataset.states[rows], scenario=dataset.scenario.index(dataset.episode_of[rows]))
     if settings.get("loss_scale") == "std":
         # every quantity's error in units of its spread over the training frames
         rows = torch.isin(dataset.episode_of, train_eps)

@@ -419,11 +419,11 @@ def driving_lower_floor(
             raise ValueError(f"scenario must hold one run per row of states ({len(states)}), "
                              f"got {scenario.num_runs}")
         x = states.to(torch.float64)
-        rows = driving_hocbf(scenario.road, scenario.obstacle, env.config.vehicle,
-                             lane_margin=lane_margin)
+        given = driving_hocbf(scenario.road, scenario.obstacle, env.config.vehicle,
+                              lane_margin=lane_margin)
         # only states strictly inside the safe set: a penalty cannot help the others
-        inside = (rows.terms(x, torch.zeros(len(x), rows.num_constraints, 1,
-                                            dtype=torch.float64)).psi_all[..., 0] > 0).all(-1)
+        zero = torch.zeros(len(x), given.num_constraints, 1, dtype=torch.float64)
+        inside = (given.terms(x, zero).psi_all[..., 0] > 0).all(-1)
         if bool(inside.any()):
             keep = scenario.index(inside.nonzero()[:, 0])
             demo = driving_hocbf(keep.road, keep.obstacle, env.config.vehicle,
