@@ -350,23 +350,23 @@ def _fit_driving(
     probe = DrivingModelConfig(kind=model, members=1, **{
         k: v for k, v in settings.items() if k in ("formulation", "labels")})
     labels = dataset.targets(probe.labels)  # (F, 2) label (v, delta) of every frame
+    train_rows = torch.isin(dataset.episode_of, train_eps)  # (F,) the training frames
     if probe.formulation == "targets" and "target_loc" not in settings:
         # the targets head starts at the training labels' mean and spread
-        y = labels[torch.isin(dataset.episode_of, train_eps)].double()
+        y = labels[train_rows].double()
         settings["target_loc"] = tuple(float(v) for v in y.mean(0))
         settings.setdefault("target_scale", tuple(float(v) for v in y.std(0).clamp_min(1e-6)))
     if "lower_floor" not in settings and model not in _E2E:
         # the HOCBF admits every training frame of the expert, not only the initial states
         # (see driving_lower_floor): otherwise the QP brakes against the demonstrations near
         # the obstacle (339 of the 6,000 --quick frames lay outside C_1 at p_1 ≈ 3.4)
-        rows = torch.isin(dataset.episode_of, train_eps)
         settings["lower_floor"] = driving_lower_floor(
             lane_margin=settings.get("lane_margin", DrivingModelConfig.lane_margin),
-            states=dataset.states[rows], scenario=dataset.scenario.index(dataset.episode_of[rows]))
+            states=dataset.states[train_rows],
+            scenario=dataset.scenario.index(dataset.episode_of[train_rows]))
     if settings.get("loss_scale") == "std":
         # every quantity's error in units of its spread over the training frames
-        rows = torch.isin(dataset.episode_of, train_eps)
-        spread = torch.cat((labels[rows], dataset.controls[rows]), 1).double().std(0)
+        spread = torch.cat((labels[train_rows], dataset.controls[train_rows]), 1).double().std(0)
         settings["loss_scale"] = tuple(float(v) for v in spread.clamp_min(1e-6))
     net = build_driving_model(model, heads, **settings)
     net.to(memory_format=torch.channels_last)  # conv weights in the inputs' memory order

@@ -466,7 +466,10 @@ class DrivingModelConfig:
             :func:`abnet.envs.driving.driving_lower_floor` of the default
             :class:`~abnet.envs.driving.DrivingConfig` for ``lane_margin`` (every initial
             state of that scenario distribution inside every ``C_1``; pass the floor of your
-            own distribution when it starts nearer or faster).
+            own distribution when it starts nearer or faster). :func:`abnet.train.train_driving`
+            passes, for the HOCBF models unless given, the floor that also puts every
+            training frame of the expert inside every ``C_1``
+            (``driving_lower_floor(states=..., scenario=...)``).
         loss_scale: the error of each quantity ``(v*, delta*, a, omega)`` is divided by its
             entry in the training loss (``"direct"``: the last two). The default ``1`` is the
             authors' loss in raw units; :func:`abnet.train.train_driving` given ``"std"``

@@ -412,8 +412,9 @@ def driving_lower_floor(
     if states is not None:
         if scenario is None:
             raise ValueError("scenario (one per row of states) is required with states")
-        if not isinstance(states, torch.Tensor) or states.ndim != 2 or states.shape[-1] != 5:
-            raise ValueError(f"states must be a tensor of shape (N, 5), got "
+        if (not isinstance(states, torch.Tensor) or states.ndim != 2
+                or states.shape[-1] != STATE_DIM):
+            raise ValueError(f"states must be a tensor of shape (N, {STATE_DIM}), got "
                              f"{getattr(states, 'shape', type(states).__name__)}")
         if scenario.num_runs != len(states):
             raise ValueError(f"scenario must hold one run per row of states ({len(states)}), "
