@@ -47,6 +47,7 @@ from abnet.qp import solve_qp
 
 f64 = torch.float64
 PAUSE = 0.05  # seconds between repeats (see interleaved)
+WARM_BLOCK = 0.02  # seconds of back-to-back calls per solver and repeat (see interleaved)
 WORKER = Path(__file__).with_name("qp_jax_peers.py")
 JAX_PEERS = ("qpax", "qpax-tight", "cvxpylayers")
 
@@ -178,29 +179,42 @@ def jax_peers(python: str | None, only: list[str] | None = None) -> JaxPeers | N
     return JaxPeers(python, only)
 
 
-def interleaved(fns: dict, repeats: int) -> dict:
-    """Seconds of each call, ``{name: [repeats]}``: every repeat calls every solver once, in turn.
+def interleaved(fns: dict, repeats: int, warm_block: float = WARM_BLOCK) -> tuple[dict, dict]:
+    """Seconds per call, ``({name: [repeats]}, {name: [repeats]})``: cold and warm calls.
 
+    Every repeat runs every solver in turn: first one call timed alone ("cold": it follows
+    the pause or another solver's calls, so its caches hold the other solver's data), then a
+    block of back-to-back calls timed together ("warm", seconds per call; as timeit or
+    ``torch.utils.benchmark`` time a call, and as a training loop calls it). Block sizes are
+    fixed at the warm-up, per solver, to span about ``warm_block`` seconds (at least one call).
     Interleaving exposes all solvers to the same host load, so the per-repeat ratios are
-    comparable; one warm-up call each first, and the order rotates between repeats. Each
-    repeat ends with an untimed pause of ``PAUSE`` seconds: proxsuite's calls leave threads
-    spinning for a while after they return, which slowed whichever call came next by up to 5x
-    on a 2-core machine. A call that returns a number (a worker's call timed in the worker)
-    counts that number of seconds instead of its wall time here.
+    comparable; the order rotates between repeats. Each repeat ends with an untimed pause of
+    ``PAUSE`` seconds: proxsuite's calls leave threads spinning for a while after they return,
+    which slowed whichever call came next by up to 5x on a 2-core machine. A call that returns
+    a number (a worker's call timed in the worker) counts that number of seconds instead of
+    its wall time here.
     """
-    for fn in fns.values():
-        fn()
-    times = {name: [] for name in fns}
+
+    def timed(fn) -> float:
+        start = time.perf_counter()
+        own = fn()
+        elapsed = time.perf_counter() - start
+        return elapsed if own is None else own
+
+    block = {}
+    for name, fn in fns.items():
+        fn()  # warm-up
+        block[name] = max(1, min(100, round(warm_block / max(timed(fn), 1e-6))))
+    cold = {name: [] for name in fns}
+    warm = {name: [] for name in fns}
     names = list(fns)
     for i in range(repeats):
-        # the order rotates: the call after the pause (cold caches) is each solver's in turn
+        # the order rotates: the call after the pause is each solver's in turn
         for name in names[i % len(names):] + names[: i % len(names)]:
-            start = time.perf_counter()
-            own = fns[name]()
-            elapsed = time.perf_counter() - start
-            times[name].append(elapsed if own is None else own)
+            cold[name].append(timed(fns[name]))
+            warm[name].append(sum(timed(fns[name]) for _ in range(block[name])) / block[name])
         time.sleep(PAUSE)
-    return times
+    return cold, warm
 
 
 def deviation(u: np.ndarray, ref: np.ndarray) -> tuple[float, int]:
@@ -218,6 +232,17 @@ def forward_backward(solve, H, F, A, b, c):
     leaves = [t.clone().requires_grad_() for t in (F, A, b)]
     u = solve(H, *leaves)
     (u * c).sum().backward()
+
+
+def summary(raw: dict) -> tuple[dict, dict]:
+    """Median milliseconds per solver, and the min-max over repeats of its ratio to explicit."""
+    med = {k: 1e3 * statistics.median(v) for k, v in raw.items()}
+    spread = {
+        k: (min(r), max(r))
+        for k, v in raw.items()
+        for r in [[t / e for t, e in zip(v, raw["explicit"], strict=True)]]
+    }
+    return med, spread
 
 
 def run(ms, batches, repeats, peers: JaxPeers | None = None):
@@ -241,25 +266,20 @@ def run(ms, batches, repeats, peers: JaxPeers | None = None):
                 args = (H, F, A, b) if mode == "fwd" else (H, F, A, b, c)
                 fns = {k: partial(call, s, *args) for k, s in methods.items()}
                 fns |= {k: peers.timer(k, mode) for k in remote}
-                raw = interleaved(fns, repeats)
-                med = {k: 1e3 * statistics.median(v) for k, v in raw.items()}
-                spread = {
-                    k: (min(r), max(r))
-                    for k, v in raw.items()
-                    for r in [[t / e for t, e in zip(v, raw["explicit"], strict=True)]]
-                }
-                time_rows.append((m, n, mode, med, spread))
+                cold, warm = interleaved(fns, repeats)
+                time_rows.append((m, n, mode, *summary(warm), *summary(cold)))
             err_rows.append((m, n, errs, far))
-            med, spread = time_rows[-1][3], time_rows[-1][4]
-            print(
-                f"m={m} batch={n} fwd+bwd: "
-                + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items())
-                + "".join(
-                    f"; {k}/explicit {med[k] / med['explicit']:.1f}x "
-                    f"(per repeat {spread[k][0]:.1f}x-{spread[k][1]:.1f}x)"
-                    for k in med if k not in ("explicit", "general")
+            for kind, at in (("warm", 3), ("cold", 5)):
+                med, spread = time_rows[-1][at], time_rows[-1][at + 1]
+                print(
+                    f"m={m} batch={n} fwd+bwd {kind}: "
+                    + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items())
+                    + "".join(
+                        f"; {k}/explicit {med[k] / med['explicit']:.1f}x "
+                        f"(per repeat {spread[k][0]:.1f}x-{spread[k][1]:.1f}x)"
+                        for k in med if k not in ("explicit", "general")
+                    )
                 )
-            )
     return names, time_rows, err_rows
 
 
@@ -274,12 +294,11 @@ def compiled_cost(m: int = 2, n: int = 1024, repeats: int = 11) -> str:
     first = time.perf_counter() - start
     fns = {k: partial(forward_backward, s, H, F, A, b, c) for k, s in
            (("eager", eager), ("compiled", compiled))}
-    raw = interleaved(fns, repeats)
-    med = {k: 1e3 * statistics.median(v) for k, v in raw.items()}
+    med = {k: 1e3 * statistics.median(v) for k, v in interleaved(fns, repeats)[1].items()}
     return (
         f"torch.compile(solve_qp, fullgraph=True, backend='aot_eager'), explicit, m = {m}, "
         f"batch {n}, fwd+bwd: first call (tracing) {first:.0f} s; then {med['compiled']:.2f} ms "
-        f"vs eager {med['eager']:.2f} ms (interleaved, median of {repeats}; the traced graph "
+        f"vs eager {med['eager']:.2f} ms (warm calls, interleaved, median of {repeats}; the traced graph "
         f"solves every fallback for the whole batch, see abnet.qp._solve._solve_traced)"
     )
 
@@ -287,18 +306,23 @@ def compiled_cost(m: int = 2, n: int = 1024, repeats: int = 11) -> str:
 def table(names, time_rows, err_rows) -> str:
     others = [n for n in names if n not in ("explicit", "general")]
     head = ["m", "batch", "mode"] + [f"{n} [ms]" for n in names] + [f"{n}/explicit" for n in others]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for m, n, mode, t, spread in time_rows:
-        # a peer skipped on a cell (cvxpylayers above its batch limit) shows "-"
-        cells = [str(m), str(n), mode] + [f"{t[k]:.2f}" if k in t else "-" for k in names]
-        cells += [
-            f"{t[k] / t['explicit']:.1f}x ({spread[k][0]:.1f}-{spread[k][1]:.1f})"
-            if k in t else "-"
-            for k in others
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines = []
+    for title, at in (("Warm: back-to-back calls, ms per call", 3),
+                      ("Cold: the first call after the other solvers' calls", 5)):
+        lines += [f"{title}:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for row in time_rows:
+            m, n, mode, t, spread = *row[:3], row[at], row[at + 1]
+            # a peer skipped on a cell (cvxpylayers above its batch limit) shows "-"
+            cells = [str(m), str(n), mode] + [f"{t[k]:.2f}" if k in t else "-" for k in names]
+            cells += [
+                f"{t[k] / t['explicit']:.1f}x ({spread[k][0]:.1f}-{spread[k][1]:.1f})"
+                if k in t else "-"
+                for k in others
+            ]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
     head = ["m", "batch"] + [f"{n} max err" for n in names] + [f"{n} #>1e-3" for n in names]
-    lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, n, errs, far in err_rows:
         cells = [str(m), str(n)] + [f"{errs[k]:.1e}" if k in errs else "-" for k in names]
         cells += [str(far[k]) if k in far else "-" for k in names]
@@ -358,7 +382,8 @@ def main():
         f"`{' '.join(['benchmarks/qp.py'] + sys.argv[1:])}` — "
         f"{time.strftime('%Y-%m-%d %H:%M')}, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}, {args.threads} thread(s), "
-        f"median of {repeats} repeats, solvers interleaved within each repeat (ratio columns: "
+        f"median of {repeats} repeats, solvers interleaved within each repeat, each with one "
+        f"cold call and a ~{1e3 * WARM_BLOCK:.0f} ms block of warm back-to-back calls (ratio columns: "
         f"ratio of the medians, in brackets the min-max of the per-repeat ratios); "
         f"load average at the end "
         f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())} (above ~1 means other processes "
