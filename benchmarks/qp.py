@@ -298,8 +298,9 @@ def compiled_cost(m: int = 2, n: int = 1024, repeats: int = 11) -> str:
     return (
         f"torch.compile(solve_qp, fullgraph=True, backend='aot_eager'), explicit, m = {m}, "
         f"batch {n}, fwd+bwd: first call (tracing) {first:.0f} s; then {med['compiled']:.2f} ms "
-        f"vs eager {med['eager']:.2f} ms (warm calls, interleaved, median of {repeats}; the traced graph "
-        f"solves every fallback for the whole batch, see abnet.qp._solve._solve_traced)"
+        f"vs eager {med['eager']:.2f} ms (warm calls, interleaved, median of {repeats}; the "
+        f"traced graph solves every fallback for the whole batch, see "
+        f"abnet.qp._solve._solve_traced)"
     )
 
 
@@ -383,8 +384,8 @@ def main():
         f"{time.strftime('%Y-%m-%d %H:%M')}, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}, {args.threads} thread(s), "
         f"median of {repeats} repeats, solvers interleaved within each repeat, each with one "
-        f"cold call and a ~{1e3 * WARM_BLOCK:.0f} ms block of warm back-to-back calls (ratio columns: "
-        f"ratio of the medians, in brackets the min-max of the per-repeat ratios); "
+        f"cold call and a ~{1e3 * WARM_BLOCK:.0f} ms block of warm back-to-back calls (ratio "
+        f"columns: ratio of the medians, in brackets the min-max of the per-repeat ratios); "
         f"load average at the end "
         f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())} (above ~1 means other processes "
         f"shared the cores and absolute times are noisy; ratios from one row are more "

@@ -184,6 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
                     "(driving: kinds or labels, e.g. bnet,ABNet-att)")
+    rp.add_argument("--workers", type=_positive, default=2,
+                    help="processes that train the models (driving: also run the tests), "
+                    "each with --threads torch threads; the tables do not depend on it "
+                    "(default 2)")
 
     ex = sub.add_parser("export", parents=[common],
                         help="write a trained robot policy as one graph (ONNX or "
@@ -419,11 +423,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         if models is not None:
             models = [by_label.get(name.lower(), name.lower()) for name in models]
         reproduce_driving(quick=args.quick, out=args.out, data=args.data, epochs=args.epochs,
-                          runs=args.runs, seed=args.seed, models=models, explore=args.explore)
+                          runs=args.runs, seed=args.seed, models=models, explore=args.explore,
+                          workers=args.workers)
         return 0
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
               runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories,
-              explore=args.explore)
+              explore=args.explore, workers=args.workers)
     return 0
 
 

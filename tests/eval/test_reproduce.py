@@ -7,7 +7,8 @@ from abnet.envs import Robot2D
 from abnet.eval._paper import PAPER_TABLES, TABLE_ROWS
 from abnet.eval._reproduce import format_table, plan_for, reproduce
 from abnet.experts import generate_dataset
-from abnet.train import load_checkpoint
+from abnet.train import load_checkpoint, load_policy
+from abnet.train._loop import parameter_digest
 
 
 def test_plans():
@@ -16,6 +17,9 @@ def test_plans():
     assert full.heads["ABNet-100"] == 100 and full.heads["BNet"] == 1
     assert quick.epochs < full.epochs and quick.trajectories < full.trajectories
     assert plan_for("manipulator", False).trajectories == 1000
+    # the authors' batches at full scale (their training scripts); the reduced plans keep 64
+    assert full.batch_size == 64 and plan_for("manipulator", False).batch_size == 128
+    assert quick.batch_size == 64 and plan_for("manipulator", True).batch_size == 64
     assert [r[0] for r in TABLE_ROWS] == list(PAPER_TABLES["robot2d"])
 
 
@@ -196,3 +200,19 @@ def test_driving_eval_cache_recomputes_corrupt_entries(tmp_path, capsys):
     _eval_cached(tmp_path, run, key, 0.5, record=False)
     assert len(calls) == 3
     assert f"the cached rollout {rollout} is unreadable" in capsys.readouterr().err
+
+
+def test_training_in_worker_processes_gives_the_same_models_and_table(tmp_path):
+    data = tmp_path / "train.npz"
+    generate_dataset(Robot2D(), n_trajectories=3, steps=60, seed=0).save(data)
+    kw = dict(quick=True, data=data, epochs=1, runs=2, models=["E2E", "BNet"])
+    one = reproduce("robot2d", out=tmp_path / "one", workers=1, **kw)
+    two = reproduce("robot2d", out=tmp_path / "two", workers=2, **kw)
+    for label in ("E2E", "BNet"):
+        digests = [parameter_digest(load_policy(tmp_path / run / "models" / label.lower()).policy)
+                   for run in ("one", "two")]
+        assert digests[0] == digests[1]
+        for key in ("mse", "safety", "crash_rate", "u1_uncertainty"):
+            assert one["results"][label][key] == two["results"][label][key]
+    with pytest.raises(ValueError, match="workers must be a positive int"):
+        reproduce("robot2d", out=tmp_path / "bad", workers=0, **kw)

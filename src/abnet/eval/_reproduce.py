@@ -45,6 +45,36 @@ from ._paper import PAPER_TABLES, TABLE_ROWS
 __all__ = ["ReproducePlan", "plan_for", "read_cached_json", "reproduce"]
 
 TEST_NAME = "test.npz"
+# Training jobs start in this order (the longest first, so that a pool's workers finish
+# together): per-step times of the full manipulator plan, benchmarks/manipulator_scale.py.
+_LONGEST_FIRST = ("ABNet-100", "BNet-UP", "ABNet-10-sc", "ABNet-10", "E2Es-DR", "BNet",
+                  "E2Es-MCD", "E2E", "DFB")
+
+
+def run_jobs(fn: Any, jobs: list[dict[str, Any]], workers: int) -> Any:
+    """Yield ``fn(job)`` for every job: in this process, or from a pool of ``workers``.
+
+    ``fn`` must be a module-level function (the pool pickles it); results come in the order
+    the jobs finish.
+    """
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield fn(job)
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # fork + torch threads can deadlock
+    with ctx.Pool(min(workers, len(jobs))) as pool:
+        yield from pool.imap_unordered(fn, jobs)
+
+
+def _train_job(job: dict[str, Any]) -> dict[str, Any]:
+    """Train one table model into its folder (a worker's job, or this process's)."""
+    torch.set_num_threads(job["threads"])
+    kwargs = job["kwargs"]
+    result = train(job["task"], job["model"], **kwargs).result
+    seconds = 0.0 if result is None else sum(h["seconds"] for h in result.history)
+    return {"label": job["label"], "train_seconds": seconds}
 
 
 @dataclass(frozen=True)
@@ -61,6 +91,11 @@ class ReproducePlan:
         noise: input noise of the tests.
         explore: exploration noise of the generated training data (see
             :func:`abnet.experts.generate_dataset`; the test trajectories never explore).
+        batch_size: training mini-batch. The full manipulator plan uses the authors' 128
+            (their released manipulator training script; their 2D-robot script uses 64).
+            The ``--quick`` plans keep 64: on their few samples 128 halves the optimiser
+            steps, and measured (``abnet reproduce manipulator --quick``, seed 0) E2E then
+            reached the goal in 6% of the runs instead of 100% and DFB in 3% instead of 100%.
     """
 
     trajectories: int
@@ -71,10 +106,12 @@ class ReproducePlan:
     scalable_heads: tuple[int, ...]
     noise: float = 0.1
     explore: float = 0.1
+    batch_size: int = 64
 
 
 _PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
 _PAPER_TRAJ = {"robot2d": 100, "manipulator": 1000}
+_AUTHORS_BATCH = {"robot2d": 64, "manipulator": 128}  # their released training scripts
 
 
 def plan_for(task: str, quick: bool) -> ReproducePlan:
@@ -82,18 +119,18 @@ def plan_for(task: str, quick: bool) -> ReproducePlan:
     heads = {label: h for label, _, h in TABLE_ROWS}
     full = ReproducePlan(
         trajectories=_PAPER_TRAJ[task], test_trajectories=5, epochs=_PAPER_EPOCHS[task],
-        runs=100, heads=heads, scalable_heads=(1, 2, 5, 10),
+        runs=100, heads=heads, scalable_heads=(1, 2, 5, 10), batch_size=_AUTHORS_BATCH[task],
     )
     if not quick:
         return full
     if task == "robot2d":
-        return replace(full, trajectories=50, test_trajectories=3, epochs=10)
-    return replace(full, trajectories=30, test_trajectories=3, epochs=5)
+        return replace(full, trajectories=50, test_trajectories=3, epochs=10, batch_size=64)
+    return replace(full, trajectories=30, test_trajectories=3, epochs=5, batch_size=64)
 
 
 def _reductions(full: ReproducePlan, plan: ReproducePlan) -> list[str]:
     notes = []
-    for key in ("trajectories", "epochs", "runs"):
+    for key in ("trajectories", "epochs", "runs", "batch_size"):
         a, b = getattr(full, key), getattr(plan, key)
         if a != b:
             notes.append(f"{key} {a} -> {b}")
@@ -239,6 +276,7 @@ def reproduce(
     models: list[str] | None = None,
     trajectories: int | None = None,
     explore: float | None = None,
+    workers: int = 2,
 ) -> dict[str, Any]:
     """Train, test and tabulate the benchmark models of one task (Tables 1 and 2).
 
@@ -253,10 +291,15 @@ def reproduce(
         models: subset of table labels to run (default all nine).
         trajectories: override the plan's number of generated training trajectories.
         explore: override the plan's exploration noise of the generated training data.
+        workers: processes that train the models, the longest first (each with this
+            process's torch thread count; 1: all in this process). The models and tables do
+            not depend on it.
 
     Returns:
         The content of ``results.json``.
     """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
     started = time.perf_counter()
     spec = get_task(task)
     out = Path("runs") / task if out is None else Path(out)
@@ -311,6 +354,7 @@ def reproduce(
             _say(f"  {len(train_data)} samples in {time.perf_counter() - t0:.1f} s -> {cached}")
         data_desc = str(cached)
         data_key = _data_key(cached)
+        train_data = cached  # (saved above: what the training jobs load)
     test_path = out / TEST_NAME
     if data is not None and Path(data).suffix == ".mat":
         # Test on the file's own trajectories at full rate (the authors' valid file holds
@@ -331,33 +375,66 @@ def reproduce(
     noise = InputNoise(plan.noise)
 
     # ------------------------------------------------------------- models
+    def want_of(label: str) -> dict[str, Any]:
+        return {"epochs": plan.epochs, "runs": plan.runs, "heads": plan.heads[label],
+                "seed": seed, "data": data_key, "overtime": spec.overtime,
+                "batch_size": plan.batch_size}
+
+    def evaluated(label: str) -> dict[str, Any] | None:
+        # the cached table entry of a model, when it is this plan's and its rollout reads
+        folder = out / "models" / _slug(label)
+        if folder.is_dir():
+            with run_lock(folder):  # removes the temporary files of killed writes
+                pass
+        rollout_path = folder / "rollout.npz"
+        saved = read_cached_json(folder / "eval.json") if rollout_path.is_file() else None
+        if (saved is not None and _same_plan(saved.get("plan"), want_of(label), data_desc)
+                and _readable_npz(rollout_path)):
+            return saved
+        return None
+
+    # Training first: every model still to train is a job (in a pool of worker processes for
+    # workers > 1; they write only their own model folders), then the tests in this process.
+    jobs = []
+    for label, name, _ in sorted(rows, key=lambda r: _LONGEST_FIRST.index(r[0])):
+        folder = out / "models" / _slug(label)
+        if evaluated(label) is not None:
+            continue
+        plan_file = folder / "plan.json"
+        same_plan = _same_plan(read_cached_json(plan_file), want_of(label), data_desc)
+        status = _checkpoint_status(folder)
+        if same_plan and status == "finished":
+            continue
+        resume = same_plan and status == "partial"
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(plan_file, json.dumps(want_of(label)) + "\n")
+        jobs.append({"label": label, "task": task, "model": name,
+                     "threads": torch.get_num_threads(), "kwargs": {
+                         "heads": plan.heads[label], "data": train_data, "epochs": plan.epochs,
+                         "batch_size": plan.batch_size, "seed": seed, "out": folder,
+                         "resume": resume, "overwrite": not resume}})
+    if jobs:
+        pooled = workers > 1 and len(jobs) > 1
+        _say(f"training {len(jobs)} model(s)"
+             + (f" in {min(workers, len(jobs))} worker processes" if pooled else ""))
+        for job in jobs:  # (bars of parallel workers would garble each other)
+            job["kwargs"]["progress"] = not pooled
+        for done in run_jobs(_train_job, jobs, workers):
+            _say(f"  {done['label']}: trained in {done['train_seconds']:.0f} s")
+
     results: dict[str, dict[str, Any]] = {}
     rollouts: dict[str, Path] = {}
     for i, (label, name, _) in enumerate(rows, start=1):
         heads = plan.heads[label]
         folder = out / "models" / _slug(label)
         metrics_path, rollout_path = folder / "eval.json", folder / "rollout.npz"
-        want = {"epochs": plan.epochs, "runs": plan.runs, "heads": heads, "seed": seed,
-                "data": data_key, "overtime": spec.overtime}
-        if folder.is_dir():
-            with run_lock(folder):  # removes the temporary files of killed writes
-                pass
-        saved = read_cached_json(metrics_path) if rollout_path.is_file() else None
-        if (saved is not None and _same_plan(saved.get("plan"), want, data_desc)
-                and _readable_npz(rollout_path)):
+        want = want_of(label)
+        saved = evaluated(label)
+        if saved is not None:
             _say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
             results[label], rollouts[label] = saved, rollout_path
             continue
         _say(f"[{i}/{len(rows)}] {label}: {name}, {heads} head(s), {plan.epochs} epochs")
-        plan_file = folder / "plan.json"
-        same_plan = _same_plan(read_cached_json(plan_file), want, data_desc)
-        status = _checkpoint_status(folder)
-        if not (same_plan and status == "finished"):
-            resume = same_plan and status == "partial"
-            folder.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(plan_file, json.dumps(want) + "\n")
-            train(task, name, heads=heads, data=train_data, epochs=plan.epochs, seed=seed,
-                  out=folder, resume=resume, overwrite=not resume)
         trained = load_policy(folder)
         train_seconds = sum(h["seconds"] for h in trained.metadata["history"])
         t1 = time.perf_counter()

@@ -36,7 +36,7 @@ from ..train._driving_models import (
 from ..train._loop import parameter_digest
 from ._driving import DrivingEvalResult, closed_loop_driving
 from ._paper import DRIVING_KEYS, DRIVING_PAPER
-from ._reproduce import read_cached_json
+from ._reproduce import read_cached_json, run_jobs
 
 __all__ = [
     "DrivingPlan",
@@ -174,19 +174,6 @@ def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
 # --quick times on 2 cores, BNet-UP and E2Es-DR train one CNN per member.
 _LONGEST_FIRST = ("bnet-up", "e2e-dr", "abnet", "abnet-att", "e2e-mcd", "dfb", "bnet", "v-e2e",
                   "abnet-sc")
-
-
-def _jobs(fn: Any, jobs: list[dict[str, Any]], workers: int) -> Any:
-    """Yield ``fn(job)`` for every job: in this process, or from a pool of ``workers``."""
-    if workers == 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield fn(job)
-        return
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")  # fork + torch threads can deadlock
-    with ctx.Pool(min(workers, len(jobs))) as pool:
-        yield from pool.imap_unordered(fn, jobs)
 
 
 def _train_job(job: dict[str, Any]) -> dict[str, Any]:
@@ -347,7 +334,7 @@ def reproduce_driving(
         for kind in sorted((k for k in kinds if k != "abnet-sc"), key=_LONGEST_FIRST.index)]
     timing: dict[str, dict[str, float]] = {}
     t_train = time.perf_counter()
-    for done in _jobs(_train_job, jobs, workers):
+    for done in run_jobs(_train_job, jobs, workers):
         timing[done["kind"]] = {"train_seconds": done["train_seconds"]}
         _say(f"{DRIVING_MODELS[done['kind']][0]}: trained {done['train_seconds']:.0f} s, last "
              f"loss {done['last_loss']:.4f}")
@@ -402,7 +389,7 @@ def reproduce_driving(
                 "abnet-sc", plan.noises[1], folder / f"heads{k}", False, heads=idx, curve=idx)
     results: dict[tuple[str, str], dict[str, Any]] = {}
     t_eval = time.perf_counter()
-    for done in _jobs(_eval_job, [{**job, "id": name} for name, job in evals.items()],
+    for done in run_jobs(_eval_job, [{**job, "id": name} for name, job in evals.items()],
                       workers):
         results[done["id"]] = done
         m = done["metrics"]
