@@ -47,7 +47,7 @@ def main() -> None:
     task = get_task("manipulator")
     env = task.make_env()
     hocbf = task.hocbf(env)
-    n_in = 6
+    n_in = env.obs_dim
     gen = torch.Generator().manual_seed(0)
     x = env.initial_state(args.batch, generator=gen).to(torch.float32)
     z = torch.randn(args.batch, n_in, generator=gen)
@@ -55,8 +55,6 @@ def main() -> None:
 
     steps = {}
     for label, name, heads in TABLE_ROWS:
-        if label in steps:
-            continue
         policy = build_policy(name, hocbf, n_in, hidden=task.hidden, heads=heads).float()
         opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
         # the networks it trains: E2Es-MCD trains one (its heads are dropout samples at test time)

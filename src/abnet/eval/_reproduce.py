@@ -395,10 +395,12 @@ def reproduce(
 
     # Training first: every model still to train is a job (in a pool of worker processes for
     # workers > 1; they write only their own model folders), then the tests in this process.
+    # (Training writes no eval.json, so the cached entries hold for the tests below.)
+    cached_entries = {label: evaluated(label) for label, _, _ in rows}
     jobs = []
     for label, name, _ in sorted(rows, key=lambda r: _LONGEST_FIRST.index(r[0])):
         folder = out / "models" / _slug(label)
-        if evaluated(label) is not None:
+        if cached_entries[label] is not None:
             continue
         plan_file = folder / "plan.json"
         same_plan = _same_plan(read_cached_json(plan_file), want_of(label), data_desc)
@@ -429,7 +431,7 @@ def reproduce(
         folder = out / "models" / _slug(label)
         metrics_path, rollout_path = folder / "eval.json", folder / "rollout.npz"
         want = want_of(label)
-        saved = evaluated(label)
+        saved = cached_entries[label]
         if saved is not None:
             _say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
             results[label], rollouts[label] = saved, rollout_path
