@@ -16,7 +16,8 @@ from abnet.eval._reproduce_driving import (
     driving_plan,
     reproduce_driving,
 )
-from abnet.train._driving import load_driving_model
+from abnet.train._checkpoint import load_checkpoint
+from abnet.train._driving import held_out_r2, load_driving_model
 
 
 def test_driving_plans():
@@ -137,7 +138,14 @@ def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_pa
     assert table.startswith("### Table 3 (image noise 0)")
     assert "### Table 4 (image noise 0.5)" in table
     assert "| model | CRASH | PASS | SAFETY | CONSER. | u1 UNC. | u2 UNC. |" in table
-    assert sum(line.startswith("| ABNet") for line in table.splitlines()) == 6
+    assert sum(line.startswith("| ABNet") for line in table.splitlines()) == 9
+    # each model's held-out R² of its targets, on the validation episodes of its training
+    assert "### Held-out R² of the targets" in table
+    assert sorted(saved["target_r2"]) == ["ABNet", "ABNet-att", "ABNet-sc", "BNet"]
+    val = load_checkpoint(out / "models" / "bnet")["val_episodes"]
+    again = held_out_r2(load_driving_model(out / "models" / "abnet-sc")[0], driving_episodes,
+                        val)
+    assert saved["target_r2"]["ABNet-sc"] == pytest.approx(again, rel=1e-6)
     # the controls figure's band is the spread of the saved runs, whose mean over t is the
     # table's u_i UNCERTAINTY
     roll = np.load(out / "models" / "abnet" / "rollout_noise0.npz")

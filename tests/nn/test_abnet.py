@@ -296,3 +296,42 @@ def test_reference_errors(robot_hocbf, make_states):
         model(x, z, reference=[[0.0, 0.0]] * 4)
     with pytest.raises(TypeError, match="reference callable must return a torch.Tensor"):
         model(x, z, reference=lambda o: 0.0)
+
+
+def test_detach_penalties_stops_their_gradient_at_z(robot_hocbf_bounded, make_states):
+    torch.manual_seed(0)
+    plain = scramble(ABNet(robot_hocbf_bounded, 5, hidden=(16, 8), heads=3, dtype=DT),
+                     seed=71, scale=2.0)
+    detached = ABNet(robot_hocbf_bounded, 5, hidden=(16, 8), heads=3, detach_penalties=True,
+                     dtype=DT)
+    detached.load_state_dict(plain.state_dict())
+    x = make_states(32, seed=72)
+    target = torch.randn(32, 2, dtype=DT, generator=torch.Generator().manual_seed(73))
+    z_a = observations(32, seed=74).requires_grad_()
+    z_b = z_a.detach().clone().requires_grad_()
+    u_a, info_a = plain(x, z_a, return_info=True)
+    u_b, info_b = detached(x, z_b, return_info=True)
+    torch.testing.assert_close(u_b, u_a, rtol=0, atol=0)
+    torch.testing.assert_close(info_b.top, info_a.top, rtol=0, atol=0)
+    info_a.top.retain_grad()
+    (u_a - target).square().sum().backward()
+    (u_b - target).square().sum().backward()
+    assert info_a.top.grad.abs().sum() > 0  # the penalties matter to this loss
+    # the parameters get the same gradient (the heads' MLPs still learn the penalties)
+    for (name, p_a), p_b in zip(plain.named_parameters(), detached.parameters(), strict=True):
+        torch.testing.assert_close(p_b.grad, p_a.grad, rtol=1e-10, atol=1e-12, msg=name)
+    # z's gradient lacks exactly the penalties' part: dL/dtop . dtop/dz of the plain model
+    z_c = z_a.detach().clone().requires_grad_()
+    top_c = plain._penalty_map(plain.trunk(z_c)[..., 2:3])
+    (through_top,) = torch.autograd.grad(top_c, z_c, grad_outputs=info_a.top.grad)
+    assert through_top.abs().sum() > 0
+    torch.testing.assert_close(z_b.grad, z_a.grad - through_top, rtol=1e-10, atol=1e-12)
+    # an observation that needs no gradient costs no second MLP pass
+    calls = []
+    hook = detached.trunk.register_forward_hook(lambda *_: calls.append(1))
+    detached(x, z_b.detach())
+    detached(x, z_b)
+    hook.remove()
+    assert len(calls) == 3
+    with pytest.raises(TypeError, match="detach_penalties must be a bool"):
+        ABNet(robot_hocbf_bounded, 5, detach_penalties=1)

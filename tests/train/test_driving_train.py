@@ -234,8 +234,10 @@ def test_loss_scale_and_lower_floor_come_from_the_training_frames(tmp_path, four
     rows = torch.isin(data.episode_of, train_eps)
     spread = torch.cat([data.targets("next")[rows], data.controls[rows]], 1).double().std(0)
     bnet = train_driving("bnet", out=tmp_path / "a", data=four_episodes, **kw)
-    assert bnet.model.config.loss_scale == (1.0, 1.0, 1.0, 1.0)  # raw units by default
-    scaled = train_driving("bnet", out=tmp_path / "s", data=four_episodes, **kw,
+    # standard units by default for the models that learn penalties, raw for the others
+    assert bnet.model.config.loss_scale == pytest.approx(tuple(spread.tolist()), rel=1e-9)
+    assert bnet.model.config.detach_penalties is True
+    scaled = train_driving("v-e2e", out=tmp_path / "s", data=four_episodes, **kw,
                            options={"loss_scale": "std"})
     assert scaled.model.config.loss_scale == pytest.approx(tuple(spread.tolist()), rel=1e-9)
     # the floor admits every training frame of the expert (and the initial states)
@@ -250,6 +252,37 @@ def test_loss_scale_and_lower_floor_come_from_the_training_frames(tmp_path, four
     assert given.model.config.lower_floor == 0.5
     v = train_driving("v-e2e", out=tmp_path / "c", data=four_episodes, **kw)
     assert v.model.config.lower_floor == driving_lower_floor(lane_margin=0.5)
+    assert v.model.config.loss_scale == (1.0, 1.0, 1.0, 1.0)
+    assert v.model.config.detach_penalties is False
+
+
+def test_held_out_r2_of_a_constant_prediction(four_episodes):
+    from abnet.data import DrivingDataset
+    from abnet.train._driving import held_out_r2
+    from abnet.train._driving_models import build_driving_model
+
+    data = DrivingDataset(four_episodes)
+    episodes = data.episode_ids[1:3]
+    rows = torch.isin(data.episode_of, torch.tensor([1, 2]))
+    y = data.targets("next")[rows].double()
+    offset = torch.tensor([0.1, -0.02], dtype=torch.float64)
+    loc = y.mean(0) + offset
+    # targets = loc + scale * network output: a constant prediction for a tiny scale
+    torch.manual_seed(0)
+    model = build_driving_model("v-e2e", 1, target_loc=tuple(loc.tolist()),
+                                target_scale=(1e-12, 1e-12))
+    got = held_out_r2(model, four_episodes, episodes)
+    # R² of a constant p: 1 - (n (p - mean)² + SST) / SST = -n (p - mean)² / SST
+    sst = (y - y.mean(0)).square().sum(0)
+    want = -len(y) * offset.square() / sst
+    assert got["frames"] == len(y) > 0
+    assert got["v"] == pytest.approx(float(want[0]), rel=1e-4)  # (float32 targets)
+    assert got["delta"] == pytest.approx(float(want[1]), rel=1e-4)
+    assert model.training  # the model's mode is restored
+    with pytest.raises(ValueError, match="unknown ids"):
+        held_out_r2(model, four_episodes, [99])
+    with pytest.raises(ValueError, match="formulation='targets'"):
+        held_out_r2(build_driving_model("v-e2e", 1, formulation="direct"), four_episodes, [1])
 
 
 def test_a_changed_model_default_is_a_changed_run(tmp_path, four_episodes):

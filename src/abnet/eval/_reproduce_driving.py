@@ -24,8 +24,18 @@ import torch
 from ..data import DrivingDataset, generate_driving_dataset
 from ..data._dataset import check_explore
 from ..envs.driving import Camera, DrivingConfig
-from ..train._checkpoint import CHECKPOINT_NAME, atomic_write, atomic_write_text
-from ..train._driving import load_driving_model, save_driving_model, train_driving
+from ..train._checkpoint import (
+    CHECKPOINT_NAME,
+    atomic_write,
+    atomic_write_text,
+    load_checkpoint,
+)
+from ..train._driving import (
+    held_out_r2,
+    load_driving_model,
+    save_driving_model,
+    train_driving,
+)
 from ..train._driving_models import (
     DRIVING_MODELS,
     REGIONS,
@@ -244,6 +254,17 @@ def format_driving_table(title: str, ours: dict[str, dict[str, Any]],
     return "\n".join(lines)
 
 
+def format_r2_table(r2: dict[str, dict[str, float]], episodes: int) -> str:
+    """Markdown table of each model's held-out R² of its targets (v*, δ*)."""
+    frames = max((v["frames"] for v in r2.values()), default=0)
+    lines = [f"### Held-out R² of the targets ({frames} frames of {episodes} validation "
+             "episodes)", "", "| model | v* R² | δ* R² |", "|---|---|---|"]
+    lines += [f"| {label} | {v['v']:.2f} | {v['delta']:.2f} |" for label, v in r2.items()]
+    lines += ["", "The expert's frames and states, each episode from a zero LSTM state; the "
+              "members' targets fused as in the loss (ABNets: fusion weights)."]
+    return "\n".join(lines)
+
+
 def _curve_index(k: int, a_heads: int, total: int) -> list[int]:
     """Heads of a ``k``-head sub-ABNet of ABNet-sc: alternate ABNet and ABNet-att heads."""
     b_heads = total - a_heads
@@ -351,6 +372,13 @@ def reproduce_driving(
                               + timing["abnet-att"]["train_seconds"],
                               "merge_seconds": time.perf_counter() - t1}
     train_wall = time.perf_counter() - t_train
+    # does each model read its targets off the images? (held-out episodes of its training)
+    # (every model of a dataset holds out the same episodes, see split_episodes)
+    first = next(kind for kind in kinds if kind != "abnet-sc")
+    val_episodes = load_checkpoint(out / "models" / first)["val_episodes"]
+    dataset = DrivingDataset(root)
+    target_r2 = {DRIVING_MODELS[kind][0]: held_out_r2(trained[kind], dataset, val_episodes)
+                 for kind in kinds if trained[kind].config.formulation == "targets"}
 
     # -------------------------------------- evaluation and the head-scaling curve
     digests = {kind: parameter_digest(model) for kind, model in trained.items()}
@@ -425,6 +453,7 @@ def reproduce_driving(
                              DRIVING_PAPER["table3"]),
         format_driving_table(f"Table 4 (image noise {plan.noises[1]:g})", tables["table4"],
                              DRIVING_PAPER["table4"]),
+        *([format_r2_table(target_r2, len(val_episodes))] if target_r2 else []),
     ])
     print(text)
     atomic_write_text(out / "tables.md", text + "\n")
@@ -432,7 +461,8 @@ def reproduce_driving(
     summary = {
         "task": "driving", "quick": quick, "plan": asdict(plan), "reductions": notes,
         "data": str(root), "data_seconds": data_seconds, "tables": tables,
-        "paper": DRIVING_PAPER, "head_scaling": curve, "timing": timing,
+        "paper": DRIVING_PAPER, "head_scaling": curve, "target_r2": target_r2,
+        "timing": timing,
         "workers": workers, "train_wall_seconds": train_wall, "eval_wall_seconds": eval_wall,
         "figures": figures, "seconds": time.perf_counter() - started,
     }

@@ -137,6 +137,13 @@ class ABNet(nn.Module):
             ``tie="mean"`` build; pass it to rebuild such a model from a ``state_dict``).
         penalty: ``"sigmoid"`` or ``"softplus"`` map from raw outputs to penalties ``>= 0``.
         penalty_scale: positive factor of the penalty map.
+        detach_penalties: the top-order penalties' gradient trains the heads' MLPs but does
+            not reach ``z`` (a second MLP pass on ``z.detach()`` computes them, only where
+            ``z`` requires grad: an observation from an encoder trained with the layer). A
+            penalty map that saturates at ``penalty_scale`` pulls its input ever further;
+            through ``z`` that pull saturates the encoder's features, and the reference
+            control loses what the encoder saw (README, "Why the BarrierNets do not read
+            the image"). The values are the same either way.
         h_eps: the ``eps`` added to ``L L^T`` when ``learn_H``.
         activation: activation module class of the MLPs.
         dropout: dropout after hidden activations.
@@ -161,6 +168,7 @@ class ABNet(nn.Module):
         lower_floor: float | Sequence[Sequence[float]] | Tensor = 0.0,
         penalty: str = "sigmoid",
         penalty_scale: float = 4.0,
+        detach_penalties: bool = False,
         h_eps: float = 1e-3,
         activation: Callable[[], nn.Module] = nn.ReLU,
         dropout: float = 0.0,
@@ -195,6 +203,10 @@ class ABNet(nn.Module):
             raise TypeError(f"learn_H must be a bool, got {type(learn_H).__name__}")
         if not isinstance(constant_lower, bool):
             raise TypeError(f"constant_lower must be a bool, got {type(constant_lower).__name__}")
+        if not isinstance(detach_penalties, bool):
+            raise TypeError(
+                f"detach_penalties must be a bool, got {type(detach_penalties).__name__}"
+            )
         floor = _lower_floor(lower_floor, int(hocbf.num_constraints), int(hocbf.num_lower))
         if isinstance(activation, nn.Module) or not callable(activation):
             raise TypeError(
@@ -215,6 +227,7 @@ class ABNet(nn.Module):
         self.lower = lower
         self.penalty = penalty
         self.penalty_scale = float(penalty_scale)
+        self.detach_penalties = detach_penalties
         self.h_eps = float(h_eps)
         self.qp_method = qp_method
         self.on_infeasible = on_infeasible
@@ -223,7 +236,8 @@ class ABNet(nn.Module):
             "hidden": tuple(hidden), "learn_H": self.learn_H,
             "lower_hidden": tuple(hidden if lower_hidden is None else lower_hidden),
             "constant_lower": constant_lower, "lower_floor": floor,
-            "penalty": penalty, "penalty_scale": self.penalty_scale, "h_eps": self.h_eps,
+            "penalty": penalty, "penalty_scale": self.penalty_scale,
+            "detach_penalties": detach_penalties, "h_eps": self.h_eps,
             "activation": activation, "dropout": dropout, "qp_method": qp_method,
             "on_infeasible": on_infeasible,
         }
@@ -395,7 +409,11 @@ class ABNet(nn.Module):
         out = self.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
         outputs = out[..., :q]
         u_ref = outputs if reference is None else self._reference(reference, outputs)
-        top = self._penalty_map(out[..., q:q + nc])  # eq. (8): p_{m,k} >= 0
+        raw_top = out[..., q:q + nc]
+        if self.detach_penalties and z.requires_grad:
+            # the same values; their gradient trains the heads' MLPs but stops at z
+            raw_top = self.trunk(z.detach())[..., q:q + nc]
+        top = self._penalty_map(raw_top)  # eq. (8): p_{m,k} >= 0
         if self.learn_H:
             ltri = _tril_from_vector(out[..., q + nc:], q)
             eye = torch.eye(q, dtype=out.dtype, device=out.device)

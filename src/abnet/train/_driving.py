@@ -43,15 +43,17 @@ from ._checkpoint import (
     save_checkpoint,
 )
 from ._driving_models import (
+    _ABNETS,
     _E2E,
     DRIVING_MODELS,
+    KIND_LOSS_SCALE,
     DrivingModel,
     DrivingModelConfig,
     build_driving_model,
 )
 from ._loop import _distributed, _finite_parameters, _parameter_error, parameter_digest
 
-__all__ = ["DrivingTrainResult", "load_driving_model", "train_driving"]
+__all__ = ["DrivingTrainResult", "held_out_r2", "load_driving_model", "train_driving"]
 
 _FORMAT = "abnet.driving_model/1"
 
@@ -114,6 +116,60 @@ def save_driving_model(model: DrivingModel, path: str | os.PathLike[str],
     payload = {"format": _FORMAT, "config": model.config.to_dict(),
                "state_dict": model.state_dict(), "finished": True, **metadata}
     return save_checkpoint(payload, path)
+
+
+@torch.no_grad()
+def held_out_r2(model: DrivingModel, data: str | os.PathLike[str] | DrivingDataset,
+                episodes: Any) -> dict[str, float]:
+    """Held-out R² of a ``"targets"`` model's desired speed and steering angle.
+
+    Each episode runs as one sequence from a zero LSTM state, in eval mode, on the expert's
+    frames and states; the members' targets are fused as the loss fuses them (the ABNets by
+    their fusion weights, the ensembles by their mean) and compared with the model's training
+    labels (``config.labels``). ``R² = 1 - SSE / SST`` over all frames of the episodes.
+
+    Args:
+        model: a driving model with ``formulation="targets"``.
+        data: the episode folder (or its :class:`~abnet.data.DrivingDataset`).
+        episodes: episode ids (``DrivingDataset.episode_ids`` entries), e.g. a checkpoint's
+            ``val_episodes``.
+
+    Returns:
+        ``{"v": R² of v*, "delta": R² of δ*, "frames": number of frames}``.
+    """
+    if model.config.formulation != "targets":
+        raise ValueError(f"held_out_r2 needs a model with formulation='targets', got "
+                         f"{model.config.formulation!r}")
+    dataset = data if isinstance(data, DrivingDataset) else DrivingDataset(data)
+    ids = [int(e) for e in episodes]
+    unknown = sorted(set(ids) - set(dataset.episode_ids))
+    if not ids or unknown:
+        where = "the dataset" if isinstance(data, DrivingDataset) else str(data)
+        raise ValueError(f"episodes must name episodes of {where}, got "
+                         f"{'none' if not ids else f'unknown ids {unknown[:5]}'}")
+    labels = dataset.targets(model.config.labels)
+    was_training = model.training
+    model.eval()
+    preds, truth = [], []
+    try:
+        for episode in ids:
+            rows = torch.nonzero(dataset.episode_of == dataset.episode_ids.index(episode))[:, 0]
+            scenario = dataset.scenario.index(dataset.episode_of[rows[:1]])
+            out = model(dataset.render(rows)[None], dataset.states[rows][None], scenario)
+            assert out.targets is not None
+            if model.kind in _ABNETS and out.info is not None:
+                fused = torch.einsum("h,hbtq->btq", out.info.weights, out.targets)
+            else:
+                fused = out.targets.mean(0)
+            preds.append(fused[0].double())
+            truth.append(labels[rows].double())
+    finally:
+        model.train(was_training)
+    pred, true = torch.cat(preds), torch.cat(truth)
+    sse = (pred - true).square().sum(0)
+    sst = (true - true.mean(0)).square().sum(0)
+    r2 = (1 - sse / sst).tolist()
+    return {"v": r2[0], "delta": r2[1], "frames": int(true.shape[0])}
 
 
 def split_episodes(count: int, fraction: float) -> tuple[Tensor, Tensor]:
@@ -364,6 +420,8 @@ def _fit_driving(
             lane_margin=settings.get("lane_margin", DrivingModelConfig.lane_margin),
             states=dataset.states[train_rows],
             scenario=dataset.scenario.index(dataset.episode_of[train_rows]))
+    if "loss_scale" not in settings and model in KIND_LOSS_SCALE:
+        settings["loss_scale"] = KIND_LOSS_SCALE[model]
     if settings.get("loss_scale") == "std":
         # every quantity's error in units of its spread over the training frames
         spread = torch.cat((labels[train_rows], dataset.controls[train_rows]), 1).double().std(0)

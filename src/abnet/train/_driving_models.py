@@ -76,6 +76,17 @@ KIND_TRUNK = {"abnet": "shared", "abnet-att": "shared", "abnet-sc": "shared"}
 # 10% crashes); the BarrierNets passed less with it (BNet 87% -> 67%, ABNet 91% -> 69%), so
 # they keep the authors' max over height and width.
 KIND_POOL = {"v-e2e": "width", "e2e-mcd": "width", "e2e-dr": "width", "dfb": "width"}
+# The BarrierNet models learn their top-order penalties from the images, but stop that
+# gradient at the LSTM features, and weigh the loss in standard units (measured, --quick
+# data, BNet, held-out delta* R²: -0.02 with neither, -0.02 with the detached penalties alone,
+# -0.02 with standard units alone, 0.71 with both; 0% crashes and 100% passes in all four).
+# The penalty map 4 sigmoid saturates (p_2 > 3.8 on 99-100% of the frames): the loss always
+# asks for a looser constraint, and through the features that pull drove the LSTM to
+# saturation, so the steering target could not follow the image. In raw units delta*'s
+# error (rad) weighs too little against the acceleration's (m/s^2).
+_LEARNED_PENALTIES = ("bnet", "bnet-up", *("abnet", "abnet-att", "abnet-sc"))
+KIND_DETACH_PENALTIES = dict.fromkeys(_LEARNED_PENALTIES, True)
+KIND_LOSS_SCALE = dict.fromkeys(_LEARNED_PENALTIES, "std")
 # Fig. 8: the attention images of ABNet-att.
 REGIONS = ("full", "left_most", "left_lane", "centre", "right_lane", "right_most")
 
@@ -462,6 +473,12 @@ class DrivingModelConfig:
             needs. Measured (``--quick``, 100 runs of seed 4242): with ``p_1`` from the
             image, ABNet learned ``p_1 ≈ 0.05`` (BNet ``≈ 4``), every run started outside
             ``C_1`` (``ψ_1 = ḃ + p_1 b < 0``) and 46% crashed.
+        detach_penalties: the BarrierNet models' top-order penalties do not backpropagate
+            into the CNN and LSTM (see :class:`abnet.nn.ABNet`); ``None``: the kind's
+            default (:data:`KIND_DETACH_PENALTIES`: True for every model that learns them).
+            The values are the same either way. Measured (``--quick`` data, BNet, loss in
+            standard units, held-out δ* R²): 0.71 detached, -0.02 not: the saturating
+            penalty map (p_2 > 3.8 on 99–100% of the frames) drove the LSTM to saturation.
         lower_floor: added to the lower-order penalties, ``(J, 1)`` or a float; ``None``:
             :func:`abnet.envs.driving.driving_lower_floor` of the default
             :class:`~abnet.envs.driving.DrivingConfig` for ``lane_margin`` (every initial
@@ -474,11 +491,12 @@ class DrivingModelConfig:
             entry in the training loss (``"direct"``: the last two). The default ``1`` is the
             authors' loss in raw units; :func:`abnet.train.train_driving` given ``"std"``
             sets the standard deviations of the training labels (the loss in standard
-            units). Measured (``--quick`` data, 100 runs of seed 1, crash / pass): standard
-            units lift V-E2E's held-out δ* R² (0.65 -> 0.85 with ``"width"`` pooling) but not
-            its closed loop (10% / 90% -> 20% / 80%), and change no BarrierNet's use of
-            the image, so the default stays raw (README, "Why the BarrierNets do not read
-            the image").
+            units; its default for the models that learn penalties,
+            :data:`KIND_LOSS_SCALE`). Measured (``--quick`` data, 100 runs of seed 1, crash /
+            pass): standard units lift V-E2E's held-out δ* R² (0.65 -> 0.85 with ``"width"``
+            pooling) but not its closed loop (10% / 90% -> 20% / 80%), so the E2E models and
+            DFB keep raw units; for BNet with ``detach_penalties`` they lift δ* R² from -0.02
+            to 0.71 (README, "Why the BarrierNets do not read the image").
     """
 
     kind: str
@@ -502,6 +520,7 @@ class DrivingModelConfig:
     target_loc: tuple[float, float] = (0.0, 0.0)
     target_scale: tuple[float, float] = (1.0, 1.0)
     constant_lower: bool = True
+    detach_penalties: bool | None = None
     lower_floor: float | tuple[tuple[float, ...], ...] | None = None
     loss_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
 
@@ -517,6 +536,9 @@ class DrivingModelConfig:
             object.__setattr__(self, "trunk", KIND_TRUNK.get(self.kind, "per_head"))
         if self.pool is None:
             object.__setattr__(self, "pool", KIND_POOL.get(self.kind, "max"))
+        if self.detach_penalties is None:
+            object.__setattr__(self, "detach_penalties",
+                               KIND_DETACH_PENALTIES.get(self.kind, False))
         for name, choices in (("formulation", FORMULATIONS), ("reference", REFERENCES),
                               ("labels", LABELS), ("pool", POOLS), ("trunk", TRUNKS)):
             value = getattr(self, name)
@@ -695,6 +717,7 @@ class DrivingModel(nn.Module):
                 heads=config.members, lower="per_head" if kind == "bnet-up" else "shared",
                 penalty_scale=config.penalty_scale, dropout=config.dropout,
                 constant_lower=config.constant_lower, lower_floor=config.lower_floor,
+                detach_penalties=config.detach_penalties,
             )
         vehicle = VehicleParams()
         self.register_buffer("u_min", torch.tensor(vehicle.u_min), persistent=False)
