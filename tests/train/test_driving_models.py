@@ -440,10 +440,10 @@ def test_config_round_trip_and_old_dicts(batch):
     assert DrivingModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     defaults = DrivingModelConfig(kind="abnet", members=2)
     assert (defaults.formulation, defaults.tau, defaults.reference, defaults.labels,
-            defaults.pool, defaults.trunk) == ("targets", 0.1, "derived", "next", "max",
+            defaults.pool, defaults.trunk) == ("targets", 0.1, "derived", "next", "width",
                                                "shared")
     assert [DrivingModelConfig(kind=k, members=1).pool for k in ("v-e2e", "dfb", "bnet")] == [
-        "width", "width", "max"]
+        "width", "width", "width"]
     # the kinds' defaults: a CNN per member outside the ABNets; dropout only for MC dropout
     assert DrivingModelConfig(kind="e2e-dr", members=2).trunk == "per_head"
     assert DrivingModelConfig(kind="e2e-mcd", members=2).dropout == 0.1

@@ -13,8 +13,9 @@ the constraints use the simulator's true ego and obstacle states, as in the pape
 
 As in the authors' released driving code, the members predict by default the desired speed and
 steering angle ``(v*, delta*)`` (``formulation="targets"``), the control is derived from them
-and the measured state with a time constant ``tau`` (0.1 s), and the last CNN feature map is
-max-pooled over height and width (64 features per CNN, ``pool="max"``).
+and the measured state with a time constant ``tau`` (0.1 s). The authors max-pool the last CNN
+feature map over height and width (64 features per CNN, ``pool="max"``); the default here
+pools over the height only (``pool="width"``, 64 x 20 features), which keeps where things are.
 """
 
 from __future__ import annotations
@@ -71,11 +72,11 @@ KIND_DROPOUT = {"e2e-mcd": 0.1}
 # Default CNN trunk per kind: the ABNets share one CNN pass (their heads pool their own
 # attention bands of it), 7x cheaper per training step than a CNN per head with 10 heads.
 KIND_TRUNK = {"abnet": "shared", "abnet-att": "shared", "abnet-sc": "shared"}
-# Default pooling of the last CNN feature map per kind (measured, --quick data, 100 runs):
-# keeping the columns ("width") lets the imitators see where the parked car is (V-E2E 73% ->
-# 10% crashes); the BarrierNets passed less with it (BNet 87% -> 67%, ABNet 91% -> 69%), so
-# they keep the authors' max over height and width.
-KIND_POOL = {"v-e2e": "width", "e2e-mcd": "width", "e2e-dr": "width", "dfb": "width"}
+# Default pooling of the last CNN feature map, every kind (measured, --quick data, 100 runs):
+# keeping the columns ("width") lets the networks see where the parked car is (V-E2E 73% ->
+# 10% crashes; BNet with its penalties detached: held-out delta* R² 0.71 -> 0.86, u1
+# uncertainty 1.09 -> 0.40, 0% crashes and 100% passes with either).
+DEFAULT_POOL = "width"
 # The BarrierNet models learn their top-order penalties from the images, but stop that
 # gradient at the LSTM features, and weigh the loss in standard units (measured, --quick
 # data, BNet, held-out delta* R²: -0.02 with neither, -0.02 with the detached penalties alone,
@@ -444,15 +445,16 @@ class DrivingModelConfig:
         labels: which state's ``(v, delta)`` label each frame's targets in training:
             ``"next"`` (the state after the frame's control) or ``"current"`` (the frame's
             own state).
-        pool: pooling of the last CNN feature map, see :class:`GroupedCNN`; ``None``: the
-            kind's default (:data:`KIND_POOL`, else ``"max"``). ``"width"`` (max over the
-            height only, the columns kept) for the E2E models and DFB: the authors' max over
-            height and width keeps no horizontal position, so the network cannot tell where
-            the parked car is. Measured (``--quick`` data, V-E2E, 100 runs of seed 4242):
-            with ``"max"`` the held-out δ* R² 5–25 m before the obstacle was 0.00 (the
-            swerve starts there) and 73% of the runs crashed; with ``"width"`` 0.67 and 10%.
-            The BarrierNet models passed less often with ``"width"`` (``--quick``, 100 runs:
-            BNet 67% vs 87%, ABNet 69% vs 91%), so they keep ``"max"``.
+        pool: pooling of the last CNN feature map, see :class:`GroupedCNN`; ``None``:
+            :data:`DEFAULT_POOL`, ``"width"`` (max over the height only, the columns kept):
+            the authors' max over height and width (``"max"``) keeps no horizontal position,
+            so the network cannot tell where the parked car is. Measured (``--quick`` data,
+            100 runs): V-E2E with ``"max"`` had a held-out δ* R² of 0.00 5–25 m before the
+            obstacle (the swerve starts there) and crashed in 73% of the runs, with
+            ``"width"`` 0.67 and 10%; BNet (penalties detached, standard units) has δ* R²
+            0.71 with ``"max"`` and 0.86 with ``"width"``, 0% crashes and 100% passes with
+            both, and a u1 uncertainty of 1.09 vs 0.40 (its swerve no longer waits for the
+            HOCBF).
         trunk: ``None``: the kind's default (:data:`KIND_TRUNK`); ``"per_head"`` (every
             member its own CNN on its masked image) or
             ``"shared"`` (``bnet`` / ABNets: one CNN pass on the whole frame; head ``k``
@@ -535,7 +537,7 @@ class DrivingModelConfig:
         if self.trunk is None:
             object.__setattr__(self, "trunk", KIND_TRUNK.get(self.kind, "per_head"))
         if self.pool is None:
-            object.__setattr__(self, "pool", KIND_POOL.get(self.kind, "max"))
+            object.__setattr__(self, "pool", DEFAULT_POOL)
         if self.detach_penalties is None:
             object.__setattr__(self, "detach_penalties",
                                KIND_DETACH_PENALTIES.get(self.kind, False))
