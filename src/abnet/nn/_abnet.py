@@ -142,7 +142,7 @@ class ABNet(nn.Module):
             ``z`` requires grad: an observation from an encoder trained with the layer). A
             penalty map that saturates at ``penalty_scale`` pulls its input ever further;
             through ``z`` that pull saturates the encoder's features, and the reference
-            control loses what the encoder saw (README, "Why the BarrierNets do not read
+            control loses what the encoder saw (README, "Why the BarrierNets did not read
             the image"). The values are the same either way.
         h_eps: the ``eps`` added to ``L L^T`` when ``learn_H``.
         activation: activation module class of the MLPs.
