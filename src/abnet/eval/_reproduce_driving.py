@@ -261,7 +261,7 @@ def format_r2_table(r2: dict[str, dict[str, float]], episodes: int) -> str:
              "episodes)", "", "| model | v* R² | δ* R² |", "|---|---|---|"]
     lines += [f"| {label} | {v['v']:.2f} | {v['delta']:.2f} |" for label, v in r2.items()]
     lines += ["", "The expert's frames and states, each episode from a zero LSTM state; the "
-              "members' targets fused as in the loss (ABNets: fusion weights)."]
+              "members' targets fused (ABNets: by their fusion weights; the others: averaged)."]
     return "\n".join(lines)
 
 

@@ -124,9 +124,9 @@ def held_out_r2(model: DrivingModel, data: str | os.PathLike[str] | DrivingDatas
     """Held-out R² of a ``"targets"`` model's desired speed and steering angle.
 
     Each episode runs as one sequence from a zero LSTM state, in eval mode, on the expert's
-    frames and states; the members' targets are fused as the loss fuses them (the ABNets by
-    their fusion weights, the ensembles by their mean) and compared with the model's training
-    labels (``config.labels``). ``R² = 1 - SSE / SST`` over all frames of the episodes.
+    frames and states; the members' targets are fused (the ABNets' by their fusion weights,
+    the other models' by their mean) and compared with the model's training labels
+    (``config.labels``). ``R² = 1 - SSE / SST`` over all frames of the episodes.
 
     Args:
         model: a driving model with ``formulation="targets"``.

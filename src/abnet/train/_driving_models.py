@@ -85,7 +85,7 @@ DEFAULT_POOL = "width"
 # asks for a looser constraint, and through the features that pull drove the LSTM to
 # saturation, so the steering target could not follow the image. In raw units delta*'s
 # error (rad) weighs too little against the acceleration's (m/s^2).
-_LEARNED_PENALTIES = ("bnet", "bnet-up", *("abnet", "abnet-att", "abnet-sc"))
+_LEARNED_PENALTIES = ("bnet", "bnet-up", "abnet", "abnet-att", "abnet-sc")
 KIND_DETACH_PENALTIES = dict.fromkeys(_LEARNED_PENALTIES, True)
 KIND_LOSS_SCALE = dict.fromkeys(_LEARNED_PENALTIES, "std")
 # Fig. 8: the attention images of ABNet-att.
