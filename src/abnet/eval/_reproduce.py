@@ -436,7 +436,7 @@ def reproduce(
             _say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
             results[label], rollouts[label] = saved, rollout_path
             continue
-        _say(f"[{i}/{len(rows)}] {label}: {name}, {heads} head(s), {plan.epochs} epochs")
+        _say(f"[{i}/{len(rows)}] {label}: testing ({name}, {heads} head(s), {plan.runs} runs)")
         trained = load_policy(folder)
         train_seconds = sum(h["seconds"] for h in trained.metadata["history"])
         t1 = time.perf_counter()
