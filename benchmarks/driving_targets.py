@@ -9,7 +9,8 @@ driving``) trained on the episodes in ``DATA_DIR`` (``DIR/data``). On the checkp
 validation episodes (each one sequence from a zero LSTM state, eval mode, the expert's frames
 and states) it prints:
 
-- the held-out R² of v* and δ* (:func:`abnet.train._driving.held_out_r2`);
+- the held-out R² of v* and δ* (the targets of
+  :func:`abnet.train._driving.held_out_targets`, fused as the models fuse them);
 - the spread (std over frames) of the predicted targets against the labels' spread: a
   constant target has R² ≈ 0 and a spread near 0;
 - for the BarrierNet models, the share of frames whose top-order penalty of each HOCBF row
@@ -24,7 +25,7 @@ import argparse
 import torch
 
 from abnet.data import DrivingDataset
-from abnet.train._driving import held_out_r2, load_driving_model
+from abnet.train._driving import held_out_targets, load_driving_model, r2_score
 
 
 def main() -> None:
@@ -38,32 +39,17 @@ def main() -> None:
     for path in args.checkpoints:
         model, payload = load_driving_model(path)
         episodes = payload["val_episodes"]
-        labels = dataset.targets(model.config.labels)
-        preds, truth, tops = [], [], []
-        with torch.no_grad():
-            for episode in episodes:
-                rows = torch.nonzero(dataset.episode_of == dataset.episode_ids.index(episode))
-                rows = rows[:, 0]
-                scenario = dataset.scenario.index(dataset.episode_of[rows[:1]])
-                out = model(dataset.render(rows)[None], dataset.states[rows][None], scenario)
-                preds.append(out.targets[:, 0].mean(0).double())
-                truth.append(labels[rows].double())
-                if out.info is not None:
-                    tops.append(out.info.top.double())  # (h, T, J)
-        r2 = held_out_r2(model, dataset, episodes)
-        pred, true = torch.cat(preds), torch.cat(truth)
-        print(f"{path}: {model.kind}, {r2['frames']} held-out frames of {len(episodes)} "
-              f"episodes")
-        print(f"  R²  v* {r2['v']:.3f}  δ* {r2['delta']:.3f}")
+        pred, true, top = held_out_targets(model, dataset, episodes)
+        r2 = r2_score(pred, true).tolist()
+        print(f"{path}: {model.kind}, {len(true)} held-out frames of {len(episodes)} episodes")
+        print(f"  R²  v* {r2[0]:.3f}  δ* {r2[1]:.3f}")
         print(f"  spread of the targets (v*, δ*) {pred.std(0).tolist()}, of the labels "
               f"{true.std(0).tolist()}")
-        if tops:
-            top = torch.cat(tops, 1)
+        if top is not None:
             share = (top > 0.95 * model.barrier.penalty_scale).double().mean((0, 1))
             print(f"  share of frames with p_2 > 0.95 x {model.barrier.penalty_scale:g} per "
                   f"row (obstacle, lane left, lane right): "
                   + ", ".join(f"{v:.2f}" for v in share.tolist()))
-
 
 if __name__ == "__main__":
     main()

@@ -457,7 +457,7 @@ def reproduce_driving(
     ])
     print(text)
     atomic_write_text(out / "tables.md", text + "\n")
-    figures = _figures(out / "figures", root, rollouts, curve, trained)
+    figures = _figures(out / "figures", dataset, rollouts, curve, trained)
     summary = {
         "task": "driving", "quick": quick, "plan": asdict(plan), "reductions": notes,
         "data": str(root), "data_seconds": data_seconds, "tables": tables,
@@ -593,7 +593,7 @@ def attention_figure(frames: np.ndarray, bands: list[tuple[str, int, int]],
     return fig
 
 
-def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]],
+def _figures(folder: Path, data: DrivingDataset, rollouts: dict[str, dict[str, np.ndarray]],
              curve: list[dict[str, Any]], trained: dict[str, Any]) -> list[str]:
     import matplotlib
 
@@ -635,7 +635,6 @@ def _figures(folder: Path, root: Path, rollouts: dict[str, dict[str, np.ndarray]
         save(fig, "trajectories.png")
         save(controls_figure(rollouts, dt), "controls.png")
 
-    data = DrivingDataset(root, cache_bytes=0)  # a few frames: render them when read
     frame = data.render(torch.tensor([min(20, len(data) - 1)]))[0]
     masks = attention_masks()
     fig, axes = plt.subplots(2, 3, figsize=(12, 3.4))

@@ -53,7 +53,8 @@ from ._driving_models import (
 )
 from ._loop import _distributed, _finite_parameters, _parameter_error, parameter_digest
 
-__all__ = ["DrivingTrainResult", "held_out_r2", "load_driving_model", "train_driving"]
+__all__ = ["DrivingTrainResult", "held_out_r2", "held_out_targets", "load_driving_model",
+           "train_driving"]
 
 _FORMAT = "abnet.driving_model/1"
 
@@ -119,14 +120,13 @@ def save_driving_model(model: DrivingModel, path: str | os.PathLike[str],
 
 
 @torch.no_grad()
-def held_out_r2(model: DrivingModel, data: str | os.PathLike[str] | DrivingDataset,
-                episodes: Any) -> dict[str, float]:
-    """Held-out R² of a ``"targets"`` model's desired speed and steering angle.
+def held_out_targets(model: DrivingModel, data: str | os.PathLike[str] | DrivingDataset,
+                     episodes: Any) -> tuple[Tensor, Tensor, Tensor | None]:
+    """A ``"targets"`` model's fused desired speed and steering angle on whole episodes.
 
     Each episode runs as one sequence from a zero LSTM state, in eval mode, on the expert's
     frames and states; the members' targets are fused (the ABNets' by their fusion weights,
-    the other models' by their mean) and compared with the model's training labels
-    (``config.labels``). ``R² = 1 - SSE / SST`` over all frames of the episodes.
+    the other models' by their mean).
 
     Args:
         model: a driving model with ``formulation="targets"``.
@@ -135,10 +135,12 @@ def held_out_r2(model: DrivingModel, data: str | os.PathLike[str] | DrivingDatas
             ``val_episodes``.
 
     Returns:
-        ``{"v": R² of v*, "delta": R² of δ*, "frames": number of frames}``.
+        ``(targets (F, 2), labels (F, 2), top (h, F, J) or None)`` over the ``F`` frames of
+        the episodes: the fused ``(v*, δ*)``, the model's training labels
+        (``config.labels``) and, for the BarrierNet models, every head's top-order penalties.
     """
     if model.config.formulation != "targets":
-        raise ValueError(f"held_out_r2 needs a model with formulation='targets', got "
+        raise ValueError(f"held-out targets need a model with formulation='targets', got "
                          f"{model.config.formulation!r}")
     dataset = data if isinstance(data, DrivingDataset) else DrivingDataset(data)
     ids = [int(e) for e in episodes]
@@ -150,7 +152,7 @@ def held_out_r2(model: DrivingModel, data: str | os.PathLike[str] | DrivingDatas
     labels = dataset.targets(model.config.labels)
     was_training = model.training
     model.eval()
-    preds, truth = [], []
+    preds, truth, tops = [], [], []
     try:
         for episode in ids:
             rows = torch.nonzero(dataset.episode_of == dataset.episode_ids.index(episode))[:, 0]
@@ -163,12 +165,36 @@ def held_out_r2(model: DrivingModel, data: str | os.PathLike[str] | DrivingDatas
                 fused = out.targets.mean(0)
             preds.append(fused[0].double())
             truth.append(labels[rows].double())
+            if out.info is not None:
+                tops.append(out.info.top.double())
     finally:
         model.train(was_training)
-    pred, true = torch.cat(preds), torch.cat(truth)
+    return torch.cat(preds), torch.cat(truth), torch.cat(tops, 1) if tops else None
+
+
+def r2_score(pred: Tensor, true: Tensor) -> Tensor:
+    """``1 - SSE / SST`` per column of ``(F, k)`` predictions against their labels."""
     sse = (pred - true).square().sum(0)
-    sst = (true - true.mean(0)).square().sum(0)
-    r2 = (1 - sse / sst).tolist()
+    return 1 - sse / (true - true.mean(0)).square().sum(0)
+
+
+def held_out_r2(model: DrivingModel, data: str | os.PathLike[str] | DrivingDataset,
+                episodes: Any) -> dict[str, float]:
+    """Held-out R² of a ``"targets"`` model's desired speed and steering angle.
+
+    The targets of :func:`held_out_targets` against the model's training labels;
+    ``R² = 1 - SSE / SST`` over all frames of the episodes.
+
+    Args:
+        model: a driving model with ``formulation="targets"``.
+        data: the episode folder (or its :class:`~abnet.data.DrivingDataset`).
+        episodes: episode ids, e.g. a checkpoint's ``val_episodes``.
+
+    Returns:
+        ``{"v": R² of v*, "delta": R² of δ*, "frames": number of frames}``.
+    """
+    pred, true, _ = held_out_targets(model, data, episodes)
+    r2 = r2_score(pred, true).tolist()
     return {"v": r2[0], "delta": r2[1], "frames": int(true.shape[0])}
 
 
