@@ -56,6 +56,7 @@ class Problem:
             the solution of the stored problem), else ``None``.
         b_scale: ``(N, m)`` with ``u_scale``: row ``j`` of the stored problem is row ``j`` of the
             caller's divided by ``b_scale[:, j]``.
+        zero_rows: whether some row of ``A`` may be zero (False: none is).
     """
 
     H: torch.Tensor | None
@@ -69,6 +70,7 @@ class Problem:
     dtype: torch.dtype = torch.float64
     u_scale: torch.Tensor | None = None
     b_scale: torch.Tensor | None = None
+    zero_rows: bool = True
 
     @property
     def q(self) -> int:
@@ -203,14 +205,11 @@ def check_inputs(
     # One host synchronisation for all value checks (this runs on the training hot path).
     # max|t| is NaN exactly when t holds a NaN and infinite when it holds an infinity; it also
     # tells whether the problem must be rescaled before it is solved.
-    zero = torch.zeros((), dtype=F.dtype, device=F.device)
-    rows = None
-    if F.dtype == torch.float64 and A.numel():
-        # per-row magnitudes of A: squares of rows below ~1e-154 underflow
-        rows = A.detach().abs().amax(-1)
+    # per-row magnitudes of A: zero rows, and in float64 rows whose squares underflow
+    rows = A.detach().abs().amax(-1) if A.numel() else None
     mags = [
         rows.amax() if k == "A" and rows is not None else t.detach().abs().amax()
-        if t.numel() else zero
+        if t.numel() else F.new_zeros(())
         for k, t in named.items()
     ]
     if rows is not None:
@@ -221,8 +220,20 @@ def check_inputs(
         named = {k: t.to(torch.float64) for k, t in named.items()}
         F, A, b = named["F"], named["A"], named["b"]
         H = named.get("H")
-    H_inv = None
-    if H is not None:
+    H_inv = spd = None
+    compiling = torch.compiler.is_compiling()
+    if H is not None and q == 2 and not compiling:
+        # The common CBF case in few operations: asymmetry, and the inverse and positive
+        # definiteness of the symmetrised H from its entries; H itself is symmetrised below
+        # only when it is not symmetric already (the same values and gradients).
+        with torch.no_grad():
+            h00, h01, h10, h11 = H.flatten(-2).unbind(-1)
+            asym = (h01 - h10).abs().amax()  # against max|H| = mags[0]
+            off = (h01 + h10).mul_(0.5)
+            det = torch.addcmul(h00 * h11, off, off, value=-1)
+            H_inv = torch.stack((h11, -off, -off, h00), -1).div_(det[..., None]).view(H.shape)
+            mags += [asym, torch.minimum(h00, det).amin()]  # > 0 iff every H is SPD
+    elif H is not None:
         # H^T through a flat gather: a strided transpose of (N, q, q) is slow on CPU.
         H_t = H.flatten(-2).index_select(-1, _transpose_index(q, H.device)).view(H.shape)
         asym = (H.detach() - H_t.detach()).abs().amax()  # against max|H| = mags[0]
@@ -233,7 +244,7 @@ def check_inputs(
             H_inv, spd = spd_inverse(H)
         mags += [asym, spd.all().to(asym.dtype)]
     flags = torch.stack(mags)  # (float64 where H was converted; one transfer below)
-    if torch.compiler.is_compiling():
+    if compiling:
         # torch.compile: the value checks as tensor ops (asserts, a blended rescaling), so
         # that the call is one graph without host synchronisation.
         need = _traced_checks(named, flags, rows, dtype)
@@ -254,7 +265,10 @@ def check_inputs(
     # power-of-two rescaling (float32 inputs never need it: they are solved in float64).
     mag = dict(zip(named, ok[: len(named)], strict=False))
     smallest_row = ok[len(named)] if rows is not None else 1.0
-    if smallest_row == 0:  # zero rows (0 <= b_j) do not count: the smallest nonzero one
+    zero_rows = smallest_row == 0
+    if dtype != torch.float64:  # (float32 rows never underflow in float64)
+        smallest_row = 1.0
+    elif zero_rows:  # zero rows (0 <= b_j) do not count: the smallest nonzero one
         smallest_row = float(torch.where(rows > 0, rows, torch.inf).amin())
     data = max(mag["F"], mag["b"])
     rescale = (
@@ -269,8 +283,10 @@ def check_inputs(
                 f"H must be symmetric: received max|H - H^T| = {ok[-2]:.3g} > "
                 f"{SYMMETRY_TOL[dtype]:g} * max|H| = {SYMMETRY_TOL[dtype] * ok[0]:.3g}"
             )
-        if not ok[-1] and not rescale:
-            _not_spd(spd, H.shape[:-2])
+        if not ok[-1] > 0 and not rescale:
+            _not_spd(H, spd)
+        if ok[-2] > 0 and spd is None:  # (the q = 2 path above)
+            H = 0.5 * (H + H.mT)
 
     def flat(t: torch.Tensor, tail: tuple[int, ...]) -> torch.Tensor:
         if t.shape == (n, *tail):  # already flat: no view, no extra autograd node
@@ -286,7 +302,7 @@ def check_inputs(
             with torch.no_grad():
                 H_inv, spd = spd_inverse(H_flat)
             if not bool(spd.all()):
-                _not_spd(spd, batch_shape)
+                _not_spd(H_flat.view(*batch_shape, q, q), spd)
     return Problem(
         H=H_flat,
         H_inv=None if H_inv is None else flat(H_inv, (q, q)),
@@ -299,6 +315,7 @@ def check_inputs(
         dtype=dtype,
         u_scale=u_scale,
         b_scale=b_scale,
+        zero_rows=zero_rows,
     )
 
 
@@ -374,7 +391,11 @@ def _traced_problem(
     )
 
 
-def _not_spd(spd: torch.Tensor, shape: tuple[int, ...]) -> None:
+def _not_spd(H: torch.Tensor, spd: torch.Tensor | None) -> None:
+    """Raise for the first of the matrices ``H (..., q, q)`` that is not positive definite."""
+    if spd is None:
+        spd = spd_inverse(0.5 * (H + H.mT).detach())[1]
+    shape = H.shape[:-2]
     bad = torch.nonzero(~spd.reshape(-1))[0, 0].item()
     raise ValueError(
         "H must be positive definite, received a matrix that is not at leading index "

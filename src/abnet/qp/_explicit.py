@@ -251,25 +251,27 @@ def _primal_ok(
 
 @functools.cache
 def _small_tables(m: int, k: int, device: torch.device) -> dict[str, torch.Tensor]:
-    """Index tables of :func:`_select_small` for ``m`` rows and sets of at most ``k <= 2``.
+    """Index tables of :func:`_forward_small` for ``m`` rows and sets of at most ``k <= 2``.
 
     Rows are laid out as ``0 ... m-1`` (constraints), ``m`` (a zero padding row with ``b = 0``)
-    and ``m + 1`` (the linear cost ``F``). Every candidate is a pair ``(j, l)`` of rows, padded
-    with row ``m``, in :func:`candidate_table` order (empty set, singles, pairs).
+    and ``m + 1`` (the linear cost ``F``); ``K[j, l]`` sits at flat index ``j * (m + 2) + l``.
+    Every candidate is a pair ``(j, l)`` of rows, padded with row ``m``, in
+    :func:`candidate_table` order (empty set, singles, pairs).
     """
     sets = [(m, m)] + [(j, m) for j in range(m)]
     if k >= 2:
         sets += list(itertools.combinations(range(m), 2))
     pairs = torch.tensor(sets, dtype=torch.long).reshape(len(sets), 2)
-    rows = torch.arange(m + 1)
+    rows, w = torch.arange(m + 1), m + 2
+    # One gather of K: the diagonal |a_j|² (0 on the padding row), a_j·H⁻¹F and K[j, l] of
+    # every candidate (0 with the padding row).
+    gram = torch.cat((rows * (w + 1), rows * w + m + 1, pairs[:, 0] * w + pairs[:, 1]))
     return {
         "pairs": pairs.to(device),  # (C, 2)
         "both": pairs.mT.flatten().to(device),  # (2C,): first rows, then second rows
-        "off": (pairs[:, 0] * (m + 2) + pairs[:, 1]).to(device),  # flat index of K[j, l]
+        "gram": gram.to(device),  # (2(m + 1) + C,)
+        "second": torch.tensor([[0], [len(sets)]], device=device),  # (2, 1), see _forward_small
         "size": (pairs < m).sum(-1).to(device),  # (C,) rows in the set
-        "diag": (rows * (m + 3)).to(device),  # flat index of K[j, j], j <= m
-        "real": (rows < m)[:, None].to(device),  # (m + 1, 1)
-        "pad": (rows == m)[:, None].to(device, torch.float64),  # (m + 1, 1)
     }
 
 
@@ -279,14 +281,9 @@ _BIG = 1e140
 _HUGE = 1e300
 
 
-def _solve_pair(diag_swap: torch.Tensor, off: torch.Tensor, det: torch.Tensor,
-                r: torch.Tensor) -> torch.Tensor:
-    """``M⁻¹ r`` ``(2, N)`` for ``M = [[a, c], [c, d]]`` given ``(d, a)``, ``c`` and ``det``."""
-    return torch.addcmul(diag_swap * r, off, r.flip(0), value=-1).div_(det)
-
-
 def _forward_small(
-    H_t: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor, k: int
+    H_t: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor, k: int,
+    zero_rows: bool = True,
 ) -> tuple[torch.Tensor, ...]:
     """The dual selection and closed-form solve for sets of at most ``k <= 2`` rows (batch last).
 
@@ -296,55 +293,65 @@ def _forward_small(
     is a few dozen tensor operations whatever ``m``: ``K_jj = |a_j|²``, ``K_jl`` (metric
     ``H⁻¹``) and ``-K_{j,F} = a_j·u0`` are entries of it, and every candidate is a pair of rows
     padded with the zero row (``r = 0``, ``c = 0``: the pair formulas give the singles' and
-    the empty set's scores exactly).
+    the empty set's scores exactly). The selected set's multipliers are read from the
+    candidates' closed forms (``λ̃ = M̃⁻¹ r̃`` of the unit rows, ``λ_j = λ̃_j / |a_j|``), then
+    refined once.
+
+    ``zero_rows=False`` promises that no row of ``A`` is zero (``check_inputs`` knows), which
+    skips their masking: a zero row's ``1 / |a_j|`` is then huge but finite, and the padding
+    row's is multiplied only by exact zeros.
 
     Returns:
         ``(u (q, N), found (N,), saved)`` with ``saved`` the tensors of the backward pass.
     """
     n, m, q = A.shape
     tab = _small_tables(m, k, A.device)
+    num = len(tab["size"])  # candidates C
     tiny = torch.finfo(A.dtype).tiny
     Z = torch.cat((A.permute(1, 2, 0), A.new_zeros(1, q, n), F.mT[None]), 0)  # (m + 2, q, N)
-    b_t = torch.cat((b.mT, b.new_zeros(1, n)), 0)  # (m + 1, N), b = 0 on the padding row
     G = Z if H_t is None else dot(Z[:, :, None], H_t, 1)  # rows H⁻¹z_j
-    K = dot(G[:, None], Z, 2).view((m + 2) ** 2, n)
+    X = dot(G[:, None], Z, 2).view((m + 2) ** 2, n).index_select(0, tab["gram"])
+    d, e, c = X[: m + 1], X[m + 1 : 2 * m + 2], X[2 * m + 2 :]  # (m + 1, N) x 2, (C, N)
     u0 = G[m + 1].neg()
-    d = K.index_select(0, tab["diag"])  # (m + 1, N), 0 on the padding row
-    rho = K[m + 1 : (m + 1) * (m + 2) : m + 2].add(b_t).neg_()  # a_j·u0 - b_j, (m + 1, N)
+    b_t = b.new_zeros(m + 1, n)
+    b_t[:m] = b.mT  # (m + 1, N), b = 0 on the padding row
     # selection in the metric of H (see select_active_set): unit rows, r = Ãv0 - b̃
-    # (masked_fill and where are slow per element on CPU: masks are arithmetic here)
-    nonzero = (d - tiny).clamp_(min=0).sign_()  # 1.0 where d > tiny (0 on zero rows)
-    s = d.clamp(min=tiny).rsqrt_().mul_(nonzero)
-    r = rho * s
+    s = d.clamp(min=tiny).rsqrt_()  # 1 / |a_j|
+    if zero_rows:
+        # (masked_fill and where are slow per element on CPU: masks are arithmetic here)
+        nonzero = (d - tiny).clamp_(min=0).sign_()  # 1.0 where d > tiny (0 on zero rows)
+        s.mul_(nonzero)
+    r = (e + b_t).mul_(s).neg_()  # (a_j·u0 - b_j) / |a_j|
     neg_tol = r.abs().amax(0).mul_(-KKT_TOL[r.dtype])
-    # A zero row is never in the chosen set: r_j = -_BIG makes every set with it dual
-    # infeasible (with s_j = 0 its c is 0, so the other row's formula is unaffected).
-    r.addcmul_(nonzero.sub(1), tab["real"], value=_BIG)
-    r_j, r_l = r.index_select(0, tab["both"]).chunk(2)
-    s_j, s_l = s.index_select(0, tab["both"]).chunk(2)
-    c = K.index_select(0, tab["off"]).mul_(s_j).mul_(s_l)  # (C, N), 0 with the padding row
+    if zero_rows:
+        # A zero row is never in the chosen set: r_j = -_BIG makes every set with it dual
+        # infeasible (with s_j = 0 its c is 0, so the other row's formula is unaffected).
+        r[:m].add_(nonzero[:m].sub_(1), alpha=_BIG)
+    r_p = r.index_select(0, tab["both"]).view(2, num, n)  # r of each set's two rows
+    s_p = s.index_select(0, tab["both"]).view(2, num, n)
+    c = c.mul_(s_p[0]).mul_(s_p[1])  # (C, N) cosines of the rows, 0 with the padding row
     det = 1 - c * c
-    n_j = torch.addcmul(r_j, c, r_l, value=-1)
-    n_l = torch.addcmul(r_l, c, r_j, value=-1)
-    good = (n_j >= neg_tol) & (n_l >= neg_tol) & (det >= HADAMARD_TOL[r.dtype])
+    # λ̃ det of both rows of every set by Cramer's rule, (2, C, N)
+    lam_det = torch.addcmul(r_p, c, r_p.flip(0), value=-1)
+    bad = (lam_det.amin(0) < neg_tol) | (det < HADAMARD_TOL[r.dtype])
     # Scores of rejected sets are finite (|r| <= _BIG, det clamped) and pushed below every
     # accepted one (>= 0 up to round-off; the empty set always scores 0).
-    score = torch.addcmul(n_j * r_j, n_l, r_l).div_(det.clamp_(min=0.5 * HADAMARD_TOL[r.dtype]))
-    score = score.addcmul_(good.to(r.dtype).sub_(1), score.new_ones(()), value=_HUGE)
+    det = det.clamp_(min=0.5 * HADAMARD_TOL[r.dtype])
+    score = torch.addcmul(lam_det[0] * r_p[0], lam_det[1], r_p[1]).div_(det)
+    score = score.sub_(bad.to(r.dtype), alpha=_HUGE)
     choice = score.max(0).indices  # (max(0) is much faster than argmax(0) on CPU)
 
     idx = tab["pairs"].index_select(0, choice).mT  # (2, N), padding row m
+    c_s, det_s = c.gather(0, choice[None]), det.gather(0, choice[None])  # (1, N)
+    s_s = s.gather(0, idx)  # (2, N); on the padding row it only multiplies exact zeros
+    lam = lam_det.view(2 * num, n).gather(0, choice[None] + tab["second"])
+    lam = lam.div_(det_s).mul_(s_s)  # (2, N) multipliers of the rows a_j
     rows = idx[:, None].expand(2, q, n)
     A_s, G_s = Z.gather(0, rows), G.gather(0, rows)  # padding rows 0
-    # M_S = A_S H⁻¹ A_Sᵀ with a unit diagonal on padding rows (λ_pad = 0)
-    diag_swap = d.add(tab["pad"]).gather(0, idx.flip(0))
-    off = K.gather(0, tab["off"].index_select(0, choice)[None])  # (1, N)
-    det_s = torch.addcmul(diag_swap.prod(0), off[0], off[0], value=-1)
-    b_s = b_t.gather(0, idx)
-    lam = _solve_pair(diag_swap, off, det_s, rho.gather(0, idx))
     u = u0 - dot(G_s, lam[:, None], 0)  # (q, N)
-    # One step of iterative refinement (see ExplicitQP.forward).
-    step = _solve_pair(diag_swap, off, det_s, dot(A_s, u, 1).sub_(b_s))
+    # One step of iterative refinement (see ExplicitQP.forward), in the unit rows.
+    res = dot(A_s, u, 1).sub_(b_t.gather(0, idx)).mul_(s_s)
+    step = torch.addcmul(res, c_s, res.flip(0), value=-1).div_(det_s).mul_(s_s)
     u = u.sub_(dot(G_s, step[:, None], 0))
     lam = lam.add_(step)
     # primal feasibility row by row (as _primal_ok)
@@ -355,18 +362,19 @@ def _forward_small(
     scale = torch.addcmul(b_r.abs(), dot(A_t, A_t, 1).sqrt_(), size)
     scale = scale.mul_(PRIMAL_TOL[u.dtype])
     found = (slack - scale).amax(0) <= 0
-    if m > 1:  # a binding row outside the set: a near-tie (see ExplicitQP.forward)
-        binding = (slack > scale.neg_()).sum(0)
-        found = found & (binding <= tab["size"].index_select(0, choice))
-    return u, found, (A_s, G_s, diag_swap, off, det_s, lam, u, idx)
+    # a binding row outside the set: a near-tie (see ExplicitQP.forward)
+    binding = (slack > scale.neg_()).sum(0)
+    found = found & (binding <= tab["size"].index_select(0, choice))
+    return u, found, (G_s, s_s, c_s, det_s, lam, u, idx)
 
 
 class ExplicitQP(torch.autograd.Function):
     """Selection and closed-form solve of the QPs, as one autograd node.
 
-    ``forward(H, F, A, b, H_inv, check_primal) -> (u (N, q), found (N,))`` with batch-first
-    inputs ``H (N, q, q)`` or ``None``, ``F (N, q)``, ``A (N, m, q)``, ``b (N, m)`` and the
-    detached ``H_inv`` (or ``None``). ``found`` requires ``u`` primal feasible to
+    ``forward(H, F, A, b, H_inv, check_primal, zero_rows=True) -> (u (N, q), found (N,))``
+    with batch-first inputs ``H (N, q, q)`` or ``None``, ``F (N, q)``, ``A (N, m, q)``,
+    ``b (N, m)`` and the detached ``H_inv`` (or ``None``); ``zero_rows=False`` promises that
+    ``A`` has no zero row (see :func:`_forward_small`). ``found`` requires ``u`` primal feasible to
     ``PRIMAL_TOL`` per row; without ``check_primal`` also that no row outside the selected set
     binds (a near-tie the dual scores may have resolved wrongly), with it that a KKT point was
     found (see :func:`select_active_set`).
@@ -386,6 +394,7 @@ class ExplicitQP(torch.autograd.Function):
         b: torch.Tensor,
         H_inv: torch.Tensor | None,
         check_primal: bool,
+        zero_rows: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         n, m, q = A.shape
         H_t = None if H_inv is None else H_inv.permute(1, 2, 0).contiguous()
@@ -393,7 +402,7 @@ class ExplicitQP(torch.autograd.Function):
         # solve in far fewer tensor operations.
         ctx.small, ctx.m = not check_primal and m >= 2 and min(q, m) <= 2, m
         if ctx.small:
-            u, found, saved = _forward_small(H_t, F, A, b, min(q, m))
+            u, found, saved = _forward_small(H_t, F, A, b, min(q, m), zero_rows)
             ctx.save_for_backward(H_t, *saved)
             ctx.mark_non_differentiable(found)
             return u.mT.contiguous(), found
@@ -466,9 +475,10 @@ class ExplicitQP(torch.autograd.Function):
 
 def _backward_small(ctx: Any, grad_u: torch.Tensor) -> tuple[Any, ...]:
     """:meth:`ExplicitQP.backward` of :func:`_forward_small` (sets padded with row ``m``)."""
-    H_t, _, G_s, diag_swap, off, det_s, lam, u, idx = ctx.saved_tensors
+    H_t, G_s, s_s, c_s, det_s, lam, u, idx = ctx.saved_tensors
     g = grad_u.mT  # (q, N)
-    w = _solve_pair(diag_swap, off, det_s, dot(G_s, g, 1))  # (2, N); 0 on padding rows
+    x = dot(G_s, g, 1).mul_(s_s)  # in the unit rows of the set
+    w = torch.addcmul(x, c_s, x.flip(0), value=-1).div_(det_s).mul_(s_s)  # 0 on padding rows
     return _input_grads(ctx, g, H_t, G_s, w, lam, u, idx, ctx.m + 1)
 
 
@@ -485,7 +495,7 @@ def _input_grads(ctx: Any, g: torch.Tensor, H_t: torch.Tensor | None, G_s: torch
     k, m = idx.shape[0], ctx.m
     Hg = g if H_t is None else dot(H_t, g, 1)
     a = Hg - dot(G_s, w[:, None], 0)  # (q, N)
-    grads: list[torch.Tensor | None] = [None] * 6
+    grads: list[torch.Tensor | None] = [None] * 7
     if ctx.needs_input_grad[0]:
         grads[0] = (a[:, None] * u).add_(u[:, None] * a).mul_(-0.5).permute(2, 0, 1)
     if ctx.needs_input_grad[1]:
