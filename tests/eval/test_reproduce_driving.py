@@ -24,6 +24,7 @@ def test_driving_plans():
     full, quick = driving_plan(False), driving_plan(True)
     assert (full.episodes, full.steps, full.epochs) == (200, 100, 5)
     assert (full.seq_len, full.batch_size) == (32, 4)
+    assert quick.batch_size == 2  # twice the optimiser steps of batch 4 on 60 episodes
     assert full.runs == quick.runs == 100  # 100 closed-loop runs per table, --quick too
     assert full.eval_steps == quick.eval_steps == 100
     assert quick.episodes >= 60 and quick.steps == 100

@@ -74,7 +74,8 @@ class DrivingPlan:
         epochs: training epochs (the paper: 5).
         seq_len: frames per training window (the authors: 32).
         batch_size: windows per batch (the authors: 64 on a GPU; 4 here, the training loop's
-            default, for enough optimiser steps per epoch on a CPU).
+            default, for enough optimiser steps per epoch on a CPU; 2 in the ``--quick``
+            plan, see :func:`driving_plan`).
         runs: closed-loop runs per model and noise level (the paper: 100).
         eval_steps: steps per closed-loop run.
         members: ``{kind: members}``.
@@ -119,9 +120,13 @@ def driving_plan(quick: bool) -> DrivingPlan:
     length) in batches of 4, the paper's member counts, 100 closed-loop runs of 100 steps per
     model and table.
 
-    ``--quick``: 60 episodes x 100 steps, 5 epochs, 3 members for the ensembles E2Es-MCD,
-    E2Es-DR and BNet-UP (the ABNets keep their 10 heads), and the same 100 closed-loop runs of
-    100 steps per table.
+    ``--quick``: 60 episodes x 100 steps, 5 epochs in batches of 2 windows, 3 members for the
+    ensembles E2Es-MCD, E2Es-DR and BNet-UP (the ABNets keep their 10 heads), and the same 100
+    closed-loop runs of 100 steps per table. Batches of 2 give the 54 training episodes 420
+    optimiser steps in 5 epochs instead of 210, for about the same compute (the cost is per
+    frame). With 210 steps the models were not trained to the end and the result depended on
+    the seed: BNet's held-out δ* R² was 0.86, 0.90, 0.35 and 0.77 for seeds 0-3 at batch 4,
+    0.88, 0.92, 0.89 and 0.88 at batch 2 (the weak seed reached 0.80 with 10 epochs at batch 4).
 
     Cost of the closed-loop tests, measured with 2 threads on a shared, loaded 2-core machine
     (seconds per step of 100 runs at 50% noise, untrained models): rendering the 100 frames
@@ -138,8 +143,8 @@ def driving_plan(quick: bool) -> DrivingPlan:
         return full
     members = dict(full.members)
     members.update({"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3})
-    return replace(full, episodes=60, steps=100, epochs=5, runs=100, eval_steps=100,
-                   members=members)
+    return replace(full, episodes=60, steps=100, epochs=5, batch_size=2, runs=100,
+                   eval_steps=100, members=members)
 
 
 def _reductions(full: DrivingPlan, plan: DrivingPlan) -> list[str]:
