@@ -43,6 +43,31 @@ def test_dual_selection_on_degenerate_rows(kind):
     torch.testing.assert_close(u_dual[ok_dual], u_kkt[ok_dual], atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("m", [2, 4])
+def test_zero_row_flag_and_the_unmasked_small_path(m):
+    # check_inputs says whether A has a zero row; without one the small path skips the
+    # zero-row masking, which must change neither u, found nor any gradient.
+    H, F, A, b = cbf_instances(400, m, 2, gen(21 + m))
+    F, A, b = (t.requires_grad_() for t in (F, A, b))
+    prob = check_inputs(H, F, A, b, "explicit", "relax")
+    assert prob.zero_rows is False
+    outs = []
+    for zero_rows in (True, False):
+        u, ok = ExplicitQP.apply(prob.H, prob.F, prob.A, prob.b, prob.H_inv, False, zero_rows)
+        grads = torch.autograd.grad((u * torch.arange(1.0, 3.0, dtype=f64)).sum(), (F, A, b))
+        outs.append((u, ok, grads))
+    (u_m, ok_m, g_m), (u_f, ok_f, g_f) = outs
+    assert torch.equal(ok_m, ok_f) and float(ok_f.double().mean()) >= 0.99
+    torch.testing.assert_close(u_f, u_m, atol=1e-12, rtol=0)
+    for a, c in zip(g_f, g_m, strict=True):
+        torch.testing.assert_close(a, c, atol=1e-10, rtol=0)
+    A0, b0 = A.detach().clone(), b.detach().clone()
+    A0[:7, 1], b0[:7, 1] = 0.0, 1.0  # a zero row (0 <= b) in a few samples
+    assert check_inputs(H, F.detach(), A0, b0, "explicit", "relax").zero_rows is True
+    assert check_inputs(H.float(), F.detach().float(), A0.float(), b0.float(), "explicit",
+                        "relax").zero_rows is True
+
+
 def test_verification_flags_infeasible_qps():
     H, F, A, b = infeasible_instances(200, gen(8))
     _, ok_dual = _explicit(H, F, A, b, False)
