@@ -101,6 +101,25 @@ def test_closed_loop_derives_the_control_from_the_state_it_reaches(kind):
     assert not torch.equal(res.states[1][:, 3:5], res.states[0][:, 3:5])  # v, delta move
 
 
+def test_repeats_run_copies_of_each_scenario_that_differ_only_in_noise():
+    from abnet.envs.driving import DrivingEnv
+    from abnet.eval._driving import closed_loop_driving
+    from abnet.train._driving_models import build_driving_model
+
+    torch.manual_seed(0)
+    model = build_driving_model("v-e2e")
+    clean = closed_loop_driving(model, runs=4, steps=3, seed=5, repeats=2)
+    x0, scenario = DrivingEnv().reset(2, seed=5)
+    assert torch.equal(clean.states[0], x0[torch.tensor([0, 0, 1, 1])])
+    assert torch.equal(clean.obstacle[::2], clean.obstacle[1::2])
+    assert torch.equal(clean.obstacle[::2, 1], scenario.obstacle.d0)
+    assert torch.equal(clean.controls[:, ::2], clean.controls[:, 1::2])  # no noise: identical
+    noisy = closed_loop_driving(model, runs=4, steps=3, seed=5, repeats=2, noise=0.5)
+    assert not torch.equal(noisy.controls[:, ::2], noisy.controls[:, 1::2])
+    with pytest.raises(ValueError, match="repeats must be a positive int that divides runs = 4"):
+        closed_loop_driving(model, runs=4, steps=1, repeats=3)
+
+
 def test_noise_draws_per_step_follow_the_trunk():
     """Heads on one shared CNN trunk see one noisy image: the metrics say so."""
     from abnet.eval._driving import closed_loop_driving

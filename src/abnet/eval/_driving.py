@@ -104,6 +104,7 @@ def closed_loop_driving(
     shared_noise: bool = False,
     record_frames: bool = False,
     progress: bool = False,
+    repeats: int = 1,
 ) -> DrivingEvalResult:
     """Run ``runs`` closed-loop episodes of ``model`` as one batch.
 
@@ -117,6 +118,10 @@ def closed_loop_driving(
         shared_noise: one noise draw for all members (default: one per member).
         record_frames: keep run 0's clean frames (for the GIF).
         progress: tqdm bar.
+        repeats: run each of ``runs / repeats`` drawn scenarios (and initial states)
+            ``repeats`` times in a row, the copies differing only in their image noise: the
+            spread of the controls within a group of copies is what the noise alone causes
+            (``benchmarks/driving_noise_spread.py``). ``runs`` must be a multiple of it.
 
     Returns:
         A :class:`DrivingEvalResult`. A run whose state, control or barrier becomes
@@ -125,11 +130,18 @@ def closed_loop_driving(
     """
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ValueError(f"runs must be a positive int, got {runs!r}")
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1 or runs % repeats:
+        raise ValueError(f"repeats must be a positive int that divides runs = {runs}, got "
+                         f"{repeats!r}")
     env = DrivingEnv(env_config)
     steps = env.config.steps if steps is None else steps
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
-    x, scenario = env.reset(runs, seed=seed)
+    x, scenario = env.reset(runs // repeats, seed=seed)
+    if repeats > 1:
+        copy = torch.arange(runs // repeats).repeat_interleave(repeats)
+        x, scenario = x[copy], scenario.index(copy)
+        env.scenario = scenario
     generator = torch.Generator().manual_seed(seed + 7919)
     model.eval()
     t0 = time.perf_counter()
