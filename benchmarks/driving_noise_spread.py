@@ -38,7 +38,8 @@ def noise_spread(controls: torch.Tensor, repeats: int) -> torch.Tensor:
         repeats: copies per scenario.
     """
     t, n, q = controls.shape
-    return controls.view(t, n // repeats, repeats, q).std(2, correction=0).mean((0, 1))
+    # the paper's metric of each scenario's copies: every (step, scenario) is one "time"
+    return control_uncertainty(controls.reshape(t * (n // repeats), repeats, q))
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ._linalg import spd_inverse
+from ._linalg import inverse_2x2, spd_inverse
 
 METHODS = ("auto", "explicit", "general")
 ON_INFEASIBLE = ("relax", "raise")
@@ -230,8 +230,8 @@ def check_inputs(
             h00, h01, h10, h11 = H.flatten(-2).unbind(-1)
             asym = (h01 - h10).abs().amax()  # against max|H| = mags[0]
             off = (h01 + h10).mul_(0.5)
-            det = torch.addcmul(h00 * h11, off, off, value=-1)
-            H_inv = torch.stack((h11, -off, -off, h00), -1).div_(det[..., None]).view(H.shape)
+            H_inv, det = inverse_2x2(h00, off, off, h11)
+            H_inv = H_inv.view(H.shape)
             mags += [asym, torch.minimum(h00, det).amin()]  # > 0 iff every H is SPD
     elif H is not None:
         # H^T through a flat gather: a strided transpose of (N, q, q) is slow on CPU.

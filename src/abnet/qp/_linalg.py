@@ -109,6 +109,14 @@ def _cross(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.stack((x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0))
 
 
+def inverse_2x2(
+    a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, d: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse ``(..., 4)`` (row-major) and determinant ``(...)`` of ``[[a, b], [c, d]]``."""
+    det = a * d - b * c
+    return torch.stack((d, -b, -c, a), -1).div_(det[..., None]), det
+
+
 def spd_inverse(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Inverse of a batch of symmetric matrices and whether each is positive definite.
 
@@ -121,9 +129,8 @@ def spd_inverse(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     q = H.shape[-1]
     if q == 2:  # the common CBF case, in as few ops as possible
         a, b, c, d = H.flatten(-2).unbind(-1)
-        det = a * d - b * c
-        inv = torch.stack((d, -b, -c, a), -1).div_(det[..., None]).view(H.shape)
-        return inv, (a > 0) & (det > 0)
+        inv, det = inverse_2x2(a, b, c, d)
+        return inv.view(H.shape), (a > 0) & (det > 0)
     if q <= CLOSED_FORM_MAX:
         adj, det = _adjugate(H)
         # Sylvester's criterion: all leading principal minors positive.
