@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import _native
 from ._linalg import inverse_2x2, spd_inverse
 
 METHODS = ("auto", "explicit", "general")
@@ -57,6 +58,8 @@ class Problem:
         b_scale: ``(N, m)`` with ``u_scale``: row ``j`` of the stored problem is row ``j`` of the
             caller's divided by ``b_scale[:, j]``.
         zero_rows: whether some row of ``A`` may be zero (False: none is).
+        native: whether the explicit method may run its compiled ``q <= 2`` path (see
+            ``_native.py``; the tensors are plain CPU tensors in eager mode).
     """
 
     H: torch.Tensor | None
@@ -71,6 +74,7 @@ class Problem:
     u_scale: torch.Tensor | None = None
     b_scale: torch.Tensor | None = None
     zero_rows: bool = True
+    native: bool = False
 
     @property
     def q(self) -> int:
@@ -202,73 +206,47 @@ def check_inputs(
             f"q = {q} (at most {EXPLICIT_MAX_CANDIDATES} allowed); use method='general'"
         )
 
-    # One host synchronisation for all value checks (this runs on the training hot path).
-    # max|t| is NaN exactly when t holds a NaN and infinite when it holds an infinity; it also
-    # tells whether the problem must be rescaled before it is solved.
-    # per-row magnitudes of A: zero rows, and in float64 rows whose squares underflow
-    rows = A.detach().abs().amax(-1) if A.numel() else None
-    mags = [
-        rows.amax() if k == "A" and rows is not None else t.detach().abs().amax()
-        if t.numel() else F.new_zeros(())
-        for k, t in named.items()
-    ]
-    if rows is not None:
-        mags.append(rows.amin())
-    # Everything below runs in float64: the systems are tiny, and float32 selection and
-    # solves lose digits on nearly parallel rows (the result is cast back at the end).
-    if F.dtype != torch.float64:
-        named = {k: t.to(torch.float64) for k, t in named.items()}
-        F, A, b = named["F"], named["A"], named["b"]
-        H = named.get("H")
-    H_inv = spd = None
     compiling = torch.compiler.is_compiling()
-    if H is not None and q == 2 and not compiling:
-        # The common CBF case in few operations: asymmetry, and the inverse and positive
-        # definiteness of the symmetrised H from its entries; H itself is symmetrised below
-        # only when it is not symmetric already (the same values and gradients).
-        with torch.no_grad():
-            h00, h01, h10, h11 = H.flatten(-2).unbind(-1)
-            asym = (h01 - h10).abs().amax()  # against max|H| = mags[0]
-            off = (h01 + h10).mul_(0.5)
-            H_inv, det = inverse_2x2(h00, off, off, h11)
-            H_inv = H_inv.view(H.shape)
-            mags += [asym, torch.minimum(h00, det).amin()]  # > 0 iff every H is SPD
-    elif H is not None:
-        # H^T through a flat gather: a strided transpose of (N, q, q) is slow on CPU.
-        H_t = H.flatten(-2).index_select(-1, _transpose_index(q, H.device)).view(H.shape)
-        asym = (H.detach() - H_t.detach()).abs().amax()  # against max|H| = mags[0]
-        H = 0.5 * (H + H_t)
-        # The SPD test also yields H⁻¹, which the explicit method reuses (as a constant: its
-        # backward pass differentiates with respect to H directly).
-        with torch.no_grad():
-            H_inv, spd = spd_inverse(H)
-        mags += [asym, spd.all().to(asym.dtype)]
-    flags = torch.stack(mags)  # (float64 where H was converted; one transfer below)
-    if compiling:
-        # torch.compile: the value checks as tensor ops (asserts, a blended rescaling), so
-        # that the call is one graph without host synchronisation.
-        need = _traced_checks(named, flags, rows, dtype)
-        H_f, F_f, A_f, b_f = (
-            None if t is None else t.expand(*batch_shape, *t.shape[-k:]).reshape(n, *t.shape[-k:])
-            for t, k in ((H, 2), (F, 1), (A, 2), (b, 1))
-        )
-        return _traced_problem(
-            H_f, None if H_inv is None else H_inv.expand(*batch_shape, q, q).reshape(n, q, q),
-            None if H is None else spd.expand(batch_shape).reshape(n), F_f, A_f, b_f, need,
-            batch_shape, method, on_infeasible, dtype,
-        )
-    ok = flags.tolist()
+    spd = None
+    symmetric = False  # H known to be symmetric
+    native = 1 <= m and q <= _native.MAX_Q and _native.usable(*named.values())
+    if native and same and A.numel() and dtype == torch.float64:
+        # The common CBF case (float64 CPU tensors, q <= 2): the magnitudes below and H⁻¹ in
+        # one pass of compiled code (see _native.py).
+        ok, H_sym, H_inv = _native.check(H, F, A, b)
+        rows = None
+        if H is not None and not H.requires_grad:
+            H, symmetric = H_sym, True  # (else symmetrised below, in the autograd graph)
+    else:
+        flags, named, H_inv, spd, rows = _magnitudes(named, q, compiling)
+        F, A, b, H = named["F"], named["A"], named["b"], named.get("H")
+        if compiling:
+            # torch.compile: the value checks as tensor ops (asserts, a blended rescaling), so
+            # that the call is one graph without host synchronisation.
+            need = _traced_checks(named, flags, rows, dtype)
+            H_f, F_f, A_f, b_f = (
+                None if t is None
+                else t.expand(*batch_shape, *t.shape[-k:]).reshape(n, *t.shape[-k:])
+                for t, k in ((H, 2), (F, 1), (A, 2), (b, 1))
+            )
+            return _traced_problem(
+                H_f, None if H_inv is None else H_inv.expand(*batch_shape, q, q).reshape(n, q, q),
+                None if H is None else spd.expand(batch_shape).reshape(n), F_f, A_f, b_f, need,
+                batch_shape, method, on_infeasible, dtype,
+            )
+        ok = flags.tolist()
     for name, mag in zip(named, ok[: len(named)], strict=True):
         if not math.isfinite(mag):
             raise ValueError(f"{name} must be finite, received a tensor containing NaN or Inf")
     # Magnitudes whose squares or inverses leave the float64 range are solved after an exact
     # power-of-two rescaling (float32 inputs never need it: they are solved in float64).
     mag = dict(zip(named, ok[: len(named)], strict=False))
-    smallest_row = ok[len(named)] if rows is not None else 1.0
+    smallest_row = ok[len(named)] if A.numel() else 1.0
     zero_rows = smallest_row == 0
     if dtype != torch.float64:  # (float32 rows never underflow in float64)
         smallest_row = 1.0
     elif zero_rows:  # zero rows (0 <= b_j) do not count: the smallest nonzero one
+        rows = A.detach().abs().amax(-1) if rows is None else rows
         smallest_row = float(torch.where(rows > 0, rows, torch.inf).amin())
     data = max(mag["F"], mag["b"])
     rescale = (
@@ -285,7 +263,7 @@ def check_inputs(
             )
         if not ok[-1] > 0 and not rescale:
             _not_spd(H, spd)
-        if ok[-2] > 0 and spd is None:  # (the q = 2 path above)
+        if ok[-2] > 0 and spd is None and not symmetric:  # (the q = 2 paths above)
             H = 0.5 * (H + H.mT)
 
     def flat(t: torch.Tensor, tail: tuple[int, ...]) -> torch.Tensor:
@@ -316,7 +294,64 @@ def check_inputs(
         u_scale=u_scale,
         b_scale=b_scale,
         zero_rows=zero_rows,
+        native=native,
     )
+
+
+def _magnitudes(
+    named: dict[str, torch.Tensor], q: int, compiling: bool
+) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor | None, torch.Tensor | None,
+           torch.Tensor | None]:
+    """The value checks' magnitudes as tensor ops (see :func:`check_inputs`).
+
+    Returns:
+        ``(flags, named, H_inv, spd, rows)``: ``flags`` stacks ``max|t|`` of each named tensor,
+        ``min_j max|a_j|`` (when ``A`` is not empty) and, with ``H``, ``max|H - Hᵀ|`` and a value
+        positive iff every ``H`` is positive definite; ``named`` in float64 (``H`` symmetrised
+        for ``q != 2``); ``H⁻¹`` (detached) or None; ``spd`` per matrix (``q != 2``) or None;
+        the per-row magnitudes of ``A`` or None.
+    """
+    A, F = named["A"], named["F"]
+    # One host synchronisation for all value checks (this runs on the training hot path).
+    # max|t| is NaN exactly when t holds a NaN and infinite when it holds an infinity; it also
+    # tells whether the problem must be rescaled before it is solved.
+    # per-row magnitudes of A: zero rows, and in float64 rows whose squares underflow
+    rows = A.detach().abs().amax(-1) if A.numel() else None
+    mags = [
+        rows.amax() if k == "A" and rows is not None else t.detach().abs().amax()
+        if t.numel() else F.new_zeros(())
+        for k, t in named.items()
+    ]
+    if rows is not None:
+        mags.append(rows.amin())
+    # Everything below runs in float64: the systems are tiny, and float32 selection and
+    # solves lose digits on nearly parallel rows (the result is cast back at the end).
+    if F.dtype != torch.float64:
+        named = {k: t.to(torch.float64) for k, t in named.items()}
+    H = named.get("H")
+    H_inv = spd = None
+    if H is not None and q == 2 and not compiling:
+        # The common CBF case in few operations: asymmetry, and the inverse and positive
+        # definiteness of the symmetrised H from its entries; H itself is symmetrised by the
+        # caller only when it is not symmetric already (the same values and gradients).
+        with torch.no_grad():
+            h00, h01, h10, h11 = H.flatten(-2).unbind(-1)
+            asym = (h01 - h10).abs().amax()  # against max|H| = mags[0]
+            off = (h01 + h10).mul_(0.5)
+            H_inv, det = inverse_2x2(h00, off, off, h11)
+            H_inv = H_inv.view(H.shape)
+            mags += [asym, torch.minimum(h00, det).amin()]  # > 0 iff every H is SPD
+    elif H is not None:
+        # H^T through a flat gather: a strided transpose of (N, q, q) is slow on CPU.
+        H_t = H.flatten(-2).index_select(-1, _transpose_index(q, H.device)).view(H.shape)
+        asym = (H.detach() - H_t.detach()).abs().amax()  # against max|H| = mags[0]
+        named = {**named, "H": 0.5 * (H + H_t)}
+        # The SPD test also yields H⁻¹, which the explicit method reuses (as a constant: its
+        # backward pass differentiates with respect to H directly).
+        with torch.no_grad():
+            H_inv, spd = spd_inverse(named["H"])
+        mags += [asym, spd.all().to(asym.dtype)]
+    return torch.stack(mags), named, H_inv, spd, rows  # (one transfer in the caller)
 
 
 def _traced_checks(

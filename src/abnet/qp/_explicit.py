@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
+from . import _native
 from ._linalg import dot, solve_leading
 
 # Relative KKT tolerance for accepting a candidate (primal and dual feasibility).
@@ -371,10 +372,13 @@ def _forward_small(
 class ExplicitQP(torch.autograd.Function):
     """Selection and closed-form solve of the QPs, as one autograd node.
 
-    ``forward(H, F, A, b, H_inv, check_primal, zero_rows=True) -> (u (N, q), found (N,))``
-    with batch-first inputs ``H (N, q, q)`` or ``None``, ``F (N, q)``, ``A (N, m, q)``,
-    ``b (N, m)`` and the detached ``H_inv`` (or ``None``); ``zero_rows=False`` promises that
-    ``A`` has no zero row (see :func:`_forward_small`). ``found`` requires ``u`` primal feasible to
+    ``forward(H, F, A, b, H_inv, check_primal, zero_rows=True, native=False)
+    -> (u (N, q), found (N,))`` with batch-first inputs ``H (N, q, q)`` or ``None``,
+    ``F (N, q)``, ``A (N, m, q)``, ``b (N, m)`` and the detached ``H_inv`` (or ``None``);
+    ``zero_rows=False`` promises that ``A`` has no zero row (see :func:`_forward_small`);
+    ``native=True`` (``q <= 2``, ``m >= 1``, plain CPU float64 tensors in eager mode, as
+    ``check_inputs`` decides) runs the same computation compiled, forward and backward, unless
+    ``check_primal`` (see ``_native.py``). ``found`` requires ``u`` primal feasible to
     ``PRIMAL_TOL`` per row; without ``check_primal`` also that no row outside the selected set
     binds (a near-tie the dual scores may have resolved wrongly), with it that a KKT point was
     found (see :func:`select_active_set`).
@@ -395,8 +399,16 @@ class ExplicitQP(torch.autograd.Function):
         H_inv: torch.Tensor | None,
         check_primal: bool,
         zero_rows: bool = True,
+        native: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         n, m, q = A.shape
+        ctx.native = native and not check_primal
+        if ctx.native:  # the same computation as below, compiled (see _native.py)
+            tolerances = (KKT_TOL[A.dtype], PRIMAL_TOL[A.dtype], HADAMARD_TOL[A.dtype])
+            u, found, *saved = _native.forward(H_inv, F, A, b, zero_rows, tolerances)
+            ctx.save_for_backward(H_inv, A, u, *saved)
+            ctx.mark_non_differentiable(found)
+            return u, found
         H_t = None if H_inv is None else H_inv.permute(1, 2, 0).contiguous()
         # Sets of at most two rows without check_primal (CBF layers): the same selection and
         # solve in far fewer tensor operations.
@@ -465,6 +477,11 @@ class ExplicitQP(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad_u: torch.Tensor, _: Any) -> tuple[Any, ...]:  # noqa: D102
+        if ctx.native:
+            need = ctx.needs_input_grad
+            grads = _native.backward(*ctx.saved_tensors, grad_u, need[0])
+            return (*(g if ok else None for g, ok in zip(grads, need, strict=False)), None,
+                    None, None, None)
         if ctx.small:
             return _backward_small(ctx, grad_u)
         H_t, _, G_s, M_s, lam, u, idx = ctx.saved_tensors
@@ -495,7 +512,7 @@ def _input_grads(ctx: Any, g: torch.Tensor, H_t: torch.Tensor | None, G_s: torch
     k, m = idx.shape[0], ctx.m
     Hg = g if H_t is None else dot(H_t, g, 1)
     a = Hg - dot(G_s, w[:, None], 0)  # (q, N)
-    grads: list[torch.Tensor | None] = [None] * 7
+    grads: list[torch.Tensor | None] = [None] * 8
     if ctx.needs_input_grad[0]:
         grads[0] = (a[:, None] * u).add_(u[:, None] * a).mul_(-0.5).permute(2, 0, 1)
     if ctx.needs_input_grad[1]:

@@ -280,7 +280,9 @@ def _solve_explicit(prob: Problem) -> tuple[torch.Tensor, torch.Tensor]:
     (the QP is infeasible, or a near-tie among nearly dual feasible sets) are selected again
     among the KKT points, which also decides feasibility.
     """
-    u, found = ExplicitQP.apply(prob.H, prob.F, prob.A, prob.b, prob.H_inv, False, prob.zero_rows)
+    u, found = ExplicitQP.apply(
+        prob.H, prob.F, prob.A, prob.b, prob.H_inv, False, prob.zero_rows, prob.native
+    )
     if torch.compiler.is_compiling():  # the KKT selection for all, kept where it is needed
         u_r, found_r = ExplicitQP.apply(prob.H, prob.F, prob.A, prob.b, prob.H_inv, True)
         return torch.where(found[:, None], u, u_r), found | found_r

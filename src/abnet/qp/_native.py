@@ -1,0 +1,196 @@
+"""The explicit method's ``q <= 2`` path compiled to one C loop over the batch (CPU, float64).
+
+:class:`~abnet.qp._explicit.ExplicitQP` calls :func:`forward` and :func:`backward` instead of its
+tensor code when ``check_inputs`` says so (``Problem.native``: plain CPU tensors, ``q <= 2``,
+``m >= 1``, eager mode). The C source (``_native.c``) computes what the tensor code computes,
+formula for formula, with the same tolerances, candidate order and tie-breaking; a batched call
+then costs microseconds instead of ~100 dispatched tensor operations (BENCHMARKS.md, section 1).
+The results agree to rounding (``tests/qp/test_native.py``), not bit for bit: torch's CPU
+kernels fuse multiply-adds and this code does not, so where rounding alone decides between two
+active sets with the same ``u`` (a row active with multiplier 0) the two may pick different
+ones, and their gradients are then different elements of the generalised derivative.
+
+The source is compiled on first use with the C compiler ``$CC`` (default ``cc``) into
+``$ABNET_CACHE`` (default ``~/.cache/abnet``), keyed by a hash of the source and flags, so every
+later import loads the cached library. Without a compiler, on Windows, or with
+``ABNET_NATIVE=0`` the tensor code runs instead (same results); :func:`library` tells which.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("_native.c")
+# No contraction into fused multiply-adds: the tensor code rounds every product.
+FLAGS = ("-O3", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off")
+MAX_Q = 2
+
+_f64p = ctypes.c_void_p
+_ARGS_FORWARD = [ctypes.c_int64] * 3 + [_f64p] * 4 + [ctypes.c_int] + [ctypes.c_double] * 4
+_ARGS_FORWARD += [_f64p] * 5
+_ARGS_BACKWARD = [ctypes.c_int64] * 3 + [_f64p] * 11
+_ARGS_CHECK = [ctypes.c_int64] * 3 + [_f64p] * 7
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("ABNET_CACHE")
+    if root:
+        return Path(root)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "abnet"
+
+
+@functools.cache
+def _load(compiler: str) -> ctypes.CDLL | None:
+    """Compile (once per source, flags and compiler) and load the library; None on failure."""
+    cc = shutil.which(compiler)
+    if cc is None or sys.platform == "win32":
+        return None
+    source = SOURCE.read_bytes()
+    tag = hashlib.sha256(source + " ".join((compiler, *FLAGS)).encode()).hexdigest()[:16]
+    folder = _cache_dir()
+    path = folder / f"qp_native_{tag}.so"
+    try:
+        if not path.is_file():
+            folder.mkdir(parents=True, exist_ok=True)
+            # compiled next to its final name, then renamed: concurrent processes never load
+            # a half-written file
+            fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
+            os.close(fd)
+            try:
+                subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], check=True,
+                               capture_output=True, timeout=120)
+                os.replace(tmp, path)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        lib = ctypes.CDLL(str(path))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    lib.abnet_qp_forward.argtypes = _ARGS_FORWARD
+    lib.abnet_qp_forward.restype = ctypes.c_int
+    lib.abnet_qp_backward.argtypes = _ARGS_BACKWARD
+    lib.abnet_qp_backward.restype = None
+    lib.abnet_qp_check.argtypes = _ARGS_CHECK
+    lib.abnet_qp_check.restype = None
+    return lib
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded C library, or None where the tensor code runs (see the module docstring)."""
+    if os.environ.get("ABNET_NATIVE", "1") == "0":
+        return None
+    return _load(os.environ.get("CC", "cc"))
+
+
+def usable(*tensors: torch.Tensor | None) -> bool:
+    """Whether the C path can take these tensors (plain CPU tensors, eager mode).
+
+    Traced or compiled calls (``torch.compile``, ``torch.export``, ONNX export) see fake or
+    functional tensor subclasses, or are flagged as compiling, and keep the tensor code.
+    """
+    if torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return False
+    for t in tensors:
+        if t is not None and (type(t) is not torch.Tensor or t.device.type != "cpu"):
+            return False
+    return library() is not None
+
+
+def _ptr(t: torch.Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def check(
+    H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
+) -> tuple[list[float], torch.Tensor | None, torch.Tensor | None]:
+    """``check_inputs``' magnitudes for ``q <= 2`` in one pass, and ``H`` symmetrised and inverted.
+
+    Args:
+        H: ``(..., q, q)`` or ``None``.
+        F: ``(..., q)``.
+        A: ``(..., m, q)`` with ``m >= 1``.
+        b: ``(..., m)``; all four with the same leading shape.
+
+    Returns:
+        ``(magnitudes, H_sym, H⁻¹)``: ``[max|H| (with H), max|F|, max|A|, max|b|,
+        min_j max|a_j|]`` followed, with ``H``, by ``max|H - Hᵀ|`` and ``min(h_00, det H_sym)``
+        (positive iff every ``H`` is positive definite); each ``max|t|`` is NaN where ``t``
+        holds a NaN, as ``amax`` (the others are then meaningless). ``H_sym = (H + Hᵀ)/2``
+        (detached) and its inverse have the shape of ``H`` (``H⁻¹`` is meaningless where ``H``
+        is not positive definite); both are None without ``H``.
+    """
+    m, q = A.shape[-2:]
+    n = F.numel() // q
+    H, F, A, b = (None if t is None else t.detach().contiguous() for t in (H, F, A, b))
+    H_sym = H_inv = None
+    if H is not None:
+        H_sym, H_inv = torch.empty_like(H), torch.empty_like(H)
+    out = (ctypes.c_double * 7)()
+    library().abnet_qp_check(n, m, q, _ptr(H), F.data_ptr(), A.data_ptr(), b.data_ptr(),
+                             _ptr(H_sym), _ptr(H_inv), ctypes.addressof(out))
+    return list(out[: 7 if H is not None else 4]), H_sym, H_inv
+
+
+def forward(
+    H_inv: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor,
+    zero_rows: bool, tolerances: tuple[float, float, float],
+) -> tuple[torch.Tensor, ...]:
+    """Select, solve and verify a batch of QPs with ``q <= 2`` (see ``_native.c``).
+
+    Args:
+        H_inv: ``(N, q, q)`` symmetric inverse of ``H``, or ``None`` for ``H = I``.
+        F: ``(N, q)``.
+        A: ``(N, m, q)``, ``m >= 1``.
+        b: ``(N, m)``.
+        zero_rows: whether ``A`` may have zero rows (False: none is zero).
+        tolerances: ``(KKT_TOL, PRIMAL_TOL, HADAMARD_TOL)`` of float64.
+
+    Returns:
+        ``(u (N, q), found (N,) bool, idx (N, 2) long, lam (N, 2), aux (N, 4))``: the last
+        three describe the selected set for :func:`backward`.
+    """
+    n, m, q = A.shape
+    H_inv, F, A, b = (None if t is None else t.contiguous() for t in (H_inv, F, A, b))
+    u = F.new_empty(n, q)
+    found = torch.empty(n, dtype=torch.bool)
+    idx = torch.empty(n, 2, dtype=torch.long)
+    lam, aux = F.new_empty(n, 2), F.new_empty(n, 4)
+    status = library().abnet_qp_forward(
+        n, m, q, _ptr(H_inv), F.data_ptr(), A.data_ptr(), b.data_ptr(), int(zero_rows),
+        *tolerances, torch.finfo(torch.float64).tiny, u.data_ptr(), found.data_ptr(),
+        idx.data_ptr(), lam.data_ptr(), aux.data_ptr(),
+    )
+    if status != 0:
+        raise MemoryError(f"abnet.qp: no memory for the work arrays of m = {m} rows")
+    return u, found, idx, lam, aux
+
+
+def backward(
+    H_inv: torch.Tensor | None, A: torch.Tensor, u: torch.Tensor, idx: torch.Tensor,
+    lam: torch.Tensor, aux: torch.Tensor, grad_u: torch.Tensor, need_H: bool,
+) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients ``(H, F, A, b)`` of a :func:`forward` call for ``grad_u`` ``(N, q)``.
+
+    ``dL/dH`` is None unless ``need_H``.
+    """
+    n, m, q = A.shape
+    H_inv, A = (None if t is None else t.contiguous() for t in (H_inv, A))
+    g = grad_u.to(torch.float64).contiguous()
+    gH = u.new_empty(n, q, q) if need_H else None
+    gF, gA, gb = u.new_empty(n, q), u.new_empty(n, m, q), u.new_empty(n, m)
+    library().abnet_qp_backward(
+        n, m, q, _ptr(H_inv), A.data_ptr(), u.data_ptr(), idx.data_ptr(), lam.data_ptr(),
+        aux.data_ptr(), g.data_ptr(), _ptr(gH), gF.data_ptr(), gA.data_ptr(), gb.data_ptr(),
+    )
+    return gH, gF, gA, gb
