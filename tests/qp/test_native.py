@@ -34,13 +34,17 @@ def _solve_both(H, F, A, b, monkeypatch):
         u, info = solve_qp(*leaves, method="explicit", return_info=True)
         weights = torch.sin(torch.arange(u.numel(), dtype=f64)).view_as(u)
         grads = torch.autograd.grad((u * weights).sum(), [t for t in leaves if t is not None])
-        out.append((u.detach(), info.feasible, grads))
+        out.append((u.detach(), info, grads))
     return out
 
 
 def _assert_same(native, tensor, gradients=True):
-    (u_n, ok_n, g_n), (u_t, ok_t, g_t) = native, tensor
-    assert torch.equal(ok_n, ok_t)
+    (u_n, info_n, g_n), (u_t, info_t, g_t) = native, tensor
+    assert torch.equal(info_n.feasible, info_t.feasible)
+    assert torch.equal(info_n.active, info_t.active)
+    # (feasible rows violate by round-off, which differs with u's last bits)
+    torch.testing.assert_close(info_n.max_violation, info_t.max_violation, rtol=1e-9,
+                               atol=1e-9)
     scale = 1 + u_t.abs()
     assert float(((u_n - u_t).abs() / scale).max()) <= 1e-12
     if not gradients:
@@ -70,8 +74,25 @@ def test_native_matches_tensor_code_on_degenerate_rows(kind, monkeypatch):
 def test_native_matches_tensor_code_on_infeasible_qps(monkeypatch):
     H, F, A, b = infeasible_instances(300, gen(5))
     native, tensor = _solve_both(H, F, A, b, monkeypatch)
-    assert not bool(tensor[1].any())
+    assert not bool(tensor[1].feasible.any())
     _assert_same(native, tensor)
+
+
+def test_native_matches_tensor_code_on_rescaled_and_broadcast_qps(monkeypatch):
+    # entries beyond 1e60 are rescaled before the solve (info.max_violation in the caller's
+    # units); A shared by a leading batch dimension is broadcast (as an ABNet's heads share it)
+    H, F, A, b = cbf_instances(200, 3, 2, gen(12))
+    big = 2.0 ** 220
+    _assert_same(*_solve_both(H * big, F * big, A, b * 1e3, monkeypatch))
+    heads = torch.rand(5, 1, 3, generator=gen(13), dtype=f64)
+    _assert_same(*_solve_both(None, F[None].expand(5, -1, -1), A, b + heads, monkeypatch))
+    # float32 inputs are solved in float64 and rounded: equal to float32 rounding
+    (u_n, info_n, g_n), (u_t, info_t, g_t) = _solve_both(H.float(), F.float(), A.float(),
+                                                         b.float(), monkeypatch)
+    assert torch.equal(info_n.feasible, info_t.feasible)
+    torch.testing.assert_close(u_n, u_t, rtol=1e-6, atol=1e-6)
+    for a, c in zip(g_n, g_t, strict=True):
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-5)
 
 
 def test_native_flags_the_same_first_pass_misses():
@@ -106,6 +127,20 @@ def test_check_magnitudes_equal_torch():
     F_nan = F.clone()
     F_nan[3, 1] = torch.nan
     assert torch.isnan(torch.tensor(_native.check(H, F_nan, A, b)[0][1]))
+
+
+def test_info_at_the_same_u_equals_the_tensor_code():
+    from abnet.qp._solve import ACTIVE_TOL, _scaled_slack, _violation
+
+    H, F, A, b = infeasible_instances(100, gen(14), m=5)
+    b = b.clone()
+    b[:, 2] = (A[:, 2] * torch.randn(100, 2, generator=gen(15), dtype=f64)).sum(-1)
+    prob = check_inputs(H, F, A, b, "explicit", "relax")
+    u = torch.randn(100, 2, generator=gen(16), dtype=f64)
+    worst, active = _native.info(prob.H_inv, prob.F, prob.A, prob.b, None, u, 1e-7)
+    torch.testing.assert_close(worst, _violation(prob, u).amax(-1), rtol=1e-14, atol=0)
+    assert torch.equal(active, _scaled_slack(prob, u) >= -ACTIVE_TOL[torch.float64])
+    assert 0 < int(active.sum()) < active.numel()
 
 
 def test_native_gradcheck():

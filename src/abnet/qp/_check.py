@@ -210,9 +210,15 @@ def check_inputs(
     spd = None
     symmetric = False  # H known to be symmetric
     native = 1 <= m and q <= _native.MAX_Q and _native.usable(*named.values())
-    if native and same and A.numel() and dtype == torch.float64:
-        # The common CBF case (float64 CPU tensors, q <= 2): the magnitudes below and H⁻¹ in
-        # one pass of compiled code (see _native.py).
+    if native and n > 0:
+        # The common CBF case (CPU tensors, q <= 2): the magnitudes below and H⁻¹ in one pass
+        # of compiled code (see _native.py), on the float64 tensors broadcast to the batch
+        # (as the tensor path solves them; float32 magnitudes are exact in float64).
+        if dtype != torch.float64:
+            named = {k: t.to(torch.float64) for k, t in named.items()}
+        if not same:
+            named = _broadcast(named, batch_shape)
+        F, A, b, H = named["F"], named["A"], named["b"], named.get("H")
         ok, H_sym, H_inv = _native.check(H, F, A, b)
         rows = None
         if H is not None and not H.requires_grad:
@@ -262,7 +268,8 @@ def check_inputs(
                 f"{SYMMETRY_TOL[dtype]:g} * max|H| = {SYMMETRY_TOL[dtype] * ok[0]:.3g}"
             )
         if not ok[-1] > 0 and not rescale:
-            _not_spd(H, spd)
+            # (index in the broadcast batch where the native path flattened H)
+            _not_spd(H.reshape(*batch_shape, q, q) if H.numel() == n * q * q else H, spd)
         if ok[-2] > 0 and spd is None and not symmetric:  # (the q = 2 paths above)
             H = 0.5 * (H + H.mT)
 
@@ -296,6 +303,16 @@ def check_inputs(
         zero_rows=zero_rows,
         native=native,
     )
+
+
+def _broadcast(named: dict[str, torch.Tensor], batch_shape: torch.Size) -> dict[str, torch.Tensor]:
+    """The named tensors expanded to ``batch_shape`` and flattened: ``(N, *tail)`` each."""
+    n = math.prod(batch_shape)
+    out = {}
+    for k, t in named.items():
+        tail = t.shape[t.dim() - (2 if k in ("H", "A") else 1):]
+        out[k] = t.expand(*batch_shape, *tail).reshape(n, *tail)
+    return out
 
 
 def _magnitudes(

@@ -269,3 +269,29 @@ void abnet_qp_check(int64_t n, int64_t m, int64_t q, const double *H, const doub
     out[k++] = row_min;
     if (H != NULL) out[k++] = asym, out[k++] = spd;
 }
+
+/* solve_qp's QPInfo at u (n, q): max_j max(0, a_j u - b_j) * b_scale_j (b_scale NULL: 1) into
+ * max_violation (n,), and whether each row binds, (a_j u - b_j) / (|b_j| + |a_j| (|u| + |u0|)
+ * + tiny) >= -active_tol with u0 = H^-1 F, into active (n, m). As _violation and
+ * _scaled_slack of _solve.py. */
+void abnet_qp_info(int64_t n, int64_t m, int64_t q, const double *Hinv, const double *F,
+                   const double *A, const double *b, const double *b_scale, const double *u,
+                   double active_tol, double tiny, double *max_violation, uint8_t *active) {
+    for (int64_t i = 0; i < n; i++) {
+        const double *u_i = u + i * q, *A_i = A + i * m * q, *b_i = b + i * m;
+        double u0[2];
+        apply(Hinv == NULL ? NULL : Hinv + i * q * q, F + i * q, u0, q);
+        double size = sqrt(dot(u_i, u_i, q)) + sqrt(dot(u0, u0, q));
+        double worst = 0.0;
+        for (int64_t j = 0; j < m; j++) {
+            const double *a = A_i + j * q;
+            double slack = dot(a, u_i, q) - b_i[j];
+            double violation = slack > 0.0 ? slack : 0.0;
+            if (b_scale != NULL) violation *= b_scale[i * m + j];
+            worst = violation > worst ? violation : worst;
+            double scale = fabs(b_i[j]) + sqrt(dot(a, a, q)) * size;
+            active[i * m + j] = slack / (scale + tiny) >= -active_tol;
+        }
+        max_violation[i] = worst;
+    }
+}

@@ -40,6 +40,7 @@ _ARGS_FORWARD = [ctypes.c_int64] * 3 + [_f64p] * 4 + [ctypes.c_int] + [ctypes.c_
 _ARGS_FORWARD += [_f64p] * 5
 _ARGS_BACKWARD = [ctypes.c_int64] * 3 + [_f64p] * 11
 _ARGS_CHECK = [ctypes.c_int64] * 3 + [_f64p] * 7
+_ARGS_INFO = [ctypes.c_int64] * 3 + [_f64p] * 6 + [ctypes.c_double] * 2 + [_f64p] * 2
 
 
 def _cache_dir() -> Path:
@@ -83,6 +84,8 @@ def _load(compiler: str) -> ctypes.CDLL | None:
     lib.abnet_qp_backward.restype = None
     lib.abnet_qp_check.argtypes = _ARGS_CHECK
     lib.abnet_qp_check.restype = None
+    lib.abnet_qp_info.argtypes = _ARGS_INFO
+    lib.abnet_qp_info.restype = None
     return lib
 
 
@@ -194,3 +197,29 @@ def backward(
         aux.data_ptr(), g.data_ptr(), _ptr(gH), gF.data_ptr(), gA.data_ptr(), gb.data_ptr(),
     )
     return gH, gF, gA, gb
+
+
+def info(
+    H_inv: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor,
+    b_scale: torch.Tensor | None, u: torch.Tensor, active_tol: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``solve_qp``'s ``max_violation (N,)`` and ``active (N, m)`` at ``u`` (see ``_native.c``).
+
+    Args:
+        H_inv: ``(N, q, q)`` or ``None``.
+        F: ``(N, q)``.
+        A: ``(N, m, q)``.
+        b: ``(N, m)``.
+        b_scale: ``(N, m)`` row scales of a rescaled problem, or ``None``.
+        u: ``(N, q)`` float64, in the units of the stored problem.
+        active_tol: relative slack above which a row counts as active.
+    """
+    n, m, q = A.shape
+    H_inv, F, A, b, b_scale, u = (None if t is None else t.detach().contiguous()
+                                  for t in (H_inv, F, A, b, b_scale, u))
+    worst = u.new_empty(n)
+    active = torch.empty(n, m, dtype=torch.bool)
+    library().abnet_qp_info(n, m, q, _ptr(H_inv), F.data_ptr(), A.data_ptr(), b.data_ptr(),
+                            _ptr(b_scale), u.data_ptr(), active_tol,
+                            torch.finfo(torch.float64).tiny, worst.data_ptr(), active.data_ptr())
+    return worst, active

@@ -8,6 +8,7 @@ from typing import Literal, overload
 import torch
 
 from .._errors import InfeasibleQPError
+from . import _native
 from ._check import Problem, _unravel, check_inputs, num_candidates
 from ._explicit import ExplicitQP
 from ._info import QPInfo
@@ -150,9 +151,13 @@ def solve_qp(
         flat_u = out.detach().reshape(-1, prob.q).to(torch.float64)
         if prob.u_scale is not None:
             flat_u = flat_u / prob.u_scale[:, None]
-        violation = _violation(prob, flat_u)
-        max_violation = violation.amax(-1) if prob.m else violation.new_zeros(len(flat_u))
-        active = _scaled_slack(prob, flat_u) >= -ACTIVE_TOL[prob.dtype]
+        if prob.native:  # the same two quantities in one compiled pass
+            max_violation, active = _native.info(prob.H_inv, prob.F, prob.A, prob.b,
+                                                 prob.b_scale, flat_u, ACTIVE_TOL[prob.dtype])
+        else:
+            violation = _violation(prob, flat_u)
+            max_violation = violation.amax(-1) if prob.m else violation.new_zeros(len(flat_u))
+            active = _scaled_slack(prob, flat_u) >= -ACTIVE_TOL[prob.dtype]
     info = QPInfo(
         feasible=feasible.reshape(shape),
         max_violation=max_violation.to(prob.dtype).reshape(shape),
