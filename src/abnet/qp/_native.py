@@ -100,14 +100,21 @@ def usable(*tensors: torch.Tensor | None) -> bool:
     """Whether the C path can take these tensors (plain CPU tensors, eager mode).
 
     Traced or compiled calls (``torch.compile``, ``torch.export``, ONNX export) see fake or
-    functional tensor subclasses, or are flagged as compiling, and keep the tensor code.
+    functional tensor subclasses, or are flagged as compiling, and keep the tensor code; so do
+    tensors wrapped by ``torch.func`` transforms.
     """
     if torch.compiler.is_compiling() or torch.jit.is_tracing():
         return False
     for t in tensors:
-        if t is not None and (type(t) is not torch.Tensor or t.device.type != "cpu"):
+        if t is not None and (type(t) is not torch.Tensor or t.device.type != "cpu"
+                              or _wrapped(t)):
             return False
     return library() is not None
+
+
+def _wrapped(t: torch.Tensor) -> bool:
+    """Whether ``t`` is a torch.func (vmap, grad, jvp) wrapper, which has no data pointer."""
+    return torch._C._functorch.is_functorch_wrapped_tensor(t)
 
 
 def _ptr(t: torch.Tensor | None) -> int | None:
