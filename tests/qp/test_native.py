@@ -6,6 +6,7 @@ the one-pass input check must equal torch's; and without a compiler everything s
 """
 
 import os
+import warnings
 from pathlib import Path
 
 import pytest
@@ -163,6 +164,22 @@ def test_without_a_compiler_the_tensor_code_runs(monkeypatch, tmp_path):
     u = solve_qp(H, F, A, b)
     monkeypatch.delenv("CC")
     torch.testing.assert_close(u, solve_qp(H, F, A, b), atol=1e-12, rtol=0)
+
+
+def test_a_failing_compiler_warns_once_and_the_tensor_code_runs(monkeypatch, tmp_path):
+    broken = tmp_path / "broken-cc"
+    broken.write_text("#!/bin/sh\necho 'cc: no such thing' >&2\nexit 1\n")
+    broken.chmod(0o755)
+    monkeypatch.setenv("CC", str(broken))
+    monkeypatch.setenv("ABNET_CACHE", str(tmp_path / "cache"))
+    with pytest.warns(RuntimeWarning, match="no such thing"):
+        assert _native.library() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # cached: no second warning, no second build
+        assert _native.library() is None
+    H, F, A, b = cbf_instances(20, 2, 2, gen(10))
+    assert not check_inputs(H, F, A, b, "explicit", "relax").native
+    assert not list((tmp_path / "cache").iterdir())  # no half-built file left behind
 
 
 def test_compiled_once_into_the_cache(monkeypatch, tmp_path):

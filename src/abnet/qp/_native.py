@@ -13,7 +13,9 @@ ones, and their gradients are then different elements of the generalised derivat
 The source is compiled on first use with the C compiler ``$CC`` (default ``cc``) into
 ``$ABNET_CACHE`` (default ``~/.cache/abnet``), keyed by a hash of the source and flags, so every
 later import loads the cached library. Without a compiler, on Windows, or with
-``ABNET_NATIVE=0`` the tensor code runs instead (same results); :func:`library` tells which.
+``ABNET_NATIVE=0`` the tensor code runs instead (same results); :func:`library` tells which. A
+compiler that fails (or a cache that cannot be written) gives one ``RuntimeWarning`` with the
+reason.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import torch
@@ -76,7 +79,12 @@ def _load(compiler: str) -> ctypes.CDLL | None:
                 if os.path.exists(tmp):
                     os.unlink(tmp)
         lib = ctypes.CDLL(str(path))
-    except (OSError, subprocess.SubprocessError):
+    except (OSError, subprocess.SubprocessError) as err:
+        detail = getattr(err, "stderr", b"") or b""
+        detail = detail.decode(errors="replace").strip().splitlines()[-1:] or [str(err)]
+        warnings.warn(f"abnet.qp: the C path could not be built or loaded with {cc} "
+                      f"({detail[0]}); the tensor code runs instead (same results, slower)",
+                      RuntimeWarning, stacklevel=2)
         return None
     lib.abnet_qp_forward.argtypes = _ARGS_FORWARD
     lib.abnet_qp_forward.restype = ctypes.c_int
