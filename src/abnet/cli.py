@@ -409,11 +409,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from .eval._reproduce import reproduce
+    from .reproduce import reproduce
 
     models = None if args.models is None else [s.strip() for s in args.models.split(",")]
     if args.task == "driving":
-        from .eval._reproduce_driving import reproduce_driving
+        from .reproduce import reproduce_driving
         from .train._driving_models import DRIVING_MODELS
 
         if args.trajectories is not None:

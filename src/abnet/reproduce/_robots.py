@@ -21,6 +21,9 @@ import torch
 
 from .._errors import CheckpointError
 from ..data import TrajectoryDataset, select_test_trajectory
+from ..eval._closed_loop import ClosedLoopResult, evaluate
+from ..eval._noise import InputNoise
+from ..eval._paper import PAPER_TABLES, TABLE_ROWS
 from ..train import (
     MODELS,
     TrainedPolicy,
@@ -38,9 +41,6 @@ from ..train._checkpoint import (
     load_checkpoint,
     run_lock,
 )
-from ._closed_loop import ClosedLoopResult, evaluate
-from ._noise import InputNoise
-from ._paper import PAPER_TABLES, TABLE_ROWS
 
 __all__ = ["ReproducePlan", "plan_for", "read_cached_json", "reproduce"]
 

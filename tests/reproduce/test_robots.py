@@ -5,8 +5,8 @@ import pytest
 
 from abnet.envs import Robot2D
 from abnet.eval._paper import PAPER_TABLES, TABLE_ROWS
-from abnet.eval._reproduce import format_table, plan_for, reproduce
 from abnet.experts import generate_dataset
+from abnet.reproduce._robots import format_table, plan_for, reproduce
 from abnet.train import load_checkpoint, load_policy
 from abnet.train._loop import parameter_digest
 
@@ -160,7 +160,7 @@ def _umask():
 
 
 def test_cache_entries_keyed_by_the_typed_path_still_match():
-    from abnet.eval._reproduce import _same_plan
+    from abnet.reproduce._robots import _same_plan
 
     want = {"epochs": 1, "data": {"sha256": "ab12"}}
     assert _same_plan({"epochs": 1, "data": "runs/x/data.npz"}, want, "runs/x/data.npz")
@@ -175,7 +175,7 @@ def test_driving_eval_cache_recomputes_corrupt_entries(tmp_path, capsys):
     import torch
 
     from abnet.eval._driving import DrivingEvalResult
-    from abnet.eval._reproduce_driving import _eval_cached
+    from abnet.reproduce._driving import _eval_cached
 
     calls = []
 

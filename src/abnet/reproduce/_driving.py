@@ -24,6 +24,8 @@ import torch
 from ..data import DrivingDataset, generate_driving_dataset
 from ..data._dataset import check_explore
 from ..envs.driving import Camera, DrivingConfig
+from ..eval._driving import DrivingEvalResult, closed_loop_driving
+from ..eval._paper import DRIVING_KEYS, DRIVING_PAPER
 from ..train._checkpoint import (
     CHECKPOINT_NAME,
     atomic_write,
@@ -44,9 +46,7 @@ from ..train._driving_models import (
     select_heads,
 )
 from ..train._loop import parameter_digest
-from ._driving import DrivingEvalResult, closed_loop_driving
-from ._paper import DRIVING_KEYS, DRIVING_PAPER
-from ._reproduce import read_cached_json, run_jobs
+from ._robots import read_cached_json, run_jobs
 
 __all__ = [
     "DrivingPlan",

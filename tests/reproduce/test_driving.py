@@ -8,7 +8,7 @@ import torch
 
 from abnet.envs.driving import Camera
 from abnet.eval._metrics import control_uncertainty
-from abnet.eval._reproduce_driving import (
+from abnet.reproduce._driving import (
     DrivingPlan,
     attention_columns,
     control_profiles,
