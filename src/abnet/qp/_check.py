@@ -231,12 +231,11 @@ def check_inputs(
             # that the call is one graph without host synchronisation.
             need = _traced_checks(named, flags, rows, dtype)
             H_f, F_f, A_f, b_f = (
-                None if t is None
-                else t.expand(*batch_shape, *t.shape[-k:]).reshape(n, *t.shape[-k:])
+                None if t is None else _flat(t, batch_shape, t.shape[-k:])
                 for t, k in ((H, 2), (F, 1), (A, 2), (b, 1))
             )
             return _traced_problem(
-                H_f, None if H_inv is None else H_inv.expand(*batch_shape, q, q).reshape(n, q, q),
+                H_f, None if H_inv is None else _flat(H_inv, batch_shape, (q, q)),
                 None if H is None else spd.expand(batch_shape).reshape(n), F_f, A_f, b_f, need,
                 batch_shape, method, on_infeasible, dtype,
             )
@@ -274,9 +273,7 @@ def check_inputs(
             H = 0.5 * (H + H.mT)
 
     def flat(t: torch.Tensor, tail: tuple[int, ...]) -> torch.Tensor:
-        if t.shape == (n, *tail):  # already flat: no view, no extra autograd node
-            return t
-        return t.expand(*batch_shape, *tail).reshape(n, *tail)
+        return _flat(t, batch_shape, tail)
 
     H_flat = None if H is None else flat(H, (q, q))
     F, A, b = flat(F, (q,)), flat(A, (m, q)), flat(b, (m,))
@@ -305,14 +302,18 @@ def check_inputs(
     )
 
 
+def _flat(t: torch.Tensor, batch_shape: torch.Size, tail: tuple[int, ...]) -> torch.Tensor:
+    """``t (..., *tail)`` expanded to ``batch_shape`` and flattened to ``(N, *tail)``."""
+    n = math.prod(batch_shape)
+    if t.shape == (n, *tail):  # already flat: no view, no extra autograd node
+        return t
+    return t.expand(*batch_shape, *tail).reshape(n, *tail)
+
+
 def _broadcast(named: dict[str, torch.Tensor], batch_shape: torch.Size) -> dict[str, torch.Tensor]:
     """The named tensors expanded to ``batch_shape`` and flattened: ``(N, *tail)`` each."""
-    n = math.prod(batch_shape)
-    out = {}
-    for k, t in named.items():
-        tail = t.shape[t.dim() - (2 if k in ("H", "A") else 1):]
-        out[k] = t.expand(*batch_shape, *tail).reshape(n, *tail)
-    return out
+    return {k: _flat(t, batch_shape, t.shape[t.dim() - (2 if k in ("H", "A") else 1):])
+            for k, t in named.items()}
 
 
 def _magnitudes(
