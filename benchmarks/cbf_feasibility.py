@@ -21,7 +21,7 @@ import math
 import torch
 
 from abnet.cbf import check_feasibility
-from abnet.train._tasks import get_task
+from abnet.tasks import get_task
 
 # State boxes (task, low, high): the robot's workspace at speeds up to 8 m/s (the expert
 # cruises at 5); the manipulator's joint angles and rates up to 1 rad/s.

@@ -43,8 +43,8 @@ import torch
 from torch import Tensor, nn
 
 from abnet.data import DrivingDataset
-from abnet.nn import StackedMLP
-from abnet.train._driving_models import FC_HIDDEN, LSTM_SIZE, GroupedCNN, StackedLSTM
+from abnet.models import FC_HIDDEN
+from abnet.nn import LSTM_SIZE, GroupedCNN, StackedLSTM, StackedMLP
 
 # (formulation, labels, quantity names) of the networks trained side by side
 PROBES = (("targets", "next", ("v*", "δ*")), ("targets", "current", ("v*", "δ*")),

@@ -34,8 +34,8 @@ import abnet.nn._abnet as abnet_layer
 from abnet.cbf import HOCBF
 from abnet.data import DrivingDataset
 from abnet.envs.driving import render_frames
+from abnet.models import DRIVING_MODELS, build_driving_model
 from abnet.train._driving import episode_windows
-from abnet.train._driving_models import DRIVING_MODELS, build_driving_model
 
 
 def make_batch(data: DrivingDataset, generator: torch.Generator, batch: int,

@@ -24,7 +24,9 @@ def _untrained_policy(out: Path) -> Path:
     import torch
 
     from abnet.data import NormStats
-    from abnet.train import TrainedPolicy, build_policy, get_task
+    from abnet.models import build_policy
+    from abnet.tasks import get_task
+    from abnet.train import TrainedPolicy
     from abnet.train._export import export_policy
 
     task = get_task("robot2d")

@@ -77,8 +77,7 @@ def _count(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``abnet`` argument parser."""
-    from .train import model_names
-    from .train._driving_models import DRIVING_MODELS
+    from .models import DRIVING_MODELS, model_names
 
     models = sorted(set(model_names()) | set(DRIVING_MODELS))
     parser = _Parser(
@@ -240,7 +239,8 @@ def _run_settings(args: argparse.Namespace) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .train import model_names, train
+    from .models import model_names
+    from .train import train
 
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other: continue the run in "
@@ -366,7 +366,8 @@ def _eval_driving(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from .eval import InputNoise, evaluate
-    from .train import MODELS, load_policy
+    from .models import MODELS
+    from .train import load_policy
 
     if args.task == "driving":
         return _eval_driving(args)
@@ -413,8 +414,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     models = None if args.models is None else [s.strip() for s in args.models.split(",")]
     if args.task == "driving":
+        from .models import DRIVING_MODELS
         from .reproduce import reproduce_driving
-        from .train._driving_models import DRIVING_MODELS
 
         if args.trajectories is not None:
             raise ValueError("--trajectories applies to robot2d / manipulator; the driving "

@@ -16,7 +16,8 @@ from abnet.envs import Robot2D
 from abnet.eval import InputNoise, evaluate
 from abnet.eval._driving import image_noise
 from abnet.experts import generate_dataset
-from abnet.train import build_policy, get_task
+from abnet.models import build_policy
+from abnet.tasks import get_task
 from abnet.train._loop import Split, TrainConfig, fit
 
 HIDDEN = (8, 8)
@@ -159,7 +160,7 @@ def test_the_model_never_sees_a_diverged_state(robot):
 
 def test_driving_nan_weights_are_diverged_crashes_not_passes():
     from abnet.eval._driving import closed_loop_driving
-    from abnet.train._driving_models import build_driving_model
+    from abnet.models import build_driving_model
 
     torch.manual_seed(0)
     model = build_driving_model("v-e2e")

@@ -77,7 +77,7 @@ def test_closed_loop_derives_the_control_from_the_state_it_reaches(kind):
     """Targets formulation: the model's (v*, delta*) minus the run's own current (v, delta)."""
     from abnet.envs.driving import DrivingEnv
     from abnet.eval._driving import closed_loop_driving
-    from abnet.train._driving_models import build_driving_model
+    from abnet.models import build_driving_model
 
     torch.manual_seed(0)
     model = build_driving_model(kind)
@@ -104,7 +104,7 @@ def test_closed_loop_derives_the_control_from_the_state_it_reaches(kind):
 def test_repeats_run_copies_of_each_scenario_that_differ_only_in_noise():
     from abnet.envs.driving import DrivingEnv
     from abnet.eval._driving import closed_loop_driving
-    from abnet.train._driving_models import build_driving_model
+    from abnet.models import build_driving_model
 
     torch.manual_seed(0)
     model = build_driving_model("v-e2e")
@@ -123,7 +123,7 @@ def test_repeats_run_copies_of_each_scenario_that_differ_only_in_noise():
 def test_noise_draws_per_step_follow_the_trunk():
     """Heads on one shared CNN trunk see one noisy image: the metrics say so."""
     from abnet.eval._driving import closed_loop_driving
-    from abnet.train._driving_models import build_driving_model
+    from abnet.models import build_driving_model
 
     torch.manual_seed(0)
     per_head = build_driving_model("abnet", 2, trunk="per_head")
@@ -155,8 +155,8 @@ def test_closed_loop_certificate_matches_certify_step_by_step():
     not; models without a certificate report None."""
     from abnet.envs.driving import DrivingEnv
     from abnet.eval._driving import closed_loop_driving
+    from abnet.models import build_driving_model
     from abnet.nn import FAILURES, certify
-    from abnet.train._driving_models import build_driving_model
 
     torch.manual_seed(0)
     model = build_driving_model("bnet")

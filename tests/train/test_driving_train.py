@@ -59,7 +59,7 @@ def four_episodes(tmp_path, driving_episodes):
 def test_training_draws_zero_state_windows_with_expert_controls_and_labels(
         tmp_path, four_episodes, monkeypatch):
     from abnet.data import DrivingDataset
-    from abnet.train._driving_models import DrivingModel
+    from abnet.models import DrivingModel
 
     seen, losses = [], []
     forward, loss = DrivingModel.forward, DrivingModel.loss
@@ -153,9 +153,9 @@ def test_ddp_two_gloo_processes_train_what_one_process_trains(tmp_path, driving_
     import subprocess
     import sys
 
+    from abnet.models import DrivingModelConfig
     from abnet.train._checkpoint import load_checkpoint
     from abnet.train._driving import load_driving_model
-    from abnet.train._driving_models import DrivingModelConfig
 
     torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
     if torchrun is None:
@@ -258,8 +258,8 @@ def test_loss_scale_and_lower_floor_come_from_the_training_frames(tmp_path, four
 
 def test_held_out_r2_of_a_constant_prediction(four_episodes):
     from abnet.data import DrivingDataset
+    from abnet.models import build_driving_model
     from abnet.train._driving import held_out_r2
-    from abnet.train._driving_models import build_driving_model
 
     data = DrivingDataset(four_episodes)
     episodes = data.episode_ids[1:3]

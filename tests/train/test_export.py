@@ -6,12 +6,12 @@ import torch
 
 from abnet.cli import main
 from abnet.data import NormStats
+from abnet.models import build_policy
 from abnet.qp import solve_qp
+from abnet.tasks import get_task
 from abnet.train import (
     TrainedPolicy,
-    build_policy,
     export_policy,
-    get_task,
     load_exported,
     load_policy,
     save_checkpoint,

@@ -3,10 +3,9 @@ import os
 import pytest
 import torch
 
+from abnet.models import build_policy, kde_mode, model_names
 from abnet.train._checkpoint import load_checkpoint, save_checkpoint
-from abnet.train._kde import kde_mode
 from abnet.train._loop import Split, TrainConfig, fit, parameter_digest
-from abnet.train._models import build_policy, model_names
 
 HIDDEN = (8, 8)
 

@@ -97,7 +97,7 @@ def evaluate(
     the test trajectory's labels at the same step (as in the authors' evaluation).
 
     Args:
-        policy: an :class:`abnet.train.Policy` (``policy(x, z)`` with ``z`` of shape
+        policy: an :class:`abnet.models.Policy` (``policy(x, z)`` with ``z`` of shape
             ``(input_copies, N, d)``).
         env: the task's simulator.
         test: the reference trajectory (start state, goal, labels).

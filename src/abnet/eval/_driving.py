@@ -21,10 +21,10 @@ import torch
 from torch import Tensor
 
 from ..envs.driving import DrivingConfig, DrivingEnv, driving_metrics, obstacle_barrier
+from ..models import DRIVING_MODELS, DrivingModel
 from ..nn import FAILURES
 from ..train._checkpoint import atomic_write_text
 from ..train._driving import load_driving_model
-from ..train._driving_models import DRIVING_MODELS, DrivingModel
 from ._metrics import control_uncertainty, crash_rate, diverged_runs
 from ._noise import check_level
 

@@ -1,4 +1,4 @@
-"""Neural layers: stacked MLP heads, ABNet / BarrierNet, merging and certification."""
+"""Neural layers: stacked MLP / CNN / LSTM backbones, ABNet / BarrierNet, merging, certification."""
 
 from ._abnet import ABNet as ABNet
 from ._abnet import ABNetInfo as ABNetInfo
@@ -10,3 +10,7 @@ from ._certify import certify as certify
 from ._merge import merge as merge
 from ._merge import tie_lower as tie_lower
 from ._stacked import StackedMLP as StackedMLP
+from ._vision import CNN_LAYERS as CNN_LAYERS
+from ._vision import LSTM_SIZE as LSTM_SIZE
+from ._vision import GroupedCNN as GroupedCNN
+from ._vision import StackedLSTM as StackedLSTM

@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
-import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,13 @@ from ..data._dataset import check_explore
 from ..envs.driving import Camera, DrivingConfig
 from ..eval._driving import DrivingEvalResult, closed_loop_driving
 from ..eval._paper import DRIVING_KEYS, DRIVING_PAPER
+from ..models import (
+    DRIVING_MODELS,
+    REGIONS,
+    attention_masks,
+    merge_driving,
+    select_heads,
+)
 from ..train._checkpoint import (
     CHECKPOINT_NAME,
     atomic_write,
@@ -38,15 +43,8 @@ from ..train._driving import (
     save_driving_model,
     train_driving,
 )
-from ..train._driving_models import (
-    DRIVING_MODELS,
-    REGIONS,
-    attention_masks,
-    merge_driving,
-    select_heads,
-)
 from ..train._loop import parameter_digest
-from ._robots import read_cached_json, run_jobs
+from ._jobs import read_cached_json, read_npz, run_jobs, say
 
 __all__ = [
     "DrivingPlan",
@@ -160,10 +158,6 @@ def _reductions(full: DrivingPlan, plan: DrivingPlan) -> list[str]:
     return notes
 
 
-def _say(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
-
-
 def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
                  record: bool) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     tag = f"noise{noise:g}"
@@ -171,7 +165,7 @@ def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
     if metrics_path.is_file() and roll_path.is_file():
         saved = read_cached_json(metrics_path)
         if saved is not None and saved.get("key") == key:
-            roll = _read_rollout(roll_path)
+            roll = read_npz(roll_path)
             if roll is not None:
                 return saved, roll
     res: DrivingEvalResult = model_fn()
@@ -193,7 +187,6 @@ _LONGEST_FIRST = ("bnet-up", "e2e-dr", "abnet", "abnet-att", "e2e-mcd", "dfb", "
 
 def _train_job(job: dict[str, Any]) -> dict[str, Any]:
     """Train one model (a worker's job); the checkpoint lands in its folder."""
-    torch.set_num_threads(job["threads"])
     res = train_driving(job["kind"], **job["kwargs"])
     last = res.history[-1]["train_loss"] if res.history else float("nan")
     return {"kind": job["kind"], "train_seconds": res.seconds, "last_loss": last}
@@ -201,7 +194,6 @@ def _train_job(job: dict[str, Any]) -> dict[str, Any]:
 
 def _eval_job(job: dict[str, Any]) -> dict[str, Any]:
     """One closed-loop table run (a worker's job), through the evaluation cache."""
-    torch.set_num_threads(job["threads"])
     model = load_driving_model(job["checkpoint"])[0]
     if parameter_digest(model) != job["key"]["parameters"]:  # pragma: no cover
         raise RuntimeError(f"{job['checkpoint']} changed while the reproduction ran")
@@ -216,17 +208,6 @@ def _eval_job(job: dict[str, Any]) -> dict[str, Any]:
     metrics, roll = _eval_cached(job["cache"], run, job["key"], job["noise"],
                                  record=job["record"])
     return {"id": job["id"], "metrics": metrics, "roll": roll if job["record"] else None}
-
-
-def _read_rollout(path: Path) -> dict[str, np.ndarray] | None:
-    """The arrays of a cached rollout, or ``None`` (said on stderr) when it is unreadable."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return dict(z)
-    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
-        _say(f"the cached rollout {path} is unreadable ({type(err).__name__}: "
-             f"{' '.join(str(err).split())[:120]}); computing it again")
-        return None
 
 
 def _fmt(v: float | None, pct: bool = False) -> str:
@@ -333,9 +314,9 @@ def reproduce_driving(
     if unknown:
         raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(_ORDER)}")
     notes = _reductions(DrivingPlan(), plan)
-    _say(f"abnet reproduce driving{' --quick' if quick else ''} -> {out}")
+    say(f"abnet reproduce driving{' --quick' if quick else ''} -> {out}")
     if notes:
-        _say("reduced from the full setting: " + "; ".join(notes))
+        say("reduced from the full setting: " + "; ".join(notes))
 
     # ------------------------------------------------------------------ data
     root = Path(data) if data is not None else out / "data"
@@ -343,7 +324,7 @@ def reproduce_driving(
     if data is None:
         rep = generate_driving_dataset(root, episodes=plan.episodes, steps=plan.steps, seed=seed,
                                        workers=workers, explore=plan.explore, progress=True)
-        _say(f"data: {len(rep.generated)} episodes generated, {len(rep.skipped)} reused "
+        say(f"data: {len(rep.generated)} episodes generated, {len(rep.skipped)} reused "
              f"({time.perf_counter() - t0:.0f} s) in {root}")
     data_seconds = time.perf_counter() - t0
 
@@ -362,7 +343,7 @@ def reproduce_driving(
     t_train = time.perf_counter()
     for done in run_jobs(_train_job, jobs, workers):
         timing[done["kind"]] = {"train_seconds": done["train_seconds"]}
-        _say(f"{DRIVING_MODELS[done['kind']][0]}: trained {done['train_seconds']:.0f} s, last "
+        say(f"{DRIVING_MODELS[done['kind']][0]}: trained {done['train_seconds']:.0f} s, last "
              f"loss {done['last_loss']:.4f}")
     trained = {kind: load_driving_model(out / "models" / kind)[0] for kind in timing}
     if "abnet-sc" in kinds:
@@ -428,10 +409,10 @@ def reproduce_driving(
         m = done["metrics"]
         what, table = done["id"]
         if what == "curve":
-            _say(f"head scaling {table} heads: u1 unc. {m['u1_uncertainty']:.3f}, u2 unc. "
+            say(f"head scaling {table} heads: u1 unc. {m['u1_uncertainty']:.3f}, u2 unc. "
                  f"{m['u2_uncertainty']:.3f}, crash {m['crash_rate']:.0%}")
         else:
-            _say(f"{DRIVING_MODELS[what][0]} noise {m['noise']:g}: crash {m['crash_rate']:.0%}, "
+            say(f"{DRIVING_MODELS[what][0]} noise {m['noise']:g}: crash {m['crash_rate']:.0%}, "
                  f"pass {m['pass_rate']:.0%}, SAFETY {m['safety']:.3f}, CONSER. "
                  f"{m['conservativeness_mean']:.3f}, u unc. "
                  f"{m['u1_uncertainty']:.3f}/{m['u2_uncertainty']:.3f} ({m['seconds']:.0f} s)")
@@ -472,7 +453,7 @@ def reproduce_driving(
         "figures": figures, "seconds": time.perf_counter() - started,
     }
     atomic_write_text(out / "results.json", json.dumps(summary, indent=2, default=str) + "\n")
-    _say(f"wrote {out / 'results.json'}, {out / 'tables.md'} and {len(figures)} figures "
+    say(f"wrote {out / 'results.json'}, {out / 'tables.md'} and {len(figures)} figures "
          f"({summary['seconds']:.0f} s)")
     return summary
 
@@ -540,7 +521,7 @@ def attention_columns(regions: tuple[str, ...] | list[str],
     """Image columns ``[first, last + 1)`` of each attention region (Fig. 8).
 
     Args:
-        regions: names of :data:`abnet.train._driving_models.REGIONS` (repeats dropped).
+        regions: names of :data:`abnet.models.REGIONS` (repeats dropped).
         camera: the models' camera (default :class:`abnet.envs.driving.Camera`).
 
     Returns:

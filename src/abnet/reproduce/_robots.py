@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
 import time
-import zipfile
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -24,10 +22,10 @@ from ..data import TrajectoryDataset, select_test_trajectory
 from ..eval._closed_loop import ClosedLoopResult, evaluate
 from ..eval._noise import InputNoise
 from ..eval._paper import PAPER_TABLES, TABLE_ROWS
+from ..models import MODELS
+from ..tasks import get_task
 from ..train import (
-    MODELS,
     TrainedPolicy,
-    get_task,
     load_dataset,
     load_policy,
     load_test_set,
@@ -41,8 +39,9 @@ from ..train._checkpoint import (
     load_checkpoint,
     run_lock,
 )
+from ._jobs import read_cached_json, read_npz, run_jobs, say
 
-__all__ = ["ReproducePlan", "plan_for", "read_cached_json", "reproduce"]
+__all__ = ["ReproducePlan", "plan_for", "reproduce"]
 
 TEST_NAME = "test.npz"
 # Training jobs start in this order (the longest first, so that a pool's workers finish
@@ -51,28 +50,9 @@ _LONGEST_FIRST = ("ABNet-100", "BNet-UP", "ABNet-10-sc", "ABNet-10", "E2Es-DR", 
                   "E2Es-MCD", "E2E", "DFB")
 
 
-def run_jobs(fn: Any, jobs: list[dict[str, Any]], workers: int) -> Any:
-    """Yield ``fn(job)`` for every job: in this process, or from a pool of ``workers``.
-
-    ``fn`` must be a module-level function (the pool pickles it); results come in the order
-    the jobs finish.
-    """
-    if workers == 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield fn(job)
-        return
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")  # fork + torch threads can deadlock
-    with ctx.Pool(min(workers, len(jobs))) as pool:
-        yield from pool.imap_unordered(fn, jobs)
-
-
 def _train_job(job: dict[str, Any]) -> dict[str, Any]:
     """Train one table model into its folder (a worker's job, or this process's)."""
-    torch.set_num_threads(job["threads"])
-    kwargs = job["kwargs"]
-    result = train(job["task"], job["model"], **kwargs).result
+    result = train(job["task"], job["model"], **job["kwargs"]).result
     seconds = 0.0 if result is None else sum(h["seconds"] for h in result.history)
     return {"label": job["label"], "train_seconds": seconds}
 
@@ -142,10 +122,6 @@ def _reductions(full: ReproducePlan, plan: ReproducePlan) -> list[str]:
     return notes
 
 
-def _say(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
-
-
 def _slug(label: str) -> str:
     return label.lower().replace(" ", "_")
 
@@ -159,38 +135,6 @@ def _save_rollout(path: Path, result: ClosedLoopResult) -> None:
     atomic_write(path, lambda handle: np.savez_compressed(handle, **arrays))
 
 
-def read_cached_json(path: Path) -> dict[str, Any] | None:
-    """A cached JSON object, or ``None`` (said on stderr, naming the file) when it is corrupt.
-
-    A missing file is ``None`` too; the caller recomputes the entry either way.
-    """
-    if not path.is_file():
-        return None
-    try:
-        value = json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as err:
-        _say(f"the cached file {path} is corrupt ({type(err).__name__}: {err}); computing it "
-             "again")
-        return None
-    if not isinstance(value, dict):
-        _say(f"the cached file {path} holds a {type(value).__name__}, not an object; computing "
-             "it again")
-        return None
-    return value
-
-
-def _readable_npz(path: Path) -> bool:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            for name in z.files:
-                z[name]
-        return True
-    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
-        _say(f"the cached rollout {path} is unreadable ({type(err).__name__}); computing it "
-             "again")
-        return False
-
-
 def _cached_dataset(path: Path, task: str) -> TrajectoryDataset | None:
     """A dataset cached in the output folder, or ``None`` when missing or unreadable (said)."""
     if not path.is_file():
@@ -198,7 +142,7 @@ def _cached_dataset(path: Path, task: str) -> TrajectoryDataset | None:
     try:
         return load_dataset(path, task)
     except ValueError as err:
-        _say(f"{err}; generating it again")
+        say(f"{err}; generating it again")
         return None
 
 
@@ -210,7 +154,7 @@ def _checkpoint_status(folder: Path) -> str | None:
     try:
         return "finished" if load_checkpoint(ckpt).get("finalized") else "partial"
     except CheckpointError as err:
-        _say(f"{err}; training it again")
+        say(f"{err}; training it again")
         return None
 
 
@@ -247,7 +191,7 @@ def _same_plan(saved: Any, want: dict[str, Any], legacy_data: str) -> bool:
 
 def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
     """The first ``k`` heads of a tied ABNet-sc, fused by eq. (10) from validation losses."""
-    from ..train import build_policy
+    from ..models import build_policy
 
     full = trained.policy
     cfg = full.config()
@@ -322,9 +266,9 @@ def reproduce(
             raise ValueError(f"unknown model label(s) {unknown}; choose from "
                              f"{', '.join(r[0] for r in TABLE_ROWS)}")
     notes = _reductions(full, plan)
-    _say(f"abnet reproduce {task}{' --quick' if quick else ''} -> {out}")
+    say(f"abnet reproduce {task}{' --quick' if quick else ''} -> {out}")
     if notes:
-        _say("reduced from the paper's setting: " + "; ".join(notes))
+        say("reduced from the paper's setting: " + "; ".join(notes))
 
     # ---------------------------------------------------------------- data
     env = spec.make_env()
@@ -341,17 +285,17 @@ def reproduce(
         train_data = _cached_dataset(cached, task)
         wanted = {"n_trajectories": plan.trajectories, "seed": seed, "explore": plan.explore}
         if train_data is not None and generation_settings(train_data) != wanted:
-            _say(f"{cached} was generated with other settings; generating it again")
+            say(f"{cached} was generated with other settings; generating it again")
             train_data = None
         if train_data is None:
-            _say(f"generating {plan.trajectories} expert trajectories ...")
+            say(f"generating {plan.trajectories} expert trajectories ...")
             t0 = time.perf_counter()
             from ..experts import generate_dataset
 
             train_data = generate_dataset(env, n_trajectories=plan.trajectories, seed=seed,
                                           explore=plan.explore)
             train_data.save(cached)
-            _say(f"  {len(train_data)} samples in {time.perf_counter() - t0:.1f} s -> {cached}")
+            say(f"  {len(train_data)} samples in {time.perf_counter() - t0:.1f} s -> {cached}")
         data_desc = str(cached)
         data_key = _data_key(cached)
         train_data = cached  # (saved above: what the training jobs load)
@@ -370,7 +314,7 @@ def reproduce(
                                     seed=seed + 1000)
         test_set.save(test_path)
     test = select_test_trajectory(test_set)
-    _say(f"test trajectory {test.trajectory_id} of {test_path} (goal {test.goal.tolist()}, "
+    say(f"test trajectory {test.trajectory_id} of {test_path} (goal {test.goal.tolist()}, "
          f"{len(test.labels)} steps)")
     noise = InputNoise(plan.noise)
 
@@ -389,7 +333,7 @@ def reproduce(
         rollout_path = folder / "rollout.npz"
         saved = read_cached_json(folder / "eval.json") if rollout_path.is_file() else None
         if (saved is not None and _same_plan(saved.get("plan"), want_of(label), data_desc)
-                and _readable_npz(rollout_path)):
+                and read_npz(rollout_path) is not None):
             return saved
         return None
 
@@ -417,12 +361,12 @@ def reproduce(
                          "resume": resume, "overwrite": not resume}})
     if jobs:
         pooled = workers > 1 and len(jobs) > 1
-        _say(f"training {len(jobs)} model(s)"
+        say(f"training {len(jobs)} model(s)"
              + (f" in {min(workers, len(jobs))} worker processes" if pooled else ""))
         for job in jobs:  # (bars of parallel workers would garble each other)
             job["kwargs"]["progress"] = not pooled
         for done in run_jobs(_train_job, jobs, workers):
-            _say(f"  {done['label']}: trained in {done['train_seconds']:.0f} s")
+            say(f"  {done['label']}: trained in {done['train_seconds']:.0f} s")
 
     results: dict[str, dict[str, Any]] = {}
     rollouts: dict[str, Path] = {}
@@ -433,10 +377,10 @@ def reproduce(
         want = want_of(label)
         saved = cached_entries[label]
         if saved is not None:
-            _say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
+            say(f"[{i}/{len(rows)}] {label}: done earlier, skipped")
             results[label], rollouts[label] = saved, rollout_path
             continue
-        _say(f"[{i}/{len(rows)}] {label}: testing ({name}, {heads} head(s), {plan.runs} runs)")
+        say(f"[{i}/{len(rows)}] {label}: testing ({name}, {heads} head(s), {plan.runs} runs)")
         trained = load_policy(folder)
         train_seconds = sum(h["seconds"] for h in trained.metadata["history"])
         t1 = time.perf_counter()
@@ -456,7 +400,7 @@ def reproduce(
         atomic_write_text(metrics_path, json.dumps(entry, indent=2) + "\n")
         results[label], rollouts[label] = entry, rollout_path
         m = result.metrics
-        _say(f"  MSE {m.mse:.4g}, SAFETY {m.safety:.3f}, CONSER. {m.conservativeness_mean:.3f}, "
+        say(f"  MSE {m.mse:.4g}, SAFETY {m.safety:.3f}, CONSER. {m.conservativeness_mean:.3f}, "
              f"crash {m.crash_rate:.0%} (train {train_seconds:.0f} s, "
              f"eval {entry['eval_seconds']:.0f} s)")
 
@@ -470,9 +414,9 @@ def reproduce(
         if (cached_curve is not None and cached_curve.get("key") == want_curve
                 and isinstance(cached_curve.get("points"), list)):
             scalable = cached_curve["points"]
-            _say("scalable-training curve: done earlier, skipped")
+            say("scalable-training curve: done earlier, skipped")
         else:
-            _say(f"scalable-training curve: ABNet-sc with {list(plan.scalable_heads)} heads")
+            say(f"scalable-training curve: ABNet-sc with {list(plan.scalable_heads)} heads")
             trained = load_policy(sc_folder)
             for k in plan.scalable_heads:
                 if k > trained.policy.heads:
@@ -482,7 +426,7 @@ def reproduce(
                                overtime=spec.overtime)
                 point = {"heads": k, **res.metrics.to_dict()}
                 scalable.append(point)
-                _say(f"  {k} heads: MSE {point['mse']:.4g}, u1 unc. "
+                say(f"  {k} heads: MSE {point['mse']:.4g}, u1 unc. "
                      f"{point['u1_uncertainty']:.4f}, u2 unc. {point['u2_uncertainty']:.4f}")
             atomic_write_text(curve_path,
                               json.dumps({"key": want_curve, "points": scalable}, indent=2))
@@ -500,7 +444,7 @@ def reproduce(
         "seconds": time.perf_counter() - started,
     }
     atomic_write_text(out / "results.json", json.dumps(summary, indent=2) + "\n")
-    _say(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(figures)} figures "
+    say(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(figures)} figures "
          f"({summary['seconds']:.0f} s)")
     return summary
 

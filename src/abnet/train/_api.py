@@ -23,10 +23,10 @@ from ..data import (
     split_every,
     split_trajectories,
 )
+from ..models import MODELS, Policy, build_policy
+from ..tasks import Task, get_task
 from ._checkpoint import CHECKPOINT_NAME, load_checkpoint, run_lock
 from ._loop import FORMAT, Split, TrainConfig, TrainResult, fit
-from ._models import MODELS, Policy, build_policy
-from ._tasks import Task, get_task
 
 __all__ = [
     "DATA_NAME",
@@ -156,12 +156,18 @@ def generate_data(
     task: Task | str, *, n_trajectories: int, steps: int | None = None, seed: int = 0,
     explore: float = 0.1,
 ) -> TrajectoryDataset:
-    """Label ``n_trajectories`` expert runs (``abnet.experts.CBFQPExpert``) of the task."""
+    """Label ``n_trajectories`` expert runs of ``steps`` steps (default ``task.steps``).
+
+    The expert is ``task.expert(env)``, or the env's default ``abnet.experts.CBFQPExpert``.
+    """
     from ..experts import generate_dataset
 
     task = get_task(task) if isinstance(task, str) else task
-    return generate_dataset(task.make_env(), n_trajectories=n_trajectories, steps=steps,
-                            seed=seed, explore=explore)
+    env = task.make_env()
+    expert = None if task.expert is None else task.expert(env)
+    return generate_dataset(env, expert, n_trajectories=n_trajectories,
+                            steps=task.steps if steps is None else steps, seed=seed,
+                            explore=explore)
 
 
 def _sibling_valid(path: Path) -> Path | None:
@@ -223,7 +229,7 @@ def train(
 
     Args:
         task: ``"robot2d"``, ``"manipulator"`` or a :class:`Task`.
-        model: registry name (see :func:`abnet.train.model_names`).
+        model: registry name (see :func:`abnet.models.model_names`).
         heads: heads / members (default: the model's).
         data: the authors' ``.mat`` file, a saved ``.npz`` dataset, a dataset, or ``None``
             to generate ``generate_trajectories`` expert trajectories (kept in ``out``).

@@ -35,7 +35,7 @@ def learner_rollout(
     """Closed-loop runs of ``policy`` labelled with the expert's controls.
 
     Args:
-        policy: a :class:`abnet.train.Policy` (``policy(x, z)``, ``z`` normalised).
+        policy: a :class:`abnet.models.Policy` (``policy(x, z)``, ``z`` normalised).
         env: the task's simulator.
         expert: ``expert(x, goal) -> u`` (a :class:`abnet.experts.CBFQPExpert`).
         stats: normalisation of the policy's inputs.

@@ -34,15 +34,7 @@ from .._errors import CheckpointError, NonFiniteLossError
 from ..data import DrivingDataset, generate_driving_dataset
 from ..data._driving import DEFAULT_CACHE_BYTES
 from ..envs.driving import driving_lower_floor
-from ._checkpoint import (
-    CHECKPOINT_NAME,
-    capture_rng,
-    load_checkpoint,
-    restore_rng,
-    run_lock,
-    save_checkpoint,
-)
-from ._driving_models import (
+from ..models._vision import (
     _ABNETS,
     _E2E,
     DRIVING_MODELS,
@@ -50,6 +42,14 @@ from ._driving_models import (
     DrivingModel,
     DrivingModelConfig,
     build_driving_model,
+)
+from ._checkpoint import (
+    CHECKPOINT_NAME,
+    capture_rng,
+    load_checkpoint,
+    restore_rng,
+    run_lock,
+    save_checkpoint,
 )
 from ._loop import _distributed, _finite_parameters, _parameter_error, parameter_digest
 

@@ -443,7 +443,7 @@ class SafePolicyGraph(nn.Module):
             elif policy.heads == 1:
                 u = u_heads[0]
             else:
-                from ._kde import kde_mode
+                from ..models import kde_mode
 
                 u = kde_mode(u_heads, grid=int(policy.options["grid"]))
             return u, feasible

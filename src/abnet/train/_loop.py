@@ -25,8 +25,8 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 from .._errors import NonFiniteLossError
+from ..models import Policy
 from ._checkpoint import CHECKPOINT_NAME, capture_rng, load_checkpoint, restore_rng, save_checkpoint
-from ._models import Policy
 
 __all__ = ["Split", "TrainConfig", "TrainResult", "fit", "parameter_digest"]
 
@@ -220,7 +220,7 @@ def fit(
     the mini-batch order comes from a generator seeded with ``config.seed``.
 
     Args:
-        policy: a registry model (see :func:`abnet.train.build_policy`).
+        policy: a registry model (see :func:`abnet.models.build_policy`).
         train: training samples.
         valid: validation samples (per-epoch loss, and :meth:`Policy.finalize`); ``None``
             uses ``train``.

@@ -1,4 +1,9 @@
-"""The benchmark tasks of Sec. 4.1-4.2: env, network sizes (Appendix B) and model HOCBF."""
+"""A task: what :func:`abnet.train.train` and :func:`abnet.eval.evaluate` need to know of a robot.
+
+The paper's state-input benchmarks (Sec. 4.1-4.2) are two instances; a user's own robot is a
+third, made from a :class:`~abnet.envs.BatchedEnv` (dynamics f, g and barrier functions) and
+an expert (see ``docs/your_own_task.md``), then registered so that checkpoints find it again.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,7 @@ from typing import Any
 from ..cbf import HOCBF
 from ..envs import BatchedEnv, Manipulator, Robot2D
 
-__all__ = ["TASKS", "Task", "get_task"]
+__all__ = ["TASKS", "Task", "get_task", "register_task"]
 
 
 @dataclass(frozen=True)
@@ -26,6 +31,9 @@ class Task:
         control_names: names of ``u_1, u_2`` for tables and plots.
         overtime: closed-loop tests run this fraction longer than the test trajectory's
             labels (for the goal and safety metrics; see :func:`abnet.eval.evaluate`).
+        expert: ``env -> CBFQPExpert`` that labels generated data; ``None``: the env's
+            default expert (robot2d and manipulator have one).
+        steps: steps of a generated trajectory; ``None``: the env's default (Appendix B).
     """
 
     name: str
@@ -34,6 +42,8 @@ class Task:
     goal_tol: float
     control_names: tuple[str, ...]
     overtime: float = 0.5
+    expert: Callable[[BatchedEnv], Any] | None = None
+    steps: int | None = None
 
     def hocbf(self, env: BatchedEnv, *, bounds: bool = False) -> HOCBF:
         """The HOCBF of the models' QPs (eq. 7) on the env's system and constraints.
@@ -66,5 +76,23 @@ TASKS: dict[str, Task] = {
 def get_task(name: str) -> Task:
     """The task called ``name``; the error lists the valid names."""
     if name not in TASKS:
-        raise ValueError(f"task must be one of {', '.join(TASKS)}, got {name!r}")
+        raise ValueError(f"task must be one of {', '.join(TASKS)}, got {name!r} (a task of "
+                         "your own must be registered first: abnet.tasks.register_task)")
     return TASKS[name]
+
+
+def register_task(task: Task) -> Task:
+    """Make ``task`` known by its name (:func:`abnet.train.load_policy` looks it up there).
+
+    Registering the same task again is harmless; another task under a taken name is refused.
+
+    Returns:
+        ``task``.
+    """
+    if not isinstance(task, Task):
+        raise TypeError(f"task must be an abnet.tasks.Task, got {type(task).__name__}")
+    known = TASKS.get(task.name)
+    if known is not None and known != task:
+        raise ValueError(f"a different task is already registered as {task.name!r}")
+    TASKS[task.name] = task
+    return task

@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.stats import gaussian_kde
 
-from abnet.train._kde import kde_density, kde_mode, scott_bandwidth
+from abnet.models import kde_density, kde_mode, scott_bandwidth
 
 
 def test_density_matches_scipy():

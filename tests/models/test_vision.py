@@ -6,20 +6,17 @@ import torch
 from torch import nn
 
 from abnet.envs.driving import Camera, DrivingEnv
-from abnet.nn import certify
-from abnet.train._driving_models import (
-    CNN_LAYERS,
+from abnet.models import (
     DRIVING_MODELS,
     REGIONS,
     DrivingModel,
     DrivingModelConfig,
-    GroupedCNN,
-    StackedLSTM,
     attention_masks,
     build_driving_model,
     merge_driving,
     select_heads,
 )
+from abnet.nn import CNN_LAYERS, GroupedCNN, StackedLSTM, certify
 
 B, T = 2, 2
 
@@ -196,7 +193,7 @@ def test_fused_control_satisfies_hocbf_margin(batch):
 
 def test_model_errors():
     with pytest.raises(ValueError, match="kind must be one of"):
-        from abnet.train._driving_models import DrivingModel, DrivingModelConfig
+        from abnet.models import DrivingModel, DrivingModelConfig
 
         DrivingModel(DrivingModelConfig(kind="vit", members=1))
     with pytest.raises(ValueError, match="members must be 1 for 'bnet'"):
