@@ -145,7 +145,7 @@ def test_driving_train_eval_via_cli(tmp_path, capsys):
     assert main([*again, "--resume"]) == 0  # --heads, --epochs, --batch-size of the run
     assert json.loads((out / "train_summary.json").read_text())["epochs"] == 1
     assert main([*again, "--resume", "--lr", "0.01"]) == 2
-    assert "lr is 0.001 in the checkpoint, 0.01 in this run" in capsys.readouterr().err
+    assert "lr (--lr) is 0.001 in the checkpoint, 0.01 in this run" in capsys.readouterr().err
 
 
 def test_fresh_run_into_a_checkpoint_folder_needs_overwrite(tmp_path, capsys):

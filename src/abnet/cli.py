@@ -216,11 +216,9 @@ def _run_settings(args: argparse.Namespace) -> None:
 
     if args.resume and (args.out / CHECKPOINT_NAME).is_file():
         state = load_checkpoint(args.out)
-        if args.task == "driving":
-            saved = dict(state.get("plan") or {})
-        else:
-            saved = {**dict(state.get("train_config") or {}),
-                     "heads": dict(state.get("model") or {}).get("heads")}
+        model = dict(state.get("model") or {})
+        saved = {**dict(state.get("plan") or {}), **dict(state.get("train_config") or {}),
+                 "heads": model.get("heads", model.get("members"))}
         for key in ("heads", "epochs", "batch_size", "lr", "seed", "episodes", "seq_len",
                     "val_fraction"):
             if getattr(args, key) is None and saved.get(key) is not None:

@@ -25,7 +25,7 @@ def test_train_then_closed_loop(driving_episodes, tmp_path):
     for a, b in zip(again.model.parameters(), res.model.parameters(), strict=True):
         assert torch.equal(a, b)
     model, payload = load_driving_model(out)
-    assert model.kind == "abnet" and model.members == 2 and payload["finished"]
+    assert model.kind == "abnet" and model.members == 2 and payload["finalized"]
 
     path = tmp_path / "eval.json"
     result = evaluate_driving(out, runs=4, steps=8, noise=0.5, json_path=path, progress=False)

@@ -143,7 +143,7 @@ def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_pa
     # each model's held-out R² of its targets, on the validation episodes of its training
     assert "### Held-out R² of the targets" in table
     assert sorted(saved["target_r2"]) == ["ABNet", "ABNet-att", "ABNet-sc", "BNet"]
-    val = load_checkpoint(out / "models" / "bnet")["val_episodes"]
+    val = load_checkpoint(out / "models" / "bnet")["metadata"]["val_episodes"]
     again = held_out_r2(load_driving_model(out / "models" / "abnet-sc")[0], driving_episodes,
                         val)
     assert saved["target_r2"]["ABNet-sc"] == pytest.approx(again, rel=1e-6)

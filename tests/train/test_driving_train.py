@@ -118,13 +118,14 @@ def test_history_holds_the_validation_loss_and_checkpoint_the_split(tmp_path, fo
     kw = dict(heads=1, epochs=1, batch_size=4, seq_len=6, progress=False)
     res = train_driving("bnet", out=tmp_path / "a", data=four_episodes, val_fraction=0.34, **kw)
     state = load_checkpoint(tmp_path / "a")
-    assert state["val_episodes"] == list(res.val_episodes) and state["dropped"].keys() == {"3"}
+    meta = state["metadata"]
+    assert meta["val_episodes"] == list(res.val_episodes) and meta["dropped"].keys() == {"3"}
     assert state["plan"]["val_fraction"] == 0.34 and state["plan"]["seq_len"] == 6
     assert state["history"][0]["val_loss"] == res.history[0]["val_loss"] > 0
     model, _ = load_driving_model(tmp_path / "a")
     for name, value in model.state_dict().items():
         assert torch.equal(value, res.model.state_dict()[name])
-    for saved in state["state_dict"].values():
+    for saved in state["model_state"].values():
         assert saved.is_contiguous()  # checkpoints in the default layout
     for net in (model, res.model):  # trained and loaded in the convolutions' fast layout
         assert net.cnn.convs[0].weight.is_contiguous(memory_format=torch.channels_last)
@@ -179,7 +180,7 @@ def test_ddp_two_gloo_processes_train_what_one_process_trains(tmp_path, driving_
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["world_size"] == 2 and summary["ranks_agree"] is True
     state = load_checkpoint(out)
-    assert state["world_size"] == 2 and state["finished"] and len(state["history"]) == 2
+    assert state["world_size"] == 2 and state["finalized"] and len(state["history"]) == 2
     ddp, _ = load_driving_model(out)
 
     single = train_driving("bnet", out=tmp_path / "one", data=driving_episodes, epochs=2,
@@ -291,7 +292,7 @@ def test_a_changed_model_default_is_a_changed_run(tmp_path, four_episodes):
     kw = dict(heads=1, epochs=1, batch_size=4, seq_len=6, progress=False, val_fraction=0.34)
     train_driving("bnet", out=tmp_path / "a", data=four_episodes, **kw)
     state = load_checkpoint(tmp_path / "a")
-    state["plan"]["config"]["reference"] = "expert"  # as if trained under another default
+    state["plan"]["model"]["reference"] = "expert"  # as if trained under another default
     save_checkpoint(state, tmp_path / "a" / "checkpoint.pt")
     with pytest.raises(ValueError, match=r"model settings differ \(reference: 'expert' -> "
                                          r"'derived'\)"):

@@ -232,9 +232,10 @@ def test_cli_export_errors(run_dir, tmp_path, capsys):
     assert main(["export", "--checkpoint", str(tmp_path / "none"), "--format", "pt2",
                  "--out", str(tmp_path / "p.pt2")]) == 2
     assert "no checkpoint at" in capsys.readouterr().err
-    from abnet.train._driving import _FORMAT
+    from abnet.train._loop import FORMAT
 
-    save_checkpoint({"format": _FORMAT, "config": {}}, tmp_path / "drive")
+    save_checkpoint({"format": FORMAT, "model": {}, "metadata": {"task": "driving"}},
+                    tmp_path / "drive")
     assert main(["export", "--checkpoint", str(tmp_path / "drive"), "--format", "onnx",
                  "--out", str(tmp_path / "d.onnx")]) == 2
     err = capsys.readouterr().err

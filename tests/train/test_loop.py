@@ -348,8 +348,9 @@ def test_driving_checkpoints_resume_only_the_same_run(tmp_path, driving_episodes
     shutil.copytree(driving_episodes, copy)
     again = train_driving("bnet", out=out, data=copy, **kw)
     assert again.history == first.history and os.stat(out / "checkpoint.pt").st_mtime_ns == stamp
-    with pytest.raises(ValueError, match=r"holds a checkpoint of another run \(lr is 0.001 in "
-                                         r"the checkpoint, 0.01 in this run\).*--overwrite"):
+    with pytest.raises(ValueError, match=r"holds a checkpoint of another run \(lr \(--lr\) is "
+                                         r"0.001 in the checkpoint, 0.01 in this run\).*"
+                                         r"--overwrite"):
         train_driving("bnet", out=out, data=copy, lr=1e-2, **kw)
     with pytest.raises(ValueError, match="already holds a checkpoint"):
         train_driving("bnet", out=out, data=copy, resume=False, **kw)
@@ -364,7 +365,7 @@ def test_driving_checkpoints_resume_only_the_same_run(tmp_path, driving_episodes
     with pytest.raises(_errors.CheckpointError, match="was not loaded"):
         train_driving("bnet", out=out, data=copy, **kw)
     train_driving("bnet", out=out, data=copy, overwrite=True, **kw)  # replaced, not loaded
-    assert not marker.exists() and load_checkpoint(out)["finished"]
+    assert not marker.exists() and load_checkpoint(out)["finalized"]
 
 
 def test_run_lock_is_reentrant_and_runs_unlocked_where_there_are_no_locks(tmp_path,

@@ -124,6 +124,14 @@ class Policy(nn.Module):
             "finalized": self.finalized,
         }
 
+    def describe(self) -> dict[str, Any]:
+        """:meth:`config` without the training state (what makes the architecture)."""
+        return {k: v for k, v in self.config().items() if k != "finalized"}
+
+    def training_loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
+        """:meth:`loss` (the name :func:`abnet.train.fit` calls every model's loss by)."""
+        return self.loss(x, z, u_star)
+
     def _copies(self, z: Tensor) -> Tensor:
         """``z`` as ``(input_copies, B, d)``."""
         c = self.input_copies

@@ -557,6 +557,7 @@ class DrivingModel(nn.Module):
         vehicle = VehicleParams()
         self.register_buffer("u_min", torch.tensor(vehicle.u_min), persistent=False)
         self.register_buffer("u_max", torch.tensor(vehicle.u_max), persistent=False)
+        self.finalized = False
 
     def _band_columns(self) -> Tensor:
         """``(M, W')`` bool: the last feature map's columns in each head's attention band.
@@ -593,6 +594,23 @@ class DrivingModel(nn.Module):
     def input_copies(self) -> int:
         """Noisy image copies one call takes along dim 0 (one per member; 1 shared trunk)."""
         return 1 if self.shared_trunk else self.members
+
+    # ------------------------------------------------------------- training (abnet.train.fit)
+    def describe(self) -> dict[str, Any]:
+        """The configuration as a JSON-ready dict (:meth:`DrivingModelConfig.from_dict`)."""
+        return self.config.to_dict()
+
+    def training_loss(self, frames: Tensor, x: Tensor, scenario: Scenario, u_star: Tensor,
+                      targets: Tensor) -> Tensor:
+        """:meth:`loss` of :meth:`forward` on a batch of windows.
+
+        The expert's controls are the QP reference where the configuration asks for them.
+        """
+        return self.loss(self(frames, x, scenario, u_expert=u_star), u_star, targets)
+
+    def mark_finalized(self) -> None:
+        """Record that training ended (no architecture change for the driving models)."""
+        self.finalized = True
 
     # --------------------------------------------------------------------------- forward
     def _images(self, frames: Tensor) -> Tensor:

@@ -361,7 +361,7 @@ def reproduce_driving(
     # does each model read its targets off the images? (held-out episodes of its training)
     # (every model of a dataset holds out the same episodes, see split_episodes)
     first = next(kind for kind in kinds if kind != "abnet-sc")
-    val_episodes = load_checkpoint(out / "models" / first)["val_episodes"]
+    val_episodes = load_checkpoint(out / "models" / first)["metadata"]["val_episodes"]
     dataset = DrivingDataset(root)
     target_r2 = {DRIVING_MODELS[kind][0]: held_out_r2(trained[kind], dataset, val_episodes)
                  for kind in kinds if trained[kind].config.formulation == "targets"}

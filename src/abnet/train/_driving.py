@@ -16,21 +16,19 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import math
 import os
 import pickle
 import sys
-import time
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.distributed as dist
-from torch import Tensor, nn
+from torch import Tensor
 
-from .._errors import CheckpointError, NonFiniteLossError
 from ..data import DrivingDataset, generate_driving_dataset
 from ..data._driving import DEFAULT_CACHE_BYTES
 from ..envs.driving import driving_lower_floor
@@ -44,19 +42,14 @@ from ..models._vision import (
     build_driving_model,
 )
 from ._checkpoint import (
-    CHECKPOINT_NAME,
-    capture_rng,
     load_checkpoint,
-    restore_rng,
     run_lock,
     save_checkpoint,
 )
-from ._loop import _distributed, _finite_parameters, _parameter_error, parameter_digest
+from ._loop import FORMAT, OLD_FORMATS, TrainConfig, _distributed, fit
 
-__all__ = ["DrivingTrainResult", "held_out_r2", "held_out_targets", "load_driving_model",
-           "train_driving"]
-
-_FORMAT = "abnet.driving_model/1"
+__all__ = ["DrivingTrainResult", "Windows", "held_out_r2", "held_out_targets",
+           "load_driving_model", "train_driving"]
 
 
 @dataclass
@@ -100,22 +93,29 @@ def load_driving_model(path: str | os.PathLike[str]) -> tuple[DrivingModel, dict
         checkpoint payload (without the optimizer state).
     """
     payload = load_checkpoint(path)
-    if payload.get("format") != _FORMAT:
-        raise ValueError(f"{path} is not a driving-model checkpoint (format "
-                         f"{payload.get('format')!r})")
-    model = DrivingModel(DrivingModelConfig.from_dict(payload["config"]))
-    model.load_state_dict(payload["state_dict"])
+    fmt = payload.get("format")
+    if fmt in OLD_FORMATS:
+        raise ValueError(f"{path} was written by an earlier abnet (format {fmt!r}, now "
+                         f"{FORMAT!r}); train it again")
+    if fmt != FORMAT or dict(payload.get("metadata", {})).get("task") != "driving":
+        raise ValueError(f"{path} is not a driving-model checkpoint (format {fmt!r}, task "
+                         f"{dict(payload.get('metadata', {})).get('task')!r})")
+    model = DrivingModel(DrivingModelConfig.from_dict(payload["model"]))
+    model.load_state_dict(payload["model_state"])
+    model.finalized = bool(payload.get("finalized"))
     model.to(memory_format=torch.channels_last)  # the CPU convolutions' fast layout
     model.eval()
-    payload = {k: v for k, v in payload.items() if k not in ("optimizer", "state_dict")}
+    payload = {k: v for k, v in payload.items() if k not in ("optimizer", "model_state")}
     return model, payload
 
 
 def save_driving_model(model: DrivingModel, path: str | os.PathLike[str],
                        **metadata: Any) -> Path:
     """Write a finished (e.g. merged) model as a checkpoint :func:`load_driving_model` reads."""
-    payload = {"format": _FORMAT, "config": model.config.to_dict(),
-               "state_dict": model.state_dict(), "finished": True, **metadata}
+    payload = {"format": FORMAT, "epoch": 0, "model": model.describe(),
+               "model_state": {k: v.contiguous() for k, v in model.state_dict().items()},
+               "history": [], "finalized": True, "finalize_info": {},
+               "metadata": {"task": "driving", **metadata}}
     return save_checkpoint(payload, path)
 
 
@@ -247,17 +247,67 @@ def episode_windows(
     return torch.cat(rows) if rows else torch.empty(0, seq_len, dtype=torch.long)
 
 
-class _StepLoss(nn.Module):
-    """One window batch's loss as ``forward``, so that DDP sees (and syncs) the step."""
+class Windows:
+    """Frame windows of a driving dataset as training data of :func:`abnet.train.fit`.
 
-    def __init__(self, net: DrivingModel) -> None:
-        super().__init__()
-        self.net = net
+    A batch is ``(windows, seq_len)`` frame indices; its inputs are the frames, true states,
+    scenarios, expert controls and labels ``(v, delta)`` of those frames.
 
-    def forward(self, frames: Tensor, x: Tensor, scenario: Any, u_star: Tensor,
-                targets: Tensor) -> Tensor:
-        out = self.net(frames, x, scenario, u_expert=u_star)
-        return self.net.loss(out, u_star, targets)
+    Args:
+        dataset: the episodes.
+        episodes: positions of the episodes used (training or validation).
+        seq_len: frames per window.
+        batch_size: windows per validation pass (training batches are the loop's).
+        labels: ``(F, 2)`` label of every frame of the dataset.
+    """
+
+    def __init__(self, dataset: DrivingDataset, episodes: Tensor, seq_len: int,
+                 batch_size: int, labels: Tensor) -> None:
+        lengths = torch.bincount(dataset.episode_of)
+        starts = torch.cumsum(lengths, 0) - lengths
+        self.dataset, self.labels = dataset, labels
+        self.starts, self.lengths = starts[episodes], lengths[episodes]
+        self.episodes, self.seq_len, self.batch_size = episodes, seq_len, batch_size
+        self.fixed = episode_windows(self.starts, self.lengths, seq_len)
+
+    def __len__(self) -> int:
+        return self.fixed.shape[0]
+
+    def batches(self, batch_size: int, generator: torch.Generator) -> Sequence[Tensor]:
+        """Windows at a random phase per episode (:func:`episode_windows`), shuffled."""
+        windows = episode_windows(self.starts, self.lengths, self.seq_len, generator)
+        return windows[torch.randperm(windows.shape[0], generator=generator)].split(batch_size)
+
+    def inputs(self, rows: Tensor) -> tuple[Tensor, Tensor, Any, Tensor, Tensor]:
+        """Frames ``(W, L, 3, H, W')``, states, scenarios, expert controls and labels."""
+        data = self.dataset
+        frames = data.render(rows.reshape(-1)).reshape(*rows.shape, *data.frame_shape)
+        scenario = data.scenario.index(data.episode_of[rows[:, 0]])
+        return frames, data.states[rows], scenario, data.controls[rows], self.labels[rows]
+
+    @torch.no_grad()
+    def validation_loss(self, model: Any, chunk: int) -> float | None:
+        """Mean training-loss value over the windows from the episode starts (``None``: none).
+
+        The windows are taken ``batch_size`` at a time (``chunk`` is the robots' row count).
+        """
+        if len(self) == 0:
+            return None
+        total, count = 0.0, 0
+        for rows in self.fixed.split(self.batch_size):
+            total += float(model.training_loss(*self.inputs(rows))) * rows.numel()
+            count += rows.numel()
+        return total / count
+
+    def finalize(self, model: Any) -> dict[str, Any]:
+        """Nothing to do after training (ABNet-sc is a merge, :func:`merge_driving`)."""
+        model.mark_finalized()
+        return {}
+
+    def digest(self) -> str:
+        """SHA-256 of the episodes' content and of which episodes these windows use."""
+        return hashlib.sha256((_content_digest(self.dataset)
+                               + str(self.episodes.tolist())).encode()).hexdigest()
 
 
 def train_driving(
@@ -368,33 +418,6 @@ def _content_digest(dataset: DrivingDataset) -> str:
     return digest.hexdigest()
 
 
-def _plan_changes(saved: Any, want: dict[str, Any], legacy_data: str) -> list[str]:
-    """What differs between a checkpoint's plan and this run's (empty: the same run)."""
-    if not isinstance(saved, dict):
-        return ["the checkpoint records no training plan"]
-    saved = dict(saved)
-    if saved.get("data") == legacy_data:  # plans once recorded the data folder as typed
-        saved["data"] = want["data"]
-    changes = []
-    for key in want:
-        if saved.get(key) != want[key]:
-            if key == "data":
-                changes.append(f"the data differ (episode content sha256 "
-                               f"{str(saved.get(key))[:12]} in the checkpoint, {want[key][:12]} "
-                               "in this run)")
-            elif key == "config" and isinstance(saved.get(key), dict):
-                old, new = saved[key], want[key]
-                fields = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-                changes.append("the model settings differ (" + ", ".join(
-                    f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in fields) + ")")
-            elif key == "config":
-                changes.append("the checkpoint records no model settings")
-            else:
-                changes.append(f"{key} is {saved.get(key)!r} in the checkpoint, {want[key]!r} "
-                               "in this run")
-    return changes
-
-
 def _fit_driving(
     model: str, out: Path, *, heads: int | None, data: str | os.PathLike[str] | None,
     episodes: int, steps: int | None, epochs: int, batch_size: int, seq_len: int,
@@ -421,11 +444,8 @@ def _fit_driving(
         _say(f"left out {len(dataset.dropped)} failed NMPC episodes: " + "; ".join(
             f"{i}: {why}" for i, why in sorted(dataset.dropped.items())), show)
     lengths = torch.bincount(dataset.episode_of)
-    starts = torch.cumsum(lengths, 0) - lengths
     seq_len = min(seq_len, int(lengths.min()))
     train_eps, val_eps = split_episodes(len(lengths), val_fraction)
-    val_windows = episode_windows(starts[val_eps], lengths[val_eps], seq_len)
-    ckpt_path = out / CHECKPOINT_NAME
 
     torch.manual_seed(seed)
     settings = dict(options or {})
@@ -454,156 +474,18 @@ def _fit_driving(
         settings["loss_scale"] = tuple(float(v) for v in spread.clamp_min(1e-6))
     net = build_driving_model(model, heads, **settings)
     net.to(memory_format=torch.channels_last)  # conv weights in the inputs' memory order
-    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
-    generator = torch.Generator().manual_seed(seed)
-    history: list[dict[str, float]] = []
-    seconds = 0.0
-    start_epoch = 0
-    want = {"model": model, "heads": net.members, "epochs": epochs, "batch_size": batch_size,
-            "seq_len": seq_len, "val_fraction": val_fraction, "lr": lr, "seed": seed,
-            "data": _content_digest(dataset), "episodes": len(dataset.episode_ids),
-            "options": dict(options or {}), "config": net.config.to_dict()}
-    if resume and not ckpt_path.is_file():
-        raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
-    if ckpt_path.is_file() and resume is False and not overwrite:
-        raise ValueError(f"{out} already holds a checkpoint ({CHECKPOINT_NAME}): continue that "
-                         "run with --resume (resume=True), or replace it with --overwrite "
-                         "(overwrite=True)")
-    if ckpt_path.is_file() and resume is not False:
-        try:
-            payload = load_checkpoint(ckpt_path)
-        except CheckpointError as err:
-            if not overwrite:
-                raise
-            changes = [err.reason]
-        else:
-            if payload.get("format") != _FORMAT:
-                changes = [f"not a driving-model checkpoint (format {payload.get('format')!r})"]
-            else:
-                changes = _plan_changes(payload.get("plan"), want, str(root))
-        if changes and not overwrite:
-            raise ValueError(f"{out} holds a checkpoint of another run (" + "; ".join(changes)
-                             + "): resume with that run's settings, or replace it with "
-                             "--overwrite (overwrite=True)")
-        if changes:
-            _say(f"replacing the checkpoint in {out} (" + "; ".join(changes) + ")", show)
-        else:
-            net.load_state_dict(payload["state_dict"])
-            optimizer.load_state_dict(payload["optimizer"])
-            restore_rng(payload["rng"], generator)
-            history = list(payload["history"])
-            seconds = float(payload["seconds"])
-            start_epoch = len(history)
-            _say(f"resuming {model} in {out} after epoch {start_epoch}", show and
-                 start_epoch < epochs)
     val_ids = tuple(dataset.episode_ids[i] for i in val_eps.tolist())
-    trainer: nn.Module = _StepLoss(net)
-    if world > 1:
-        trainer = nn.parallel.DistributedDataParallel(trainer, find_unused_parameters=True)
-    per_epoch = int(sum(-(-int(t) // seq_len) for t in lengths[train_eps].tolist()))
-    n_batches = -(-per_epoch // batch_size)
-    bar = None
-    if show and start_epoch < epochs:
-        from tqdm import tqdm
-
-        bar = tqdm(total=(epochs - start_epoch) * n_batches, desc=f"train {model}")
-
-    def batch(rows: Tensor) -> tuple[Tensor, Tensor, Any, Tensor, Tensor]:
-        frames = dataset.render(rows.reshape(-1)).reshape(*rows.shape, *dataset.frame_shape)
-        scenario = dataset.scenario.index(dataset.episode_of[rows[:, 0]])
-        return frames, dataset.states[rows], scenario, dataset.controls[rows], labels[rows]
-
-    for epoch in range(start_epoch, epochs):
-        t0 = time.perf_counter()
-        net.train()
-        windows = episode_windows(starts[train_eps], lengths[train_eps], seq_len, generator)
-        windows = windows[torch.randperm(windows.shape[0], generator=generator)]
-        total = torch.zeros((), dtype=torch.float64)
-        count = 0
-        for step, first in enumerate(range(0, windows.shape[0], batch_size)):
-            rows = windows[first:first + batch_size]
-            share = 1.0
-            if world > 1:
-                if rows.shape[0] < world:  # every rank needs a window for the collective
-                    continue
-                # DDP averages the ranks' gradients: weighting each rank's mean loss by its
-                # share of the windows makes that the whole batch's mean, shards unequal or not
-                share = world * -(-(rows.shape[0] - rank) // world) / rows.shape[0]
-                rows = rows[rank::world]
-            loss = trainer(*batch(rows))
-            if world == 1 and not bool(torch.isfinite(loss.detach())):
-                raise NonFiniteLossError("training loss", float(loss.detach()), epoch + 1,
-                                         step + 1)
-            optimizer.zero_grad(set_to_none=True)
-            (loss * share if share != 1.0 else loss).backward()
-            optimizer.step()
-            if not _finite_parameters(net):  # the next forward would fail in the QP's check
-                raise _parameter_error(net, epoch + 1, step + 1)
-            total += loss.detach().double() * rows.numel()
-            count += rows.numel()
-            if bar is not None:
-                bar.update()
-                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-        if world > 1:
-            stats = torch.stack([total, torch.tensor(float(count), dtype=torch.float64)])
-            dist.all_reduce(stats)
-            total, count = stats[0], int(stats[1])
-        if not bool(torch.isfinite(total)):
-            raise NonFiniteLossError("training loss", float(total), epoch + 1)
-        val_loss = _validate(net, val_windows, batch_size, batch)
-        if val_loss is not None and not math.isfinite(val_loss):
-            raise NonFiniteLossError("validation loss", val_loss, epoch + 1)
-        seconds += time.perf_counter() - t0
-        history.append({"epoch": epoch + 1, "train_loss": float(total) / max(count, 1),
-                        "val_loss": val_loss, "seconds": time.perf_counter() - t0})
-        if bar is not None:
-            bar.write(f"{model} epoch {epoch + 1}/{epochs}: train loss "
-                      f"{history[-1]['train_loss']:.4g}, val loss "
-                      f"{'-' if val_loss is None else f'{val_loss:.4g}'}", file=sys.stderr)
-        if rank == 0:
-            save_checkpoint({
-                "format": _FORMAT, "config": net.config.to_dict(),
-                "state_dict": _contiguous(net.state_dict()),
-                "optimizer": optimizer.state_dict(), "rng": capture_rng(generator),
-                "history": history, "seconds": seconds, "plan": want,
-                "finished": epoch + 1 == epochs, "val_episodes": list(val_ids),
-                "dropped": {str(k): v for k, v in dataset.dropped.items()},
-                "world_size": world,
-            }, ckpt_path)
-        if world > 1:
-            dist.barrier()
-    if bar is not None:
-        bar.close()
-    net.eval()
-    agree = None
-    if world > 1:
-        digest = parameter_digest(net)
-        digests: list[str | None] = [None] * world
-        dist.all_gather_object(digests, digest)
-        agree = all(d == digest for d in digests)
-    return DrivingTrainResult(net, history, seconds, ckpt_path, root, val_ids,
-                              dict(dataset.dropped), world, agree)
-
-
-def _contiguous(state: dict[str, Tensor]) -> dict[str, Tensor]:
-    """The state dict in the default memory order (checkpoints independent of the layout)."""
-    return {k: v.contiguous() for k, v in state.items()}
-
-
-@torch.no_grad()
-def _validate(net: DrivingModel, windows: Tensor, batch_size: int, batch: Any) -> float | None:
-    """Mean training-loss value of the validation windows in eval mode (``None``: none)."""
-    if windows.shape[0] == 0:
-        return None
-    net.eval()
-    total, count = 0.0, 0
-    try:
-        for first in range(0, windows.shape[0], batch_size):
-            rows = windows[first:first + batch_size]
-            frames, x, scenario, u_star, targets = batch(rows)
-            out = net(frames, x, scenario, u_expert=u_star)
-            total += float(net.loss(out, u_star, targets)) * rows.numel()
-            count += rows.numel()
-    finally:
-        net.train()
-    return total / count
+    config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                         progress=progress)
+    res = fit(net, Windows(dataset, train_eps, seq_len, batch_size, labels),
+              Windows(dataset, val_eps, seq_len, batch_size, labels), config=config, out=out,
+              resume=resume, overwrite=overwrite,
+              run={"seq_len": seq_len, "val_fraction": val_fraction,
+                   "episodes": len(dataset.episode_ids), "options": dict(options or {})},
+              metadata={"task": "driving", "data_source": str(root),
+                        "val_episodes": list(val_ids),
+                        "dropped": {str(k): v for k, v in dataset.dropped.items()}})
+    assert res.checkpoint is not None
+    return DrivingTrainResult(net, res.history, sum(h["seconds"] for h in res.history),
+                              res.checkpoint, root, val_ids, dict(dataset.dropped),
+                              res.world_size, res.ranks_agree)

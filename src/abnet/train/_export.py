@@ -494,10 +494,8 @@ def _load_source(source: Any) -> Any:
         return source
     from ._api import load_policy
     from ._checkpoint import load_checkpoint
-    from ._driving import _FORMAT as DRIVING_FORMAT
-
     state = load_checkpoint(source)
-    if state.get("format") == DRIVING_FORMAT:
+    if dict(state.get("metadata", {})).get("task") == "driving":
         raise ValueError(f"the checkpoint at {source} is a driving model: exporting driving "
                          "models (camera input, per-run road HOCBF) is not supported yet; "
                          "export a robot2d or manipulator checkpoint")

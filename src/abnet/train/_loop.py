@@ -1,11 +1,12 @@
-"""The generic training loop: Adam + MSE mini-batches, per-epoch validation and checkpoints.
+"""The one training loop of every task: Adam mini-batches, validation, checkpoints, DDP.
 
-One loop serves every model of the registry (the model supplies its loss). It checkpoints
-atomically after each epoch and resumes bit for bit on CPU (model, optimizer, every RNG and
-the epoch are restored). Launched by ``torchrun`` (``WORLD_SIZE > 1``) it trains data
-parallel with ``torch.distributed`` (gloo, ``DistributedDataParallel``): each global batch of
-``batch_size`` samples is split across the ranks, gradients are averaged, and rank 0 writes the
-checkpoint.
+The model supplies its loss (``model.training_loss(*inputs)``) and the task's data its
+mini-batches (:class:`TrainData`: rows of a :class:`Split` for the robots, frame windows for
+driving). The loop checkpoints atomically after each epoch and resumes bit for bit on CPU
+(model, optimizer, every RNG and the epoch are restored). Launched by ``torchrun``
+(``WORLD_SIZE > 1``) it trains data parallel with ``torch.distributed`` (gloo,
+``DistributedDataParallel``): each global batch is split across the ranks, the ranks' losses
+weighted so that the averaged gradient is the whole batch's, and rank 0 writes the checkpoint.
 """
 
 from __future__ import annotations
@@ -15,22 +16,50 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from .._errors import NonFiniteLossError
-from ..models import Policy
+from .._errors import CheckpointError, NonFiniteLossError
 from ._checkpoint import CHECKPOINT_NAME, capture_rng, load_checkpoint, restore_rng, save_checkpoint
 
-__all__ = ["Split", "TrainConfig", "TrainResult", "fit", "parameter_digest"]
+__all__ = ["Split", "TrainConfig", "TrainData", "TrainResult", "fit", "parameter_digest"]
 
-FORMAT = "abnet-checkpoint-v1"
+FORMAT = "abnet-checkpoint-v2"
+# formats of earlier releases: refused with a message that says so
+OLD_FORMATS = ("abnet-checkpoint-v1", "abnet.driving_model/1")
+_OPTIONS = {"lr": "--lr", "batch_size": "--batch-size", "seed": "--seed"}
+
+
+class TrainData(Protocol):
+    """What :func:`fit` needs of a task's training or validation data.
+
+    A batch is an index tensor into the data (rows, or ``(windows, frames)``); its number of
+    elements is the weight of its loss in the epoch's mean.
+    """
+
+    def __len__(self) -> int:
+        """Number of samples (rows, windows)."""
+
+    def batches(self, batch_size: int, generator: torch.Generator) -> Sequence[Tensor]:
+        """One epoch's mini-batches, drawn with ``generator`` (the same on every rank)."""
+
+    def inputs(self, index: Tensor) -> tuple[Any, ...]:
+        """The arguments of ``model.training_loss`` for a batch."""
+
+    def validation_loss(self, model: nn.Module, chunk: int) -> float | None:
+        """The model's validation loss in eval mode (``None``: no validation data)."""
+
+    def finalize(self, model: nn.Module) -> dict[str, Any]:
+        """The model's post-training step on this (validation) data; JSON-ready report."""
+
+    def digest(self) -> str:
+        """SHA-256 of the content (a resumed run must train on the same data)."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +94,31 @@ class Split:
     def take(self, index: Tensor) -> Split:
         """Rows ``index`` of every tensor."""
         return Split(self.x[index], self.z[index], self.u[index])
+
+    def batches(self, batch_size: int, generator: torch.Generator) -> Sequence[Tensor]:
+        """A random permutation of the rows cut into batches."""
+        return torch.randperm(len(self), generator=generator).split(batch_size)
+
+    def inputs(self, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(x, z, u)`` of the rows."""
+        return self.x[index], self.z[index], self.u[index]
+
+    @torch.no_grad()
+    def validation_loss(self, model: nn.Module, chunk: int) -> float:
+        """MSE of the model's control against the labels, in chunks of ``chunk`` rows."""
+        total = 0.0
+        for index in torch.arange(len(self)).split(chunk):
+            x, z, u = self.inputs(index)
+            total += float((model(x, z) - u).square().sum())
+        return total / (len(self) * self.u.shape[1])
+
+    def finalize(self, model: nn.Module) -> dict[str, Any]:
+        """``model.finalize(x, z, u)`` (e.g. ABNet-sc's fusion weights, eq. 10)."""
+        return model.finalize(self.x, self.z, self.u)
+
+    def digest(self) -> str:
+        """SHA-256 of the tensors (dtype, shape and bytes)."""
+        return _digest(self.x, self.z, self.u)
 
 
 @dataclass(frozen=True)
@@ -107,7 +161,7 @@ class TrainResult:
         resumed_from: the epoch a resumed run started from (``None`` for a fresh run).
         world_size: number of data-parallel processes.
         ranks_agree: under ``torchrun``, whether every rank ended with identical parameters.
-        finalize: what :meth:`Policy.finalize` reported.
+        finalize: what the model's ``finalize`` reported.
         seconds: wall time of this call.
     """
 
@@ -121,14 +175,22 @@ class TrainResult:
 
 
 class _LossModule(nn.Module):
-    """Wraps ``policy.loss`` as ``forward`` so that DDP sees (and syncs) the training step."""
+    """``model.training_loss`` as ``forward``, so that DDP sees (and syncs) the step."""
 
-    def __init__(self, policy: Policy) -> None:
+    def __init__(self, model: nn.Module) -> None:
         super().__init__()
-        self.policy = policy
+        self.model = model
 
-    def forward(self, x: Tensor, z: Tensor, u: Tensor) -> Tensor:
-        return self.policy.loss(x, z, u)
+    def forward(self, *inputs: Any) -> Tensor:
+        return self.model.training_loss(*inputs)
+
+
+def _digest(*values: Tensor) -> str:
+    digest = hashlib.sha256()
+    for value in values:
+        digest.update(f"{value.dtype}{tuple(value.shape)}".encode())
+        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def parameter_digest(module: nn.Module) -> str:
@@ -151,31 +213,6 @@ def _distributed() -> tuple[int, int]:
         local = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // local))
     return dist.get_rank(), dist.get_world_size()
-
-
-def _unused_parameters(policy: Policy, data: Split) -> bool:
-    """Whether some trainable parameter gets no gradient from the loss (DDP must be told)."""
-    with torch.random.fork_rng(devices=[]):
-        sample = data.take(torch.arange(min(2, len(data))))
-        policy.zero_grad(set_to_none=True)
-        policy.loss(sample.x, sample.z, sample.u).backward()
-        unused = any(p.grad is None for p in policy.parameters() if p.requires_grad)
-        policy.zero_grad(set_to_none=True)
-    return unused
-
-
-@torch.no_grad()
-def _validate(policy: Policy, data: Split, chunk: int) -> float:
-    was_training = policy.training
-    policy.eval()
-    total = 0.0
-    try:
-        for start in range(0, len(data), chunk):
-            part = data.take(torch.arange(start, min(start + chunk, len(data))))
-            total += float((policy(part.x, part.z) - part.u).square().sum())
-    finally:
-        policy.train(was_training)
-    return total / (len(data) * data.u.shape[1])
 
 
 def _finite_parameters(module: nn.Module) -> bool:
@@ -202,48 +239,61 @@ def _log(message: str, show: bool) -> None:
         tqdm.write(message, file=sys.stderr)
 
 
+def _contiguous(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """A state dict in the default memory order (checkpoints independent of the layout)."""
+    return {k: v.contiguous() for k, v in state.items()}
+
+
 def fit(
-    policy: Policy,
-    train: Split,
-    valid: Split | None = None,
+    model: nn.Module,
+    train: TrainData,
+    valid: TrainData | None = None,
     *,
     config: TrainConfig | None = None,
     out: str | os.PathLike[str] | None = None,
-    resume: bool = False,
+    resume: bool | None = False,
     overwrite: bool = False,
     metadata: dict[str, Any] | None = None,
+    run: dict[str, Any] | None = None,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
 ) -> TrainResult:
-    """Train ``policy`` by Adam on its own loss, with per-epoch validation and checkpoints.
+    """Train ``model`` by Adam on its own loss, with per-epoch validation and checkpoints.
 
-    Seed the global torch RNG before building ``policy`` for a reproducible initialisation;
+    Seed the global torch RNG before building ``model`` for a reproducible initialisation;
     the mini-batch order comes from a generator seeded with ``config.seed``.
 
     Args:
-        policy: a registry model (see :func:`abnet.models.build_policy`).
-        train: training samples.
-        valid: validation samples (per-epoch loss, and :meth:`Policy.finalize`); ``None``
+        model: a module with ``training_loss(*train.inputs(batch)) -> scalar``,
+            ``describe() -> dict`` (JSON-ready architecture, stored in the checkpoint),
+            ``finalized`` and ``mark_finalized()`` (e.g. :class:`abnet.models.Policy`,
+            :class:`abnet.models.DrivingModel`).
+        train: training data (a :class:`Split`, or any :class:`TrainData`).
+        valid: validation data (per-epoch loss, and the model's ``finalize``); ``None``
             uses ``train``.
         config: optimisation settings.
         out: folder of ``checkpoint.pt``, written atomically after every epoch; ``None``
             keeps nothing on disk.
-        resume: continue from the checkpoint in ``out`` (exactly, on CPU). A finished run
-            returns at once. The run must be the same: model, training and validation
-            data (compared by content), ``batch_size``, ``lr`` and ``seed``; ``epochs`` may
-            grow an unfinished run (the new total is recorded), never end before the
-            checkpoint. Any other change raises ``ValueError`` naming it.
-        overwrite: replace a checkpoint already in ``out`` by a fresh run (without it, and
-            without ``resume``, a checkpoint in ``out`` raises ``ValueError``).
+        resume: what to do with a checkpoint already in ``out``. ``True``: continue it
+            (exactly, on CPU; it must exist). ``None``: continue it when it is the same run,
+            else refuse it (or replace it, with ``overwrite``). ``False``: refuse it (or
+            replace it, with ``overwrite``). A finished run returns at once. The same run
+            means the same model, data (by content), ``batch_size``, ``lr``, ``seed`` and
+            ``run`` entries; ``epochs`` may grow an unfinished run (the new total is
+            recorded), never end before the checkpoint. A change raises ``ValueError``
+            naming it.
+        overwrite: replace a checkpoint that ``resume`` would refuse by a fresh run.
         metadata: extra JSON-ready entries stored in the checkpoint (task, normalisation
             statistics, data source, ...).
+        run: further JSON-ready settings that make the run (e.g. the window length).
         on_epoch: called with each epoch's record after its checkpoint is written.
 
     Returns:
         A :class:`TrainResult`.
     """
     config = config or TrainConfig()
-    if not isinstance(policy, Policy):
-        raise TypeError(f"policy must be an abnet.train Policy, got {type(policy).__name__}")
+    if not callable(getattr(model, "training_loss", None)):
+        raise TypeError(f"model must have a training_loss method (an abnet.models model), got "
+                        f"{type(model).__name__}")
     if len(train) == 0:
         raise ValueError("train must hold at least one sample, got 0")
     valid = train if valid is None else valid
@@ -253,104 +303,84 @@ def fit(
     rank, world = _distributed()
     show = config.progress and rank == 0
     generator = torch.Generator().manual_seed(config.seed)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     result = TrainResult(world_size=world)
     start_epoch = 0
     target = None if out is None else Path(out) / CHECKPOINT_NAME
-    data_digest = _data_digest(train, valid)
-    if not resume and not overwrite and target is not None and target.is_file():
-        raise ValueError(f"{out} already holds a checkpoint ({target}); continue that run "
-                         "with resume=True (--resume) or replace it with overwrite=True "
-                         "(--overwrite)")
-    if resume:
+    plan = {"model": model.describe(), "batch_size": config.batch_size, "lr": config.lr,
+            "seed": config.seed, "data": _digest_pair(train, valid), **(run or {})}
+    state = _resumable(target, plan, config, resume, overwrite, show)
+    if state is not None:
         assert target is not None
-        state = load_checkpoint(target)
-        _check_compatible(state, policy)
-        _check_same_run(state, config, data_digest, out)
-        if state["finalized"] and state["epoch"] < config.epochs:
-            raise ValueError(
-                f"the checkpoint in {out} is finished at epoch {state['epoch']}; it cannot be "
-                f"continued to epochs={config.epochs}"
-            )
         start_epoch = int(state["epoch"])
         result.history = list(state["history"])
         result.resumed_from = start_epoch
         result.finalize = dict(state.get("finalize_info", {}))
         result.checkpoint = target
         if state["finalized"]:
-            policy.mark_finalized()  # e.g. abnet-sc: the tied architecture
-            policy.load_state_dict(state["model_state"])
-            policy.eval()
-            _log(f"{policy.name}: finished run in {target}, nothing to do", show)
+            model.mark_finalized()  # e.g. abnet-sc: the tied architecture
+            model.load_state_dict(state["model_state"])
+            model.eval()
+            _log(f"{_name(model)}: finished run in {target}, nothing to do", show)
             result.seconds = time.perf_counter() - started
             return result
-        policy.load_state_dict(state["model_state"])
+        model.load_state_dict(state["model_state"])
         optimizer.load_state_dict(state["optimizer"])
         restore_rng(state["rng"], generator)
-        _log(f"resuming {policy.name} from epoch {start_epoch} ({target})", show)
+        _log(f"resuming {_name(model)} from epoch {start_epoch} ({target})", show)
 
-    trainer: nn.Module = _LossModule(policy)
+    trainer: nn.Module = _LossModule(model)
     if world > 1:
-        find_unused = _unused_parameters(policy, train)
-        trainer = nn.parallel.DistributedDataParallel(trainer, find_unused_parameters=find_unused)
+        trainer = nn.parallel.DistributedDataParallel(trainer, find_unused_parameters=True)
 
     def checkpoint(epoch: int) -> None:
         if target is None:
             return
         if rank == 0:
-            save_checkpoint(
-                {
-                    "format": FORMAT,
-                    "epoch": epoch,
-                    "model": policy.config(),
-                    "model_state": policy.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "rng": capture_rng(generator),
-                    "history": result.history,
-                    "train_config": asdict(config),
-                    "finalized": policy.finalized,
-                    "finalize_info": result.finalize,
-                    "world_size": world,
-                    "data_digest": data_digest,
-                    "metadata": dict(metadata or {}),
-                },
-                target,
-            )
+            save_checkpoint({
+                "format": FORMAT, "epoch": epoch, "model": model.describe(),
+                "model_state": _contiguous(model.state_dict()),
+                "optimizer": optimizer.state_dict(), "rng": capture_rng(generator),
+                "history": result.history, "plan": plan, "train_config": asdict(config),
+                "finalized": model.finalized, "finalize_info": result.finalize,
+                "world_size": world, "metadata": dict(metadata or {}),
+            }, target)
         if world > 1:
             dist.barrier()
         result.checkpoint = target
 
-    batches = math.ceil(len(train) / config.batch_size)
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
-        policy.train()
-        perm = torch.randperm(len(train), generator=generator)
+        model.train()
+        batches = train.batches(config.batch_size, generator)
         loss_sum, count = torch.zeros((), dtype=torch.float64), 0
         bar = None
         if show:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=batches, desc=f"{policy.name} epoch {epoch + 1}/{config.epochs}",
-                       leave=False, file=sys.stderr, dynamic_ncols=True)
-        for b in range(batches):
-            index = perm[b * config.batch_size:(b + 1) * config.batch_size]
+            bar = tqdm(total=len(batches), leave=False, file=sys.stderr, dynamic_ncols=True,
+                       desc=f"{_name(model)} epoch {epoch + 1}/{config.epochs}")
+        for b, index in enumerate(batches):
+            share = 1.0
             if world > 1:
-                if index.numel() < world:  # every rank needs a sample for the collective
+                if index.shape[0] < world:  # every rank needs a sample for the collective
                     continue
+                # DDP averages the ranks' gradients: weighting each rank's mean loss by its
+                # share of the batch makes that the whole batch's mean, shards unequal or not
+                share = world * -(-(index.shape[0] - rank) // world) / index.shape[0]
                 index = index[rank::world]
-            batch = train.take(index)
             optimizer.zero_grad(set_to_none=True)
-            loss = trainer(batch.x, batch.z, batch.u)
+            loss = trainer(*train.inputs(index))
             if world == 1 and not bool(torch.isfinite(loss.detach())):
                 if bar is not None:
                     bar.close()
                 raise NonFiniteLossError("training loss", float(loss.detach()), epoch + 1, b + 1)
-            loss.backward()
+            (loss * share if share != 1.0 else loss).backward()
             optimizer.step()
-            if not _finite_parameters(policy):  # the same on every rank (averaged gradients)
+            if not _finite_parameters(model):  # the same on every rank (averaged gradients)
                 if bar is not None:
                     bar.close()
-                raise _parameter_error(policy, epoch + 1, b + 1)
+                raise _parameter_error(model, epoch + 1, b + 1)
             loss_sum += loss.detach().double() * index.numel()
             count += index.numel()
             if bar is not None:
@@ -365,36 +395,44 @@ def fit(
             loss_sum, count = stats[0], int(stats[1])
         if not bool(torch.isfinite(loss_sum)):  # every rank sees the same reduced sum
             raise NonFiniteLossError("training loss", float(loss_sum), epoch + 1)
-        record = {
-            "epoch": epoch + 1,
-            "train_loss": float(loss_sum) / max(count, 1),
-            "val_loss": _validate(policy, valid, config.val_batch),
-            "seconds": time.perf_counter() - t0,
-        }
-        if not math.isfinite(record["val_loss"]):
-            raise NonFiniteLossError("validation loss", record["val_loss"], epoch + 1)
+        model.eval()
+        try:
+            val_loss = valid.validation_loss(model, config.val_batch)
+        finally:
+            model.train()
+        if val_loss is not None and not math.isfinite(val_loss):
+            raise NonFiniteLossError("validation loss", val_loss, epoch + 1)
+        record = {"epoch": epoch + 1, "train_loss": float(loss_sum) / max(count, 1),
+                  "val_loss": val_loss, "seconds": time.perf_counter() - t0}
         result.history.append(record)
-        _log(
-            f"{policy.name} epoch {epoch + 1}/{config.epochs}: train loss "
-            f"{record['train_loss']:.4g}, val loss {record['val_loss']:.4g} "
-            f"({record['seconds']:.1f} s)", show,
-        )
+        _log(f"{_name(model)} epoch {epoch + 1}/{config.epochs}: train loss "
+             f"{record['train_loss']:.4g}, val loss "
+             f"{'-' if val_loss is None else f'{val_loss:.4g}'} ({record['seconds']:.1f} s)",
+             show)
         checkpoint(epoch + 1)
         if on_epoch is not None:
             on_epoch(record)
 
-    policy.eval()
-    result.finalize = policy.finalize(valid.x, valid.z, valid.u)
+    model.eval()
+    result.finalize = valid.finalize(model)
     if result.finalize:
-        _log(f"{policy.name} finalized: {_short(result.finalize)}", show)
+        _log(f"{_name(model)} finalized: {_short(result.finalize)}", show)
     checkpoint(config.epochs)
     if world > 1:
-        digest = parameter_digest(policy)
+        digest = parameter_digest(model)
         digests: list[str | None] = [None] * world
         dist.all_gather_object(digests, digest)
         result.ranks_agree = all(d == digest for d in digests)
     result.seconds = time.perf_counter() - started
     return result
+
+
+def _name(model: nn.Module) -> str:
+    return str(getattr(model, "name", None) or getattr(model, "kind", type(model).__name__))
+
+
+def _digest_pair(train: TrainData, valid: TrainData) -> str:
+    return hashlib.sha256((train.digest() + valid.digest()).encode()).hexdigest()
 
 
 def _short(info: dict[str, Any]) -> str:
@@ -407,47 +445,72 @@ def _short(info: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
-def _check_compatible(state: dict[str, Any], policy: Policy) -> None:
-    if state.get("format") != FORMAT:
-        raise ValueError(f"not an abnet checkpoint (format {state.get('format')!r}, "
-                         f"expected {FORMAT!r})")
-    saved, mine = dict(state["model"]), policy.config()
-    saved.pop("finalized", None)
-    mine.pop("finalized", None)
-    if saved != mine:
-        raise ValueError(f"the checkpoint holds model {saved}, but the run builds {mine}; "
-                         "resume with the same --model, --heads and options")
-
-
-def _data_digest(train: Split, valid: Split) -> str:
-    """SHA-256 of the training and validation tensors (dtype, shape and bytes)."""
-    digest = hashlib.sha256()
-    for split in (train, valid):
-        for value in (split.x, split.z, split.u):
-            digest.update(f"{value.dtype}{tuple(value.shape)}".encode())
-            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
-def _check_same_run(state: dict[str, Any], config: TrainConfig, data_digest: str,
-                    out: str | os.PathLike[str] | None) -> None:
-    """Refuse to resume a checkpoint with settings that would make it another run."""
-    saved = dict(state.get("train_config", {}))
-    problems = []
-    for key, option in (("batch_size", "--batch-size"), ("lr", "--lr"), ("seed", "--seed")):
-        if key in saved and saved[key] != getattr(config, key):
-            problems.append(f"{key} ({option}) is {saved[key]!r} in the checkpoint, "
-                            f"{getattr(config, key)!r} in this run")
-    if config.epochs < int(state["epoch"]):
-        problems.append(f"epochs (--epochs) {config.epochs} ends before the checkpoint's "
-                        f"epoch {state['epoch']}")
-    previous = state.get("data_digest")
-    if previous is not None and previous != data_digest:
-        source = dict(state.get("metadata", {})).get("data_source", "?")
-        problems.append(f"the training / validation data (--data, --valid) differ from the "
-                        f"checkpoint's (from {source}; content sha256 {previous[:12]} there, "
-                        f"{data_digest[:12]} here)")
-    if problems:
+def _resumable(target: Path | None, plan: dict[str, Any], config: TrainConfig,
+               resume: bool | None, overwrite: bool, show: bool) -> dict[str, Any] | None:
+    """The checkpoint in ``target`` to continue, ``None`` for a fresh run, or an error."""
+    out = None if target is None else target.parent
+    if target is None or not target.is_file():
+        if resume:
+            raise FileNotFoundError(f"--resume: no {CHECKPOINT_NAME} in {out}")
+        return None
+    if resume is False:
+        if overwrite:
+            return None
+        raise ValueError(f"{out} already holds a checkpoint ({target}); continue that run "
+                         "with resume=True (--resume) or replace it with overwrite=True "
+                         "(--overwrite)")
+    try:
+        state = load_checkpoint(target)
+    except CheckpointError as err:
+        if not overwrite:
+            raise
+        problems = [err.reason]
+    else:
+        problems = _run_changes(state, plan, config)
+    if not problems:
+        return state
+    if overwrite:
+        _log(f"replacing the checkpoint in {out} (" + "; ".join(problems) + ")", show)
+        return None
+    if resume:
         raise ValueError(f"cannot resume the run in {out}: " + "; ".join(problems)
                          + ". Resume with the run's own settings, or start afresh with "
                          "overwrite=True (--overwrite)")
+    raise ValueError(f"{out} holds a checkpoint of another run (" + "; ".join(problems)
+                     + "): resume with that run's settings, or replace it with --overwrite "
+                     "(overwrite=True)")
+
+
+def _run_changes(state: dict[str, Any], plan: dict[str, Any], config: TrainConfig) -> list[str]:
+    """What makes this run another than the checkpoint's (empty: the same run)."""
+    fmt = state.get("format")
+    if fmt in OLD_FORMATS:
+        return [f"written by an earlier abnet (format {fmt!r}, now {FORMAT!r}); train it again"]
+    if fmt != FORMAT:
+        return [f"not an abnet checkpoint (format {fmt!r}, expected {FORMAT!r})"]
+    saved = dict(state.get("plan", {}))
+    problems = []
+    old, new = saved.get("model"), plan["model"]
+    if old != new:
+        old, new = dict(old or {}), dict(new)
+        fields = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        problems.append("the model settings differ (" + ", ".join(
+            f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in fields)
+            + "); resume with the same --model, --heads and options")
+    for key, value in plan.items():
+        if key in ("model", "data") or saved.get(key) == value:
+            continue
+        name = f"{key} ({_OPTIONS[key]})" if key in _OPTIONS else key
+        problems.append(f"{name} is {saved.get(key)!r} in the checkpoint, {value!r} in this run")
+    if config.epochs < int(state["epoch"]):
+        problems.append(f"epochs (--epochs) {config.epochs} ends before the checkpoint's "
+                        f"epoch {state['epoch']}")
+    elif state["finalized"] and int(state["epoch"]) < config.epochs:
+        problems.append(f"the run is finished at epoch {state['epoch']}; it cannot be "
+                        f"continued to epochs={config.epochs}")
+    if saved.get("data") != plan["data"]:
+        source = dict(state.get("metadata", {})).get("data_source", "?")
+        problems.append(f"the training / validation data (--data, --valid) differ from the "
+                        f"checkpoint's (from {source}; content sha256 "
+                        f"{str(saved.get('data'))[:12]} there, {plan['data'][:12]} here)")
+    return problems
