@@ -2,6 +2,7 @@
 
 from . import driving as driving
 from ._base import BatchedEnv as BatchedEnv
+from ._base import ObstacleGoalEnv as ObstacleGoalEnv
 from ._base import StepInfo as StepInfo
 from ._base import rk4_step as rk4_step
 from ._gym import GymEnv as GymEnv

@@ -78,9 +78,9 @@ class BatchedEnv(abc.ABC):
 
     Subclasses set ``name``, ``state_dim``, ``control_dim``, ``goal_dim``, ``obs_dim`` and
     implement :meth:`drift`, :meth:`input_matrix`, :meth:`barrier`, :meth:`observation`,
-    :meth:`initial_state`, :meth:`sample_goals`, :meth:`goal_grid` and
-    :meth:`goal_distance`. The constraints returned by :attr:`constraints` evaluate the same
-    functions as :meth:`barrier`, one per obstacle.
+    :meth:`initial_state`, :meth:`sample_goals` and :meth:`goal_distance`. The constraints
+    returned by :attr:`constraints` evaluate the same functions as :meth:`barrier`, one per
+    obstacle.
 
     Args:
         dt: sampling time of :meth:`step` [s] (the paper uses 0.1).
@@ -141,10 +141,6 @@ class BatchedEnv(abc.ABC):
     @abc.abstractmethod
     def sample_goals(self, n: int, *, generator: torch.Generator | None = None) -> Tensor:
         """Goals drawn uniformly from the env's goal range, (n, goal_dim)."""
-
-    @abc.abstractmethod
-    def goal_grid(self, n: int) -> Tensor:
-        """N evenly spread goals of the goal range, (n, goal_dim)."""
 
     @abc.abstractmethod
     def goal_distance(self, x: Tensor, goal: Tensor) -> Tensor:

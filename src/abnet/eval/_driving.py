@@ -112,7 +112,7 @@ def closed_loop_driving(
         model: a :class:`DrivingModel`.
         runs: number of runs ``N`` (the paper: 100).
         noise: image noise level (fraction of the value range; Table 4 uses 0.5).
-        seed: seed of the scenarios and of the noise.
+        seed: seed of the scenarios, of the noise and of MC-dropout masks.
         steps: control steps per run (default: the env's ``steps``).
         env_config: scenario distribution (default :class:`DrivingConfig`).
         shared_noise: one noise draw for all members (default: one per member).
@@ -153,7 +153,10 @@ def closed_loop_driving(
 
         loop = tqdm(loop, desc=f"closed loop {model.kind}", leave=False)
     seen = x  # what camera and model see: a diverged run's last finite state
-    with torch.no_grad():
+    # MC dropout draws its masks from the global generator: seeded here, so that a run does
+    # not depend on what the process ran before (a worker's earlier jobs)
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
         for _ in loop:
             seen = torch.where(torch.isfinite(x).all(dim=-1, keepdim=True), x, seen)
             frames = env.render(seen)  # (N, 3, H, W)

@@ -150,9 +150,9 @@ class TaskSpaceGoalController:
 
 
 # env name -> (nominal controller, penalties p_1, p_2 of the relative-degree-2 HOCBF)
-_DEFAULTS: dict[str, tuple[Nominal, tuple[float, ...]]] = {
-    "robot2d": (UnicycleGoalController(), (1.0, 1.0)),
-    "manipulator": (TaskSpaceGoalController(), (1.0, 1.0)),
+_DEFAULTS: dict[str, Nominal] = {
+    "robot2d": UnicycleGoalController(),
+    "manipulator": TaskSpaceGoalController(),
 }
 
 
@@ -181,7 +181,7 @@ class CBFQPExpert:
         nominal: ``(env, x, goal) -> u_ref``; default :class:`UnicycleGoalController` for
             ``Robot2D`` and :class:`TaskSpaceGoalController` for ``Manipulator``.
         penalties: p_1..p_M (M = highest relative degree), (M,) shared by all constraints or
-            (J, M); default (1, 1) for both the robot and the manipulator.
+            (J, M); default 1 for every order (the robot's and the manipulator's (1, 1)).
         weights: diagonal W of the QP cost (q,); default ones (the paper's H = I).
         class_k: class-K function(s) α of the HOCBF (see :class:`abnet.cbf.HOCBF`).
         use_bounds: add the env's control box to the QP (the authors' training QPs have no
@@ -210,7 +210,7 @@ class CBFQPExpert:
     ) -> None:
         if not isinstance(env, BatchedEnv):
             raise TypeError(f"env must be a BatchedEnv, received {type(env).__name__}")
-        default_nominal, default_pen = _DEFAULTS.get(env.name, (None, None))
+        default_nominal = _DEFAULTS.get(env.name)
         if nominal is None:
             if default_nominal is None:
                 raise ValueError(
@@ -227,11 +227,7 @@ class CBFQPExpert:
         m = self.hocbf.num_lower + 1
         J = self.hocbf.num_constraints
         if penalties is None:
-            if default_pen is None or len(default_pen) != m:
-                raise ValueError(
-                    f"penalties must be given for env {env.name!r}: {m} values p_1..p_{m}"
-                )
-            penalties = default_pen
+            penalties = (1.0,) * m  # the paper's experts: every p_i = 1
         pen = torch.as_tensor(penalties, dtype=env.dtype, device=env.device)
         if pen.ndim == 1 and pen.shape[0] == m:
             pen = pen.expand(J, m)

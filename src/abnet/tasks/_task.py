@@ -28,7 +28,6 @@ class Task:
         hidden: hidden layer sizes of every model's MLP (Appendix B: robot
             ``[5, 128, 32, 32, 2]``, manipulator ``[6, 128, 256, 128, 128, 32, 32, 2]``).
         goal_tol: distance to the goal under which a closed-loop run counts as arrived.
-        control_names: names of ``u_1, u_2`` for tables and plots.
         overtime: closed-loop tests run this fraction longer than the test trajectory's
             labels (for the goal and safety metrics; see :func:`abnet.eval.evaluate`).
         expert: ``env -> CBFQPExpert`` that labels generated data; ``None``: the env's
@@ -40,7 +39,6 @@ class Task:
     make_env: Callable[[], BatchedEnv]
     hidden: tuple[int, ...]
     goal_tol: float
-    control_names: tuple[str, ...]
     overtime: float = 0.5
     expert: Callable[[BatchedEnv], Any] | None = None
     steps: int | None = None
@@ -65,11 +63,8 @@ class Task:
 
 
 TASKS: dict[str, Task] = {
-    "robot2d": Task("robot2d", Robot2D, (128, 32, 32), 2.0, ("angular speed", "acceleration")),
-    "manipulator": Task(
-        "manipulator", Manipulator, (128, 256, 128, 128, 32, 32), 0.2,
-        ("joint 1 acceleration", "joint 2 acceleration"),
-    ),
+    "robot2d": Task("robot2d", Robot2D, (128, 32, 32), 2.0),
+    "manipulator": Task("manipulator", Manipulator, (128, 256, 128, 128, 32, 32), 0.2),
 }
 
 
