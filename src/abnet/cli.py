@@ -411,20 +411,6 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .reproduce import reproduce
 
     models = None if args.models is None else [s.strip() for s in args.models.split(",")]
-    if args.task == "driving":
-        from .models import DRIVING_MODELS
-        from .reproduce import reproduce_driving
-
-        if args.trajectories is not None:
-            raise ValueError("--trajectories applies to robot2d / manipulator; the driving "
-                             "plan's episode count is fixed (or pass --data)")
-        by_label = {v[0].lower(): k for k, v in DRIVING_MODELS.items()}
-        if models is not None:
-            models = [by_label.get(name.lower(), name.lower()) for name in models]
-        reproduce_driving(quick=args.quick, out=args.out, data=args.data, epochs=args.epochs,
-                          runs=args.runs, seed=args.seed, models=models, explore=args.explore,
-                          workers=args.workers)
-        return 0
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
               runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories,
               explore=args.explore, workers=args.workers)

@@ -8,13 +8,13 @@ import torch
 
 from abnet.envs.driving import Camera
 from abnet.eval._metrics import control_uncertainty
+from abnet.reproduce import reproduce
 from abnet.reproduce._driving import (
     DrivingPlan,
     attention_columns,
     control_profiles,
     controls_figure,
     driving_plan,
-    reproduce_driving,
 )
 from abnet.train._checkpoint import load_checkpoint
 from abnet.train._driving import held_out_r2, load_driving_model
@@ -36,8 +36,8 @@ def test_driving_plans():
         DrivingPlan(members={"e2e": 2})
     with pytest.raises(ValueError, match=r"options names unknown kind\(s\) \['bnets'\]"):
         DrivingPlan(options={"bnets": {}})
-    with pytest.raises(TypeError, match="plan must be a DrivingPlan, got dict"):
-        reproduce_driving(plan={"runs": 3})
+    with pytest.raises(TypeError, match="plan must be a DrivingPlan for driving, got dict"):
+        reproduce("driving", plan={"runs": 3})
 
 
 def test_control_profiles_are_mean_and_std_over_runs():
@@ -116,7 +116,7 @@ def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_pa
                        eval_steps=4, members={"abnet": 2, "abnet-att": 2, "abnet-sc": 4},
                        curve_heads=(1, 2, 4), options=options)
     out = tmp_path / "repro"
-    summary = reproduce_driving(out=out, data=driving_episodes, plan=plan, workers=workers,
+    summary = reproduce("driving", out=out, data=driving_episodes, plan=plan, workers=workers,
                                 models=["bnet", "abnet", "abnet-att", "abnet-sc"])
     for kind in ("bnet", "abnet", "abnet-att", "abnet-sc"):
         assert (out / "models" / kind / "checkpoint.pt").is_file()
@@ -163,16 +163,16 @@ def test_worker_processes_reproduce_the_single_process_tables(driving_episodes, 
     plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=2,
                        eval_steps=3, curve_heads=())
     kinds = ["v-e2e", "bnet"]
-    one = reproduce_driving(out=tmp_path / "one", data=driving_episodes, plan=plan,
+    one = reproduce("driving", out=tmp_path / "one", data=driving_episodes, plan=plan,
                             models=kinds, workers=1)
-    two = reproduce_driving(out=tmp_path / "two", data=driving_episodes, plan=plan,
+    two = reproduce("driving", out=tmp_path / "two", data=driving_episodes, plan=plan,
                             models=kinds, workers=2)
     for table in ("table3", "table4"):
         for label in ("V-E2E", "BNet"):
             a, b = one["tables"][table][label], two["tables"][table][label]
             assert {k: v for k, v in a.items() if k != "seconds"} == {
                 k: v for k, v in b.items() if k != "seconds"}
-    again = reproduce_driving(out=tmp_path / "two", data=driving_episodes, plan=plan,
+    again = reproduce("driving", out=tmp_path / "two", data=driving_episodes, plan=plan,
                               models=kinds, workers=2)
     assert again["tables"]["table3"]["BNet"]["seconds"] == two["tables"]["table3"]["BNet"][
         "seconds"]  # read from the cache, not run again

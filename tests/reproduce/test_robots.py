@@ -6,7 +6,8 @@ import pytest
 from abnet.envs import Robot2D
 from abnet.eval._paper import PAPER_TABLES, TABLE_ROWS
 from abnet.experts import generate_dataset
-from abnet.reproduce._robots import format_table, plan_for, reproduce
+from abnet.reproduce import reproduce
+from abnet.reproduce._robots import format_table, plan_for
 from abnet.train import load_checkpoint, load_policy
 from abnet.train._loop import parameter_digest
 

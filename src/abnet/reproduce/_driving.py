@@ -145,19 +145,6 @@ def driving_plan(quick: bool) -> DrivingPlan:
                    eval_steps=100, members=members)
 
 
-def _reductions(full: DrivingPlan, plan: DrivingPlan) -> list[str]:
-    notes = []
-    for name in ("episodes", "steps", "epochs", "seq_len", "batch_size", "runs",
-                 "eval_steps"):
-        a, b = getattr(full, name), getattr(plan, name)
-        if a != b:
-            notes.append(f"{name} {a} -> {b}")
-    for k, v in plan.members.items():
-        if full.members[k] != v:
-            notes.append(f"{DRIVING_MODELS[k][0]} members {full.members[k]} -> {v}")
-    return notes
-
-
 def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
                  record: bool) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     tag = f"noise{noise:g}"
@@ -264,56 +251,37 @@ def _curve_index(k: int, a_heads: int, total: int) -> list[int]:
 
 
 def reproduce_driving(
+    plan: DrivingPlan,
+    notes: list[str],
     *,
-    quick: bool = False,
-    out: str | Path | None = None,
-    data: str | Path | None = None,
-    epochs: int | None = None,
-    runs: int | None = None,
-    seed: int = 0,
-    models: list[str] | None = None,
-    workers: int = 2,
-    plan: DrivingPlan | None = None,
-    explore: float | None = None,
+    quick: bool,
+    out: Path,
+    data: str | Path | None,
+    seed: int,
+    models: list[str] | None,
+    workers: int,
 ) -> dict[str, Any]:
-    """Reproduce Tables 3 and 4 (``abnet reproduce driving [--quick]``).
+    """Tables 3 and 4 (``abnet.reproduce.reproduce("driving")``).
 
     Args:
-        quick: reduced sizes (printed, see :func:`driving_plan`) that aim at 15 minutes on
-            2 CPU cores.
-        out: output folder (default ``runs/driving``).
-        data: an episode folder to train on (default: generated into ``out/data``).
-        epochs: override the plan's epochs.
-        runs: override the plan's closed-loop runs.
+        plan: the sizes.
+        notes: how ``plan`` differs from the full one (printed and recorded).
+        quick: whether it is the ``--quick`` plan (recorded).
+        out: output folder.
+        data: an episode folder to train on (``None``: generated into ``out/data``).
         seed: seed of data, training, scenarios and noise.
-        models: subset of kinds (e.g. ``["bnet", "abnet"]``); ``abnet-sc`` needs ``abnet``
-            and ``abnet-att``.
-        workers: data-generation processes.
-        plan: the sizes to run (default :func:`driving_plan` of ``quick``); ``epochs``,
-            ``runs`` and ``explore`` override it.
-        explore: override the plan's exploration noise of the generated episodes.
-
-    Returns:
-        The content of ``results.json``.
+        models: subset of kinds or labels (e.g. ``["bnet", "ABNet-att"]``); ``abnet-sc``
+            needs ``abnet`` and ``abnet-att``.
+        workers: data-generation, training and test processes.
     """
     started = time.perf_counter()
-    out = Path("runs") / "driving" if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if plan is None:
-        plan = driving_plan(quick)
-    elif not isinstance(plan, DrivingPlan):
-        raise TypeError(f"plan must be a DrivingPlan, got {type(plan).__name__}")
-    if epochs is not None:
-        plan = replace(plan, epochs=epochs)
-    if runs is not None:
-        plan = replace(plan, runs=runs)
-    if explore is not None:
-        plan = replace(plan, explore=explore)
-    kinds = list(_ORDER) if models is None else list(models)
+    by_label = {v[0].lower(): k for k, v in DRIVING_MODELS.items()}
+    kinds = list(_ORDER) if models is None else [by_label.get(m.lower(), m.lower())
+                                                 for m in models]
     unknown = sorted(set(kinds) - set(_ORDER))
     if unknown:
         raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(_ORDER)}")
-    notes = _reductions(DrivingPlan(), plan)
     say(f"abnet reproduce driving{' --quick' if quick else ''} -> {out}")
     if notes:
         say("reduced from the full setting: " + "; ".join(notes))

@@ -41,7 +41,7 @@ from ..train._checkpoint import (
 )
 from ._jobs import read_cached_json, read_npz, run_jobs, say
 
-__all__ = ["ReproducePlan", "plan_for", "reproduce"]
+__all__ = ["ReproducePlan", "plan_for", "reproduce_robots"]
 
 TEST_NAME = "test.npz"
 # Training jobs start in this order (the longest first, so that a pool's workers finish
@@ -106,20 +106,6 @@ def plan_for(task: str, quick: bool) -> ReproducePlan:
     if task == "robot2d":
         return replace(full, trajectories=50, test_trajectories=3, epochs=10, batch_size=64)
     return replace(full, trajectories=30, test_trajectories=3, epochs=5, batch_size=64)
-
-
-def _reductions(full: ReproducePlan, plan: ReproducePlan) -> list[str]:
-    notes = []
-    for key in ("trajectories", "epochs", "runs", "batch_size"):
-        a, b = getattr(full, key), getattr(plan, key)
-        if a != b:
-            notes.append(f"{key} {a} -> {b}")
-    for label, h in full.heads.items():
-        if plan.heads[label] != h:
-            notes.append(f"{label} heads {h} -> {plan.heads[label]}")
-    if full.scalable_heads != plan.scalable_heads:
-        notes.append(f"scalable curve heads {full.scalable_heads} -> {plan.scalable_heads}")
-    return notes
 
 
 def _slug(label: str) -> str:
@@ -208,64 +194,42 @@ def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
     return small
 
 
-def reproduce(
+def reproduce_robots(
     task: str,
+    plan: ReproducePlan,
+    notes: list[str],
     *,
-    quick: bool = False,
-    data: str | Path | None = None,
-    out: str | Path | None = None,
-    epochs: int | None = None,
-    runs: int | None = None,
-    seed: int = 0,
-    models: list[str] | None = None,
-    trajectories: int | None = None,
-    explore: float | None = None,
-    workers: int = 2,
+    quick: bool,
+    out: Path,
+    data: str | Path | None,
+    seed: int,
+    models: list[str] | None,
+    workers: int,
 ) -> dict[str, Any]:
-    """Train, test and tabulate the benchmark models of one task (Tables 1 and 2).
+    """Tables 1 and 2 (``abnet.reproduce.reproduce("robot2d" | "manipulator")``).
 
     Args:
         task: ``"robot2d"`` or ``"manipulator"``.
-        quick: reduced sizes (printed) that end within about 10 minutes on 2 CPU cores.
-        data: training data (.mat or .npz); default: generated with the expert.
-        out: output folder (default ``runs/<task>``).
-        epochs: override the plan's epochs.
-        runs: override the plan's closed-loop runs.
+        plan: the sizes.
+        notes: how ``plan`` differs from the paper's (printed and recorded).
+        quick: whether it is the ``--quick`` plan (recorded).
+        out: output folder.
+        data: training data (.mat or .npz); ``None``: generated with the expert.
         seed: seed of data generation, training and test noise.
-        models: subset of table labels to run (default all nine).
-        trajectories: override the plan's number of generated training trajectories.
-        explore: override the plan's exploration noise of the generated training data.
+        models: subset of table labels (``None``: all nine).
         workers: processes that train the models, the longest first (each with this
-            process's torch thread count; 1: all in this process). The models and tables do
-            not depend on it.
-
-    Returns:
-        The content of ``results.json``.
+            process's torch thread count; 1: all in this process).
     """
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
     started = time.perf_counter()
     spec = get_task(task)
-    out = Path("runs") / task if out is None else Path(out)
     with run_lock(out):  # a writable folder; removes the temporary files of killed writes
         pass
-    full = plan_for(task, quick=False)
-    plan = plan_for(task, quick)
-    if epochs is not None:
-        plan = replace(plan, epochs=epochs)
-    if runs is not None:
-        plan = replace(plan, runs=runs)
-    if trajectories is not None:
-        plan = replace(plan, trajectories=trajectories)
-    if explore is not None:
-        plan = replace(plan, explore=explore)
     rows = [r for r in TABLE_ROWS if models is None or r[0] in models]
     if models is not None:
         unknown = sorted(set(models) - {r[0] for r in TABLE_ROWS})
         if unknown:
             raise ValueError(f"unknown model label(s) {unknown}; choose from "
                              f"{', '.join(r[0] for r in TABLE_ROWS)}")
-    notes = _reductions(full, plan)
     say(f"abnet reproduce {task}{' --quick' if quick else ''} -> {out}")
     if notes:
         say("reduced from the paper's setting: " + "; ".join(notes))
