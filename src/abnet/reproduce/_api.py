@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ._driving import DrivingPlan, driving_plan, reproduce_driving
+from ._jobs import Request
 from ._robots import ReproducePlan, plan_for, reproduce_robots
 
 __all__ = ["BENCHMARKS", "reduced", "reproduce"]
@@ -92,8 +93,5 @@ def reproduce(
     changes = {"epochs": epochs, "runs": runs, "explore": explore, "trajectories": trajectories}
     plan = replace(plan, **{k: v for k, v in changes.items() if v is not None})
     out = Path("runs") / task if out is None else Path(out)
-    if driving:
-        return reproduce_driving(plan, reduced(full, plan), quick=quick, out=out, data=data,
-                                 seed=seed, models=models, workers=workers)
-    return reproduce_robots(task, plan, reduced(full, plan), quick=quick, out=out, data=data,
-                            seed=seed, models=models, workers=workers)
+    request = Request(task, plan, reduced(full, plan), quick, out, data, seed, models, workers)
+    return reproduce_driving(request) if driving else reproduce_robots(request)

@@ -44,7 +44,7 @@ from ..train._driving import (
     train_driving,
 )
 from ..train._loop import parameter_digest
-from ._jobs import read_cached_json, read_npz, run_jobs, say
+from ._jobs import Request, read_cached_json, read_npz, run_jobs, say
 
 __all__ = [
     "DrivingPlan",
@@ -250,30 +250,17 @@ def _curve_index(k: int, a_heads: int, total: int) -> list[int]:
     return order[:k]
 
 
-def reproduce_driving(
-    plan: DrivingPlan,
-    notes: list[str],
-    *,
-    quick: bool,
-    out: Path,
-    data: str | Path | None,
-    seed: int,
-    models: list[str] | None,
-    workers: int,
-) -> dict[str, Any]:
+def reproduce_driving(request: Request) -> dict[str, Any]:
     """Tables 3 and 4 (``abnet.reproduce.reproduce("driving")``).
 
-    Args:
-        plan: the sizes.
-        notes: how ``plan`` differs from the full one (printed and recorded).
-        quick: whether it is the ``--quick`` plan (recorded).
-        out: output folder.
-        data: an episode folder to train on (``None``: generated into ``out/data``).
-        seed: seed of data, training, scenarios and noise.
-        models: subset of kinds or labels (e.g. ``["bnet", "ABNet-att"]``); ``abnet-sc``
-            needs ``abnet`` and ``abnet-att``.
-        workers: data-generation, training and test processes.
+    ``request.models`` may name kinds or labels (``bnet``, ``ABNet-att``); ``abnet-sc`` needs
+    ``abnet`` and ``abnet-att``. Data generation, training and test jobs run in
+    ``request.workers`` processes.
     """
+    plan, notes, quick, out, data, seed, models = (
+        request.plan, request.notes, request.quick, request.out, request.data, request.seed,
+        request.models)
+    workers = request.workers
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     by_label = {v[0].lower(): k for k, v in DRIVING_MODELS.items()}

@@ -39,7 +39,7 @@ from ..train._checkpoint import (
     load_checkpoint,
     run_lock,
 )
-from ._jobs import read_cached_json, read_npz, run_jobs, say
+from ._jobs import Request, read_cached_json, read_npz, run_jobs, say
 
 __all__ = ["ReproducePlan", "plan_for", "reproduce_robots"]
 
@@ -194,32 +194,16 @@ def _slice_heads(trained: TrainedPolicy, k: int) -> Any:
     return small
 
 
-def reproduce_robots(
-    task: str,
-    plan: ReproducePlan,
-    notes: list[str],
-    *,
-    quick: bool,
-    out: Path,
-    data: str | Path | None,
-    seed: int,
-    models: list[str] | None,
-    workers: int,
-) -> dict[str, Any]:
+def reproduce_robots(request: Request) -> dict[str, Any]:
     """Tables 1 and 2 (``abnet.reproduce.reproduce("robot2d" | "manipulator")``).
 
-    Args:
-        task: ``"robot2d"`` or ``"manipulator"``.
-        plan: the sizes.
-        notes: how ``plan`` differs from the paper's (printed and recorded).
-        quick: whether it is the ``--quick`` plan (recorded).
-        out: output folder.
-        data: training data (.mat or .npz); ``None``: generated with the expert.
-        seed: seed of data generation, training and test noise.
-        models: subset of table labels (``None``: all nine).
-        workers: processes that train the models, the longest first (each with this
-            process's torch thread count; 1: all in this process).
+    Training jobs run in ``request.workers`` processes, the longest first (each with this
+    process's torch thread count; 1: all in this process); the tests in this process.
     """
+    task, plan, notes, quick, out, data, seed, models = (
+        request.task, request.plan, request.notes, request.quick, request.out, request.data,
+        request.seed, request.models)
+    workers = request.workers
     started = time.perf_counter()
     spec = get_task(task)
     with run_lock(out):  # a writable folder; removes the temporary files of killed writes

@@ -153,22 +153,24 @@ def held_out_targets(model: DrivingModel, data: str | os.PathLike[str] | Driving
     was_training = model.training
     model.eval()
     preds, truth, tops = [], [], []
-    try:
-        for episode in ids:
-            rows = torch.nonzero(dataset.episode_of == dataset.episode_ids.index(episode))[:, 0]
-            scenario = dataset.scenario.index(dataset.episode_of[rows[:1]])
-            out = model(dataset.render(rows)[None], dataset.states[rows][None], scenario)
-            assert out.targets is not None
-            if model.kind in _ABNETS and out.info is not None:
-                fused = torch.einsum("h,hbtq->btq", out.info.weights, out.targets)
-            else:
-                fused = out.targets.mean(0)
-            preds.append(fused[0].double())
-            truth.append(labels[rows].double())
-            if out.info is not None:
-                tops.append(out.info.top.double())
-    finally:
-        model.train(was_training)
+    with torch.random.fork_rng(devices=[]):  # MC-dropout masks: the same on every call
+        torch.manual_seed(0)
+        try:
+            for episode in ids:
+                rows = torch.nonzero(dataset.episode_of == dataset.episode_ids.index(episode))[:, 0]
+                scenario = dataset.scenario.index(dataset.episode_of[rows[:1]])
+                out = model(dataset.render(rows)[None], dataset.states[rows][None], scenario)
+                assert out.targets is not None
+                if model.kind in _ABNETS and out.info is not None:
+                    fused = torch.einsum("h,hbtq->btq", out.info.weights, out.targets)
+                else:
+                    fused = out.targets.mean(0)
+                preds.append(fused[0].double())
+                truth.append(labels[rows].double())
+                if out.info is not None:
+                    tops.append(out.info.top.double())
+        finally:
+            model.train(was_training)
     return torch.cat(preds), torch.cat(truth), torch.cat(tops, 1) if tops else None
 
 
