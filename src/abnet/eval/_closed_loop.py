@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,7 +16,33 @@ from ..envs import BatchedEnv
 from ._metrics import ClosedLoopMetrics, closed_loop_metrics
 from ._noise import InputNoise
 
-__all__ = ["ClosedLoopResult", "evaluate"]
+__all__ = ["ClosedLoopResult", "evaluate", "seeded_rollout"]
+
+
+def seeded_rollout(
+    env: Any, x0: Tensor, act: Callable[[Tensor, int], Tensor], steps: int, seed: int,
+    **step_options: Any,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``env.rollout`` of the closed loop ``u_t = act(x_t, t)``, the one of every task.
+
+    The model sees each run's last finite state (so that one diverged run cannot stop the
+    batch: its non-finite values are simulated on and counted by the metrics), and the
+    global torch generator (e.g. MC-dropout masks) is seeded with ``seed`` and restored
+    after: a run does not depend on what the process did before.
+
+    Returns:
+        ``env.rollout``'s ``(states (T + 1, N, n), controls (T, N, q), min_barrier (T, N, J))``.
+    """
+    seen = [x0]
+
+    def control(x: Tensor, t: int) -> Tensor:
+        x = torch.where(torch.isfinite(x).all(dim=-1, keepdim=True), x, seen[0])
+        seen[0] = x
+        return act(x, t)
+
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return env.rollout(x0, control, steps, **step_options)
 
 
 @dataclass(frozen=True)
@@ -142,11 +169,7 @@ def evaluate(
     x0 = test.x0.to(env.dtype).expand(runs, -1).clone()
     goal = test.goal.to(env.dtype).expand(runs, -1)
 
-    seen = [x0]  # what the model sees: a diverged run's last finite state
-
     def control(x: Tensor, t: int) -> Tensor:
-        x = torch.where(torch.isfinite(x).all(dim=-1, keepdim=True), x, seen[0])
-        seen[0] = x
         z = noise.apply(env.observation(x, goal), mean, std, copies, generator)
         z = z.to(dtype=dtype, device=device)
         if noise.level != 0 and not bool(torch.isfinite(z).all()):
@@ -154,17 +177,14 @@ def evaluate(
                 f"noise level {noise.level!r} makes the model input non-finite in {dtype} at "
                 f"step {t} although the observation is finite; use a smaller noise level"
             )
-        with torch.no_grad():
-            u = policy(x.to(dtype=dtype, device=device), z)
-        return u.to(env.dtype)
+        return policy(x.to(dtype=dtype, device=device), z).to(env.dtype)
 
     was_training = policy.training
     policy.eval()
     started = time.perf_counter()
     try:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            states, controls, low = env.rollout(x0, control, run_steps, substeps=substeps)
+        states, controls, low = seeded_rollout(env, x0, control, run_steps, seed,
+                                               substeps=substeps)
     finally:
         policy.train(was_training)
     seconds = time.perf_counter() - started

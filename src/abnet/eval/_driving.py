@@ -25,6 +25,7 @@ from ..models import DRIVING_MODELS, DrivingModel
 from ..nn import FAILURES
 from ..train._checkpoint import atomic_write_text
 from ..train._driving import load_driving_model
+from ._closed_loop import seeded_rollout
 from ._metrics import control_uncertainty, crash_rate, diverged_runs
 from ._noise import check_level
 
@@ -144,38 +145,32 @@ def closed_loop_driving(
         env.scenario = scenario
     generator = torch.Generator().manual_seed(seed + 7919)
     model.eval()
-    t0 = time.perf_counter()
-    states, controls, lows, frames_rec, failed = [x], [], [], [], []
-    state = None
-    loop = range(steps)
+    frames_rec, failed, state = [], [], [None]
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        loop = tqdm(loop, desc=f"closed loop {model.kind}", leave=False)
-    seen = x  # what camera and model see: a diverged run's last finite state
-    # MC dropout draws its masks from the global generator: seeded here, so that a run does
-    # not depend on what the process ran before (a worker's earlier jobs)
-    with torch.no_grad(), torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        for _ in loop:
-            seen = torch.where(torch.isfinite(x).all(dim=-1, keepdim=True), x, seen)
-            frames = env.render(seen)  # (N, 3, H, W)
-            if record_frames:
-                frames_rec.append(frames[0])
-            copies = image_noise(frames, noise, model.input_copies, generator,
-                                 shared=shared_noise)
-            out = model(copies.unsqueeze(2), seen.unsqueeze(1), scenario, state)
-            state = out.state
-            u = out.u[:, 0]
-            cert = None if out.info is None else out.info.certificate
-            if cert is not None:
-                failed.append(cert.failed)
-            x, info = env.step(x, u)
-            states.append(x)
-            controls.append(u)
-            lows.append(info.min_barrier[:, 0])
+        bar = tqdm(total=steps, desc=f"closed loop {model.kind}", leave=False)
+
+    def act(seen: Tensor, t: int) -> Tensor:
+        frames = env.render(seen)  # (N, 3, H, W)
+        if record_frames:
+            frames_rec.append(frames[0])
+        copies = image_noise(frames, noise, model.input_copies, generator, shared=shared_noise)
+        out = model(copies.unsqueeze(2), seen.unsqueeze(1), scenario, state[0])
+        state[0] = out.state  # the LSTM's, carried over the steps
+        if out.info is not None and out.info.certificate is not None:
+            failed.append(out.info.certificate.failed)
+        if bar is not None:
+            bar.update()
+        return out.u[:, 0]
+
+    t0 = time.perf_counter()
+    states_t, controls_t, lows_t = seeded_rollout(env, x, act, steps, seed)
+    lows_t = lows_t[..., 0]
+    if bar is not None:
+        bar.close()
     seconds = time.perf_counter() - t0
-    states_t, controls_t, lows_t = torch.stack(states), torch.stack(controls), torch.stack(lows)
     outcome = driving_metrics(states_t, lows_t, scenario.obstacle, margin=env.config.pass_margin)
     run_min = outcome.min_barrier  # min_t b over steps and substeps, initial state included
     # A run with a non-finite state, control or barrier diverged: a crash, never a pass.
