@@ -27,10 +27,9 @@ import time
 
 import torch
 
-from abnet.eval._paper import TABLE_ROWS
 from abnet.models import build_policy
 from abnet.nn import StackedMLP
-from abnet.tasks import get_task
+from abnet.tasks import TABLE_ROWS, get_task
 
 SAMPLES, EPOCHS = 1000 * 350, 10  # the full plan: 1000 trajectories x 350 steps, 10 epochs
 TRAINED = {"e2e-mcd": 1}  # networks trained, where it differs from the table's heads

@@ -9,35 +9,10 @@ import torch
 from abnet.envs.driving import Camera
 from abnet.eval._metrics import control_uncertainty
 from abnet.reproduce import reproduce
-from abnet.reproduce._driving import (
-    DrivingPlan,
-    attention_columns,
-    control_profiles,
-    controls_figure,
-    driving_plan,
-)
+from abnet.reproduce._driving import attention_columns, control_profiles, controls_figure
+from abnet.tasks import DrivingPlan
 from abnet.train._checkpoint import load_checkpoint
 from abnet.train._driving import held_out_r2, load_driving_model
-
-
-def test_driving_plans():
-    full, quick = driving_plan(False), driving_plan(True)
-    assert (full.episodes, full.steps, full.epochs) == (200, 100, 5)
-    assert (full.seq_len, full.batch_size) == (32, 4)
-    assert quick.batch_size == 2  # twice the optimiser steps of batch 4 on 60 episodes
-    assert full.runs == quick.runs == 100  # 100 closed-loop runs per table, --quick too
-    assert full.eval_steps == quick.eval_steps == 100
-    assert quick.episodes >= 60 and quick.steps == 100
-    assert quick.epochs <= full.epochs and quick.episodes < full.episodes
-    assert full.members["abnet"] == 10 and full.members["abnet-sc"] == 20
-    with pytest.raises(ValueError, match="runs must be a positive int, got 0"):
-        DrivingPlan(runs=0)
-    with pytest.raises(ValueError, match=r"members names unknown kind\(s\) \['e2e'\]"):
-        DrivingPlan(members={"e2e": 2})
-    with pytest.raises(ValueError, match=r"options names unknown kind\(s\) \['bnets'\]"):
-        DrivingPlan(options={"bnets": {}})
-    with pytest.raises(TypeError, match="plan must be a DrivingPlan for driving, got dict"):
-        reproduce("driving", plan={"runs": 3})
 
 
 def test_control_profiles_are_mean_and_std_over_runs():

@@ -4,24 +4,11 @@ import numpy as np
 import pytest
 
 from abnet.envs import Robot2D
-from abnet.eval._paper import PAPER_TABLES, TABLE_ROWS
 from abnet.experts import generate_dataset
 from abnet.reproduce import reproduce
-from abnet.reproduce._robots import format_table, plan_for
+from abnet.reproduce._robots import format_table
 from abnet.train import load_checkpoint, load_policy
 from abnet.train._loop import parameter_digest
-
-
-def test_plans():
-    full, quick = plan_for("robot2d", False), plan_for("robot2d", True)
-    assert full.trajectories == 100 and full.epochs == 20 and full.runs == 100
-    assert full.heads["ABNet-100"] == 100 and full.heads["BNet"] == 1
-    assert quick.epochs < full.epochs and quick.trajectories < full.trajectories
-    assert plan_for("manipulator", False).trajectories == 1000
-    # the authors' batches at full scale (their training scripts); the reduced plans keep 64
-    assert full.batch_size == 64 and plan_for("manipulator", False).batch_size == 128
-    assert quick.batch_size == 64 and plan_for("manipulator", True).batch_size == 64
-    assert [r[0] for r in TABLE_ROWS] == list(PAPER_TABLES["robot2d"])
 
 
 def test_reproduce_subset_then_rerun_skips(tmp_path, capsys):

@@ -10,5 +10,3 @@ from ._metrics import crash_rate as crash_rate
 from ._metrics import min_barrier as min_barrier
 from ._noise import InputNoise as InputNoise
 from ._noise import NoiseMode as NoiseMode
-from ._paper import PAPER_TABLES as PAPER_TABLES
-from ._paper import TABLE_ROWS as TABLE_ROWS

@@ -5,9 +5,4 @@ runs Tables 1 and 2, ``reproduce("driving")`` Tables 3 and 4. Every finished pie
 in the output folder, so a rerun (or a resumed, interrupted run) skips it.
 """
 
-from ._api import BENCHMARKS as BENCHMARKS
 from ._api import reproduce as reproduce
-from ._driving import DrivingPlan as DrivingPlan
-from ._driving import driving_plan as driving_plan
-from ._robots import ReproducePlan as ReproducePlan
-from ._robots import plan_for as plan_for

@@ -6,13 +6,12 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
-from ._driving import DrivingPlan, driving_plan, reproduce_driving
+from ..tasks import BENCHMARKS, DrivingPlan, ReproducePlan
+from ._driving import reproduce_driving
 from ._jobs import Request
-from ._robots import ReproducePlan, plan_for, reproduce_robots
+from ._robots import reproduce_robots
 
-__all__ = ["BENCHMARKS", "reduced", "reproduce"]
-
-BENCHMARKS = ("robot2d", "manipulator", "driving")  # Tables 1, 2, and 3 and 4
+__all__ = ["reduced", "reproduce"]
 
 
 def reduced(full: Any, plan: Any) -> list[str]:
@@ -54,7 +53,7 @@ def reproduce(
     trained models, closed-loop tests): a rerun, or a run resumed after a kill, skips them.
 
     Args:
-        task: one of :data:`BENCHMARKS`.
+        task: one of :data:`abnet.tasks.BENCHMARKS`.
         quick: the reduced plan (printed) that ends within about 10 minutes on 2 CPU cores
             (driving: aims at 15).
         plan: the sizes to run (a :class:`ReproducePlan` for the robots, a
@@ -82,9 +81,9 @@ def reproduce(
         raise ValueError(f"workers must be a positive int, got {workers!r}")
     driving = task == "driving"
     kind = DrivingPlan if driving else ReproducePlan
-    full = DrivingPlan() if driving else plan_for(task, quick=False)
+    full = BENCHMARKS[task].plan(False)
     if plan is None:
-        plan = driving_plan(quick) if driving else plan_for(task, quick)
+        plan = BENCHMARKS[task].plan(quick)
     elif not isinstance(plan, kind):
         raise TypeError(f"plan must be a {kind.__name__} for {task}, got {type(plan).__name__}")
     if trajectories is not None and driving:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -20,10 +20,8 @@ import numpy as np
 import torch
 
 from ..data import DrivingDataset, generate_driving_dataset
-from ..data._dataset import check_explore
 from ..envs.driving import Camera, DrivingConfig
 from ..eval._driving import DrivingEvalResult, closed_loop_driving
-from ..eval._paper import DRIVING_KEYS, DRIVING_PAPER
 from ..models import (
     DRIVING_MODELS,
     REGIONS,
@@ -31,6 +29,8 @@ from ..models import (
     merge_driving,
     select_heads,
 )
+from ..tasks import BENCHMARKS
+from ..tasks._paper import DRIVING_KEYS, DRIVING_PAPER
 from ..train._checkpoint import (
     CHECKPOINT_NAME,
     atomic_write,
@@ -47,103 +47,12 @@ from ..train._loop import parameter_digest
 from ._jobs import Request, read_cached_json, read_npz, run_jobs, say
 
 __all__ = [
-    "DrivingPlan",
     "attention_columns",
     "attention_figure",
     "control_profiles",
     "controls_figure",
-    "driving_plan",
     "reproduce_driving",
 ]
-
-_ORDER = ("v-e2e", "e2e-mcd", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-att",
-          "abnet-sc")
-
-
-@dataclass(frozen=True)
-class DrivingPlan:
-    """Sizes of a driving reproduction.
-
-    Attributes:
-        episodes: NMPC training episodes.
-        steps: steps per training episode.
-        explore: exploration noise of the generated episodes (see
-            :func:`abnet.data.generate_driving_dataset`; the closed-loop tests never explore).
-        epochs: training epochs (the paper: 5).
-        seq_len: frames per training window (the authors: 32).
-        batch_size: windows per batch (the authors: 64 on a GPU; 4 here, the training loop's
-            default, for enough optimiser steps per epoch on a CPU; 2 in the ``--quick``
-            plan, see :func:`driving_plan`).
-        runs: closed-loop runs per model and noise level (the paper: 100).
-        eval_steps: steps per closed-loop run.
-        members: ``{kind: members}``.
-        noises: ``(Table 3 noise, Table 4 noise)``.
-        curve_heads: head counts of the head-scaling curve (sub-ABNets of ABNet-sc).
-        options: ``{kind: DrivingModelConfig fields}`` of the trained models (e.g.
-            ``{"abnet": {"trunk": "shared"}}``); a kind not named gets the model defaults.
-    """
-
-    episodes: int = 200
-    steps: int = 100
-    explore: float = 0.0
-    epochs: int = 5
-    seq_len: int = 32
-    batch_size: int = 4
-    runs: int = 100
-    eval_steps: int = 100
-    members: dict[str, int] = field(default_factory=lambda: {
-        k: v[1] for k, v in DRIVING_MODELS.items()})
-    noises: tuple[float, float] = (0.0, 0.5)
-    curve_heads: tuple[int, ...] = (1, 2, 5, 10, 20)
-    options: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        for name in ("episodes", "steps", "epochs", "seq_len", "batch_size", "runs",
-                     "eval_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        check_explore(self.explore)
-        for name in ("members", "options"):
-            unknown = sorted(set(getattr(self, name)) - set(DRIVING_MODELS))
-            if unknown:
-                raise ValueError(f"{name} names unknown kind(s) {unknown}; kinds are "
-                                 f"{', '.join(DRIVING_MODELS)}")
-
-
-def driving_plan(quick: bool) -> DrivingPlan:
-    """The full plan or the ``--quick`` one.
-
-    Full: 200 NMPC episodes x 100 steps, 5 epochs of windows of 32 frames (the authors'
-    length) in batches of 4, the paper's member counts, 100 closed-loop runs of 100 steps per
-    model and table.
-
-    ``--quick``: 60 episodes x 100 steps, 5 epochs in batches of 2 windows, 3 members for the
-    ensembles E2Es-MCD, E2Es-DR and BNet-UP (the ABNets keep their 10 heads), and the same 100
-    closed-loop runs of 100 steps per table. Batches of 2 give the 54 training episodes 420
-    optimiser steps in 5 epochs instead of 210, for about the same compute (the cost is per
-    frame). With 210 steps the models were not trained to the end and the result depended on
-    the seed: BNet's held-out δ* R² was 0.86, 0.90, 0.35 and 0.77 for seeds 0-3 at batch 4,
-    0.88, 0.92, 0.89 and 0.88 at batch 2 (the weak seed reached 0.80 with 10 epochs at batch 4).
-
-    Cost of the closed-loop tests, measured with 2 threads on a shared, loaded 2-core machine
-    (seconds per step of 100 runs at 50% noise, untrained models): rendering the 100 frames
-    0.8; V-E2E 0.85, E2Es-DR (3) 2.0, BNet-UP (3) 2.6, BNet 3.8, ABNet (10 heads) 5.7 with a
-    CNN per head and 1.9 on one shared trunk. The nine models' two tables of 100 x 100 steps
-    then take about an hour with per-head CNNs and about 40 minutes with shared ABNet trunks,
-    the head-scaling curve 10 to 40 minutes more, training (5 epochs of 5,400 frames, about
-    330 frames/s per CNN forward + backward on one thread) 5 to 15 minutes: ``--quick`` at
-    100 runs does not end within 15 minutes on 2 cores until the closed-loop step (rendering
-    and the QPs) is several times faster.
-    """
-    full = DrivingPlan()
-    if not quick:
-        return full
-    members = dict(full.members)
-    members.update({"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3})
-    return replace(full, episodes=60, steps=100, epochs=5, batch_size=2, runs=100,
-                   eval_steps=100, members=members)
-
 
 def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
                  record: bool) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -164,12 +73,6 @@ def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
     atomic_write(roll_path, lambda handle: np.savez_compressed(handle, **roll))
     atomic_write_text(metrics_path, json.dumps(saved, indent=2) + "\n")
     return saved, roll
-
-
-# Training jobs start in this order (the longest first, so a pool's workers finish together):
-# --quick times on 2 cores, BNet-UP and E2Es-DR train one CNN per member.
-_LONGEST_FIRST = ("bnet-up", "e2e-dr", "abnet", "abnet-att", "e2e-mcd", "dfb", "bnet", "v-e2e",
-                  "abnet-sc")
 
 
 def _train_job(job: dict[str, Any]) -> dict[str, Any]:
@@ -264,11 +167,12 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     by_label = {v[0].lower(): k for k, v in DRIVING_MODELS.items()}
-    kinds = list(_ORDER) if models is None else [by_label.get(m.lower(), m.lower())
+    order = BENCHMARKS["driving"].rows
+    kinds = list(order) if models is None else [by_label.get(m.lower(), m.lower())
                                                  for m in models]
-    unknown = sorted(set(kinds) - set(_ORDER))
+    unknown = sorted(set(kinds) - set(order))
     if unknown:
-        raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(_ORDER)}")
+        raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(order)}")
     say(f"abnet reproduce driving{' --quick' if quick else ''} -> {out}")
     if notes:
         say("reduced from the full setting: " + "; ".join(notes))
@@ -293,7 +197,8 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
         "data": root, "epochs": plan.epochs, "batch_size": plan.batch_size,
         "seq_len": plan.seq_len, "seed": seed, "options": plan.options.get(kind),
         "progress": not pooled, "overwrite": True}}
-        for kind in sorted((k for k in kinds if k != "abnet-sc"), key=_LONGEST_FIRST.index)]
+        for kind in sorted((k for k in kinds if k != "abnet-sc"),
+                           key=BENCHMARKS["driving"].train_order.index)]
     timing: dict[str, dict[str, float]] = {}
     t_train = time.perf_counter()
     for done in run_jobs(_train_job, jobs, workers):

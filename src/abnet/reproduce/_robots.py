@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +21,8 @@ from .._errors import CheckpointError
 from ..data import TrajectoryDataset, select_test_trajectory
 from ..eval._closed_loop import ClosedLoopResult, evaluate
 from ..eval._noise import InputNoise
-from ..eval._paper import PAPER_TABLES, TABLE_ROWS
 from ..models import MODELS
-from ..tasks import get_task
+from ..tasks import BENCHMARKS, PAPER_TABLES, TABLE_ROWS, get_task
 from ..train import (
     TrainedPolicy,
     load_dataset,
@@ -41,71 +40,14 @@ from ..train._checkpoint import (
 )
 from ._jobs import Request, read_cached_json, read_npz, run_jobs, say
 
-__all__ = ["ReproducePlan", "plan_for", "reproduce_robots"]
+__all__ = ["format_table", "reproduce_robots"]
 
 TEST_NAME = "test.npz"
-# Training jobs start in this order (the longest first, so that a pool's workers finish
-# together): per-step times of the full manipulator plan, benchmarks/manipulator_scale.py.
-_LONGEST_FIRST = ("ABNet-100", "BNet-UP", "ABNet-10-sc", "ABNet-10", "E2Es-DR", "BNet",
-                  "E2Es-MCD", "E2E", "DFB")
-
-
 def _train_job(job: dict[str, Any]) -> dict[str, Any]:
     """Train one table model into its folder (a worker's job, or this process's)."""
     result = train(job["task"], job["model"], **job["kwargs"]).result
     seconds = 0.0 if result is None else sum(h["seconds"] for h in result.history)
     return {"label": job["label"], "train_seconds": seconds}
-
-
-@dataclass(frozen=True)
-class ReproducePlan:
-    """Sizes of a reproduction run.
-
-    Attributes:
-        trajectories: expert trajectories generated for training (when no data is given).
-        test_trajectories: trajectories generated for the test set (one is the reference).
-        epochs: training epochs of every model.
-        runs: closed-loop runs per model.
-        heads: ``{table label: heads}``.
-        scalable_heads: head counts of the scalable-training curve (prefixes of ABNet-10-sc).
-        noise: input noise of the tests.
-        explore: exploration noise of the generated training data (see
-            :func:`abnet.experts.generate_dataset`; the test trajectories never explore).
-        batch_size: training mini-batch. The full manipulator plan uses the authors' 128
-            (their released manipulator training script; their 2D-robot script uses 64).
-            The ``--quick`` plans keep 64: on their few samples 128 halves the optimiser
-            steps, and measured (``abnet reproduce manipulator --quick``, seed 0) E2E then
-            reached the goal in 6% of the runs instead of 100% and DFB in 3% instead of 100%.
-    """
-
-    trajectories: int
-    test_trajectories: int
-    epochs: int
-    runs: int
-    heads: dict[str, int]
-    scalable_heads: tuple[int, ...]
-    noise: float = 0.1
-    explore: float = 0.1
-    batch_size: int = 64
-
-
-_PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
-_PAPER_TRAJ = {"robot2d": 100, "manipulator": 1000}
-_AUTHORS_BATCH = {"robot2d": 64, "manipulator": 128}  # their released training scripts
-
-
-def plan_for(task: str, quick: bool) -> ReproducePlan:
-    """The paper's sizes, or the reduced ``--quick`` ones (about 10 min on 2 CPU cores)."""
-    heads = {label: h for label, _, h in TABLE_ROWS}
-    full = ReproducePlan(
-        trajectories=_PAPER_TRAJ[task], test_trajectories=5, epochs=_PAPER_EPOCHS[task],
-        runs=100, heads=heads, scalable_heads=(1, 2, 5, 10), batch_size=_AUTHORS_BATCH[task],
-    )
-    if not quick:
-        return full
-    if task == "robot2d":
-        return replace(full, trajectories=50, test_trajectories=3, epochs=10, batch_size=64)
-    return replace(full, trajectories=30, test_trajectories=3, epochs=5, batch_size=64)
 
 
 def _slug(label: str) -> str:
@@ -290,7 +232,7 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
     # (Training writes no eval.json, so the cached entries hold for the tests below.)
     cached_entries = {label: evaluated(label) for label, _, _ in rows}
     jobs = []
-    for label, name, _ in sorted(rows, key=lambda r: _LONGEST_FIRST.index(r[0])):
+    for label, name, _ in sorted(rows, key=lambda r: BENCHMARKS[task].train_order.index(r[0])):
         folder = out / "models" / _slug(label)
         if cached_entries[label] is not None:
             continue

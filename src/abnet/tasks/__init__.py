@@ -1,5 +1,17 @@
-"""The benchmark tasks and the seam for a user's own: env, network sizes, HOCBF, outcomes."""
+"""Tasks: what training and evaluation need to know of a robot, and the paper's benchmarks.
 
+A :class:`Task` (env, network sizes, HOCBF, expert) is the seam for a robot of your own
+(``docs/your_own_task.md``); :data:`BENCHMARKS` holds the paper's tables, plans and numbers.
+"""
+
+from ._benchmarks import BENCHMARKS as BENCHMARKS
+from ._benchmarks import Benchmark as Benchmark
+from ._benchmarks import DrivingPlan as DrivingPlan
+from ._benchmarks import ReproducePlan as ReproducePlan
+from ._benchmarks import driving_plan as driving_plan
+from ._benchmarks import plan_for as plan_for
+from ._paper import PAPER_TABLES as PAPER_TABLES
+from ._paper import TABLE_ROWS as TABLE_ROWS
 from ._task import TASKS as TASKS
 from ._task import Task as Task
 from ._task import get_task as get_task

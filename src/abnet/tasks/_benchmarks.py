@@ -1,0 +1,195 @@
+"""The paper's three benchmarks: their tables' rows, the paper's numbers, full and quick plans."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from ..data._dataset import check_explore
+from ..models import DRIVING_MODELS
+from ._paper import DRIVING_PAPER, PAPER_TABLES, TABLE_ROWS
+
+__all__ = ["BENCHMARKS", "Benchmark", "DrivingPlan", "ReproducePlan", "driving_plan", "plan_for"]
+
+# Training jobs start in this order (the longest first, so that a pool's workers finish
+# together): per-step times of the full manipulator plan, benchmarks/manipulator_scale.py.
+ROBOT_TRAIN_ORDER = ("ABNet-100", "BNet-UP", "ABNet-10-sc", "ABNet-10", "E2Es-DR", "BNet",
+                  "E2Es-MCD", "E2E", "DFB")
+
+
+
+@dataclass(frozen=True)
+class ReproducePlan:
+    """Sizes of a reproduction run.
+
+    Attributes:
+        trajectories: expert trajectories generated for training (when no data is given).
+        test_trajectories: trajectories generated for the test set (one is the reference).
+        epochs: training epochs of every model.
+        runs: closed-loop runs per model.
+        heads: ``{table label: heads}``.
+        scalable_heads: head counts of the scalable-training curve (prefixes of ABNet-10-sc).
+        noise: input noise of the tests.
+        explore: exploration noise of the generated training data (see
+            :func:`abnet.experts.generate_dataset`; the test trajectories never explore).
+        batch_size: training mini-batch. The full manipulator plan uses the authors' 128
+            (their released manipulator training script; their 2D-robot script uses 64).
+            The ``--quick`` plans keep 64: on their few samples 128 halves the optimiser
+            steps, and measured (``abnet reproduce manipulator --quick``, seed 0) E2E then
+            reached the goal in 6% of the runs instead of 100% and DFB in 3% instead of 100%.
+    """
+
+    trajectories: int
+    test_trajectories: int
+    epochs: int
+    runs: int
+    heads: dict[str, int]
+    scalable_heads: tuple[int, ...]
+    noise: float = 0.1
+    explore: float = 0.1
+    batch_size: int = 64
+
+
+_PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
+_PAPER_TRAJ = {"robot2d": 100, "manipulator": 1000}
+_AUTHORS_BATCH = {"robot2d": 64, "manipulator": 128}  # their released training scripts
+
+
+def plan_for(task: str, quick: bool) -> ReproducePlan:
+    """The paper's sizes, or the reduced ``--quick`` ones (about 10 min on 2 CPU cores)."""
+    heads = {label: h for label, _, h in TABLE_ROWS}
+    full = ReproducePlan(
+        trajectories=_PAPER_TRAJ[task], test_trajectories=5, epochs=_PAPER_EPOCHS[task],
+        runs=100, heads=heads, scalable_heads=(1, 2, 5, 10), batch_size=_AUTHORS_BATCH[task],
+    )
+    if not quick:
+        return full
+    if task == "robot2d":
+        return replace(full, trajectories=50, test_trajectories=3, epochs=10, batch_size=64)
+    return replace(full, trajectories=30, test_trajectories=3, epochs=5, batch_size=64)
+
+
+# Training jobs start in this order (the longest first, so a pool's workers finish together):
+# --quick times on 2 cores, BNet-UP and E2Es-DR train one CNN per member.
+DRIVING_TRAIN_ORDER = ("bnet-up", "e2e-dr", "abnet", "abnet-att", "e2e-mcd", "dfb", "bnet", "v-e2e",
+                  "abnet-sc")
+
+
+
+DRIVING_ORDER = ("v-e2e", "e2e-mcd", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-att",
+          "abnet-sc")
+
+
+@dataclass(frozen=True)
+class DrivingPlan:
+    """Sizes of a driving reproduction.
+
+    Attributes:
+        episodes: NMPC training episodes.
+        steps: steps per training episode.
+        explore: exploration noise of the generated episodes (see
+            :func:`abnet.data.generate_driving_dataset`; the closed-loop tests never explore).
+        epochs: training epochs (the paper: 5).
+        seq_len: frames per training window (the authors: 32).
+        batch_size: windows per batch (the authors: 64 on a GPU; 4 here, the training loop's
+            default, for enough optimiser steps per epoch on a CPU; 2 in the ``--quick``
+            plan, see :func:`driving_plan`).
+        runs: closed-loop runs per model and noise level (the paper: 100).
+        eval_steps: steps per closed-loop run.
+        members: ``{kind: members}``.
+        noises: ``(Table 3 noise, Table 4 noise)``.
+        curve_heads: head counts of the head-scaling curve (sub-ABNets of ABNet-sc).
+        options: ``{kind: DrivingModelConfig fields}`` of the trained models (e.g.
+            ``{"abnet": {"trunk": "shared"}}``); a kind not named gets the model defaults.
+    """
+
+    episodes: int = 200
+    steps: int = 100
+    explore: float = 0.0
+    epochs: int = 5
+    seq_len: int = 32
+    batch_size: int = 4
+    runs: int = 100
+    eval_steps: int = 100
+    members: dict[str, int] = field(default_factory=lambda: {
+        k: v[1] for k, v in DRIVING_MODELS.items()})
+    noises: tuple[float, float] = (0.0, 0.5)
+    curve_heads: tuple[int, ...] = (1, 2, 5, 10, 20)
+    options: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "steps", "epochs", "seq_len", "batch_size", "runs",
+                     "eval_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        check_explore(self.explore)
+        for name in ("members", "options"):
+            unknown = sorted(set(getattr(self, name)) - set(DRIVING_MODELS))
+            if unknown:
+                raise ValueError(f"{name} names unknown kind(s) {unknown}; kinds are "
+                                 f"{', '.join(DRIVING_MODELS)}")
+
+
+def driving_plan(quick: bool) -> DrivingPlan:
+    """The full plan or the ``--quick`` one.
+
+    Full: 200 NMPC episodes x 100 steps, 5 epochs of windows of 32 frames (the authors'
+    length) in batches of 4, the paper's member counts, 100 closed-loop runs of 100 steps per
+    model and table.
+
+    ``--quick``: 60 episodes x 100 steps, 5 epochs in batches of 2 windows, 3 members for the
+    ensembles E2Es-MCD, E2Es-DR and BNet-UP (the ABNets keep their 10 heads), and the same 100
+    closed-loop runs of 100 steps per table. Batches of 2 give the 54 training episodes 420
+    optimiser steps in 5 epochs instead of 210, for about the same compute (the cost is per
+    frame). With 210 steps the models were not trained to the end and the result depended on
+    the seed: BNet's held-out δ* R² was 0.86, 0.90, 0.35 and 0.77 for seeds 0-3 at batch 4,
+    0.88, 0.92, 0.89 and 0.88 at batch 2 (the weak seed reached 0.80 with 10 epochs at batch 4).
+
+    Cost of the closed-loop tests, measured with 2 threads on a shared, loaded 2-core machine
+    (seconds per step of 100 runs at 50% noise, untrained models): rendering the 100 frames
+    0.8; V-E2E 0.85, E2Es-DR (3) 2.0, BNet-UP (3) 2.6, BNet 3.8, ABNet (10 heads) 5.7 with a
+    CNN per head and 1.9 on one shared trunk. The nine models' two tables of 100 x 100 steps
+    then take about an hour with per-head CNNs and about 40 minutes with shared ABNet trunks,
+    the head-scaling curve 10 to 40 minutes more, training (5 epochs of 5,400 frames, about
+    330 frames/s per CNN forward + backward on one thread) 5 to 15 minutes: ``--quick`` at
+    100 runs does not end within 15 minutes on 2 cores until the closed-loop step (rendering
+    and the QPs) is several times faster.
+    """
+    full = DrivingPlan()
+    if not quick:
+        return full
+    members = dict(full.members)
+    members.update({"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3})
+    return replace(full, episodes=60, steps=100, epochs=5, batch_size=2, runs=100,
+                   eval_steps=100, members=members)
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """What reproducing one of the paper's tables needs to know.
+
+    Attributes:
+        name: ``"robot2d"``, ``"manipulator"`` or ``"driving"``.
+        plan: ``quick -> plan``: the full sizes, or the reduced ``--quick`` ones.
+        paper: the paper's numbers, ``{table row: {metric: value}}`` (driving: per table).
+        rows: the table rows in the paper's order (labels; driving: model kinds).
+        train_order: the rows' training jobs, the longest first (so that a pool's workers
+            finish together).
+    """
+
+    name: str
+    plan: Callable[[bool], Any]
+    paper: dict[str, Any]
+    rows: tuple[str, ...]
+    train_order: tuple[str, ...]
+
+
+BENCHMARKS: dict[str, Benchmark] = {
+    name: Benchmark(name, lambda quick, name=name: plan_for(name, quick), PAPER_TABLES[name],
+                    tuple(r[0] for r in TABLE_ROWS), ROBOT_TRAIN_ORDER)
+    for name in ("robot2d", "manipulator")
+}
+BENCHMARKS["driving"] = Benchmark("driving", driving_plan, DRIVING_PAPER, DRIVING_ORDER,
+                                  DRIVING_TRAIN_ORDER)

@@ -1,0 +1,54 @@
+"""The paper's benchmarks: table rows, the paper's numbers, full and quick plans."""
+
+import pytest
+
+from abnet.reproduce import reproduce
+from abnet.tasks import (
+    BENCHMARKS,
+    PAPER_TABLES,
+    TABLE_ROWS,
+    DrivingPlan,
+    driving_plan,
+    plan_for,
+)
+
+
+def test_plans():
+    full, quick = plan_for("robot2d", False), plan_for("robot2d", True)
+    assert full.trajectories == 100 and full.epochs == 20 and full.runs == 100
+    assert full.heads["ABNet-100"] == 100 and full.heads["BNet"] == 1
+    assert quick.epochs < full.epochs and quick.trajectories < full.trajectories
+    assert plan_for("manipulator", False).trajectories == 1000
+    # the authors' batches at full scale (their training scripts); the reduced plans keep 64
+    assert full.batch_size == 64 and plan_for("manipulator", False).batch_size == 128
+    assert quick.batch_size == 64 and plan_for("manipulator", True).batch_size == 64
+    assert [r[0] for r in TABLE_ROWS] == list(PAPER_TABLES["robot2d"])
+
+
+def test_driving_plans():
+    full, quick = driving_plan(False), driving_plan(True)
+    assert (full.episodes, full.steps, full.epochs) == (200, 100, 5)
+    assert (full.seq_len, full.batch_size) == (32, 4)
+    assert quick.batch_size == 2  # twice the optimiser steps of batch 4 on 60 episodes
+    assert full.runs == quick.runs == 100  # 100 closed-loop runs per table, --quick too
+    assert full.eval_steps == quick.eval_steps == 100
+    assert quick.episodes >= 60 and quick.steps == 100
+    assert quick.epochs <= full.epochs and quick.episodes < full.episodes
+    assert full.members["abnet"] == 10 and full.members["abnet-sc"] == 20
+    with pytest.raises(ValueError, match="runs must be a positive int, got 0"):
+        DrivingPlan(runs=0)
+    with pytest.raises(ValueError, match=r"members names unknown kind\(s\) \['e2e'\]"):
+        DrivingPlan(members={"e2e": 2})
+    with pytest.raises(ValueError, match=r"options names unknown kind\(s\) \['bnets'\]"):
+        DrivingPlan(options={"bnets": {}})
+    with pytest.raises(TypeError, match="plan must be a DrivingPlan for driving, got dict"):
+        reproduce("driving", plan={"runs": 3})
+
+
+def test_every_benchmark_orders_its_rows_for_training_and_has_the_papers_numbers():
+    assert set(BENCHMARKS) == {"robot2d", "manipulator", "driving"}
+    for name, bench in BENCHMARKS.items():
+        assert sorted(bench.train_order) == sorted(bench.rows), name
+        assert bench.plan(True) != bench.plan(False), name
+    assert set(BENCHMARKS["robot2d"].paper) == set(BENCHMARKS["robot2d"].rows)
+    assert set(BENCHMARKS["driving"].paper) == {"table3", "table4"}
