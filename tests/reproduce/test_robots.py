@@ -131,6 +131,28 @@ def test_reproduce_cache_survives_moves_and_recomputes_corrupt_entries(tmp_path,
     assert os.stat(folder / "checkpoint.pt").st_mtime_ns != stamp
 
 
+def test_reproduce_retrains_a_checkpoint_of_an_earlier_format(tmp_path, capsys):
+    from abnet.train import save_checkpoint
+    from abnet.train._loop import FORMAT
+
+    data = tmp_path / "train.npz"
+    generate_dataset(Robot2D(), n_trajectories=3, steps=60, seed=0).save(data)
+    kw = dict(quick=True, epochs=1, runs=2, models=["BNet"], data=data, out=tmp_path / "r")
+    reproduce("robot2d", **kw)
+    folder = tmp_path / "r" / "models" / "bnet"
+    state = load_checkpoint(folder)
+    save_checkpoint({**state, "format": "abnet-checkpoint-v1"}, folder / "checkpoint.pt")
+    (folder / "eval.json").unlink()
+    capsys.readouterr()
+    reproduce("robot2d", **kw)
+    err = capsys.readouterr().err
+    assert "was written by an earlier abnet (format 'abnet-checkpoint-v1')" in err
+    assert load_checkpoint(folder)["format"] == FORMAT
+    with pytest.raises(ValueError, match="written by an earlier abnet"):
+        save_checkpoint({**state, "format": "abnet-checkpoint-v1"}, folder / "checkpoint.pt")
+        load_policy(folder)
+
+
 class _RunsCode:
     def __init__(self, marker):
         self.marker = str(marker)

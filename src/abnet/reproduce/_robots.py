@@ -38,6 +38,7 @@ from ..train._checkpoint import (
     load_checkpoint,
     run_lock,
 )
+from ..train._loop import FORMAT
 from ._jobs import Request, read_cached_json, read_npz, run_jobs, say
 
 __all__ = ["format_table", "reproduce_robots"]
@@ -80,10 +81,15 @@ def _checkpoint_status(folder: Path) -> str | None:
     if not ckpt.is_file():
         return None
     try:
-        return "finished" if load_checkpoint(ckpt).get("finalized") else "partial"
+        state = load_checkpoint(ckpt)
     except CheckpointError as err:
         say(f"{err}; training it again")
         return None
+    if state.get("format") != FORMAT:
+        say(f"{ckpt} was written by an earlier abnet (format {state.get('format')!r}); "
+            "training it again")
+        return None
+    return "finished" if state.get("finalized") else "partial"
 
 
 def _file_digest(path: Path) -> str:
