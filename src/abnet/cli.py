@@ -237,15 +237,32 @@ def _run_settings(args: argparse.Namespace) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .models import model_names
-    from .train import train
-
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other: continue the run in "
                          "--out, or replace it")
     _run_settings(args)
-    if args.task == "driving":
-        return _train_driving(args)
+    summary = _train_driving(args) if args.task == "driving" else _train_robot(args)
+    if int(os.environ.get("RANK", "0")) == 0:
+        atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
+        print(json.dumps(summary))
+    _shutdown_distributed()
+    if summary["ranks_agree"] is False:
+        print("error: the data-parallel ranks ended with different parameters", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _summary(args: argparse.Namespace, heads: int, history: list[dict[str, Any]],
+             **fields: Any) -> dict[str, Any]:
+    last = history[-1] if history else {}
+    return {"task": args.task, "model": args.model, "heads": heads, "epochs": len(history),
+            "train_loss": last.get("train_loss"), "val_loss": last.get("val_loss"), **fields}
+
+
+def _train_robot(args: argparse.Namespace) -> dict[str, Any]:
+    from .models import model_names
+    from .train import train
+
     if args.model not in model_names():
         raise ValueError(f"--model must be one of {', '.join(model_names())} for {args.task}, "
                          f"got {args.model!r}")
@@ -257,29 +274,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         generate_trajectories=args.trajectories, explore=args.explore, dagger=args.dagger,
         progress=not args.no_progress,
     )
-    result = trained.result
-    assert result is not None
-    rank = int(os.environ.get("RANK", "0"))
-    if rank == 0:
-        last = result.history[-1] if result.history else {}
-        summary = {
-            "task": args.task, "model": args.model, "heads": trained.policy.heads,
-            "epochs": len(result.history), "val_loss": last.get("val_loss"),
-            "train_loss": last.get("train_loss"), "world_size": result.world_size,
-            "ranks_agree": result.ranks_agree, "resumed_from": result.resumed_from,
-            "seconds": result.seconds, "checkpoint": str(result.checkpoint),
-            "finalize": result.finalize,
-        }
-        atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
-        print(json.dumps(summary))
-    _shutdown_distributed()
-    if result.ranks_agree is False:
-        print("error: the data-parallel ranks ended with different parameters", file=sys.stderr)
-        return 1
-    return 0
+    res = trained.result
+    assert res is not None
+    return _summary(args, trained.policy.heads, res.history, world_size=res.world_size,
+                    ranks_agree=res.ranks_agree, resumed_from=res.resumed_from,
+                    seconds=res.seconds, checkpoint=str(res.checkpoint), finalize=res.finalize)
 
 
-def _train_driving(args: argparse.Namespace) -> int:
+def _train_driving(args: argparse.Namespace) -> dict[str, Any]:
     from .train._driving import train_driving
 
     res = train_driving(
@@ -288,22 +290,11 @@ def _train_driving(args: argparse.Namespace) -> int:
         val_fraction=args.val_fraction, lr=args.lr, seed=args.seed, options=dict(args.option),
         progress=not args.no_progress, resume=args.resume, overwrite=args.overwrite,
     )
-    if int(os.environ.get("RANK", "0")) == 0:
-        last = res.history[-1] if res.history else {}
-        summary = {"task": "driving", "model": args.model, "heads": res.model.members,
-                   "epochs": len(res.history), "train_loss": last.get("train_loss"),
-                   "val_loss": last.get("val_loss"), "world_size": res.world_size,
-                   "ranks_agree": res.ranks_agree, "seconds": res.seconds,
-                   "checkpoint": str(res.checkpoint), "data": str(res.data),
-                   "val_episodes": list(res.val_episodes),
-                   "dropped": {str(k): v for k, v in (res.dropped or {}).items()}}
-        atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
-        print(json.dumps(summary))
-    _shutdown_distributed()
-    if res.ranks_agree is False:
-        print("error: the data-parallel ranks ended with different parameters", file=sys.stderr)
-        return 1
-    return 0
+    return _summary(args, res.model.members, res.history, world_size=res.world_size,
+                    ranks_agree=res.ranks_agree, seconds=res.seconds,
+                    checkpoint=str(res.checkpoint), data=str(res.data),
+                    val_episodes=list(res.val_episodes),
+                    dropped={str(k): v for k, v in (res.dropped or {}).items()})
 
 
 def _shutdown_distributed() -> None:
