@@ -397,3 +397,52 @@ def test_driving_training_stops_on_a_non_finite_loss(tmp_path, driving_episodes)
         train_driving("bnet", out=out, data=driving_episodes, heads=1, epochs=1, batch_size=2,
                       seq_len=4, lr=float("inf"), progress=False)
     assert not (out / "checkpoint.pt").exists()
+
+
+class _Pairs:
+    """A TrainData of one's own: batches of row pairs, for a model with its own loss."""
+
+    def __init__(self, split):
+        self.split = split
+
+    def __len__(self):
+        return len(self.split) // 2
+
+    def batches(self, batch_size, generator):
+        return torch.randperm(len(self), generator=generator).split(batch_size)
+
+    def inputs(self, index):
+        rows = torch.cat([2 * index, 2 * index + 1])
+        return self.split.inputs(rows)
+
+    def validation_loss(self, model, chunk):
+        return self.split.validation_loss(model, chunk)
+
+    def finalize(self, model):
+        return self.split.finalize(model)
+
+    def digest(self):
+        return "pairs-" + self.split.digest()
+
+
+def test_fit_takes_any_train_data_and_resumes_it_exactly(tmp_path, toy_hocbf, toy_split):
+    data = _Pairs(toy_split)
+    straight = _build(toy_hocbf, "bnet", 0)
+    ref = fit(straight, data, config=_cfg(3))
+    assert len(ref.history) == 3 and ref.history[-1]["val_loss"] < ref.history[0]["val_loss"]
+
+    def kill(record):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(_build(toy_hocbf, "bnet", 0), data, config=_cfg(3), out=tmp_path, on_epoch=kill)
+    again = _build(toy_hocbf, "bnet", 5)
+    res = fit(again, data, config=_cfg(3), out=tmp_path, resume=True)
+    assert res.resumed_from == 1
+    assert parameter_digest(again) == parameter_digest(straight)
+    assert [h["train_loss"] for h in res.history] == [h["train_loss"] for h in ref.history]
+    # the same rows as a plain Split are other data: resuming on them is refused
+    with pytest.raises(ValueError, match=r"training / validation data \(--data, --valid\) "
+                                         "differ"):
+        fit(_build(toy_hocbf, "bnet", 0), toy_split, config=_cfg(3), out=tmp_path,
+            resume=True)
