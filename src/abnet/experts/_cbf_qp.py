@@ -149,7 +149,7 @@ class TaskSpaceGoalController:
         return (jac.transpose(-1, -2) @ torch.linalg.solve(jjt, acc.unsqueeze(-1))).squeeze(-1)
 
 
-# env name -> (nominal controller, penalties p_1, p_2 of the relative-degree-2 HOCBF)
+# env name -> its default nominal controller
 _DEFAULTS: dict[str, Nominal] = {
     "robot2d": UnicycleGoalController(),
     "manipulator": TaskSpaceGoalController(),

@@ -30,7 +30,7 @@ from ..models import (
     select_heads,
 )
 from ..tasks import BENCHMARKS
-from ..tasks._paper import DRIVING_KEYS, DRIVING_PAPER
+from ..tasks._paper import DRIVING_KEYS
 from ..train._checkpoint import (
     CHECKPOINT_NAME,
     atomic_write,
@@ -184,7 +184,7 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
         rep = generate_driving_dataset(root, episodes=plan.episodes, steps=plan.steps, seed=seed,
                                        workers=workers, explore=plan.explore, progress=True)
         say(f"data: {len(rep.generated)} episodes generated, {len(rep.skipped)} reused "
-             f"({time.perf_counter() - t0:.0f} s) in {root}")
+            f"({time.perf_counter() - t0:.0f} s) in {root}")
     data_seconds = time.perf_counter() - t0
 
     # ---------------------------------------------------------------- training
@@ -204,7 +204,7 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
     for done in run_jobs(_train_job, jobs, workers):
         timing[done["kind"]] = {"train_seconds": done["train_seconds"]}
         say(f"{DRIVING_MODELS[done['kind']][0]}: trained {done['train_seconds']:.0f} s, last "
-             f"loss {done['last_loss']:.4f}")
+            f"loss {done['last_loss']:.4f}")
     trained = {kind: load_driving_model(out / "models" / kind)[0] for kind in timing}
     if "abnet-sc" in kinds:
         if not ("abnet" in trained and "abnet-att" in trained):
@@ -270,12 +270,12 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
         what, table = done["id"]
         if what == "curve":
             say(f"head scaling {table} heads: u1 unc. {m['u1_uncertainty']:.3f}, u2 unc. "
-                 f"{m['u2_uncertainty']:.3f}, crash {m['crash_rate']:.0%}")
+                f"{m['u2_uncertainty']:.3f}, crash {m['crash_rate']:.0%}")
         else:
             say(f"{DRIVING_MODELS[what][0]} noise {m['noise']:g}: crash {m['crash_rate']:.0%}, "
-                 f"pass {m['pass_rate']:.0%}, SAFETY {m['safety']:.3f}, CONSER. "
-                 f"{m['conservativeness_mean']:.3f}, u unc. "
-                 f"{m['u1_uncertainty']:.3f}/{m['u2_uncertainty']:.3f} ({m['seconds']:.0f} s)")
+                f"pass {m['pass_rate']:.0%}, SAFETY {m['safety']:.3f}, CONSER. "
+                f"{m['conservativeness_mean']:.3f}, u unc. "
+                f"{m['u1_uncertainty']:.3f}/{m['u2_uncertainty']:.3f} ({m['seconds']:.0f} s)")
     eval_wall = time.perf_counter() - t_eval
     tables: dict[str, dict[str, dict[str, Any]]] = {"table3": {}, "table4": {}}
     rollouts: dict[str, dict[str, np.ndarray]] = {}
@@ -296,9 +296,9 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
     # ----------------------------------------------------------------- outputs
     text = "\n\n".join([
         format_driving_table(f"Table 3 (image noise {plan.noises[0]:g})", tables["table3"],
-                             DRIVING_PAPER["table3"]),
+                             BENCHMARKS["driving"].paper["table3"]),
         format_driving_table(f"Table 4 (image noise {plan.noises[1]:g})", tables["table4"],
-                             DRIVING_PAPER["table4"]),
+                             BENCHMARKS["driving"].paper["table4"]),
         *([format_r2_table(target_r2, len(val_episodes))] if target_r2 else []),
     ])
     print(text)
@@ -307,14 +307,14 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
     summary = {
         "task": "driving", "quick": quick, "plan": asdict(plan), "reductions": notes,
         "data": str(root), "data_seconds": data_seconds, "tables": tables,
-        "paper": DRIVING_PAPER, "head_scaling": curve, "target_r2": target_r2,
+        "paper": BENCHMARKS["driving"].paper, "head_scaling": curve, "target_r2": target_r2,
         "timing": timing,
         "workers": workers, "train_wall_seconds": train_wall, "eval_wall_seconds": eval_wall,
         "figures": figures, "seconds": time.perf_counter() - started,
     }
     atomic_write_text(out / "results.json", json.dumps(summary, indent=2, default=str) + "\n")
     say(f"wrote {out / 'results.json'}, {out / 'tables.md'} and {len(figures)} figures "
-         f"({summary['seconds']:.0f} s)")
+        f"({summary['seconds']:.0f} s)")
     return summary
 
 

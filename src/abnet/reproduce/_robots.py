@@ -22,7 +22,7 @@ from ..data import TrajectoryDataset, select_test_trajectory
 from ..eval._closed_loop import ClosedLoopResult, evaluate
 from ..eval._noise import InputNoise
 from ..models import MODELS
-from ..tasks import BENCHMARKS, PAPER_TABLES, TABLE_ROWS, get_task
+from ..tasks import BENCHMARKS, TABLE_ROWS, get_task
 from ..train import (
     TrainedPolicy,
     load_dataset,
@@ -38,12 +38,14 @@ from ..train._checkpoint import (
     load_checkpoint,
     run_lock,
 )
-from ..train._loop import FORMAT
+from ..train._loop import format_problem
 from ._jobs import Request, read_cached_json, read_npz, run_jobs, say
 
 __all__ = ["format_table", "reproduce_robots"]
 
 TEST_NAME = "test.npz"
+
+
 def _train_job(job: dict[str, Any]) -> dict[str, Any]:
     """Train one table model into its folder (a worker's job, or this process's)."""
     result = train(job["task"], job["model"], **job["kwargs"]).result
@@ -85,9 +87,9 @@ def _checkpoint_status(folder: Path) -> str | None:
     except CheckpointError as err:
         say(f"{err}; training it again")
         return None
-    if state.get("format") != FORMAT:
-        say(f"{ckpt} was written by an earlier abnet (format {state.get('format')!r}); "
-            "training it again")
+    problem = format_problem(state)
+    if problem is not None:
+        say(f"{ckpt} was {problem}; training it again")
         return None
     return "finished" if state.get("finalized") else "partial"
 
@@ -211,7 +213,7 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
         test_set.save(test_path)
     test = select_test_trajectory(test_set)
     say(f"test trajectory {test.trajectory_id} of {test_path} (goal {test.goal.tolist()}, "
-         f"{len(test.labels)} steps)")
+        f"{len(test.labels)} steps)")
     noise = InputNoise(plan.noise)
 
     # ------------------------------------------------------------- models
@@ -297,8 +299,8 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
         results[label], rollouts[label] = entry, rollout_path
         m = result.metrics
         say(f"  MSE {m.mse:.4g}, SAFETY {m.safety:.3f}, CONSER. {m.conservativeness_mean:.3f}, "
-             f"crash {m.crash_rate:.0%} (train {train_seconds:.0f} s, "
-             f"eval {entry['eval_seconds']:.0f} s)")
+            f"crash {m.crash_rate:.0%} (train {train_seconds:.0f} s, "
+            f"eval {entry['eval_seconds']:.0f} s)")
 
     # -------------------------------------------------- scalable training curve
     scalable: list[dict[str, Any]] = []
@@ -323,7 +325,7 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
                 point = {"heads": k, **res.metrics.to_dict()}
                 scalable.append(point)
                 say(f"  {k} heads: MSE {point['mse']:.4g}, u1 unc. "
-                     f"{point['u1_uncertainty']:.4f}, u2 unc. {point['u2_uncertainty']:.4f}")
+                    f"{point['u1_uncertainty']:.4f}, u2 unc. {point['u2_uncertainty']:.4f}")
             atomic_write_text(curve_path,
                               json.dumps({"key": want_curve, "points": scalable}, indent=2))
 
@@ -336,12 +338,12 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
         "task": task, "quick": quick, "plan": asdict(plan), "reductions": notes,
         "data": data_desc, "test_data": str(test_path),
         "test_trajectory": int(test.trajectory_id), "results": results,
-        "paper": PAPER_TABLES[task], "scalable": scalable, "figures": figures,
+        "paper": BENCHMARKS[task].paper, "scalable": scalable, "figures": figures,
         "seconds": time.perf_counter() - started,
     }
     atomic_write_text(out / "results.json", json.dumps(summary, indent=2) + "\n")
     say(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(figures)} figures "
-         f"({summary['seconds']:.0f} s)")
+        f"({summary['seconds']:.0f} s)")
     return summary
 
 
@@ -355,7 +357,7 @@ def _fmt(value: float | None, digits: int = 3) -> str:
 
 def format_table(task: str, results: dict[str, dict[str, Any]]) -> str:
     """Markdown table in the paper's layout: ours, with the paper's value in brackets."""
-    paper = PAPER_TABLES[task]
+    paper = BENCHMARKS[task].paper
     head = ("| Model | MSE | Safety (>=0) | Conser. | u1 unc. | u2 unc. | crash | goal | "
             "guar. | train s | eval s |")
     lines = [f"{'Table 1' if task == 'robot2d' else 'Table 2'} ({task}): ours [paper]", "",

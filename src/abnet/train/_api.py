@@ -26,7 +26,7 @@ from ..data import (
 from ..models import MODELS, Policy, build_policy
 from ..tasks import Task, get_task
 from ._checkpoint import CHECKPOINT_NAME, load_checkpoint, run_lock
-from ._loop import FORMAT, OLD_FORMATS, Split, TrainConfig, TrainResult, fit
+from ._loop import Split, TrainConfig, TrainResult, fit, format_problem
 
 __all__ = [
     "DATA_NAME",
@@ -421,14 +421,12 @@ def _dagger(
 def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
     """Rebuild a trained model from a checkpoint file or folder written by :func:`train`."""
     state = load_checkpoint(path)
-    fmt = state.get("format")
-    if fmt in OLD_FORMATS:
-        raise ValueError(f"the checkpoint at {path} was written by an earlier abnet (format "
-                         f"{fmt!r}, now {FORMAT!r}); train it again")
     meta = dict(state.get("metadata", {}))
-    if fmt != FORMAT or meta.get("task") == "driving":
-        raise ValueError(f"the checkpoint at {path} is not a robot-task model of train (format "
-                         f"{fmt!r}, task {meta.get('task')!r})")
+    problem = format_problem(state) or (
+        "it holds a driving model" if meta.get("task") == "driving" else None)
+    if problem is not None:
+        raise ValueError(f"the checkpoint at {path} is not a robot-task model of train "
+                         f"({problem})")
     if "task" not in meta:
         raise ValueError(f"the checkpoint at {path} has no task metadata (not written by train)")
     task = get_task(meta["task"])

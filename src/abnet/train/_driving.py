@@ -46,7 +46,7 @@ from ._checkpoint import (
     run_lock,
     save_checkpoint,
 )
-from ._loop import FORMAT, OLD_FORMATS, TrainConfig, _distributed, fit
+from ._loop import FORMAT, TrainConfig, _distributed, fit, format_problem
 
 __all__ = ["DrivingTrainResult", "Windows", "held_out_r2", "held_out_targets",
            "load_driving_model", "train_driving"]
@@ -93,13 +93,10 @@ def load_driving_model(path: str | os.PathLike[str]) -> tuple[DrivingModel, dict
         checkpoint payload (without the optimizer state).
     """
     payload = load_checkpoint(path)
-    fmt = payload.get("format")
-    if fmt in OLD_FORMATS:
-        raise ValueError(f"{path} was written by an earlier abnet (format {fmt!r}, now "
-                         f"{FORMAT!r}); train it again")
-    if fmt != FORMAT or dict(payload.get("metadata", {})).get("task") != "driving":
-        raise ValueError(f"{path} is not a driving-model checkpoint (format {fmt!r}, task "
-                         f"{dict(payload.get('metadata', {})).get('task')!r})")
+    task = dict(payload.get("metadata", {})).get("task")
+    problem = format_problem(payload) or (None if task == "driving" else f"task {task!r}")
+    if problem is not None:
+        raise ValueError(f"{path} is not a driving-model checkpoint ({problem})")
     model = DrivingModel(DrivingModelConfig.from_dict(payload["model"]))
     model.load_state_dict(payload["model_state"])
     model.finalized = bool(payload.get("finalized"))
@@ -261,15 +258,18 @@ class Windows:
         seq_len: frames per window.
         batch_size: windows per validation pass (training batches are the loop's).
         labels: ``(F, 2)`` label of every frame of the dataset.
+        content: the dataset's content digest (``_content_digest``, computed once for the
+            training and the validation windows).
     """
 
     def __init__(self, dataset: DrivingDataset, episodes: Tensor, seq_len: int,
-                 batch_size: int, labels: Tensor) -> None:
+                 batch_size: int, labels: Tensor, content: str) -> None:
         lengths = torch.bincount(dataset.episode_of)
         starts = torch.cumsum(lengths, 0) - lengths
         self.dataset, self.labels = dataset, labels
         self.starts, self.lengths = starts[episodes], lengths[episodes]
         self.episodes, self.seq_len, self.batch_size = episodes, seq_len, batch_size
+        self.content = content
         self.fixed = episode_windows(self.starts, self.lengths, seq_len)
 
     def __len__(self) -> int:
@@ -308,8 +308,7 @@ class Windows:
 
     def digest(self) -> str:
         """SHA-256 of the episodes' content and of which episodes these windows use."""
-        return hashlib.sha256((_content_digest(self.dataset)
-                               + str(self.episodes.tolist())).encode()).hexdigest()
+        return hashlib.sha256((self.content + str(self.episodes.tolist())).encode()).hexdigest()
 
 
 def train_driving(
@@ -479,8 +478,10 @@ def _fit_driving(
     val_ids = tuple(dataset.episode_ids[i] for i in val_eps.tolist())
     config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                          progress=progress)
-    res = fit(net, Windows(dataset, train_eps, seq_len, batch_size, labels),
-              Windows(dataset, val_eps, seq_len, batch_size, labels), config=config, out=out,
+    content = _content_digest(dataset)
+    res = fit(net, Windows(dataset, train_eps, seq_len, batch_size, labels, content),
+              Windows(dataset, val_eps, seq_len, batch_size, labels, content), config=config,
+              out=out,
               resume=resume, overwrite=overwrite,
               run={"seq_len": seq_len, "val_fraction": val_fraction,
                    "episodes": len(dataset.episode_ids), "options": dict(options or {})},

@@ -28,7 +28,8 @@ from torch import Tensor, nn
 from .._errors import CheckpointError, NonFiniteLossError
 from ._checkpoint import CHECKPOINT_NAME, capture_rng, load_checkpoint, restore_rng, save_checkpoint
 
-__all__ = ["Split", "TrainConfig", "TrainData", "TrainResult", "fit", "parameter_digest"]
+__all__ = ["Split", "TrainConfig", "TrainData", "TrainResult", "fit", "format_problem",
+           "parameter_digest"]
 
 FORMAT = "abnet-checkpoint-v2"
 # formats of earlier releases: refused with a message that says so
@@ -427,6 +428,16 @@ def fit(
     return result
 
 
+def format_problem(state: dict[str, Any]) -> str | None:
+    """Why ``state`` is not a checkpoint of this release (``None``: it is one)."""
+    fmt = state.get("format")
+    if fmt in OLD_FORMATS:
+        return f"written by an earlier abnet (format {fmt!r}), not in this release's {FORMAT!r}"
+    if fmt != FORMAT:
+        return f"not an abnet checkpoint (format {fmt!r}, expected {FORMAT!r})"
+    return None
+
+
 def _name(model: nn.Module) -> str:
     return str(getattr(model, "name", None) or getattr(model, "kind", type(model).__name__))
 
@@ -483,11 +494,9 @@ def _resumable(target: Path | None, plan: dict[str, Any], config: TrainConfig,
 
 def _run_changes(state: dict[str, Any], plan: dict[str, Any], config: TrainConfig) -> list[str]:
     """What makes this run another than the checkpoint's (empty: the same run)."""
-    fmt = state.get("format")
-    if fmt in OLD_FORMATS:
-        return [f"written by an earlier abnet (format {fmt!r}, now {FORMAT!r}); train it again"]
-    if fmt != FORMAT:
-        return [f"not an abnet checkpoint (format {fmt!r}, expected {FORMAT!r})"]
+    problem = format_problem(state)
+    if problem is not None:
+        return [problem]
     saved = dict(state.get("plan", {}))
     problems = []
     old, new = saved.get("model"), plan["model"]
