@@ -579,3 +579,29 @@ def test_targets_are_placed_by_loc_and_scale(batch):
     assert again == placed.config and again.target_scale == (0.2, 0.05)
     with pytest.raises(ValueError, match="target_scale must be positive"):
         DrivingModelConfig(kind="bnet", members=1, target_scale=(0.0, 1.0))
+
+
+@pytest.mark.parametrize("kind", list(DRIVING_MODELS))
+def test_each_kind_is_the_paper_model_class_of_the_robots(kind):
+    from abnet.models import MODELS
+
+    state_name = {"v-e2e": "e2e", "abnet-att": "abnet", "abnet-sc": "abnet"}.get(kind, kind)
+    model = build_driving_model(kind, members=1 if kind in ("v-e2e", "dfb", "bnet") else 2)
+    assert type(model.policy) is MODELS[state_name].factory
+    assert (model.barrier is None) == (model.fc is not None)
+
+
+def test_state_dict_of_earlier_key_names_loads(batch):
+    frames, x, scenario = batch
+    for kind in ("e2e-dr", "abnet"):
+        torch.manual_seed(5)
+        model = build_driving_model(kind, members=2).eval()
+        head = "fc" if model.fc is not None else "barrier"
+        old = {k.replace("policy.net.", f"{head}.", 1): v for k, v in model.state_dict().items()}
+        assert any(k.startswith(f"{head}.") for k in old)
+        torch.manual_seed(6)
+        fresh = build_driving_model(kind, members=2).eval()
+        fresh.load_state_dict(old)
+        with torch.no_grad():
+            torch.testing.assert_close(fresh(frames, x, scenario).u, model(frames, x, scenario).u,
+                                       rtol=0, atol=0)

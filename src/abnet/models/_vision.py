@@ -5,11 +5,13 @@ sample), with the Appendix B.3 sizes: CNN ``[[3, 24, 5, 2, 2], [24, 36, 5, 2, 2]
 [36, 48, 3, 2, 1], [48, 64, 3, 1, 1], [64, 64, 3, 1, 1]]`` (in, out, kernel, stride,
 padding), ReLU, dropout 0.3, FC hidden ``[32, 32]``. The members are computed together: the
 per-member CNNs are one grouped convolution (``groups = members``) over the member-stacked
-(masked) images, the LSTMs one stacked LSTM, the FCs one :class:`abnet.nn.StackedMLP`.
+(masked) images, the LSTMs one stacked LSTM.
 
-The BarrierNet models put an :class:`abnet.nn.ABNet` on the LSTM features; its HOCBF is built
-per batch from the runs' scenarios (road and obstacle) and passed to ``ABNet.forward``, since
-the constraints use the simulator's true ego and obstacle states, as in the paper.
+On the LSTM features sits the paper's model itself, the class the robots use
+(:mod:`abnet.models`' ``MODELS``: the FCs one :class:`abnet.nn.StackedMLP`, the BarrierNet
+models an :class:`abnet.nn.ABNet`), so each model's combination of members and training loss
+is defined once. Its HOCBF is built per batch from the runs' scenarios (road and obstacle),
+since the constraints use the simulator's true ego and obstacle states, as in the paper.
 
 As in the authors' released driving code, the members predict by default the desired speed and
 steering angle ``(v*, delta*)`` (``formulation="targets"``), the control is derived from them
@@ -41,8 +43,7 @@ from ..envs.driving import (
 )
 from ..nn import ABNet, StackedMLP, merge
 from ..nn._vision import LSTM_SIZE, POOLS, GroupedCNN, StackedLSTM
-from ..qp import solve_qp
-from ._kde import kde_mode
+from ._policy import MODELS, ABNetOneShot, Policy, PolicyOutput
 
 __all__ = [
     "DRIVING_MODELS",
@@ -97,10 +98,12 @@ DRIVING_MODELS: dict[str, tuple[str, int, bool, bool]] = {
     "abnet-att": ("ABNet-att", 10, True, True),
     "abnet-sc": ("ABNet-sc", 20, False, True),
 }
-_E2E = ("v-e2e", "e2e-mcd", "e2e-dr", "dfb")
-_ABNETS = ("abnet", "abnet-att", "abnet-sc")
 # kinds that may share one CNN trunk between their heads (bnet: a one-head sub-model)
-_SHARED_KINDS = ("bnet", *_ABNETS)
+_SHARED_KINDS = ("bnet", "abnet", "abnet-att", "abnet-sc")
+# the model of abnet.models.MODELS each kind is: abnet-att is an ABNet on attention images,
+# abnet-sc the ABNet merge_driving makes of two trained ones (Theorem 3.2; the robots'
+# abnet-sc trains its heads one by one instead, Algorithm 1)
+_POLICY_NAME = {"v-e2e": "e2e", "abnet-att": "abnet", "abnet-sc": "abnet"}
 FORMULATIONS = ("targets", "direct")
 REFERENCES = ("expert", "derived")
 LABELS = ("next", "current")
@@ -430,8 +433,10 @@ class DrivingModelConfig:
 
 
 @dataclass(frozen=True)
-class DrivingOutput:
+class DrivingOutput(PolicyOutput):
     """A driving model's controls for a sequence.
+
+    A :class:`abnet.models.PolicyOutput` whose fields are shaped per run and time step.
 
     Attributes:
         u: ``(B, T, 2)`` applied controls.
@@ -439,25 +444,30 @@ class DrivingOutput:
         u_ref: ``(M, B, T, 2)`` the reference controls before any QP: the network outputs
             (``"direct"``) or the control derived from the targets; the expert's control in
             teacher-forced training of the BarrierNet models.
-        state: LSTM state to pass to the next call.
+        goals: ``(M, B, T, 2)`` every member's ``(v*, delta*)`` under the ``"targets"``
+            formulation, else ``None`` (also :attr:`targets`).
+        weights: ``(M,)`` the fusion weights of the ABNets, else ``None``.
         info: the :class:`abnet.nn.ABNetInfo` of the BarrierNet models (``(h, B * T)``
             leading shape), else ``None``.
+        state: LSTM state to pass to the next call.
         hocbf: the HOCBF used (BarrierNet models and DFB), else ``None``.
-        targets: ``(M, B, T, 2)`` every member's ``(v*, delta*)`` under the ``"targets"``
-            formulation, else ``None``.
     """
 
-    u: Tensor
-    members: Tensor | None
-    u_ref: Tensor
-    state: tuple[Tensor, Tensor]
-    info: Any = None
+    state: tuple[Tensor, Tensor] | None = None
     hocbf: Any = None
-    targets: Tensor | None = None
+
+    @property
+    def targets(self) -> Tensor | None:
+        """:attr:`goals`: every member's ``(v*, delta*)``, or ``None``."""
+        return self.goals
 
 
 class DrivingModel(nn.Module):
-    """One of the nine driving models: member CNNs + LSTMs, then FC / BarrierNet heads.
+    """One of the nine driving models: a CNN + LSTM backbone and the paper's model on it.
+
+    The backbone gives every member its LSTM features; :attr:`policy` (an
+    :class:`abnet.models.Policy` of ``MODELS``, e.g. ``DeepEnsemble`` for ``e2e-dr``) maps them
+    to the control and defines the loss's structure, as for the robots.
 
     ========== =================================================================
     kind       model
@@ -540,20 +550,20 @@ class DrivingModel(nn.Module):
             self.register_buffer("columns", self._band_columns(), persistent=False)
         self.lstm = StackedLSTM(config.members if shared else cnns, self.cnn.out_features,
                                 LSTM_SIZE)
-        if kind in _E2E:
-            self.fc: StackedMLP | None = StackedMLP(
-                LSTM_SIZE, FC_HIDDEN, 2, heads=cnns, dropout=config.dropout
-            )
-            self.barrier: ABNet | None = None
+        factory = MODELS[_POLICY_NAME.get(kind, kind)].factory
+        options: dict[str, Any] = {}
+        if factory.uses_qp and kind != "dfb":
+            options = {"penalty_scale": config.penalty_scale, "net_options": {
+                "dropout": config.dropout, "constant_lower": config.constant_lower,
+                "lower_floor": config.lower_floor, "detach_penalties": config.detach_penalties}}
+            options.update({"aux": config.aux} if factory is ABNetOneShot else {})
         else:
-            self.fc = None
-            self.barrier = ABNet(
-                _template_hocbf(config.lane_margin), LSTM_SIZE, hidden=FC_HIDDEN,
-                heads=config.members, lower="per_head" if kind == "bnet-up" else "shared",
-                penalty_scale=config.penalty_scale, dropout=config.dropout,
-                constant_lower=config.constant_lower, lower_floor=config.lower_floor,
-                detach_penalties=config.detach_penalties,
-            )
+            options = {"net_options": {"dropout": config.dropout}}
+            options.update({"penalty": config.dfb_penalty} if kind == "dfb" else {})
+        # the paper's model on the LSTM features (after the CNN and LSTM: the same order of
+        # parameter creation, so the same initial weights, as a model of any earlier version)
+        self.policy: Policy = factory(_template_hocbf(config.lane_margin), LSTM_SIZE,
+                                      hidden=FC_HIDDEN, heads=config.members, **options)
         vehicle = VehicleParams()
         self.register_buffer("u_min", torch.tensor(vehicle.u_min), persistent=False)
         self.register_buffer("u_max", torch.tensor(vehicle.u_max), persistent=False)
@@ -733,67 +743,45 @@ class DrivingModel(nn.Module):
                                  f"{tuple(u_expert.shape)}")
         if self.kind == "e2e-mcd":
             self.cnn.drop.train(True)  # MC dropout: masks active at test time too
-            assert self.fc is not None
-            self.fc.drop.train(True)
         feats, state = self.features(frames, state)
         m = feats.shape[0]
         flat = feats.reshape(m, b * t, -1)
         xs = x.reshape(b * t, -1)
-        targets = None
-        if self.fc is not None:
-            net = self.fc
-            u_ref = net(flat if self.kind != "e2e-mcd" else flat.reshape(1, m * b * t, -1))
-            u_ref = u_ref.reshape(m, b * t, 2)
-            if targets_form:
-                targets = self.targets_of(u_ref)
-                u_ref = self.derived_control(targets, xs)
-            info, hocbf = None, None
-            if self.kind == "dfb":
-                hocbf = batch_hocbf(scenario, t, lane_margin=self.config.lane_margin)
-                p = float(self.config.dfb_penalty)
-                lower = xs.new_full((b * t, hocbf.num_constraints, hocbf.num_lower), p)
-                top = xs.new_full((b * t, hocbf.num_constraints), p)
-                A, bb = hocbf.rows(hocbf.terms(xs, lower), top)
-                u = solve_qp(None, -u_ref[0], A, bb)  # fixed-parameter CBF-QP (DFB)
-                members = None
-            elif m == 1:
-                u, members = u_ref[0], None
-            else:
-                u, members = u_ref.mean(0), u_ref
-        else:
-            assert self.barrier is not None
-            hocbf = batch_hocbf(scenario, t, lane_margin=self.config.lane_margin)
-            z = flat[0] if m == 1 else flat
-            z_lower = None if m == 1 or self.kind == "bnet-up" else flat[0]
-            reference: Any = None
+        policy = self.policy
+        hocbf = (batch_hocbf(scenario, t, lane_margin=self.config.lane_margin)
+                 if policy.uses_qp else None)
+        goals = control = None
+        if targets_form:
+            goals = self.targets_of
+
+            def control(targets: Tensor) -> Tensor:
+                return self.derived_control(targets, xs)
+
             if teacher:
                 assert u_expert is not None
-                reference = u_expert.reshape(b * t, 2).to(xs.dtype)
-            elif targets_form:
-                def reference(out: Tensor) -> Tensor:
-                    return self.derived_control(self.targets_of(out), xs)
-            u, info = self.barrier(xs, z, z_lower=z_lower, hocbf=hocbf, reference=reference,
-                                   return_info=True)
-            u_ref = info.u_ref
-            targets = self.targets_of(info.outputs) if targets_form else None
-            members = info.u_heads if m > 1 else None
-            if self.kind == "bnet-up" and m > 1:
-                u = kde_mode(info.u_heads)
-        shape = (b, t, 2)
+                control = u_expert.reshape(b * t, 2).to(xs.dtype)
+        z, z_lower = flat, None
+        if self.barrier is not None:  # member 0 (the full image) feeds a shared lower branch
+            z, z_lower = (flat[0], None) if m == 1 else (
+                flat, flat[0] if policy.shared_lower else None)
+        out = policy.run(xs, z, z_lower=z_lower, hocbf=hocbf, goals=goals, control=control)
+
+        def per_member(v: Tensor | None) -> Tensor | None:
+            return None if v is None else v.reshape(m, b, t, -1)
+
         return DrivingOutput(
-            u.reshape(shape),
-            None if members is None else members.reshape(m, *shape),
-            u_ref.reshape(m, *shape), state, info, hocbf,
-            None if targets is None else targets.reshape(m, *shape),
+            out.u.reshape(b, t, 2), per_member(out.members), per_member(out.u_ref),
+            per_member(out.goals), out.weights, out.info, state=state, hocbf=hocbf,
         )
 
     def loss(self, out: DrivingOutput, u_star: Tensor, targets: Tensor | None = None) -> Tensor:
         """Training loss (MSE family, Appendix B.3) of an output against labels ``(B, T, 2)``.
 
-        ``"direct"``: v-e2e / e2e-mcd / bnet: MSE of ``u``; dfb: MSE of the network output
-        (trained without the QP); e2e-dr / bnet-up: sum of the members' MSEs (independent
-        training in one batch); abnet / abnet-att: ``MSE(u) + aux (mean_k MSE(u_k) +
-        mean_k MSE(u_ref,k))``.
+        The structure is the model's (:meth:`abnet.models.Policy.loss_of`, the same as the
+        robots'), the error the formulation's. ``"direct"``: v-e2e / e2e-mcd / bnet: MSE of
+        ``u``; dfb: MSE of the network output (trained without the QP); e2e-dr / bnet-up:
+        sum of the members' MSEs (independent training in one batch); abnet / abnet-att:
+        ``MSE(u) + aux (mean_k MSE(u_k) + mean_k MSE(u_ref,k))``.
 
         ``"targets"``: the same structure with every MSE replaced by
         ``0.25 (MSE v* + MSE delta* + MSE a + MSE omega)`` (equal weights, as the authors),
@@ -810,25 +798,12 @@ class DrivingModel(nn.Module):
         Returns:
             The scalar loss.
         """
-        kind = self.kind
         scale = u_star.new_tensor(self.config.loss_scale)
         if self.config.formulation == "direct":
-            def mse(pred: Tensor) -> Tensor:
-                return ((pred - u_star) / scale[2:]).square().mean(dim=(-3, -2, -1))
+            def err(control: Tensor, goals: Tensor | None = None) -> Tensor:
+                return ((control - u_star) / scale[2:]).square().mean(dim=(-3, -2, -1))
 
-            if kind == "dfb":
-                return mse(out.u_ref[0])
-            if kind == "e2e-dr":
-                return mse(out.u_ref).sum()
-            if kind == "bnet-up":
-                return mse(out.u if out.members is None else out.members).sum()
-            if kind in _ABNETS:
-                total = mse(out.u)
-                if self.config.aux > 0 and out.members is not None:
-                    total = total + self.config.aux * (mse(out.members).mean()
-                                                       + mse(out.u_ref).mean())
-                return total
-            return mse(out.u)
+            return self.policy.loss_of(out, err)
         if targets is None:
             raise ValueError("targets (B, T, 2), the label (v, delta), is required by the "
                              "loss under formulation='targets'")
@@ -839,26 +814,39 @@ class DrivingModel(nn.Module):
             raise ValueError(f"targets must have the shape of u_star {tuple(u_star.shape)}, "
                              f"got {tuple(targets.shape)}")
 
-        def term(control: Tensor, goal: Tensor) -> Tensor:
+        def term(control: Tensor, goals: Tensor | None) -> Tensor:
             # 0.25 (MSE v* + MSE delta* + MSE a + MSE omega); (..., B, T, 2) -> (...)
-            per = (((goal - targets) / scale[:2]).square().mean(dim=(-3, -2))
+            assert goals is not None
+            per = (((goals - targets) / scale[:2]).square().mean(dim=(-3, -2))
                    + ((control - u_star) / scale[2:]).square().mean(dim=(-3, -2)))
             return 0.25 * per.sum(-1)
 
-        goals = out.targets
-        if kind == "dfb":
-            return term(out.u_ref[0], goals[0])
-        if kind == "e2e-dr":
-            return term(out.u_ref, goals).sum()
-        if kind == "bnet-up":
-            return term(out.u if out.members is None else out.members, goals).sum()
-        if kind in _ABNETS and out.members is not None:
-            fused = torch.einsum("h,hbtq->btq", out.info.weights, goals)
-            total = term(out.u, fused)
-            if self.config.aux > 0:
-                total = total + self.config.aux * term(out.members, goals).mean()
-            return total
-        return term(out.u, goals.mean(0))  # one member, or e2e-mcd's averaged samples
+        return self.policy.loss_of(out, term)
+
+    # ------------------------------------------------------------------------ the heads
+    @property
+    def fc(self) -> StackedMLP | None:
+        """The FC heads of the E2E models and DFB (``policy.net``), else ``None``."""
+        net = self.policy.net
+        return net if isinstance(net, StackedMLP) else None
+
+    @property
+    def barrier(self) -> ABNet | None:
+        """The :class:`abnet.nn.ABNet` of the BarrierNet models (``policy.net``), else ``None``."""
+        net = self.policy.net
+        return net if isinstance(net, ABNet) else None
+
+    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
+        """``nn.Module.load_state_dict``, also for the keys of earlier saves.
+
+        Models saved before the heads became :attr:`policy` named them ``fc.*`` /
+        ``barrier.*``.
+        """
+        renamed = {}
+        for key, value in state_dict.items():
+            head, _, rest = key.partition(".")
+            renamed["policy.net." + rest if head in ("fc", "barrier") else key] = value
+        return super().load_state_dict(renamed, strict, assign)
 
 
 def _cnn_tensors(conv: nn.Module, norm: nn.Module) -> list[Tensor]:
@@ -944,7 +932,7 @@ def merge_driving(a: DrivingModel, b: DrivingModel) -> DrivingModel:
     _copy_parts(out, [torch.cat(p) for p in zip(ca, cb, strict=True)],
                 [torch.cat(p) for p in zip(la, lb, strict=True)])
     assert a.barrier is not None and b.barrier is not None
-    out.barrier = merge(a.barrier, b.barrier, tie="first")
+    out.policy.net = merge(a.barrier, b.barrier, tie="first")
     out.train(a.training)
     return out
 

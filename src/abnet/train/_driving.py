@@ -33,8 +33,7 @@ from ..data import DrivingDataset, generate_driving_dataset
 from ..data._driving import DEFAULT_CACHE_BYTES
 from ..envs.driving import driving_lower_floor
 from ..models._vision import (
-    _ABNETS,
-    _E2E,
+    _LEARNED_PENALTIES,
     DRIVING_MODELS,
     KIND_LOSS_SCALE,
     DrivingModel,
@@ -158,10 +157,7 @@ def held_out_targets(model: DrivingModel, data: str | os.PathLike[str] | Driving
                 scenario = dataset.scenario.index(dataset.episode_of[rows[:1]])
                 out = model(dataset.render(rows)[None], dataset.states[rows][None], scenario)
                 assert out.targets is not None
-                if model.kind in _ABNETS and out.info is not None:
-                    fused = torch.einsum("h,hbtq->btq", out.info.weights, out.targets)
-                else:
-                    fused = out.targets.mean(0)
+                fused = model.policy.fused_goal(out)
                 preds.append(fused[0].double())
                 truth.append(labels[rows].double())
                 if out.info is not None:
@@ -459,7 +455,7 @@ def _fit_driving(
         y = labels[train_rows].double()
         settings["target_loc"] = tuple(float(v) for v in y.mean(0))
         settings.setdefault("target_scale", tuple(float(v) for v in y.std(0).clamp_min(1e-6)))
-    if "lower_floor" not in settings and model not in _E2E:
+    if "lower_floor" not in settings and model in _LEARNED_PENALTIES:
         # the HOCBF admits every training frame of the expert, not only the initial states
         # (see driving_lower_floor): otherwise the QP brakes against the demonstrations near
         # the obstacle (339 of the 6,000 --quick frames lay outside C_1 at p_1 ≈ 3.4)

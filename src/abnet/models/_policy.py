@@ -1,9 +1,12 @@
-"""The benchmark models of Sec. 4 as one registry: ``build_policy("abnet", ...)``.
+"""The paper's models (Sec. 4), one definition each: ``build_policy("abnet", ...)``.
 
-Every model is a :class:`Policy`: an ``nn.Module`` that maps the true state ``x`` (used only
-by HOCBF constraints) and the normalised observation ``z`` to a control, knows its training
-loss, and says how many noisy input copies it consumes at test time (one per head, ensemble
-member or dropout sample; see :attr:`Policy.input_copies`).
+Every model is a :class:`Policy`: an ``nn.Module`` head that maps the true state ``x`` (used
+only by HOCBF constraints) and features ``z`` to a control and knows its training loss. The
+robots' models read the normalised observation vector (the Appendix B MLPs are the heads'
+layers); the driving models (:class:`abnet.models.DrivingModel`) put the same classes on the
+LSTM features of a CNN + LSTM backbone (Appendix B.3). At test time a model says how many
+noisy input copies it consumes (one per head, ensemble member or dropout sample; see
+:attr:`Policy.input_copies`).
 
 =========== ============================================================================
 name        model
@@ -47,15 +50,34 @@ __all__ = [
 
 @dataclass(frozen=True)
 class PolicyOutput:
-    """A policy's control and, when it has several members, every member's control.
+    """A policy's control and what its training loss reads.
+
+    ``N`` is the batch (the robots: ``B`` states; driving: ``B * T`` frames, or ``(B, T)``
+    after :class:`abnet.models.DrivingModel` reshapes every field), ``M`` the members.
 
     Attributes:
-        u: ``(B, q)`` the control applied to the system.
-        members: ``(M, B, q)`` per head / ensemble member / dropout sample, or ``None``.
+        u: ``(N, q)`` the control applied to the system.
+        members: ``(M, N, q)`` per head / ensemble member / dropout sample, or ``None`` for
+            one member.
+        u_ref: ``(M, N, q)`` the reference controls before any QP: the networks' outputs
+            (or the control derived from them, see ``control`` of :meth:`Policy.run`).
+        goals: ``(M, N, k)`` what each member's outputs are supervised as besides the
+            control (driving: the targets ``(v*, delta*)``), or ``None``.
+        weights: ``(M,)`` the fusion weights of an ABNet, else ``None``.
+        info: the :class:`abnet.nn.ABNetInfo` of the BarrierNet models, else ``None``.
     """
 
     u: Tensor
     members: Tensor | None = None
+    u_ref: Tensor | None = None
+    goals: Tensor | None = None
+    weights: Tensor | None = None
+    info: Any = None
+
+
+# A task's error of a control against its labels: ``err(control (..., N, q), goals
+# (..., N, k) or None) -> (...)`` (the mean over the batch; leading member axes kept).
+Error = Callable[[Tensor, "Tensor | None"], Tensor]
 
 
 def _mse(pred: Tensor, target: Tensor) -> Tensor:
@@ -67,16 +89,36 @@ def _per_member_mse(pred: Tensor, target: Tensor) -> Tensor:
     return (pred - target.unsqueeze(0)).square().mean(dim=(1, 2))
 
 
-class Policy(nn.Module):
-    """Base class of the benchmark models.
+def state_error(u_star: Tensor) -> Error:
+    """The robots' error: the MSE of a control ``(B, q)`` or of each member's ``(M, B, q)``."""
 
-    Subclasses set ``name`` and implement :meth:`act` and :meth:`loss`.
+    def err(control: Tensor, goals: Tensor | None = None) -> Tensor:
+        return _mse(control, u_star) if control.dim() == 2 else _per_member_mse(control, u_star)
+
+    return err
+
+
+def _all_members(out: PolicyOutput) -> Tensor:
+    return out.u.unsqueeze(0) if out.members is None else out.members
+
+
+class Policy(nn.Module):
+    """Base class of the paper's models: the head on a backbone's features.
+
+    A model is defined once for every kind of input. The robots give it the normalised
+    observation itself (the Appendix B MLPs are the heads' layers, :meth:`act`); the driving
+    models (:class:`abnet.models.DrivingModel`) give it the LSTM features of their CNN +
+    LSTM backbone, one per member, with the batch's HOCBF and the map from the network
+    outputs to the control (:meth:`run`). Subclasses set ``name`` and implement :meth:`run`
+    (how the members' outputs become the control) and :meth:`loss_of` (the training loss on
+    a :class:`PolicyOutput`).
 
     Args:
         hocbf: the task's ``abnet.cbf.HOCBF`` (true-state constraints).
-        in_features: observation size.
+        in_features: feature size (the robots: the observation size).
         hidden: hidden layer sizes of each MLP (Appendix B).
         heads: heads / ensemble members / dropout samples.
+        net_options: extra keyword arguments of the network (``StackedMLP`` or ``ABNet``).
         options: model-specific options (see each class).
     """
 
@@ -91,6 +133,7 @@ class Policy(nn.Module):
         *,
         hidden: Sequence[int],
         heads: int,
+        net_options: dict[str, Any] | None = None,
         **options: Any,
     ) -> None:
         super().__init__()
@@ -108,6 +151,7 @@ class Policy(nn.Module):
                 f"{sorted(self.defaults) or 'none'}"
             )
         self.options = {**self.defaults, **options}
+        self.net_options = dict(net_options or {})
         self.finalized = False
 
     # ------------------------------------------------------------------------ interface
@@ -144,9 +188,58 @@ class Policy(nn.Module):
             f"{self.name!r} with {self.heads} heads, got {tuple(z.shape)}"
         )
 
+    def _split(self, zs: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The observation copies as :meth:`run`'s ``(z, z_lower)``."""
+        return zs, None
+
+    def run(
+        self,
+        x: Tensor,
+        z: Tensor,
+        *,
+        z_lower: Tensor | None = None,
+        hocbf: Any | None = None,
+        goals: Callable[[Tensor], Tensor] | None = None,
+        control: Callable[[Tensor], Tensor] | Tensor | None = None,
+        for_loss: bool = False,
+    ) -> PolicyOutput:
+        """The members' outputs and the control of a batch of features.
+
+        Args:
+            x: ``(N, n)`` true states (the HOCBF's).
+            z: ``(N, d)`` features shared by the members, or ``(M, N, d)`` one per member.
+            z_lower: ``(N, d)`` features of an ABNet's shared lower-order branch (default
+                ``z``).
+            hocbf: the HOCBF of this batch instead of ``self.hocbf`` (driving: built from
+                the runs' scenarios).
+            goals: maps the network outputs ``(M, N, q)`` to what they are supervised as
+                (:attr:`PolicyOutput.goals`); ``None``: nothing besides the control.
+            control: maps the goals (or, without ``goals``, the outputs) to the reference
+                control; ``None``: the outputs are the control. A tensor ``(N, q)``: the QP
+                reference of the BarrierNet models itself (teacher forcing).
+            for_loss: compute only what :meth:`loss_of` reads (BNet: no QP record and
+                safety certificate; DFB: no filter).
+
+        Returns:
+            A :class:`PolicyOutput`.
+        """
+        raise NotImplementedError
+
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
+        """The training loss of an output of :meth:`run`, with the task's error ``err``."""
+        raise NotImplementedError
+
+    def fused_goal(self, out: PolicyOutput) -> Tensor | None:
+        """The members' goals ``(N, k)`` combined as their controls are (``None`` without).
+
+        The mean; an ABNet's fusion weights (eq. 9) for the ABNets.
+        """
+        return None if out.goals is None else out.goals.mean(0)
+
     def act(self, x: Tensor, z: Tensor) -> PolicyOutput:
         """Control for states ``x`` (B, n) and observations ``z`` (B, d) or (copies, B, d)."""
-        raise NotImplementedError
+        z, z_lower = self._split(self._copies(z))
+        return self.run(x, z, z_lower=z_lower)
 
     def forward(self, x: Tensor, z: Tensor) -> Tensor:
         """``act(x, z).u``: the ``(B, q)`` control."""
@@ -154,7 +247,7 @@ class Policy(nn.Module):
 
     def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
         """Scalar training loss on a batch (x (B, n), z (B, d), labels (B, q))."""
-        raise NotImplementedError
+        return self.loss_of(self.run(x, z, for_loss=True), state_error(u_star))
 
     def member_losses(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor | None:
         """``(M,)`` MSE of each member's control, or ``None`` for single-member models."""
@@ -175,6 +268,20 @@ class Policy(nn.Module):
         self.finalized = True
 
 
+def _reference_of(goals: Callable[[Tensor], Tensor] | None,
+                  control: Callable[[Tensor], Tensor] | Tensor | None) -> Any:
+    """The ``reference`` argument of ``ABNet.forward`` from :meth:`Policy.run`'s maps."""
+    if control is None and goals is None:
+        return None
+    if isinstance(control, Tensor):
+        return control
+    if control is None:
+        return goals
+    if goals is None:
+        return control
+    return lambda outputs: control(goals(outputs))
+
+
 # ------------------------------------------------------------------------------- MLP models
 class E2E(Policy):
     """Plain MLP ``z -> u`` (Levine et al.), Appendix B layer sizes."""
@@ -184,7 +291,8 @@ class E2E(Policy):
     def __init__(self, hocbf: Any, in_features: int, **kwargs: Any) -> None:
         super().__init__(hocbf, in_features, **kwargs)
         self.net = StackedMLP(self.in_features, self.hidden, self.control_dim,
-                              heads=self._net_heads(), dropout=self._dropout())
+                              heads=self._net_heads(),
+                              **{"dropout": self._dropout(), **self.net_options})
 
     def _net_heads(self) -> int:
         return 1
@@ -192,15 +300,37 @@ class E2E(Policy):
     def _dropout(self) -> float:
         return 0.0
 
-    def act(self, x: Tensor, z: Tensor) -> PolicyOutput:
-        return PolicyOutput(self.net(self._copies(z))[0])
+    def _outputs(self, z: Tensor) -> Tensor:
+        """``(M, N, q)`` network outputs of the features (see :meth:`Policy.run`)."""
+        return self.net(z)
 
-    def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
-        return _mse(self.net(z)[0], u_star)
+    def _combine(self, x: Tensor, u_ref: Tensor, hocbf: Any) -> Tensor:
+        return u_ref[0] if u_ref.shape[0] == 1 else u_ref.mean(dim=0)
+
+    def run(self, x: Tensor, z: Tensor, *, z_lower: Tensor | None = None, hocbf: Any = None,
+            goals: Callable[[Tensor], Tensor] | None = None,
+            control: Callable[[Tensor], Tensor] | Tensor | None = None,
+            for_loss: bool = False) -> PolicyOutput:
+        if isinstance(control, Tensor):
+            raise TypeError(f"control must be a callable or None for {self.name!r} (a given "
+                            f"reference control is for the BarrierNet models)")
+        outputs = self._outputs(z)
+        targets = None if goals is None else goals(outputs)
+        u_ref = outputs if control is None else control(outputs if targets is None else targets)
+        u = u_ref[0] if for_loss and self.uses_qp else self._combine(
+            x, u_ref, self.hocbf if hocbf is None else hocbf)
+        return PolicyOutput(u, u_ref if u_ref.shape[0] > 1 else None, u_ref, targets)
+
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
+        # one member (dropout: the training pass), or the mean of the samples
+        return err(out.u, self.fused_goal(out))
 
 
 class MCDropout(E2E):
     """MLP with dropout (Gal and Ghahramani); ``heads`` dropout samples averaged at test time.
+
+    Features ``(N, d)`` give one pass in the module's mode (training: dropout as a
+    regulariser); features ``(S, N, d)`` give ``S`` dropout samples, masks on in any mode.
 
     Options:
         dropout: dropout probability after each hidden layer (default 0.1).
@@ -216,16 +346,16 @@ class MCDropout(E2E):
     def input_copies(self) -> int:
         return self.heads
 
-    def act(self, x: Tensor, z: Tensor) -> PolicyOutput:
-        zs = self._copies(z)
-        s, b, d = zs.shape
+    def _outputs(self, z: Tensor) -> Tensor:
+        if z.dim() == 2:
+            return self.net(z)
+        s, n, d = z.shape
         was_training = self.net.training
         self.net.train(True)  # MC dropout: masks stay active at test time
         try:
-            samples = self.net(zs.reshape(1, s * b, d))[0].reshape(s, b, -1)
+            return self.net(z.reshape(1, s * n, d)).reshape(s, n, -1)
         finally:
             self.net.train(was_training)
-        return PolicyOutput(samples.mean(dim=0), samples)
 
 
 class DeepEnsemble(E2E):
@@ -245,12 +375,9 @@ class DeepEnsemble(E2E):
     def input_copies(self) -> int:
         return self.heads
 
-    def act(self, x: Tensor, z: Tensor) -> PolicyOutput:
-        members = self.net(self._copies(z))
-        return PolicyOutput(members.mean(dim=0), members)
-
-    def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
-        return _per_member_mse(self.net(z), u_star).sum()
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
+        assert out.u_ref is not None
+        return err(out.u_ref, out.goals).sum()
 
 
 class DFB(E2E):
@@ -266,21 +393,24 @@ class DFB(E2E):
     uses_qp = True
     defaults: ClassVar[dict[str, Any]] = {"penalty": 1.0}
 
-    def _penalties(self, x: Tensor) -> tuple[Tensor | None, Tensor]:
-        p = float(self.options["penalty"])
-        batch = x.shape[0]
-        low = self.hocbf.num_lower
-        lower = None if low == 0 else x.new_full((batch, self.hocbf.num_constraints, low), p)
-        top = x.new_full((batch, self.hocbf.num_constraints), p)
-        return lower, top
-
-    def act(self, x: Tensor, z: Tensor) -> PolicyOutput:
+    def _combine(self, x: Tensor, u_ref: Tensor, hocbf: Any) -> Tensor:
         from ..qp import solve_qp
 
-        u_net = self.net(self._copies(z))[0]
-        lower, top = self._penalties(x)
-        A, b = self.hocbf.rows(self.hocbf.terms(x, lower), top)
-        return PolicyOutput(solve_qp(None, -u_net, A, b))
+        lower, top = self._penalties(x, hocbf)
+        A, b = hocbf.rows(hocbf.terms(x, lower), top)
+        return solve_qp(None, -u_ref[0], A, b)
+
+    def _penalties(self, x: Tensor, hocbf: Any = None) -> tuple[Tensor | None, Tensor]:
+        """The constant lower-order ``(N, J, m - 1)`` (or ``None``) and top ``(N, J)``."""
+        hocbf = self.hocbf if hocbf is None else hocbf
+        p = float(self.options["penalty"])
+        batch, low = x.shape[0], hocbf.num_lower
+        lower = None if low == 0 else x.new_full((batch, hocbf.num_constraints, low), p)
+        return lower, x.new_full((batch, hocbf.num_constraints), p)
+
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
+        assert out.u_ref is not None
+        return err(out.u_ref[0], None if out.goals is None else out.goals[0])
 
 
 # --------------------------------------------------------------------------- BarrierNets
@@ -292,6 +422,7 @@ class _ABNetPolicy(Policy):
 
     uses_qp = True
     lower = "shared"
+    loss_needs_info = True
     defaults: ClassVar[dict[str, Any]] = {"penalty_scale": 4.0, "learn_H": False}
 
     def __init__(self, hocbf: Any, in_features: int, **kwargs: Any) -> None:
@@ -299,38 +430,61 @@ class _ABNetPolicy(Policy):
         self.net = ABNet(
             hocbf, self.in_features, hidden=self.hidden, heads=self.heads, lower=self.lower,
             penalty_scale=float(self.options["penalty_scale"]),
-            learn_H=bool(self.options["learn_H"]),
+            learn_H=bool(self.options["learn_H"]), **self.net_options,
         )
+
+    @property
+    def shared_lower(self) -> bool:
+        """Whether the heads share one lower-order branch that reads its own features."""
+        return self.net.lower_branch is not None and self.net.lower == "shared"
 
     @property
     def input_copies(self) -> int:
         # One copy per head, plus one for the shared lower-order branch.
-        shared_branch = self.net.lower_branch is not None and self.net.lower == "shared"
-        return self.heads + 1 if shared_branch and self.heads > 1 else self.heads
+        return self.heads + 1 if self.shared_lower and self.heads > 1 else self.heads
 
-    def _run(self, x: Tensor, z: Tensor) -> tuple[Tensor, Any]:
-        zs = self._copies(z)
+    def _split(self, zs: Tensor) -> tuple[Tensor, Tensor | None]:
         if zs.shape[0] == self.heads:
-            return self.net(x, zs if self.heads > 1 else zs[0], return_info=True)
-        return self.net(x, zs[: self.heads], z_lower=zs[-1], return_info=True)
+            return (zs if self.heads > 1 else zs[0]), None
+        return zs[: self.heads], zs[-1]
 
-    def act(self, x: Tensor, z: Tensor) -> PolicyOutput:
-        u, info = self._run(x, z)
-        return PolicyOutput(u, info.u_heads if self.heads > 1 else None)
+    def _fuse(self, u: Tensor, info: Any) -> Tensor:
+        return u
+
+    def run(self, x: Tensor, z: Tensor, *, z_lower: Tensor | None = None, hocbf: Any = None,
+            goals: Callable[[Tensor], Tensor] | None = None,
+            control: Callable[[Tensor], Tensor] | Tensor | None = None,
+            for_loss: bool = False) -> PolicyOutput:
+        reference = _reference_of(goals, control)
+        if for_loss and not self.loss_needs_info:
+            return PolicyOutput(self.net(x, z, z_lower=z_lower, hocbf=hocbf,
+                                         reference=reference))
+        u, info = self.net(x, z, z_lower=z_lower, hocbf=hocbf, reference=reference,
+                           return_info=True)
+        return PolicyOutput(
+            self._fuse(u, info), info.u_heads if self.heads > 1 else None, info.u_ref,
+            None if goals is None else goals(info.outputs), info.weights, info,
+        )
+
+    def fused_goal(self, out: PolicyOutput) -> Tensor | None:
+        if out.goals is None or out.members is None:
+            return super().fused_goal(out)
+        return torch.einsum("h,h...->...", out.weights, out.goals)
 
 
 class BNet(_ABNetPolicy):
     """One BarrierNet head (Xiao et al.), trained on the MSE of its QP output."""
 
     name = "bnet"
+    loss_needs_info = False  # its loss reads the fused control only
 
     def __init__(self, hocbf: Any, in_features: int, **kwargs: Any) -> None:
         if kwargs.get("heads", 1) != 1:
             raise ValueError(f"heads must be 1 for 'bnet', got {kwargs['heads']!r}")
         super().__init__(hocbf, in_features, **kwargs)
 
-    def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
-        return _mse(self.net(x, z), u_star)
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
+        return err(out.u, self.fused_goal(out))
 
 
 class BNetUP(_ABNetPolicy):
@@ -343,16 +497,15 @@ class BNetUP(_ABNetPolicy):
     lower = "per_head"
     defaults: ClassVar[dict[str, Any]] = {**_ABNetPolicy.defaults, "grid": 64}
 
-    def act(self, x: Tensor, z: Tensor) -> PolicyOutput:
-        _, info = self._run(x, z)
-        if self.heads == 1:
-            return PolicyOutput(info.u_heads[0])
-        grid = int(self.options["grid"])
-        return PolicyOutput(kde_mode(info.u_heads, grid=grid), info.u_heads)
+    fused_goal = Policy.fused_goal  # the mean: the KDE mode is taken of the controls
 
-    def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
-        _, info = self.net(x, z, return_info=True)
-        return _per_member_mse(info.u_heads, u_star).sum()
+    def _fuse(self, u: Tensor, info: Any) -> Tensor:
+        if self.heads == 1:
+            return info.u_heads[0]
+        return kde_mode(info.u_heads, grid=int(self.options["grid"]))
+
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
+        return err(_all_members(out), out.goals).sum()
 
 
 class ABNetSC(_ABNetPolicy):
@@ -361,7 +514,8 @@ class ABNetSC(_ABNetPolicy):
     Before :meth:`finalize` every head has its own lower-order branch and its own loss
     (independent training in one batch, as for ``e2e-dr``); :meth:`finalize` keeps head 0's
     branch for all heads (``tie="first"``) and sets ``w_k ∝ 1 / l_k`` from each tied head's
-    validation MSE.
+    validation MSE. (The driving ABNet-sc is an :class:`ABNetOneShot` that
+    :func:`abnet.models.merge_driving` makes of two trained ABNets, Theorem 3.2.)
     """
 
     name = "abnet-sc"
@@ -380,9 +534,8 @@ class ABNetSC(_ABNetPolicy):
             self.net = tie_lower(self.net, "first")
         self.finalized = True
 
-    def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
-        _, info = self.net(x, z, return_info=True)
-        return _per_member_mse(info.u_heads, u_star).sum()
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
+        return err(_all_members(out), out.goals).sum()
 
     def finalize(self, x: Tensor, z: Tensor, u_star: Tensor) -> dict[str, Any]:
         self.mark_finalized()
@@ -397,7 +550,10 @@ class ABNetSC(_ABNetPolicy):
 class ABNetOneShot(_ABNetPolicy):
     """ABNet trained in one shot (Sec. 3.2).
 
-    Loss: ``MSE(u) + aux * (mean_k MSE(u_k) + mean_k MSE(u_ref,k))``.
+    Loss: ``err(u) + aux * (mean_k err(u_k) + mean_k err(u_ref,k))``; where the members'
+    outputs have goals (driving's targets), ``err(u)`` is taken against the goals fused by the
+    fusion weights and the members' terms against their own goals, which stand for the
+    reference terms.
 
     Options: ``aux`` weight of the auxiliary losses (default 1.0).
     """
@@ -405,15 +561,15 @@ class ABNetOneShot(_ABNetPolicy):
     name = "abnet"
     defaults: ClassVar[dict[str, Any]] = {**_ABNetPolicy.defaults, "aux": 1.0}
 
-    def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
+    def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
         aux = float(self.options["aux"])
-        u, info = self.net(x, z, return_info=True)
-        total = _mse(u, u_star)
+        total = err(out.u, self.fused_goal(out))
         if aux > 0:
-            total = total + aux * (
-                _per_member_mse(info.u_heads, u_star).mean()
-                + _per_member_mse(info.u_ref, u_star).mean()
-            )
+            extra = err(_all_members(out), out.goals).mean()
+            if out.goals is None:
+                assert out.u_ref is not None
+                extra = extra + err(out.u_ref, None).mean()
+            total = total + aux * extra
         return total
 
 
