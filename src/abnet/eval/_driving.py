@@ -20,9 +20,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..envs.driving import DrivingConfig, DrivingEnv, driving_metrics, obstacle_barrier
-from ..models import DRIVING_MODELS, DrivingModel
+from ..envs.driving import DrivingConfig, obstacle_barrier
+from ..models import DrivingModel
 from ..nn import FAILURES
+from ..tasks import DRIVING, DrivingTask
 from ..train._checkpoint import atomic_write_text
 from ..train._driving import load_driving_model
 from ._closed_loop import seeded_rollout
@@ -106,6 +107,7 @@ def closed_loop_driving(
     record_frames: bool = False,
     progress: bool = False,
     repeats: int = 1,
+    task: DrivingTask = DRIVING,
 ) -> DrivingEvalResult:
     """Run ``runs`` closed-loop episodes of ``model`` as one batch.
 
@@ -123,6 +125,7 @@ def closed_loop_driving(
             ``repeats`` times in a row, the copies differing only in their image noise: the
             spread of the controls within a group of copies is what the noise alone causes
             (``benchmarks/driving_noise_spread.py``). ``runs`` must be a multiple of it.
+        task: the :class:`abnet.tasks.DrivingTask` whose simulator and outcomes are used.
 
     Returns:
         A :class:`DrivingEvalResult`. A run whose state, control or barrier becomes
@@ -134,7 +137,9 @@ def closed_loop_driving(
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1 or runs % repeats:
         raise ValueError(f"repeats must be a positive int that divides runs = {runs}, got "
                          f"{repeats!r}")
-    env = DrivingEnv(env_config)
+    if not isinstance(task, DrivingTask):
+        raise TypeError(f"task must be an abnet.tasks.DrivingTask, got {type(task).__name__}")
+    env = task.make_env(env_config)
     steps = env.config.steps if steps is None else steps
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
@@ -171,7 +176,7 @@ def closed_loop_driving(
     if bar is not None:
         bar.close()
     seconds = time.perf_counter() - t0
-    outcome = driving_metrics(states_t, lows_t, scenario.obstacle, margin=env.config.pass_margin)
+    outcome = task.outcomes(states_t, lows_t, scenario.obstacle, margin=env.config.pass_margin)
     run_min = outcome.min_barrier  # min_t b over steps and substeps, initial state included
     # A run with a non-finite state, control or barrier diverged: a crash, never a pass.
     diverged = diverged_runs(states_t, controls_t, lows_t)
@@ -184,7 +189,7 @@ def closed_loop_driving(
     edge = 0.5 * scenario.road.width.to(states_t.dtype) - states_t[..., 1].abs()  # (T+1, N)
     edge = torch.where(diverged, torch.full_like(edge, -math.inf), edge)
     metrics = {
-        "model": model.kind, "label": DRIVING_MODELS[model.kind][0], "members": model.members,
+        "model": model.kind, "label": task.models[model.kind][0], "members": model.members,
         "crash_rate": crash_rate(run_min), "pass_rate": float(passed.float().mean()),
         "diverged_rate": float(diverged.double().mean()),
         "safety": float(run_min.min()),

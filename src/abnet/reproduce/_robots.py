@@ -22,7 +22,7 @@ from ..data import TrajectoryDataset, select_test_trajectory
 from ..eval._closed_loop import ClosedLoopResult, evaluate
 from ..eval._noise import InputNoise
 from ..models import MODELS
-from ..tasks import BENCHMARKS, TABLE_ROWS, get_task
+from ..tasks import BENCHMARKS, TABLE_ROWS, robot_task
 from ..train import (
     TrainedPolicy,
     load_dataset,
@@ -155,7 +155,7 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
         request.seed, request.models)
     workers = request.workers
     started = time.perf_counter()
-    spec = get_task(task)
+    spec = robot_task(task)
     with run_lock(out):  # a writable folder; removes the temporary files of killed writes
         pass
     rows = [r for r in TABLE_ROWS if models is None or r[0] in models]

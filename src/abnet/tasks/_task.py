@@ -3,6 +3,7 @@
 The paper's state-input benchmarks (Sec. 4.1-4.2) are two instances; a user's own robot is a
 third, made from a :class:`~abnet.envs.BatchedEnv` (dynamics f, g and barrier functions) and
 an expert (see ``docs/your_own_task.md``), then registered so that checkpoints find it again.
+The driving benchmark (Sec. 4.3) is a :class:`~abnet.tasks.DrivingTask` in the same registry.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ from typing import Any
 
 from ..cbf import HOCBF
 from ..envs import BatchedEnv, Manipulator, Robot2D
+from ._driving import DRIVING, DrivingTask
 
-__all__ = ["TASKS", "Task", "get_task", "register_task"]
+__all__ = ["TASKS", "Task", "get_task", "register_task", "robot_task"]
 
 
 @dataclass(frozen=True)
@@ -62,18 +64,34 @@ class Task:
         return HOCBF(env.system, env.constraints, class_k="linear", **kwargs)
 
 
-TASKS: dict[str, Task] = {
+TASKS: dict[str, Task | DrivingTask] = {
     "robot2d": Task("robot2d", Robot2D, (128, 32, 32), 2.0),
     "manipulator": Task("manipulator", Manipulator, (128, 256, 128, 128, 32, 32), 0.2),
+    "driving": DRIVING,
 }
 
 
-def get_task(name: str) -> Task:
+def get_task(name: str) -> Task | DrivingTask:
     """The task called ``name``; the error lists the valid names."""
     if name not in TASKS:
         raise ValueError(f"task must be one of {', '.join(TASKS)}, got {name!r} (a task of "
                          "your own must be registered first: abnet.tasks.register_task)")
     return TASKS[name]
+
+
+def robot_task(task: Task | DrivingTask | str) -> Task:
+    """``task`` (or the task of that name) if it is a robot task; else a ``ValueError``."""
+    task = get_task(task) if isinstance(task, str) else task
+    if not isinstance(task, Task):
+        raise ValueError(f"task must be a robot task ({', '.join(_robot_names())}), got "
+                         f"{getattr(task, 'name', task)!r}: the driving task trains with "
+                         "abnet.train.train_driving and is tested with "
+                         "abnet.eval.closed_loop_driving")
+    return task
+
+
+def _robot_names() -> list[str]:
+    return [name for name, task in TASKS.items() if isinstance(task, Task)]
 
 
 def register_task(task: Task) -> Task:

@@ -24,7 +24,7 @@ from ..data import (
     split_trajectories,
 )
 from ..models import MODELS, Policy, build_policy
-from ..tasks import Task, get_task
+from ..tasks import Task, robot_task
 from ._checkpoint import CHECKPOINT_NAME, load_checkpoint, run_lock
 from ._loop import Split, TrainConfig, TrainResult, fit, format_problem
 
@@ -120,7 +120,7 @@ def load_dataset(path: str | os.PathLike[str], task: Task | str) -> TrajectoryDa
         ValueError: when the file is of another task, of an unknown type, empty, truncated
             or otherwise unreadable.
     """
-    task = get_task(task) if isinstance(task, str) else task
+    task = robot_task(task)
     path = Path(path)
     if path.suffix == ".mat":
         return _read_data(path, lambda p: load_mat(p, env=task.name))
@@ -142,7 +142,7 @@ def load_test_set(path: str | os.PathLike[str], task: Task | str) -> TrajectoryD
     path = Path(path)
     if path.suffix != ".mat":
         return load_dataset(path, task)
-    task = get_task(task) if isinstance(task, str) else task
+    task = robot_task(task)
     if "valid" in path.name:
         train_path, valid_path = path.with_name(path.name.replace("valid", "train")), path
     else:
@@ -162,7 +162,7 @@ def generate_data(
     """
     from ..experts import generate_dataset
 
-    task = get_task(task) if isinstance(task, str) else task
+    task = robot_task(task)
     env = task.make_env()
     expert = None if task.expert is None else task.expert(env)
     return generate_dataset(env, expert, n_trajectories=n_trajectories,
@@ -266,7 +266,7 @@ def train(
         ValueError: for a bad setting, a folder that holds another run (or is in use by a
             live one), or a resume that would change the run.
     """
-    task = get_task(task) if isinstance(task, str) else task
+    task = robot_task(task)
     if model not in MODELS:
         raise ValueError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
     if resume and overwrite:
@@ -429,7 +429,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
                          f"({problem})")
     if "task" not in meta:
         raise ValueError(f"the checkpoint at {path} has no task metadata (not written by train)")
-    task = get_task(meta["task"])
+    task = robot_task(meta["task"])
     env = task.make_env()
     cfg = state["model"]
     policy = build_policy(

@@ -29,17 +29,16 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from ..data import DrivingDataset, generate_driving_dataset
+from ..data import DrivingDataset
 from ..data._driving import DEFAULT_CACHE_BYTES
 from ..envs.driving import driving_lower_floor
 from ..models._vision import (
     _LEARNED_PENALTIES,
-    DRIVING_MODELS,
     KIND_LOSS_SCALE,
     DrivingModel,
     DrivingModelConfig,
-    build_driving_model,
 )
+from ..tasks import DRIVING, DrivingTask
 from ._checkpoint import (
     load_checkpoint,
     run_lock,
@@ -327,6 +326,7 @@ def train_driving(
     progress: bool = True,
     resume: bool | None = None,
     overwrite: bool = False,
+    task: DrivingTask = DRIVING,
 ) -> DrivingTrainResult:
     """Train one driving model (``abnet train driving --model KIND``).
 
@@ -357,6 +357,8 @@ def train_driving(
             data by content) and refuses one of another run; ``True`` requires such a
             checkpoint; ``False`` refuses any checkpoint in ``out``.
         overwrite: replace the checkpoint that ``resume`` would refuse by a fresh run.
+        task: the :class:`abnet.tasks.DrivingTask` whose data generator, dataset reader and
+            model builder are used.
 
     Returns:
         A :class:`DrivingTrainResult`.
@@ -365,8 +367,10 @@ def train_driving(
         ValueError: for a bad setting, a checkpoint of another run in ``out`` (without
             ``overwrite``), or an ``out`` in use by another live run.
     """
-    if model not in DRIVING_MODELS or not DRIVING_MODELS[model][2]:
-        trainable = [k for k, v in DRIVING_MODELS.items() if v[2]]
+    if not isinstance(task, DrivingTask):
+        raise TypeError(f"task must be an abnet.tasks.DrivingTask, got {type(task).__name__}")
+    if model not in task.models or not task.models[model][2]:
+        trainable = [k for k, v in task.models.items() if v[2]]
         raise ValueError(f"model must be one of {', '.join(trainable)} (abnet-sc is merged, not "
                          f"trained), got {model!r}")
     for name, value in (("epochs", epochs), ("batch_size", batch_size), ("seq_len", seq_len)):
@@ -387,7 +391,7 @@ def train_driving(
             model, out, heads=heads, data=data, episodes=episodes, steps=steps, epochs=epochs,
             batch_size=batch_size, seq_len=seq_len, val_fraction=float(val_fraction), lr=lr,
             seed=seed, workers=workers, options=options, cache_bytes=cache_bytes,
-            progress=progress, resume=resume, overwrite=overwrite,
+            progress=progress, resume=resume, overwrite=overwrite, task=task,
         )
 
 
@@ -419,21 +423,21 @@ def _fit_driving(
     model: str, out: Path, *, heads: int | None, data: str | os.PathLike[str] | None,
     episodes: int, steps: int | None, epochs: int, batch_size: int, seq_len: int,
     val_fraction: float, lr: float, seed: int, workers: int, options: dict[str, Any] | None,
-    cache_bytes: int, progress: bool, resume: bool | None, overwrite: bool,
+    cache_bytes: int, progress: bool, resume: bool | None, overwrite: bool, task: DrivingTask,
 ) -> DrivingTrainResult:
     rank, world = _distributed()
     show = progress and rank == 0
     root = Path(data) if data is not None else out.parent / "data"
     if data is None:
         if rank == 0:
-            report = generate_driving_dataset(root, episodes=episodes, steps=steps, seed=seed,
-                                              workers=workers, progress=show)
+            report = task.generate(root, episodes=episodes, steps=steps, seed=seed,
+                                   workers=workers, progress=show)
             if report.generated:
                 _say(f"generated {len(report.generated)} NMPC episodes in {root}", show)
         if world > 1:
             dist.barrier()
     try:
-        dataset = DrivingDataset(root, cache_bytes=cache_bytes)
+        dataset = task.dataset(root, cache_bytes=cache_bytes)
     except (RuntimeError, EOFError, KeyError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
         raise ValueError(f"cannot read the driving episodes in {root}: an episode file is "
                          f"truncated or not one ({type(err).__name__})") from err
@@ -469,7 +473,7 @@ def _fit_driving(
         # every quantity's error in units of its spread over the training frames
         spread = torch.cat((labels[train_rows], dataset.controls[train_rows]), 1).double().std(0)
         settings["loss_scale"] = tuple(float(v) for v in spread.clamp_min(1e-6))
-    net = build_driving_model(model, heads, **settings)
+    net = task.build_model(model, heads, **settings)
     net.to(memory_format=torch.channels_last)  # conv weights in the inputs' memory order
     val_ids = tuple(dataset.episode_ids[i] for i in val_eps.tolist())
     config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
