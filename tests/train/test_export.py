@@ -306,7 +306,7 @@ def test_softplus_of_the_onnx_graph_is_torchs():
 
 @pytest.mark.parametrize("with_h", [False, True])
 @pytest.mark.parametrize("q", [1, 2, 3])
-def test_one_row_graph_is_the_enumeration(with_h, q):
+def test_one_row_closed_form_is_the_enumeration(with_h, q):
     from abnet.train._export import _enumerate, _one_row
 
     H, F, A, b = _random_qps(3000, 1, q, seed=10 + q, with_h=with_h)
@@ -315,5 +315,8 @@ def test_one_row_graph_is_the_enumeration(with_h, q):
     H_inv = None if H is None else torch.linalg.inv(H)
     u, found = _one_row(H_inv, F, A[:, 0], b[:, 0])
     u_ref, found_ref = _enumerate(H_inv, F, A, b)
-    assert torch.equal(found, found_ref) and torch.equal(u, u_ref)
-    assert 0 < int(found.sum()) < 3000
+    assert torch.equal(found, found_ref)
+    err = (u - u_ref).abs().amax(-1)
+    assert (err <= 1e-12 * (1 + u_ref.abs().amax(-1))).all(), float(err.max())
+    active = (A[:, 0] * u_ref).sum(-1) > b[:, 0] - 1e-9  # projected candidates were tested too
+    assert 0 < int((found & ~on_row & active).sum()) and 0 < int(found.sum()) < 3000

@@ -287,49 +287,32 @@ def _enumerate(
 def _one_row(
     H_inv: Tensor | None, F: Tensor, a: Tensor, b: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """:func:`_enumerate` for a single row ``a (N, q)``, ``b (N,)``, without the set indexing.
+    """The QP of a single row ``a (N, q)``, ``b (N,)`` in closed form.
 
-    The two candidates are ``u0`` (row inactive) and its projection on the row's boundary in
-    the metric of ``H`` (the 1 x 1 Cholesky solve of ``_enumerate``, refined once); each gets
-    the same acceptance tests, and the accepted one of smaller objective wins (``u0`` on a
-    tie, as ``min`` picks the first). About 60 graph operations instead of 150: a step of
-    ONNX Runtime is bound by the number of operations it runs.
+    ``u0 = -H⁻¹F`` where it satisfies the row, else its projection on the row's boundary in
+    the metric of ``H``: ``u = u0 - λ H⁻¹a`` with ``λ = max(0, a·u0 - b) / (a H⁻¹ aᵀ)``, the
+    KKT point (the optimum is unique, ``H`` being positive definite). Infeasible only for a
+    zero row (``a H⁻¹ aᵀ`` at most the smallest normal number) with ``b < 0``; ``u`` is then
+    ``u0``. What :func:`_enumerate` finds for one row, without its candidate tests: 17 graph
+    operations instead of ~60, and a step of ONNX Runtime is bound by the number of
+    operations it runs (BENCHMARKS.md, section 7). It differs from the enumeration by
+    rounding, and where ``u0`` violates the row by less than the enumeration's tolerance
+    (``KKT_TOL``: it keeps ``u0`` there) by that violation.
 
     Returns:
-        ``u (N, q)`` and ``found (N,)``, as :func:`_enumerate`.
+        ``u (N, q)`` and ``feasible (N,)``.
     """
-    tol = KKT_TOL[torch.float64]
     tiny = torch.finfo(torch.float64).tiny
     if H_inv is None:
         u0, g = -F, a
     else:
         u0 = -(H_inv @ F[..., None])[..., 0]
         g = (a[:, None] @ H_inv)[:, 0]  # (H⁻¹a)ᵀ
-    d = (a * g).sum(-1)  # |a|² in the H⁻¹ metric
+    d = (a * g).sum(-1)  # a H⁻¹ aᵀ
     zero = d <= tiny
-    s = torch.where(zero, 0.0, d.clamp(min=tiny).rsqrt())
-    g_n, a_n, bs = g * s[:, None], a * s[:, None], b * s
-    r = (a_n * u0).sum(-1) - bs
-    scale = (-(F * u0).sum(-1)).clamp(min=0.0).sqrt() + bs.abs() + tiny
-    free = r <= tol * scale  # u0 satisfies the row
-    # the row active: λ = r / M, M = ã H⁻¹ ãᵀ (1 up to rounding; 0 for a zero row)
-    M = (a_n * g_n).sum(-1)
-    diag = M.clamp(min=tiny)
-    ratio = (M / diag).clamp(min=0.0)
-    root = M.clamp(min=tiny * diag).sqrt()
-    lam = r / root / root
-    u = u0 - g_n * lam[:, None]
-    step = ((a_n * u).sum(-1) - bs) / root / root
-    u = u - g_n * step[:, None]
-    lam = lam + step
-    slack = (a_n * u).sum(-1) - bs
-    obj = 0.5 * lam * r
-    good = slack <= tol * (scale + (2 * obj).clamp(min=0.0).sqrt())
-    good = good & (-lam <= tol * (scale + lam.abs()))
-    good = good & (ratio >= HADAMARD_TOL[torch.float64]) & ~zero
-    pick = good & (~free | (obj < 0))  # objectives: 0 for u0, obj for the projection
-    found = (free | good) & (~zero | (b >= 0))
-    return torch.where((pick & found)[:, None], u, u0), found
+    violation = ((a * u0).sum(-1) - b).clamp(min=0.0)
+    lam = torch.where(zero, 0.0, violation / d.clamp(min=tiny))
+    return u0 - g * lam[:, None], ~zero | (b >= 0)
 
 
 def graph_qp(
@@ -366,7 +349,7 @@ def graph_qp(
         H64 = H.to(f64)
         H_inv = _spd_solve(H64, eye_q)
         h_norm = H64.flatten(1).square().sum(-1).sqrt()
-    if m == 1:  # one obstacle: the two candidates directly (a graph ~1/3 the size)
+    if m == 1:  # one obstacle: the closed form (a graph ~1/4 the size)
         u, found = _one_row(H_inv, F64, A64[:, 0], b64[:, 0])
     else:
         u, found = _enumerate(H_inv, F64, A64, b64)
