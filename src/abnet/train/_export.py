@@ -421,8 +421,8 @@ class SafePolicyGraph(nn.Module):
         policy = self.policy
         if self.name in _ABNET_MODELS:
             u_heads, feasible = self._abnet(policy.net, x, z)
-            if self.name != "bnet-up":
-                u = torch.einsum("h,hbq->bq", policy.net.weights, u_heads)  # eq. (9)
+            if self.name != "bnet-up":  # eq. (9), as a product and a sum (no ONNX Einsum)
+                u = (policy.net.weights[:, None, None] * u_heads).sum(0)
             elif policy.heads == 1:
                 u = u_heads[0]
             else:
@@ -448,7 +448,9 @@ class SafePolicyGraph(nn.Module):
         from ..nn._abnet import _tril_from_vector
 
         q, nc, h = net.control_dim, net.num_constraints, net.heads
-        out = net.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
+        # a per-head input: batched products (ONNX MatMul) instead of the shared input's
+        # einsum, which ONNX Runtime runs slower
+        out = net.trunk(z.expand(h, *z.shape))  # (h, B, q + J [+ q(q+1)/2])
         u_ref = out[..., :q]
         top = net._penalty_map(out[..., q:q + nc])
         if net.learn_H:
@@ -458,7 +460,7 @@ class SafePolicyGraph(nn.Module):
             F = -(H @ u_ref.unsqueeze(-1)).squeeze(-1)
         else:
             H, F = None, -u_ref
-        lower = net.lower_penalties(z)
+        lower = SafePolicyGraph._lower(net, z)
         x_terms = x if lower is None or lower.dim() == 3 else x.expand(h, -1, -1)
         A, b = net.hocbf.rows(net.hocbf.terms(x_terms, lower), top)  # b (h, B, m)
         batch = b.shape[1]
@@ -468,6 +470,21 @@ class SafePolicyGraph(nn.Module):
             b.reshape(h * batch, -1),
         )
         return u_flat.reshape(h, batch, q), ok.reshape(h, batch).all(0)
+
+    @staticmethod
+    def _lower(net: Any, z: Tensor) -> Tensor | None:
+        """``net.lower_penalties(z)`` with per-branch inputs (ONNX MatMul, no einsum)."""
+        branch = net.lower_branch
+        if branch is None:
+            return None
+        source = z.new_ones(z.shape[-2], 1) if net.constant_lower else z
+        if source.dim() == 2:
+            source = source.expand(branch.heads, *source.shape)
+        pen = net._penalty_map(branch(source))  # (branches, B, J * M_low)
+        pen = pen.unflatten(-1, (net.num_constraints, net.num_lower)) + net.lower_floor
+        if net.lower != "shared":
+            return pen
+        return pen[0] if branch.heads == 1 else pen.mean(dim=0)
 
 
 # ------------------------------------------------------------------------------ export
