@@ -1,0 +1,64 @@
+"""ABNet-100's training step at the full manipulator plan's shapes on 1 and 2 torch threads.
+
+The full plan's training time is set by ABNet-100 (BENCHMARKS.md, section 3). This times its
+step (forward, loss, backward, Adam; batch 128, observation 6, hidden (128, 256, 128, 128, 32,
+32), float32) on 1 and 2 threads, taking turns, and prints the medians and their ratio per
+round: what a schedule that trains ABNet-100 alone on both cores would buy.
+
+Run:  .venv/bin/python benchmarks/manipulator_threads.py [--rounds 3] [--steps 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from abnet.models import build_policy
+from abnet.tasks import get_task
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=8, help="timed steps per thread count")
+    parser.add_argument("--batch", type=int, default=128)
+    args = parser.parse_args()
+    task = get_task("manipulator")
+    env = task.make_env()
+    torch.manual_seed(0)
+    policy = build_policy("abnet", task.hocbf(env), env.obs_dim, hidden=task.hidden,
+                          heads=100).float()
+    optimizer = torch.optim.Adam(policy.parameters(), 1e-3)
+    gen = torch.Generator().manual_seed(0)
+    x = env.initial_state(args.batch, generator=gen).to(torch.float32)
+    z = torch.randn(args.batch, env.obs_dim, generator=gen)
+    u = torch.randn(args.batch, env.control_dim, generator=gen)
+
+    def step() -> None:
+        optimizer.zero_grad()
+        policy.training_loss(x, z, u).backward()
+        optimizer.step()
+
+    medians: dict[int, list[float]] = {1: [], 2: []}
+    for _ in range(args.rounds):
+        for threads in medians:
+            torch.set_num_threads(threads)
+            step()
+            step()
+            times = []
+            for _ in range(args.steps):
+                start = time.perf_counter()
+                step()
+                times.append(time.perf_counter() - start)
+            medians[threads].append(statistics.median(times))
+    for threads, values in medians.items():
+        print(f"{threads} thread(s): step [ms] " + ", ".join(f"{1e3 * v:.1f}" for v in values))
+    ratios = [a / b for a, b in zip(medians[1], medians[2], strict=True)]
+    print("1 / 2 threads per round: " + ", ".join(f"{r:.2f}x" for r in ratios))
+
+
+if __name__ == "__main__":
+    main()
