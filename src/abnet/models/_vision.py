@@ -43,7 +43,7 @@ from ..envs.driving import (
 )
 from ..nn import ABNet, StackedMLP, merge
 from ..nn._vision import LSTM_SIZE, POOLS, GroupedCNN, StackedLSTM
-from ._policy import MODELS, ABNetOneShot, Policy, PolicyOutput
+from ._policy import MODELS, ABNetOneShot, Policy, PolicyOutput, _ABNetPolicy
 
 __all__ = [
     "DRIVING_MODELS",
@@ -552,7 +552,7 @@ class DrivingModel(nn.Module):
                                 LSTM_SIZE)
         factory = MODELS[_POLICY_NAME.get(kind, kind)].factory
         options: dict[str, Any] = {}
-        if factory.uses_qp and kind != "dfb":
+        if issubclass(factory, _ABNetPolicy):
             options = {"penalty_scale": config.penalty_scale, "net_options": {
                 "dropout": config.dropout, "constant_lower": config.constant_lower,
                 "lower_floor": config.lower_floor, "detach_penalties": config.detach_penalties}}
