@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from abnet.envs.driving import DrivingConfig, DrivingEnv, driving_metrics
-from abnet.eval._driving import closed_loop_driving
+from abnet.eval import closed_loop_driving
 from abnet.models import build_driving_model
 from abnet.tasks import DRIVING, DrivingTask, get_task, robot_task
-from abnet.train import load_dataset, train
+from abnet.train import load_dataset, train, train_driving
 
 
 def test_driving_is_a_registered_task_that_robot_functions_name():
@@ -57,8 +57,6 @@ def test_training_uses_the_tasks_data_and_model_builders(tmp_path, driving_episo
     import types
 
     from abnet.data import DrivingDataset
-    from abnet.train._driving import train_driving
-
     calls = []
 
     def generate(root, **kwargs):  # "generates" by copying two NMPC episodes

@@ -10,6 +10,9 @@ from ._api import to_split as to_split
 from ._api import train as train
 from ._checkpoint import load_checkpoint as load_checkpoint
 from ._checkpoint import save_checkpoint as save_checkpoint
+from ._driving import DrivingTrainResult as DrivingTrainResult
+from ._driving import load_driving_model as load_driving_model
+from ._driving import train_driving as train_driving
 from ._export import ControlInfo as ControlInfo
 from ._export import ExportInfo as ExportInfo
 from ._export import export_policy as export_policy
