@@ -304,7 +304,7 @@ class E2E(Policy):
         """``(M, N, q)`` network outputs of the features (see :meth:`Policy.run`)."""
         return self.net(z)
 
-    def _combine(self, x: Tensor, u_ref: Tensor, hocbf: Any) -> Tensor:
+    def _combine(self, x: Tensor, u_ref: Tensor, hocbf: Any, for_loss: bool) -> Tensor:
         return u_ref[0] if u_ref.shape[0] == 1 else u_ref.mean(dim=0)
 
     def run(self, x: Tensor, z: Tensor, *, z_lower: Tensor | None = None, hocbf: Any = None,
@@ -317,8 +317,7 @@ class E2E(Policy):
         outputs = self._outputs(z)
         targets = None if goals is None else goals(outputs)
         u_ref = outputs if control is None else control(outputs if targets is None else targets)
-        u = u_ref[0] if for_loss and self.uses_qp else self._combine(
-            x, u_ref, self.hocbf if hocbf is None else hocbf)
+        u = self._combine(x, u_ref, self.hocbf if hocbf is None else hocbf, for_loss)
         return PolicyOutput(u, u_ref if u_ref.shape[0] > 1 else None, u_ref, targets)
 
     def loss_of(self, out: PolicyOutput, err: Error) -> Tensor:
@@ -393,9 +392,11 @@ class DFB(E2E):
     uses_qp = True
     defaults: ClassVar[dict[str, Any]] = {"penalty": 1.0}
 
-    def _combine(self, x: Tensor, u_ref: Tensor, hocbf: Any) -> Tensor:
+    def _combine(self, x: Tensor, u_ref: Tensor, hocbf: Any, for_loss: bool) -> Tensor:
         from ..qp import solve_qp
 
+        if for_loss:  # trained without the QP: the loss reads the network's control only
+            return u_ref[0]
         lower, top = self._penalties(x, hocbf)
         A, b = hocbf.rows(hocbf.terms(x, lower), top)
         return solve_qp(None, -u_ref[0], A, b)

@@ -343,12 +343,19 @@ class ABNet(nn.Module):
                 "the shared lower-order branch needs one observation (B, in) for all heads; "
                 f"got z of shape {tuple(z.shape)} -- pass z_lower=... with per-head z"
             )
-        source = z.new_ones(z.shape[-2], 1) if self.constant_lower else z
-        pen = self._penalty_map(self.lower_branch(source))  # (branches, B, J * M_low)
-        pen = pen.unflatten(-1, (self.num_constraints, self.num_lower)) + self.lower_floor
+        pen = self._lower_of(z.new_ones(z.shape[-2], 1) if self.constant_lower else z)
         if self.lower == "shared":
             return pen.mean(dim=0)  # one branch, or tie="mean" of several (Algorithm 1)
         return pen
+
+    def _lower_of(self, source: Tensor) -> Tensor:
+        """``(branches, B, J, M_low)`` penalties of every stored lower branch for its input.
+
+        ``source``: ``(B, in)`` shared by the branches or ``(branches, B, in)``.
+        """
+        assert self.lower_branch is not None
+        pen = self._penalty_map(self.lower_branch(source))  # (branches, B, J * M_low)
+        return pen.unflatten(-1, (self.num_constraints, self.num_lower)) + self.lower_floor
 
     def _batch_hocbf(self, hocbf: Any | None) -> Any:
         """``self.hocbf``, or a per-batch replacement after checking it is compatible."""

@@ -44,7 +44,15 @@ from ._checkpoint import (
     run_lock,
     save_checkpoint,
 )
-from ._loop import FORMAT, TrainConfig, _distributed, fit, format_problem
+from ._loop import (
+    FORMAT,
+    TrainConfig,
+    _contiguous,
+    _distributed,
+    fit,
+    format_problem,
+    hash_tensor,
+)
 
 __all__ = ["DrivingTrainResult", "Windows", "held_out_r2", "held_out_targets",
            "load_driving_model", "train_driving"]
@@ -108,7 +116,7 @@ def save_driving_model(model: DrivingModel, path: str | os.PathLike[str],
                        **metadata: Any) -> Path:
     """Write a finished (e.g. merged) model as a checkpoint :func:`load_driving_model` reads."""
     payload = {"format": FORMAT, "epoch": 0, "model": model.describe(),
-               "model_state": {k: v.contiguous() for k, v in model.state_dict().items()},
+               "model_state": _contiguous(model.state_dict()),
                "history": [], "finalized": True, "finalize_info": {},
                "metadata": {"task": "driving", **metadata}}
     return save_checkpoint(payload, path)
@@ -401,8 +409,7 @@ def _content_digest(dataset: DrivingDataset) -> str:
 
     def add(value: Any) -> None:
         if isinstance(value, torch.Tensor):
-            digest.update(f"{value.dtype}{tuple(value.shape)}".encode())
-            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+            hash_tensor(digest, value)
         elif isinstance(value, dict):
             for key in sorted(value, key=str):
                 digest.update(str(key).encode())

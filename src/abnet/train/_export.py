@@ -480,8 +480,7 @@ class SafePolicyGraph(nn.Module):
         source = z.new_ones(z.shape[-2], 1) if net.constant_lower else z
         if source.dim() == 2:
             source = source.expand(branch.heads, *source.shape)
-        pen = net._penalty_map(branch(source))  # (branches, B, J * M_low)
-        pen = pen.unflatten(-1, (net.num_constraints, net.num_lower)) + net.lower_floor
+        pen = net._lower_of(source)  # (branches, B, J, M_low)
         if net.lower != "shared":
             return pen
         return pen[0] if branch.heads == 1 else pen.mean(dim=0)

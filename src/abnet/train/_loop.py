@@ -186,11 +186,16 @@ class _LossModule(nn.Module):
         return self.model.training_loss(*inputs)
 
 
+def hash_tensor(digest: Any, value: Tensor) -> None:
+    """Feed a tensor's dtype, shape and bytes to a ``hashlib`` digest."""
+    digest.update(f"{value.dtype}{tuple(value.shape)}".encode())
+    digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+
+
 def _digest(*values: Tensor) -> str:
     digest = hashlib.sha256()
     for value in values:
-        digest.update(f"{value.dtype}{tuple(value.shape)}".encode())
-        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+        hash_tensor(digest, value)
     return digest.hexdigest()
 
 
