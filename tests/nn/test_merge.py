@@ -8,6 +8,10 @@ from nn_helpers import DT, observations, scramble
 
 from abnet.nn import ABNet, BarrierNet, certify, merge, tie_lower
 
+# What a head computes inside a stack of another size: the same products, batched otherwise,
+# which MKL may round otherwise (up to ~3e-14 on an AMD EPYC, bitwise equal elsewhere).
+ROUNDING = 1e-12
+
 
 def with_lower_of(model: ABNet, donor: ABNet) -> ABNet:
     """A copy of model whose lower-order branch is a copy of donor's."""
@@ -38,8 +42,8 @@ def test_merge_with_shared_lower_preserves_heads_and_is_safe(pair, robot_hocbf_b
     u, im = merged(x, z, return_info=True)
     torch.testing.assert_close(im.u_heads, torch.cat([ia.u_heads, ib.u_heads]), rtol=0,
                                atol=1e-12)
-    torch.testing.assert_close(im.top, torch.cat([ia.top, ib.top]), rtol=0, atol=0)
-    torch.testing.assert_close(im.lower, ia.lower, rtol=0, atol=0)
+    torch.testing.assert_close(im.top, torch.cat([ia.top, ib.top]), rtol=0, atol=ROUNDING)
+    torch.testing.assert_close(im.lower, ia.lower, rtol=0, atol=ROUNDING)
     # documented weights: [h_a w_a, h_b w_b] / (h_a + h_b)
     expected_w = torch.cat([2 * ia.weights, 3 * ib.weights]) / 5
     torch.testing.assert_close(im.weights, expected_w, rtol=0, atol=1e-15)
@@ -86,7 +90,7 @@ def test_tie_first_uses_a_branch(pair, make_states):
     _, ia = a(x, z, return_info=True)
     _, ib2 = with_lower_of(b, a)(x, z, return_info=True)  # b's heads on a's cross connection
     _, im = merged(x, z, return_info=True)
-    torch.testing.assert_close(im.lower, ia.lower, rtol=0, atol=0)
+    torch.testing.assert_close(im.lower, ia.lower, rtol=0, atol=ROUNDING)
     torch.testing.assert_close(im.u_heads, torch.cat([ia.u_heads, ib2.u_heads]), rtol=0,
                                atol=1e-12)
 
@@ -168,8 +172,8 @@ def test_merge_refuses_other_options(robot_hocbf_bounded, make_states, option, v
     _, info = merged(x, z, return_info=True)
     _, info_b = b2.eval()(x, z, return_info=True)
     # head 1 is b2's head (its lower branch is c's, so compare what the head itself computes)
-    torch.testing.assert_close(info.u_ref[1], info_b.u_ref[0], rtol=0, atol=0)
-    torch.testing.assert_close(info.H[1], info_b.H[0], rtol=0, atol=0)
+    torch.testing.assert_close(info.u_ref[1], info_b.u_ref[0], rtol=0, atol=ROUNDING)
+    torch.testing.assert_close(info.H[1], info_b.H[0], rtol=0, atol=ROUNDING)
 
 
 def test_tie_lower_per_head_model(robot_hocbf, make_states):
@@ -180,7 +184,7 @@ def test_tie_lower_per_head_model(robot_hocbf, make_states):
     first = tie_lower(p, "first")
     assert first.lower == "shared" and p.lower == "per_head"
     _, i0 = first(x, z, return_info=True)
-    torch.testing.assert_close(i0.lower, ip.lower[0], rtol=0, atol=0)
+    torch.testing.assert_close(i0.lower, ip.lower[0], rtol=0, atol=ROUNDING)
     torch.testing.assert_close(i0.u_heads[0], ip.u_heads[0], rtol=0, atol=1e-12)
     cert = i0.certificate
     assert i0.certified is bool(cert.holds.all())
@@ -188,7 +192,7 @@ def test_tie_lower_per_head_model(robot_hocbf, make_states):
     assert bool((cert.psi[:, 0, 0] > 0).all()) and bool((cert.psi[:, 0, 1] < 0).any())
     assert torch.equal(cert.holds, i0.qp.feasible.all(0) & (cert.psi[:, 0, 1] >= 0))
     _, i2 = tie_lower(p, 2)(x, z, return_info=True)
-    torch.testing.assert_close(i2.lower, ip.lower[2], rtol=0, atol=0)
+    torch.testing.assert_close(i2.lower, ip.lower[2], rtol=0, atol=ROUNDING)
     _, im = tie_lower(p, "mean")(x, z, return_info=True)
     torch.testing.assert_close(im.lower, ip.lower.mean(0), rtol=0, atol=1e-15)
     torch.testing.assert_close(im.weights, ip.weights, rtol=0, atol=0)
@@ -198,7 +202,7 @@ def test_tie_lower_per_head_model(robot_hocbf, make_states):
         tie_lower(p, None)
     # merging a per-head model with tie="first" takes its head-0 branch
     _, mf = merge(p, first, tie="first")(x, z, return_info=True)
-    torch.testing.assert_close(mf.lower, ip.lower[0], rtol=0, atol=0)
+    torch.testing.assert_close(mf.lower, ip.lower[0], rtol=0, atol=ROUNDING)
 
 
 def test_tie_mean_model_reloads_from_state_dict(pair, robot_hocbf_bounded, make_states):
