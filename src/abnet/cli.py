@@ -121,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="driving: share of the episodes held out for the validation loss "
                     "(default 0.1)")
     tr.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    tr.add_argument("--fused-adam", action="store_true",
+                    help="robots: torch's fused Adam kernel (a faster optimiser step for "
+                    "many parameters, e.g. --heads 100; rounded differently)")
     tr.add_argument("--seed", type=int, default=None, help="default 0")
     tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
     tr.add_argument("--resume", action="store_true",
@@ -185,8 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(driving: kinds or labels, e.g. bnet,ABNet-att)")
     rp.add_argument("--workers", type=_positive, default=2,
                     help="processes that train the models (driving: also run the tests), "
-                    "each with --threads torch threads; the tables do not depend on it "
-                    "(default 2)")
+                    "each with --threads torch threads; the tables do not depend on it, "
+                    "but for the full manipulator plan's ABNet-100, trained first alone on "
+                    "the threads of all the workers (default 2)")
 
     ex = sub.add_parser("export", parents=[common],
                         help="write a trained robot policy as one graph (ONNX or "
@@ -223,6 +227,7 @@ def _run_settings(args: argparse.Namespace) -> None:
                     "val_fraction"):
             if getattr(args, key) is None and saved.get(key) is not None:
                 setattr(args, key, saved[key])
+        args.fused_adam = args.fused_adam or bool(saved.get("fused_adam"))
         source = dict(state.get("metadata") or {}).get("data_source")
         if (args.task != "driving" and args.data is None and isinstance(source, str)
                 and Path(source).suffix in (".mat", ".npz") and Path(source).is_file()
@@ -240,6 +245,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other: continue the run in "
                          "--out, or replace it")
+    if args.task == "driving" and args.fused_adam:
+        raise ValueError("--fused-adam is for the robot tasks (robot2d, manipulator), not "
+                         "driving")
     _run_settings(args)
     summary = _train_driving(args) if args.task == "driving" else _train_robot(args)
     if int(os.environ.get("RANK", "0")) == 0:
@@ -272,7 +280,7 @@ def _train_robot(args: argparse.Namespace) -> dict[str, Any]:
         resume=args.resume, overwrite=args.overwrite,
         batch_size=args.batch_size, lr=args.lr, options=dict(args.option),
         generate_trajectories=args.trajectories, explore=args.explore, dagger=args.dagger,
-        progress=not args.no_progress,
+        fused_adam=args.fused_adam, progress=not args.no_progress,
     )
     res = trained.result
     assert res is not None

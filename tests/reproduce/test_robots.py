@@ -1,12 +1,15 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from abnet.envs import Robot2D
 from abnet.experts import generate_dataset
 from abnet.reproduce import reproduce
 from abnet.reproduce._robots import format_table
+from abnet.tasks import plan_for
 from abnet.train import load_checkpoint, load_policy
 from abnet.train._loop import parameter_digest
 
@@ -226,3 +229,25 @@ def test_training_in_worker_processes_gives_the_same_models_and_table(tmp_path):
             assert one["results"][label][key] == two["results"][label][key]
     with pytest.raises(ValueError, match="workers must be a positive int"):
         reproduce("robot2d", out=tmp_path / "bad", workers=0, **kw)
+
+
+def test_a_plans_solo_models_train_first_alone_and_its_kernel_is_recorded(tmp_path, capsys):
+    data = tmp_path / "train.npz"
+    generate_dataset(Robot2D(), n_trajectories=3, steps=60, seed=0).save(data)
+    plan = replace(plan_for("robot2d", True), solo=("BNet",), fused_adam=True)
+    kw = dict(plan=plan, data=data, epochs=1, runs=2, models=["E2E", "BNet", "DFB"])
+    summary = reproduce("robot2d", out=tmp_path / "run", workers=2, **kw)
+    err = capsys.readouterr().err
+    threads = 2 * torch.get_num_threads()  # (the workers' threads: 2 x this process's)
+    assert (f"training 3 model(s), first BNet alone on {threads} threads, in 2 worker "
+            "processes") in err, err
+    assert not any("solo" in n or "fused" in n for n in summary["reductions"])
+    for label in ("E2E", "BNet", "DFB"):
+        folder = tmp_path / "run" / "models" / label.lower()
+        assert json.loads((folder / "plan.json").read_text())["fused_adam"] is True
+        assert load_checkpoint(folder)["plan"]["fused_adam"] is True
+    # the same folder without the option is another plan: every model trains again
+    reproduce("robot2d", out=tmp_path / "run", workers=1,
+              **{**kw, "plan": replace(plan, fused_adam=False)})
+    assert capsys.readouterr().err.count("trained in") == 3
+    assert "fused_adam" not in load_checkpoint(tmp_path / "run" / "models" / "bnet")["plan"]

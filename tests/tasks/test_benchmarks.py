@@ -1,6 +1,7 @@
 """The paper's benchmarks: table rows, the paper's numbers, full and quick plans."""
 
 import pytest
+import torch
 
 from abnet.reproduce import reproduce
 from abnet.tasks import (
@@ -23,6 +24,13 @@ def test_plans():
     assert full.batch_size == 64 and plan_for("manipulator", False).batch_size == 128
     assert quick.batch_size == 64 and plan_for("manipulator", True).batch_size == 64
     assert [r[0] for r in TABLE_ROWS] == list(PAPER_TABLES["robot2d"])
+    # only the full manipulator plan trains ABNet-100 alone on all the cores, with fused Adam;
+    # the other plans keep the settings their recorded tables were made with
+    big = plan_for("manipulator", False)
+    new_torch = tuple(int(v) for v in torch.__version__.split(".")[:2]) >= (2, 4)
+    assert big.solo == ("ABNet-100",) and big.fused_adam == new_torch  # (fused on CPU: 2.4)
+    for plan in (full, quick, plan_for("manipulator", True)):
+        assert plan.solo == () and not plan.fused_adam
 
 
 def test_driving_plans():

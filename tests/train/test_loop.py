@@ -303,6 +303,8 @@ def _killed_after_first_epoch(tmp_path, toy_hocbf, toy_split, epochs=2):
         ({"seed": 4}, r"seed \(--seed\) is 0 in the checkpoint, 4 in this run"),
         ({"epochs": 0}, r"epochs \(--epochs\) 0 ends before the checkpoint's epoch 1"),
         ({"data": True}, r"training / validation data \(--data, --valid\) differ"),
+        ({"fused_adam": True},
+         r"fused_adam \(--fused-adam\) is None in the checkpoint, True in this run"),
     ],
 )
 def test_resume_refuses_a_changed_run(tmp_path, toy_hocbf, toy_split, change, message):
@@ -319,6 +321,35 @@ def test_resume_refuses_a_changed_run(tmp_path, toy_hocbf, toy_split, change, me
     after = load_checkpoint(tmp_path)
     assert after["epoch"] == before["epoch"] == 1
     assert all(torch.equal(after["model_state"][k], v) for k, v in before["model_state"].items())
+
+
+def test_fused_adam_is_adam_and_its_runs_resume_only_as_fused(tmp_path, toy_hocbf, toy_split):
+    fused_cfg = TrainConfig(epochs=2, batch_size=16, progress=False, fused_adam=True)
+    plain = _build(toy_hocbf, "abnet", 0, 3)
+    fit(plain, toy_split, config=_cfg(2))
+    fused = _build(toy_hocbf, "abnet", 0, 3)
+    fit(fused, toy_split, config=fused_cfg, out=tmp_path / "full")
+    # the same update rounded otherwise: equal up to rounding after 2 epochs of 3 steps
+    for (name, a), b in zip(plain.named_parameters(), fused.parameters(), strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-9, msg=name)
+    assert load_checkpoint(tmp_path / "full")["plan"]["fused_adam"] is True
+    # killed after epoch 1 and resumed as fused: the uninterrupted fused run, bit for bit
+    part = _build(toy_hocbf, "abnet", 0, 3)
+
+    def kill(record):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(part, toy_split, config=fused_cfg, out=tmp_path / "part", on_epoch=kill)
+    with pytest.raises(ValueError, match=r"fused_adam \(--fused-adam\) is True in the "
+                                         r"checkpoint, None in this run"):
+        fit(_build(toy_hocbf, "abnet", 0, 3), toy_split, config=_cfg(2), out=tmp_path / "part",
+            resume=True)
+    again = _build(toy_hocbf, "abnet", 7, 3)
+    fit(again, toy_split, config=fused_cfg, out=tmp_path / "part", resume=True)
+    assert parameter_digest(again) == parameter_digest(fused)
+    with pytest.raises(ValueError, match="fused_adam must be a bool"):
+        TrainConfig(fused_adam=1)
 
 
 def test_resume_may_grow_epochs_and_records_them(tmp_path, toy_hocbf, toy_split):

@@ -17,10 +17,13 @@ __all__ = ["reduced", "reproduce"]
 def reduced(full: Any, plan: Any) -> list[str]:
     """What a plan changes from the full one, one ``"field full -> plan"`` note a change.
 
-    Dictionary fields (heads or members per model) give one note per changed entry.
+    Dictionary fields (heads or members per model) give one note per changed entry. How the
+    run is executed (``solo``, ``fused_adam``) is no reduction and gives none.
     """
     notes = []
     for f in fields(full):
+        if f.name in ("solo", "fused_adam"):
+            continue
         a, b = getattr(full, f.name), getattr(plan, f.name)
         if isinstance(a, dict):
             notes += [f"{key} {f.name} {a.get(key)} -> {value}" for key, value in b.items()
@@ -70,7 +73,8 @@ def reproduce(
         trajectories: robots: override the plan's generated training trajectories.
         explore: override the plan's exploration noise of the generated data.
         workers: processes that train (driving: and test) the models; the tables do not
-            depend on it.
+            depend on it, but for the plan's ``solo`` models, trained on the threads of all
+            the workers (torch's results differ in the last bits with the thread count).
 
     Returns:
         The content of ``results.json``.

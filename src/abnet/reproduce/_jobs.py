@@ -55,18 +55,27 @@ def say(message: str) -> None:
 
 
 def _with_threads(fn: Callable[[dict[str, Any]], Any], job: dict[str, Any]) -> Any:
+    before = torch.get_num_threads()
     torch.set_num_threads(int(job["threads"]))
-    return fn(job)
+    try:
+        return fn(job)
+    finally:
+        torch.set_num_threads(before)
 
 
 def run_jobs(fn: Callable[[dict[str, Any]], Any], jobs: list[dict[str, Any]],
              workers: int) -> Iterator[Any]:
     """Yield ``fn(job)`` for every job: in this process, or from a pool of ``workers``.
 
-    Each job runs with ``job["threads"]`` torch threads. ``fn`` must be a module-level
-    function (the pool pickles it); results come in the order the jobs finish.
+    Each job runs with ``job["threads"]`` torch threads. Jobs with ``job["solo"]`` true run
+    first, one after the other in this process (given, say, the threads of all the workers:
+    a job whose work parallelises gains more from the cores alone than beside another job);
+    the others then in the pool. ``fn`` must be a module-level function (the pool pickles
+    it); results come in the order the jobs finish.
     """
     run = partial(_with_threads, fn)
+    yield from map(run, [job for job in jobs if job.get("solo")])
+    jobs = [job for job in jobs if not job.get("solo")]
     if workers == 1 or len(jobs) <= 1:
         yield from map(run, jobs)
         return

@@ -148,7 +148,9 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
     """Tables 1 and 2 (``abnet.reproduce.reproduce("robot2d" | "manipulator")``).
 
     Training jobs run in ``request.workers`` processes, the longest first (each with this
-    process's torch thread count; 1: all in this process); the tests in this process.
+    process's torch thread count; 1: all in this process), after the plan's ``solo`` jobs,
+    which run alone in this process on the threads of all the workers; the tests in this
+    process.
     """
     task, plan, notes, quick, out, data, seed, models = (
         request.task, request.plan, request.notes, request.quick, request.out, request.data,
@@ -220,7 +222,9 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
     def want_of(label: str) -> dict[str, Any]:
         return {"epochs": plan.epochs, "runs": plan.runs, "heads": plan.heads[label],
                 "seed": seed, "data": data_key, "overtime": spec.overtime,
-                "batch_size": plan.batch_size}
+                "batch_size": plan.batch_size,
+                # (only when set: the entries cached before the option still match)
+                **({"fused_adam": True} if plan.fused_adam else {})}
 
     def evaluated(label: str) -> dict[str, Any] | None:
         # the cached table entry of a model, when it is this plan's and its rollout reads
@@ -252,17 +256,24 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
         resume = same_plan and status == "partial"
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(plan_file, json.dumps(want_of(label)) + "\n")
-        jobs.append({"label": label, "task": task, "model": name,
-                     "threads": torch.get_num_threads(), "kwargs": {
+        solo = workers > 1 and label in plan.solo
+        jobs.append({"label": label, "task": task, "model": name, "solo": solo,
+                     "threads": torch.get_num_threads() * (workers if solo else 1),
+                     "kwargs": {
                          "heads": plan.heads[label], "data": train_data, "epochs": plan.epochs,
                          "batch_size": plan.batch_size, "seed": seed, "out": folder,
-                         "resume": resume, "overwrite": not resume}})
+                         "resume": resume, "overwrite": not resume,
+                         "fused_adam": plan.fused_adam}})
     if jobs:
-        pooled = workers > 1 and len(jobs) > 1
+        alone = [job for job in jobs if job["solo"]]
+        pooled = workers > 1 and len(jobs) - len(alone) > 1
         say(f"training {len(jobs)} model(s)"
-             + (f" in {min(workers, len(jobs))} worker processes" if pooled else ""))
+            + (f", first {', '.join(job['label'] for job in alone)} alone on "
+               f"{alone[0]['threads']} threads" if alone else "")
+            + (f", in {min(workers, len(jobs) - len(alone))} worker processes" if pooled
+               else ""))
         for job in jobs:  # (bars of parallel workers would garble each other)
-            job["kwargs"]["progress"] = not pooled
+            job["kwargs"]["progress"] = job["solo"] or not pooled
         for done in run_jobs(_train_job, jobs, workers):
             say(f"  {done['label']}: trained in {done['train_seconds']:.0f} s")
 

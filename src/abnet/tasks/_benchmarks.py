@@ -6,6 +6,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import torch
+
 from ..data._dataset import check_explore
 from ..models import DRIVING_MODELS
 from ._paper import DRIVING_PAPER, PAPER_TABLES, TABLE_ROWS
@@ -38,6 +40,15 @@ class ReproducePlan:
             The ``--quick`` plans keep 64: on their few samples 128 halves the optimiser
             steps, and measured (``abnet reproduce manipulator --quick``, seed 0) E2E then
             reached the goal in 6% of the runs instead of 100% and DFB in 3% instead of 100%.
+        solo: table labels trained first, one at a time, on the torch threads of all the
+            training workers, before the others train in the pool (with more than one
+            worker). The full manipulator plan trains ABNet-100 so: its step is 100 MLPs'
+            batched products, 1.4-1.8x faster on 2 threads than on 1, while beside another
+            job on its own core it ran 1.4x slower than alone (BENCHMARKS.md, section 3).
+        fused_adam: train with torch's fused Adam kernel (:class:`abnet.train.TrainConfig`).
+            The full manipulator plan does (ABNet-100's 8.9 M parameters; with torch >= 2.4,
+            whose fused kernel runs on CPU); the other plans keep the default kernel, with
+            which their recorded tables were made.
     """
 
     trajectories: int
@@ -49,9 +60,13 @@ class ReproducePlan:
     noise: float = 0.1
     explore: float = 0.1
     batch_size: int = 64
+    solo: tuple[str, ...] = ()
+    fused_adam: bool = False
 
 
 _PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
+# torch's fused Adam runs on CPU from 2.4 (the package supports >= 2.2)
+_FUSED_ADAM_ON_CPU = tuple(int(v) for v in torch.__version__.split(".")[:2]) >= (2, 4)
 _PAPER_TRAJ = {"robot2d": 100, "manipulator": 1000}
 _AUTHORS_BATCH = {"robot2d": 64, "manipulator": 128}  # their released training scripts
 
@@ -64,6 +79,8 @@ def plan_for(task: str, quick: bool) -> ReproducePlan:
         runs=100, heads=heads, scalable_heads=(1, 2, 5, 10), batch_size=_AUTHORS_BATCH[task],
     )
     if not quick:
+        if task == "manipulator":
+            return replace(full, solo=("ABNet-100",), fused_adam=_FUSED_ADAM_ON_CPU)
         return full
     if task == "robot2d":
         return replace(full, trajectories=50, test_trajectories=3, epochs=10, batch_size=64)

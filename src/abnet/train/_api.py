@@ -220,6 +220,7 @@ def train(
     generate_trajectories: int | None = None,
     explore: float = 0.1,
     dagger: int = 0,
+    fused_adam: bool = False,
     progress: bool = True,
 ) -> TrainedPolicy:
     """Train a registry model on a task (Appendix B: Adam, lr 1e-3, MSE, batch 64).
@@ -257,6 +258,8 @@ def train(
             trajectories, labels the visited states with the task's HOCBF-QP expert, and
             trains ``epochs`` more epochs on all data so far. Only the last round writes
             ``out`` (a run killed before it restarts from scratch; ``resume`` is refused).
+        fused_adam: torch's fused Adam kernel (see :class:`abnet.train.TrainConfig`): a
+            faster optimiser step for many parameters, rounded differently.
         progress: progress bar and messages on stderr.
 
     Returns:
@@ -278,7 +281,7 @@ def train(
         raise ValueError("resume is not supported with dagger > 0 (only the last DAgger round "
                          "writes a checkpoint); train again without resume")
     config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                         progress=progress)
+                         progress=progress, fused_adam=fused_adam)
     rank0 = int(os.environ.get("RANK", "0")) == 0
     out_path = None if out is None else Path(out)
     with contextlib.ExitStack() as stack:

@@ -34,7 +34,8 @@ __all__ = ["Split", "TrainConfig", "TrainData", "TrainResult", "fit", "format_pr
 FORMAT = "abnet-checkpoint-v2"
 # formats of earlier releases: refused with a message that says so
 OLD_FORMATS = ("abnet-checkpoint-v1", "abnet.driving_model/1")
-_OPTIONS = {"lr": "--lr", "batch_size": "--batch-size", "seed": "--seed"}
+_OPTIONS = {"lr": "--lr", "batch_size": "--batch-size", "seed": "--seed",
+            "fused_adam": "--fused-adam"}
 
 
 class TrainData(Protocol):
@@ -133,6 +134,13 @@ class TrainConfig:
         seed: seed of the mini-batch shuffling generator.
         progress: show a tqdm bar and per-epoch lines (rank 0 only).
         val_batch: chunk size of the validation pass.
+        fused_adam: use torch's fused Adam kernel (``torch.optim.Adam(fused=True)``): the
+            same update in one pass over the parameters instead of one tensor operation
+            per update term. Measured on ABNet-100 of the full manipulator plan (8.9 M
+            parameters, 1 thread): the optimiser step 35 -> 8 ms of a ~180 ms training step.
+            Its rounding differs from the default kernel's (float32 parameters agree within
+            ~1 ulp per step, not bitwise), so a run's trained weights, and the tables made
+            from them, depend on the choice; the checkpoint records it.
     """
 
     epochs: int = 20
@@ -141,6 +149,7 @@ class TrainConfig:
     seed: int = 0
     progress: bool = True
     val_batch: int = 2048
+    fused_adam: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "val_batch"):
@@ -150,6 +159,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"lr must be a positive number, got {self.lr!r}")
+        if not isinstance(self.fused_adam, bool):
+            raise ValueError(f"fused_adam must be a bool, got {self.fused_adam!r}")
 
 
 @dataclass
@@ -309,12 +320,19 @@ def fit(
     rank, world = _distributed()
     show = config.progress and rank == 0
     generator = torch.Generator().manual_seed(config.seed)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    try:
+        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr,
+                                     **({"fused": True} if config.fused_adam else {}))
+    except RuntimeError as err:  # e.g. no fused CPU kernel before torch 2.4
+        raise ValueError(f"fused_adam=True (--fused-adam): torch {torch.__version__} has no "
+                         f"fused Adam for these parameters ({err})") from err
     result = TrainResult(world_size=world)
     start_epoch = 0
     target = None if out is None else Path(out) / CHECKPOINT_NAME
     plan = {"model": model.describe(), "batch_size": config.batch_size, "lr": config.lr,
             "seed": config.seed, "data": _digest_pair(train, valid), **(run or {})}
+    if config.fused_adam:  # (recorded only when set: earlier checkpoints stay resumable)
+        plan["fused_adam"] = True
     state = _resumable(target, plan, config, resume, overwrite, show)
     if state is not None:
         assert target is not None
@@ -511,7 +529,7 @@ def _run_changes(state: dict[str, Any], plan: dict[str, Any], config: TrainConfi
         problems.append("the model settings differ (" + ", ".join(
             f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in fields)
             + "); resume with the same --model, --heads and options")
-    for key, value in plan.items():
+    for key, value in {**plan, "fused_adam": plan.get("fused_adam")}.items():
         if key in ("model", "data") or saved.get(key) == value:
             continue
         name = f"{key} ({_OPTIONS[key]})" if key in _OPTIONS else key
