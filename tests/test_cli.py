@@ -295,3 +295,17 @@ def test_threads_explore_and_dagger_options(tmp_path, capsys):
               "--explore", "-1"])
     assert exit_info.value.code == 2
     assert "expected a finite number >= 0, got -1" in capsys.readouterr().err
+
+
+def test_fused_adam_option_is_recorded_and_kept_on_resume(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _train(out, "--fused-adam") == 0
+    assert load_checkpoint(out)["plan"]["fused_adam"] is True
+    digest = parameter_digest(load_policy(out).policy)
+    # a resume without the flag continues the fused run (a finished one: nothing changes)
+    assert _train(out, "--resume") == 0
+    assert parameter_digest(load_policy(out).policy) == digest
+    capsys.readouterr()
+    assert main(["train", "driving", "--model", "bnet", "--out", str(tmp_path / "d"),
+                 "--fused-adam", "--no-progress"]) == 2
+    assert "--fused-adam is for the robot tasks" in capsys.readouterr().err
