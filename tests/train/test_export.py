@@ -80,7 +80,9 @@ def test_control_is_the_policy_on_normalised_observations(trained):
     z = trained.stats.normalize(env.observation(states, goals))
     with torch.no_grad():
         expected = trained.policy(states, z)
-    assert torch.equal(u, expected)
+    # the same net, its heads fed one shared input (control) or per-head copies (the
+    # policy): products batched otherwise, which MKL may round otherwise (AMD EPYC: 4e-15)
+    torch.testing.assert_close(u, expected, rtol=0, atol=1e-12)
     u2, info = trained.control(states, goals, return_info=True)
     assert torch.equal(u2, u) and info.feasible.shape == (64,)
     with pytest.raises(ValueError, match=r"state must have shape \(B, 4\)"):

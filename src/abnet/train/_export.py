@@ -132,8 +132,9 @@ def policy_control(
     policy = trained.policy
     with torch.no_grad():
         if not return_info and policy.name in _ABNET_MODELS and policy.name != "bnet-up":
-            # the same u; without return_info the net skips its safety certificate and info
-            # record (~10% of a batch-1 call)
+            # the same u (up to the rounding of the heads' products: the net sees one shared
+            # input, not per-head copies); without return_info the net skips its safety
+            # certificate and info record (~10% of a batch-1 call)
             return policy.net(x, z)
         if policy.name in _ABNET_MODELS:
             u, info = policy.net(x, z, return_info=True)
