@@ -25,6 +25,21 @@ set to ``--threads`` threads (default 1); percentiles over ``--calls`` calls per
 runtimes take turns in blocks of ``BLOCK`` calls, so a load from other processes falls on all
 of them alike. The targets are 0.3 ms (eager) and 0.1 ms (ONNX Runtime) at the median.
 
+Two more rows bound what eager PyTorch can do (the issue's eager target is a budget for the
+whole step):
+
+* "export op graph": the ``torch.export`` program that ``abnet export --format pt2`` writes
+  (the same operations the ONNX file holds), run by eager PyTorch one operation at a time
+  (``torch.export.load(FILE).module()`` under ``torch.no_grad``): the least eager PyTorch
+  can run for this step without fusing operations, since the program has no Python, no
+  autograd and no input checks left. The script also prints the program's number of ATen
+  operations and what one ATen operation on a batch-1 tensor costs here (a chain of
+  ``torch.add``), whose product is the step's dispatch floor.
+* ``--aoti``: the same program compiled ahead of time by AOTInductor
+  (``torch._inductor.aoti_compile_and_package``; needs a C++ compiler, minutes of
+  compiling) and called in this process (``aoti_load_package``), i.e. compiled PyTorch, not
+  eager.
+
 Without ``--checkpoint`` a robot2d ABNet-10 (the registry's ``abnet`` with 10 heads) is trained
 into a temporary folder first: ``abnet train robot2d --model abnet --heads 10 --trajectories 10
 --epochs 5`` (a few seconds; the latency does not depend on how well it is trained,
@@ -48,7 +63,7 @@ import torch
 from abnet.cli import main as cli
 from abnet.train import load_policy
 
-TARGETS_MS = {"eager": 0.3, "onnx": 0.1}
+TARGETS_MS = {"eager": 0.3, "onnx": 0.1}  # (no target for the compiled "aoti" row)
 BLOCK = 50  # calls of one runtime before the next one's turn
 
 
@@ -108,6 +123,20 @@ def time_calls(calls_of: dict, calls: int, warmup: int) -> dict[str, list[float]
                 call(*args)
                 out[name].append(time.perf_counter() - start)
     return out
+
+
+def op_cost_us(ops: int = 200, repeats: int = 200) -> float:
+    """Median microseconds of one eager ATen operation on a batch-1 tensor (a chain of adds)."""
+    x = torch.zeros(1, 2)
+    times = []
+    with torch.no_grad():
+        for _ in range(repeats):
+            y = x
+            start = time.perf_counter()
+            for _ in range(ops):
+                y = torch.add(y, 1.0)
+            times.append((time.perf_counter() - start) / ops)
+    return 1e6 * float(np.median(times))
 
 
 def onnx_session(path: Path):
@@ -188,6 +217,8 @@ def main():
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--breakdown", action="store_true",
                         help="also time the stages of the eager call")
+    parser.add_argument("--aoti", action="store_true",
+                        help="also compile the exported program with AOTInductor (minutes)")
     parser.add_argument("--out", type=Path, default=None, help="markdown file for the table")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -217,6 +248,24 @@ def main():
             cli(["export", "--checkpoint", str(ckpt), "--format", "onnx", "--out", str(path),
                  "--dtype", dtype, "--check", "200"])
             graphs[dtype] = onnx_session(path)
+        pt2 = tmp / "policy-float32.pt2"
+        cli(["export", "--checkpoint", str(ckpt), "--format", "pt2", "--out", str(pt2),
+             "--dtype", "float32", "--check", "200"])
+        program = torch.export.load(str(pt2))
+        aten_ops = sum(node.op == "call_function" for node in program.graph.nodes)
+        op_graph = program.module()
+
+        def run_op_graph(state, goal, module=op_graph):
+            with torch.no_grad():
+                return module(state, goal)
+
+        compiled = None
+        if args.aoti:
+            start = time.perf_counter()
+            package = torch._inductor.aoti_compile_and_package(
+                program, package_path=str(tmp / "policy-float32-aoti.pt2"))
+            compiled = torch._inductor.aoti_load_package(package)
+            print(f"AOTInductor compiled the program in {time.perf_counter() - start:.0f} s")
 
         rows = []
         for set_name, (states, goals) in sets.items():
@@ -229,6 +278,10 @@ def main():
                          for s, g in pairs]
                 run = lambda feed, session=session: session.run(["u", "feasible"], feed)  # noqa: E731
                 calls_of[("onnx", f"{dtype} graph")] = (run, feeds)
+            tensors = [(s.float(), g.float()) for s, g in pairs]
+            calls_of[("eager", "export op graph, float32")] = (run_op_graph, tensors)
+            if compiled is not None:
+                calls_of[("aoti", "float32 program")] = (compiled, tensors)
             times = time_calls(calls_of, args.calls, args.warmup)
             rows += [(set_name, share, *key, percentiles(t)) for key, t in times.items()]
         parts = None
@@ -239,11 +292,17 @@ def main():
     lines = ["| states | active / infeasible | runtime | graph | p50 [ms] | p90 [ms] | p99 [ms] | "
              "target (p50) |", "|---|---|---|---|---|---|---|---|"]
     for set_name, (active, infeasible), runtime, graph, p in rows:
-        target = TARGETS_MS[runtime]
-        met = "met" if p["p50"] <= target else "**missed**"
+        target = TARGETS_MS.get(runtime)
+        met = "—" if target is None else (
+            f"<= {target} ms: " + ("met" if p["p50"] <= target else "**missed**"))
         lines.append(f"| {set_name} | {active:.0%} / {infeasible:.0%} | {runtime} | {graph} | "
                      f"{p['p50']:.3f} | "
-                     f"{p['p90']:.3f} | {p['p99']:.3f} | <= {target} ms: {met} |")
+                     f"{p['p90']:.3f} | {p['p99']:.3f} | {met} |")
+    op_us = op_cost_us()
+    lines += ["", f"The exported program holds {aten_ops} ATen operations; one eager ATen "
+              f"operation on a batch-1 tensor costs {op_us:.1f} µs here (median of a chain of "
+              f"`torch.add`), so running them one by one costs at least "
+              f"{aten_ops * op_us / 1e3:.2f} ms."]
     if parts is not None:
         total = sum(parts.values())
         lines += ["", "Eager stages (one closed-loop state, timed in sequence, median per stage; "

@@ -2,8 +2,10 @@
 
 The full plan's training time is set by ABNet-100 (BENCHMARKS.md, section 3). This times its
 step (forward, loss, backward, Adam; batch 128, observation 6, hidden (128, 256, 128, 128, 32,
-32), float32) on 1 and 2 threads, taking turns, and prints the medians and their ratio per
-round: what a schedule that trains ABNet-100 alone on both cores would buy.
+32), float32) on 1 and 2 threads and with torch's default and fused Adam kernels
+(``TrainConfig.fused_adam``), all four taking turns, and prints the medians and their ratios
+per round: what a schedule that trains ABNet-100 alone on both cores, and the fused kernel,
+buy. The optimiser step alone is timed too.
 
 Run:  .venv/bin/python benchmarks/manipulator_threads.py [--rounds 3] [--steps 8]
 """
@@ -29,35 +31,54 @@ def main() -> None:
     task = get_task("manipulator")
     env = task.make_env()
     torch.manual_seed(0)
-    policy = build_policy("abnet", task.hocbf(env), env.obs_dim, hidden=task.hidden,
-                          heads=100).float()
-    optimizer = torch.optim.Adam(policy.parameters(), 1e-3)
+    models = {}
+    for fused in (False, True):
+        torch.manual_seed(0)
+        policy = build_policy("abnet", task.hocbf(env), env.obs_dim, hidden=task.hidden,
+                              heads=100).float()
+        optimizer = torch.optim.Adam(policy.parameters(), 1e-3, **({"fused": True} if fused
+                                                                    else {}))
+        models["fused" if fused else "default"] = (policy, optimizer)
     gen = torch.Generator().manual_seed(0)
     x = env.initial_state(args.batch, generator=gen).to(torch.float32)
     z = torch.randn(args.batch, env.obs_dim, generator=gen)
     u = torch.randn(args.batch, env.control_dim, generator=gen)
 
-    def step() -> None:
+    def step(policy, optimizer) -> float:
         optimizer.zero_grad()
         policy.training_loss(x, z, u).backward()
+        start = time.perf_counter()
         optimizer.step()
+        return time.perf_counter() - start
 
-    medians: dict[int, list[float]] = {1: [], 2: []}
+    medians: dict[tuple[int, str], list[tuple[float, float]]] = {
+        (threads, kernel): [] for threads in (1, 2) for kernel in models}
     for _ in range(args.rounds):
-        for threads in medians:
+        for threads, kernel in medians:
             torch.set_num_threads(threads)
-            step()
-            step()
-            times = []
+            step(*models[kernel])
+            step(*models[kernel])
+            times, updates = [], []
             for _ in range(args.steps):
                 start = time.perf_counter()
-                step()
+                updates.append(step(*models[kernel]))
                 times.append(time.perf_counter() - start)
-            medians[threads].append(statistics.median(times))
-    for threads, values in medians.items():
-        print(f"{threads} thread(s): step [ms] " + ", ".join(f"{1e3 * v:.1f}" for v in values))
-    ratios = [a / b for a, b in zip(medians[1], medians[2], strict=True)]
-    print("1 / 2 threads per round: " + ", ".join(f"{r:.2f}x" for r in ratios))
+            medians[threads, kernel].append((statistics.median(times),
+                                             statistics.median(updates)))
+    for (threads, kernel), values in medians.items():
+        print(f"{threads} thread(s), {kernel} Adam: step [ms] "
+              + ", ".join(f"{1e3 * v[0]:.1f}" for v in values) + "; Adam's step alone [ms] "
+              + ", ".join(f"{1e3 * v[1]:.1f}" for v in values))
+    for kernel in models:
+        ratios = [a[0] / b[0] for a, b in zip(medians[1, kernel], medians[2, kernel],
+                                              strict=True)]
+        print(f"{kernel} Adam, 1 / 2 threads per round: "
+              + ", ".join(f"{r:.2f}x" for r in ratios))
+    for threads in (1, 2):
+        ratios = [a[0] / b[0] for a, b in zip(medians[threads, "default"],
+                                              medians[threads, "fused"], strict=True)]
+        print(f"{threads} thread(s), default / fused Adam per round: "
+              + ", ".join(f"{r:.2f}x" for r in ratios))
 
 
 if __name__ == "__main__":
