@@ -17,12 +17,12 @@ __all__ = ["reduced", "reproduce"]
 def reduced(full: Any, plan: Any) -> list[str]:
     """What a plan changes from the full one, one ``"field full -> plan"`` note a change.
 
-    Dictionary fields (heads or members per model) give one note per changed entry. How the
-    run is executed (``solo``, ``fused_adam``) is no reduction and gives none.
+    Dictionary fields (heads or members per model) give one note per changed entry. Fields
+    of how the run executes (metadata ``reduction=False``: ``solo``, ``fused_adam``) give none.
     """
     notes = []
     for f in fields(full):
-        if f.name in ("solo", "fused_adam"):
+        if not f.metadata.get("reduction", True):
             continue
         a, b = getattr(full, f.name), getattr(plan, f.name)
         if isinstance(a, dict):

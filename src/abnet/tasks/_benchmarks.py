@@ -60,8 +60,9 @@ class ReproducePlan:
     noise: float = 0.1
     explore: float = 0.1
     batch_size: int = 64
-    solo: tuple[str, ...] = ()
-    fused_adam: bool = False
+    # (how the run executes, not a size: no "reduced from the paper's setting" note)
+    solo: tuple[str, ...] = field(default=(), metadata={"reduction": False})
+    fused_adam: bool = field(default=False, metadata={"reduction": False})
 
 
 _PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B

@@ -529,7 +529,8 @@ def _run_changes(state: dict[str, Any], plan: dict[str, Any], config: TrainConfi
         problems.append("the model settings differ (" + ", ".join(
             f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in fields)
             + "); resume with the same --model, --heads and options")
-    for key, value in {**plan, "fused_adam": plan.get("fused_adam")}.items():
+    for key in dict.fromkeys([*plan, *saved]):  # a setting either run recorded must agree
+        value = plan.get(key)
         if key in ("model", "data") or saved.get(key) == value:
             continue
         name = f"{key} ({_OPTIONS[key]})" if key in _OPTIONS else key
