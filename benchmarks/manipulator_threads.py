@@ -3,9 +3,10 @@
 The full plan's training time is set by ABNet-100 (BENCHMARKS.md, section 3). This times its
 step (forward, loss, backward, Adam; batch 128, observation 6, hidden (128, 256, 128, 128, 32,
 32), float32) on 1 and 2 threads and with torch's default and fused Adam kernels
-(``TrainConfig.fused_adam``), all four taking turns, and prints the medians and their ratios
-per round: what a schedule that trains ABNet-100 alone on both cores, and the fused kernel,
-buy. The optimiser step alone is timed too.
+(``TrainConfig.fused_adam``), and with the fused kernel and an out-of-place ReLU (the
+library's ``StackedMLP`` runs its ReLU in place), all six taking turns, and prints the medians
+and their ratios per round: what a schedule that trains ABNet-100 alone on both cores, the
+fused kernel and the in-place ReLU buy. The optimiser step alone is timed too.
 
 Run:  .venv/bin/python benchmarks/manipulator_threads.py [--rounds 3] [--steps 8]
 """
@@ -32,13 +33,17 @@ def main() -> None:
     env = task.make_env()
     torch.manual_seed(0)
     models = {}
-    for fused in (False, True):
+    for kernel, fused, in_place in (("default", False, True), ("fused", True, True),
+                                    ("fused, ReLU out of place", True, False)):
         torch.manual_seed(0)
         policy = build_policy("abnet", task.hocbf(env), env.obs_dim, hidden=task.hidden,
                               heads=100).float()
+        for module in policy.modules():
+            if isinstance(module, torch.nn.ReLU):
+                module.inplace = in_place
         optimizer = torch.optim.Adam(policy.parameters(), 1e-3, **({"fused": True} if fused
                                                                     else {}))
-        models["fused" if fused else "default"] = (policy, optimizer)
+        models[kernel] = (policy, optimizer)
     gen = torch.Generator().manual_seed(0)
     x = env.initial_state(args.batch, generator=gen).to(torch.float32)
     z = torch.randn(args.batch, env.obs_dim, generator=gen)
@@ -75,10 +80,11 @@ def main() -> None:
         print(f"{kernel} Adam, 1 / 2 threads per round: "
               + ", ".join(f"{r:.2f}x" for r in ratios))
     for threads in (1, 2):
-        ratios = [a[0] / b[0] for a, b in zip(medians[threads, "default"],
-                                              medians[threads, "fused"], strict=True)]
-        print(f"{threads} thread(s), default / fused Adam per round: "
-              + ", ".join(f"{r:.2f}x" for r in ratios))
+        for slow, fast in (("default", "fused"), ("fused, ReLU out of place", "fused")):
+            ratios = [a[0] / b[0] for a, b in zip(medians[threads, slow],
+                                                  medians[threads, fast], strict=True)]
+            print(f"{threads} thread(s), {slow} / {fast} (ReLU in place) per round: "
+                  + ", ".join(f"{r:.2f}x" for r in ratios))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -95,6 +96,24 @@ def test_gradients_reach_every_head():
     for p in mlp.parameters():
         assert p.grad is not None
         assert (p.grad.flatten(1).abs().sum(1) > 0).all()
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_in_place_relu_gives_the_out_of_place_values_and_gradients(shared):
+    torch.manual_seed(4)
+    mlp = StackedMLP(4, HIDDEN, 3, heads=3, dtype=torch.float64)
+    assert mlp.act.inplace
+    reference = copy.deepcopy(mlp)
+    reference.act.inplace = False
+    z = torch.randn(*(() if shared else (3,)), 8, 4, dtype=torch.float64, requires_grad=True)
+    z_before = z.detach().clone()
+    grads = []
+    for model in (mlp, reference):
+        out = model(z)
+        grads.append((out, *torch.autograd.grad(out.sin().sum(), (z, *model.parameters()))))
+    assert torch.equal(z.detach(), z_before)  # the input is not overwritten
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)
 
 
 def test_dropout_only_in_training():

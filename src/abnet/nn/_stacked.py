@@ -29,7 +29,8 @@ class StackedMLP(nn.Module):
         out_features: output size.
         heads: number of MLPs.
         activation: module class (or zero-argument factory) applied after every hidden
-            layer, e.g. ``nn.ReLU`` or ``nn.Tanh``.
+            layer, e.g. ``nn.ReLU`` or ``nn.Tanh``. An ``nn.ReLU`` is set to run in place
+            on each layer's output (which nothing else holds).
         dropout: dropout probability after every hidden activation (0 disables it).
         dtype: parameter dtype (default: torch's default dtype).
         device: parameter device.
@@ -72,6 +73,11 @@ class StackedMLP(nn.Module):
         self.dropout = dropout
         self._activation_factory = activation
         self.act = activation()
+        if type(self.act) is nn.ReLU:
+            # In place on the fresh layer output: same values and gradients (ReLU's backward
+            # reads its output), one (heads, B, out) allocation less per layer. ABNet-100's
+            # training step on 2 threads: ~10% faster (benchmarks/manipulator_threads.py).
+            self.act.inplace = True
         self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
         sizes = (in_features, *hidden, out_features)
         factory = {"dtype": dtype, "device": device}
