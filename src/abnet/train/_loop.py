@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from .._errors import CheckpointError, NonFiniteLossError
 from ._checkpoint import CHECKPOINT_NAME, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from ._memory import keep_freed_memory
 
 __all__ = ["Split", "TrainConfig", "TrainData", "TrainResult", "fit", "format_problem",
            "parameter_digest"]
@@ -277,7 +278,9 @@ def fit(
     """Train ``model`` by Adam on its own loss, with per-epoch validation and checkpoints.
 
     Seed the global torch RNG before building ``model`` for a reproducible initialisation;
-    the mini-batch order comes from a generator seeded with ``config.seed``.
+    the mini-batch order comes from a generator seeded with ``config.seed``. On glibc the
+    process's allocator is set to keep freed memory for reuse (ABNet-100's step 1.3-1.6x
+    faster; ``ABNET_KEEP_FREED_MEMORY=0`` opts out; ``abnet.train._memory``).
 
     Args:
         model: a module with ``training_loss(*train.inputs(batch)) -> scalar``,
@@ -317,6 +320,7 @@ def fit(
     if resume and out is None:
         raise ValueError("resume=True needs out= (the folder of the checkpoint to resume)")
     started = time.perf_counter()
+    keep_freed_memory()  # every step reuses its freed blocks instead of faulting them in again
     rank, world = _distributed()
     show = config.progress and rank == 0
     generator = torch.Generator().manual_seed(config.seed)
