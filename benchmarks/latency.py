@@ -35,10 +35,9 @@ whole step):
   autograd and no input checks left. The script also prints the program's number of ATen
   operations and what one ATen operation on a batch-1 tensor costs here (a chain of
   ``torch.add``), whose product is the step's dispatch floor.
-* ``--aoti``: the same program compiled ahead of time by AOTInductor
-  (``torch._inductor.aoti_compile_and_package``; needs a C++ compiler, minutes of
-  compiling) and called in this process (``aoti_load_package``), i.e. compiled PyTorch, not
-  eager.
+* ``--aoti``: the same program compiled ahead of time by AOTInductor (``abnet export
+  --format aoti --dtype float32``; needs a C++ compiler, about a minute of compiling) and
+  called in this process (``abnet.train.load_exported``), i.e. compiled PyTorch, not eager.
 
 Without ``--checkpoint`` a robot2d ABNet-10 (the registry's ``abnet`` with 10 heads) is trained
 into a temporary folder first: ``abnet train robot2d --model abnet --heads 10 --trajectories 10
@@ -61,7 +60,7 @@ import numpy as np
 import torch
 
 from abnet.cli import main as cli
-from abnet.train import load_policy
+from abnet.train import load_exported, load_policy
 
 TARGETS_MS = {"eager": 0.3, "onnx": 0.1}  # (no target for the compiled "aoti" row)
 BLOCK = 50  # calls of one runtime before the next one's turn
@@ -262,10 +261,11 @@ def main():
         compiled = None
         if args.aoti:
             start = time.perf_counter()
-            package = torch._inductor.aoti_compile_and_package(
-                program, package_path=str(tmp / "policy-float32-aoti.pt2"))
-            compiled = torch._inductor.aoti_load_package(package)
-            print(f"AOTInductor compiled the program in {time.perf_counter() - start:.0f} s")
+            package = tmp / "policy-float32-aoti.pt2"
+            cli(["export", "--checkpoint", str(ckpt), "--format", "aoti", "--out",
+                 str(package), "--dtype", "float32", "--check", "200"])
+            compiled = load_exported(package)
+            print(f"abnet export --format aoti took {time.perf_counter() - start:.0f} s")
 
         rows = []
         for set_name, (states, goals) in sets.items():

@@ -193,13 +193,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "the threads of all the workers (default 2)")
 
     ex = sub.add_parser("export", parents=[common],
-                        help="write a trained robot policy as one graph (ONNX or "
-                        "torch.export) for a control loop")
+                        help="write a trained robot policy as one graph (ONNX, "
+                        "torch.export or AOTInductor) for a control loop")
     ex.add_argument("--checkpoint", type=Path, required=True,
                     help="checkpoint file or folder of a robot2d / manipulator model")
-    ex.add_argument("--format", required=True, choices=("onnx", "pt2"),
-                    help="onnx (ONNX Runtime; pip install 'abnet[export]') or pt2 "
-                    "(torch.export)")
+    ex.add_argument("--format", required=True, choices=("onnx", "pt2", "aoti"),
+                    help="onnx (ONNX Runtime; pip install 'abnet[export]'), pt2 "
+                    "(torch.export) or aoti (that program compiled to native code by "
+                    "AOTInductor: a C++ compiler, about a minute; --out must end in .pt2)")
     ex.add_argument("--out", type=Path, required=True, help="the file to write")
     ex.add_argument("--dtype", choices=("float64", "float32"), default="float64",
                     help="dtype of the graph's inputs, weights and control (its QPs compute "
@@ -437,7 +438,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     try:
         _, info = export_policy(args.checkpoint, args.out, format=args.format,
                                 dtype=getattr(torch, args.dtype), check=args.check)
-    except ImportError as err:  # onnx / onnxscript missing
+    except (ImportError, RuntimeError) as err:  # onnx / onnxscript, or no compiler for aoti
         raise ValueError(str(err)) from err
     print(json.dumps({"out": str(info.path), "format": info.format, "model": info.model,
                       "dtype": info.dtype, "checked_states": info.checked,

@@ -1,5 +1,10 @@
+import contextlib
+import io
 import json
 import math
+import os
+import shutil
+import subprocess
 
 import pytest
 import torch
@@ -16,7 +21,7 @@ from abnet.train import (
     load_policy,
     save_checkpoint,
 )
-from abnet.train._export import SafePolicyGraph, graph_qp
+from abnet.train._export import SafePolicyGraph, _is_aoti_package, graph_qp
 
 F64 = torch.float64
 
@@ -225,6 +230,72 @@ def test_cli_export_pt2_round_trip(run_dir, trained, tmp_path, capsys):
     assert _compare(run, trained, states[:1], goals[:1]) <= 1e-6
 
 
+@pytest.fixture(scope="module")
+def aoti_package(run_dir, tmp_path_factory):
+    """``abnet export --format aoti`` of the run: AOTInductor compiles the pt2 program to
+    native code (about a minute on 2 cores); returns the file and the command's report."""
+    out = tmp_path_factory.mktemp("aoti") / "policy.pt2"
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        code = main(["export", "--checkpoint", str(run_dir), "--format", "aoti", "--out",
+                     str(out), "--check", "100"])
+    assert code == 0
+    return out, json.loads(buffer.getvalue().strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_cli_export_aoti_package_matches_pytorch_on_10000_states(trained, aoti_package,
+                                                                tmp_path):
+    out, report = aoti_package
+    assert report["format"] == "aoti" and report["checked_states"] == 100
+    assert report["max_error"] <= 1e-6 and report["flag_mismatches"] == 0
+    run = load_exported(out)  # recognised as compiled code by its contents
+    states, goals = _robot_states(10_000, 9)
+    lib = _library_info(trained, states, goals)
+    assert int((~lib.qp.feasible.all(0)).sum()) >= 1000  # infeasible samples
+    assert int(lib.qp.active.any(-1).any(0).sum()) >= 1000  # active constraints
+    assert _compare(run, trained, states, goals) <= 1e-6
+    for batch in (1, 3):
+        assert _compare(run, trained, states[:batch], goals[:batch]) <= 1e-6
+    # compiled code would read other memory: dtypes and sizes are checked before the call
+    with pytest.raises(ValueError, match=r"state must be a \(B, 4\) torch.float64 tensor"):
+        run(states[:2].float(), goals[:2])
+    with pytest.raises(ValueError, match=r"goal must be a \(B, 1\)"):
+        run(states[:2], goals[:2].expand(2, 3))
+    with pytest.raises(ValueError, match="same batch"):
+        run(states[:2], goals[:3])
+    # a plain torch.export program (also a .pt2 archive) is not taken for compiled code
+    program_file = tmp_path / "program.pt2"
+    export_policy(trained, program_file, format="pt2", check=0)
+    assert not _is_aoti_package(program_file) and _is_aoti_package(out)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None, reason="no C++ compiler")
+def test_cpp_example_runs_the_aoti_package_without_python(trained, aoti_package, tmp_path):
+    import runpy
+    from pathlib import Path
+
+    helper = Path(__file__).parents[2] / "examples" / "build_policy_step.py"
+    binary = runpy.run_path(str(helper))["build"](tmp_path / "policy_step")
+    out, _ = aoti_package
+    run = load_exported(out)
+    states, goals = _robot_states(8, 10)  # approaching, inside, at the centre, anywhere
+    flags = set()
+    for i in range(len(states)):
+        args = [str(binary), str(out), *map(repr, states[i].tolist()), "--",
+                *map(repr, goals[i].tolist())]
+        lines = subprocess.run(args, check=True, capture_output=True, text=True).stdout
+        fields = dict(line.split(" ", 1) for line in lines.strip().splitlines())
+        u_cpp = torch.tensor([float(v) for v in fields["u"].split()], dtype=F64)
+        u_py, ok_py = run(states[i:i + 1], goals[i:i + 1])
+        assert torch.equal(u_cpp, u_py[0])  # the same compiled code, printed to 17 digits
+        assert fields["feasible"] == str(int(ok_py[0]))
+        assert fields["latency"].startswith("over 2000 calls: p50 ")
+        flags.add(fields["feasible"])
+    assert flags == {"0", "1"}  # feasible and infeasible QPs both went through C++
+
+
 def test_cli_export_errors(run_dir, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["export", "--checkpoint", str(run_dir), "--format", "tflite", "--out",
@@ -243,8 +314,12 @@ def test_cli_export_errors(run_dir, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "driving model" in err and "not supported yet" in err
     assert not (tmp_path / "p.pt2").exists() and not (tmp_path / "d.onnx").exists()
-    with pytest.raises(ValueError, match="format must be one of onnx, pt2"):
+    with pytest.raises(ValueError, match="format must be one of onnx, pt2, aoti"):
         export_policy(run_dir, tmp_path / "p.x", format="tflite")
+    # AOTInductor only writes .pt2 packages: refused before any work
+    assert main(["export", "--checkpoint", str(run_dir), "--format", "aoti", "--out",
+                 str(tmp_path / "p.so")]) == 2
+    assert "must end in .pt2" in capsys.readouterr().err
 
 
 def test_stochastic_model_is_refused(tmp_path):

@@ -1,4 +1,4 @@
-"""A trained safe policy as one graph: ``torch.export`` (``.pt2``) and ONNX.
+"""A trained safe policy as one graph: ``torch.export`` (``.pt2``), AOTInductor and ONNX.
 
 The graph maps raw ``state (B, n)`` and ``goal (B, g)`` to the applied control ``u (B, q)`` and
 a per-sample flag ``feasible (B,)``: input normalisation, the heads, the HOCBF rows, every QP and
@@ -13,6 +13,10 @@ and get a graph form here:
   with masks, and infeasible samples get the exact optimum of the least-violation problem
   by the same enumeration. Both work in float64, like :func:`abnet.qp.solve_qp`.
 
+The ``aoti`` format compiles that same ``torch.export`` program ahead of time with
+AOTInductor into a package of native code (``.pt2``, loadable from Python with
+:func:`load_exported` or from C++ with libtorch's ``AOTIModelPackageLoader``).
+
 The reference is :func:`policy_control` (``TrainedPolicy.control``); :func:`export_policy`
 checks the written file against it.
 """
@@ -23,6 +27,7 @@ import copy
 import itertools
 import math
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,7 +49,7 @@ __all__ = [
     "policy_control",
 ]
 
-EXPORT_FORMATS = ("onnx", "pt2")
+EXPORT_FORMATS = ("onnx", "pt2", "aoti")
 INPUT_NAMES = ("state", "goal")
 OUTPUT_NAMES = ("u", "feasible")
 # Models whose test-time control is one deterministic function of (state, goal).
@@ -71,7 +76,7 @@ class ExportInfo:
 
     Attributes:
         path: the written file.
-        format: ``"onnx"`` or ``"pt2"``.
+        format: ``"onnx"``, ``"pt2"`` or ``"aoti"``.
         model: the registry name of the exported model.
         dtype: dtype of the graph's inputs and outputs (``"float64"`` or ``"float32"``).
         checked: number of states at which the file was compared with :func:`policy_control`
@@ -518,27 +523,66 @@ def _run_file(path: Path, fmt: str, state: Tensor, goal: Tensor) -> tuple[Tensor
     return runner(state, goal)
 
 
+def _is_aoti_package(path: Path) -> bool:
+    """Whether a ``.pt2`` file holds AOTInductor's compiled code (not just a program)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any("/aotinductor/" in f"/{name}" for name in archive.namelist())
+    except zipfile.BadZipFile:
+        return False
+
+
 def load_exported(path: str | os.PathLike[str], *, format: str | None = None) -> Any:
     """A callable ``(state, goal) -> (u, feasible)`` running an exported policy file.
 
-    ``.pt2`` files run with ``torch.export.load``; ``.onnx`` files with ONNX Runtime
-    (``pip install abnet[export]``). Inputs and outputs are tensors.
+    ``pt2`` files run with ``torch.export.load``, ``aoti`` packages with
+    ``torch._inductor.aoti_load_package`` (native code, in this process), ``.onnx`` files with
+    ONNX Runtime (``pip install abnet[export]``). Inputs and outputs are tensors; an ``aoti``
+    package takes them in the dtype it was exported with (checked, with the shapes).
 
     Args:
         path: the file written by :func:`export_policy`.
-        format: ``"onnx"`` or ``"pt2"``; default from the file's suffix.
+        format: ``"onnx"``, ``"pt2"`` or ``"aoti"``; default from the file: ``.onnx`` is
+            ONNX, a ``.pt2`` holding compiled code is ``aoti``, any other ``.pt2`` is ``pt2``.
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: an unknown format.
+        ValueError: an unknown format, or an AOTInductor package without the metadata
+            ``abnet export`` writes (its dtype and input sizes).
         ImportError: ONNX Runtime is not installed (ONNX files).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no exported policy at {path}")
     fmt = format or path.suffix.lstrip(".")
+    if format is None and fmt == "pt2" and _is_aoti_package(path):
+        fmt = "aoti"
     if fmt not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    if fmt == "aoti":
+        from torch._inductor import aoti_load_package
+
+        compiled = aoti_load_package(str(path))
+        meta = compiled.get_metadata()
+        dtype = getattr(torch, meta.get("abnet.dtype", ""), None)
+        if not isinstance(dtype, torch.dtype):
+            raise ValueError(f"{path} is an AOTInductor package without abnet's metadata "
+                             "(abnet.dtype): not written by abnet export")
+        dims = int(meta["abnet.state_dim"]), int(meta["abnet.goal_dim"])
+
+        def run_aoti(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+            # compiled code reads its inputs' memory as laid out at export: check it first
+            for name, value, dim in (("state", state, dims[0]), ("goal", goal, dims[1])):
+                if value.dtype != dtype or value.ndim != 2 or value.shape[1] != dim:
+                    raise ValueError(f"{name} must be a (B, {dim}) {dtype} tensor for this "
+                                     f"package, got {tuple(value.shape)} {value.dtype}")
+            if state.shape[0] != goal.shape[0]:
+                raise ValueError(f"state and goal must have the same batch, got "
+                                 f"{state.shape[0]} and {goal.shape[0]}")
+            u, feasible = compiled(state.contiguous(), goal.contiguous())
+            return u, feasible
+
+        return run_aoti
     if fmt == "pt2":
         module = torch.export.load(str(path)).module()
 
@@ -572,7 +616,7 @@ def export_policy(
     check: int = 1000,
     seed: int = 0,
 ) -> tuple[Path, ExportInfo]:
-    """Write a trained robot-task policy as one graph (``torch.export`` or ONNX).
+    """Write a trained robot-task policy as one graph (``torch.export``, AOTInductor or ONNX).
 
     The graph has inputs ``state (B, n)`` and ``goal (B, g)`` with a dynamic batch ``B``, and
     outputs ``u (B, q)`` (the applied control, raw units) and ``feasible (B,)`` (every QP of
@@ -583,7 +627,10 @@ def export_policy(
         source: a checkpoint file or folder written by :func:`abnet.train.train`, or a
             :class:`abnet.train.TrainedPolicy`.
         out: the file to write.
-        format: ``"onnx"`` (needs the ``onnx`` and ``onnxscript`` packages) or ``"pt2"``.
+        format: ``"onnx"`` (needs the ``onnx`` and ``onnxscript`` packages), ``"pt2"`` (the
+            ``torch.export`` program) or ``"aoti"`` (that program compiled by AOTInductor
+            into native code: needs torch >= 2.6 and a C++ compiler, takes about a minute;
+            ``out`` must end in ``.pt2``).
         dtype: ``torch.float64`` or ``torch.float32``: dtype of the graph's inputs, weights
             and ``u`` (its QPs compute in float64 either way).
         check: number of states for the check (0: none).
@@ -597,10 +644,17 @@ def export_policy(
         ValueError: an unknown format, a driving checkpoint, a model that cannot be
             exported, or an exported file whose controls differ from PyTorch's by more
             than ``1e-6`` (float64) or whose flags differ.
-        ImportError: ONNX export without the ``onnx`` / ``onnxscript`` packages.
+        ImportError: ONNX export without the ``onnx`` / ``onnxscript`` packages, or
+            ``aoti`` with a torch that has no AOTInductor packages.
+        RuntimeError: AOTInductor could not compile the program (e.g. no C++ compiler).
     """
     if format not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
+    if format == "aoti":
+        if tuple(int(v) for v in torch.__version__.split(".")[:2]) < (2, 6):
+            raise ImportError(f"the aoti format needs torch >= 2.6 (this is {torch.__version__})")
+        if Path(out).suffix != ".pt2":
+            raise ValueError(f"an aoti package's file name must end in .pt2, got {str(out)!r}")
     if isinstance(check, bool) or not isinstance(check, int) or check < 0:
         raise ValueError(f"check must be a nonnegative int, got {check!r}")
     trained = _load_source(source)
@@ -614,6 +668,17 @@ def export_policy(
     program = torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
     if format == "pt2":
         torch.export.save(program, str(path))
+    elif format == "aoti":
+        from torch._inductor import aoti_compile_and_package
+
+        try:
+            meta = {"abnet.dtype": str(dtype).removeprefix("torch."),
+                    "abnet.state_dim": str(env.state_dim), "abnet.goal_dim": str(env.goal_dim)}
+            aoti_compile_and_package(
+                program, package_path=str(path), inductor_configs={"aot_inductor.metadata": meta})
+        except Exception as err:  # the compiler's own errors are many and torch-internal
+            raise RuntimeError(f"AOTInductor could not compile the policy: {err} (it needs a "
+                               "C++ compiler, g++ or clang++, on PATH)") from err
     else:
         for module in ("onnx", "onnxscript"):
             try:
