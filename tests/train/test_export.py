@@ -188,6 +188,19 @@ def _compare(run, trained, states, goals):
     return float((u - u_ref).abs().max())
 
 
+def _matches_on_10000_states(run, trained, seed):
+    """The exported ``run`` equals the library within 1e-6 on 10,000 states (1000+ of them
+    infeasible, 1000+ with an active constraint) and at batches 1 and 3; returns the states."""
+    states, goals = _robot_states(10_000, seed)
+    lib = _library_info(trained, states, goals)
+    assert int((~lib.qp.feasible.all(0)).sum()) >= 1000  # infeasible samples
+    assert int(lib.qp.active.any(-1).any(0).sum()) >= 1000  # active constraints
+    assert _compare(run, trained, states, goals) <= 1e-6
+    for batch in (1, 3):
+        assert _compare(run, trained, states[:batch], goals[:batch]) <= 1e-6
+    return states, goals
+
+
 @pytest.fixture(scope="module")
 def onnx_file(trained, tmp_path_factory):
     pytest.importorskip("onnxruntime", reason="ONNX Runtime (abnet[export]) not installed")
@@ -207,14 +220,7 @@ def test_onnx_export_matches_pytorch_on_10000_states(trained, onnx_file):
     for value in (*graph.input, *graph.output):
         dim0 = value.type.tensor_type.shape.dim[0]
         assert dim0.dim_param and not dim0.HasField("dim_value")  # symbolic batch
-    run = load_exported(path)
-    states, goals = _robot_states(10_000, 7)
-    lib = _library_info(trained, states, goals)
-    assert int((~lib.qp.feasible.all(0)).sum()) >= 1000  # infeasible samples
-    assert int(lib.qp.active.any(-1).any(0).sum()) >= 1000  # active constraints
-    assert _compare(run, trained, states, goals) <= 1e-6
-    for batch in (1, 3):
-        assert _compare(run, trained, states[:batch], goals[:batch]) <= 1e-6
+    _matches_on_10000_states(load_exported(path), trained, seed=7)
 
 
 def test_cli_export_pt2_round_trip(run_dir, trained, tmp_path, capsys):
@@ -250,13 +256,7 @@ def test_cli_export_aoti_package_matches_pytorch_on_10000_states(trained, aoti_p
     assert report["format"] == "aoti" and report["checked_states"] == 100
     assert report["max_error"] <= 1e-6 and report["flag_mismatches"] == 0
     run = load_exported(out)  # recognised as compiled code by its contents
-    states, goals = _robot_states(10_000, 9)
-    lib = _library_info(trained, states, goals)
-    assert int((~lib.qp.feasible.all(0)).sum()) >= 1000  # infeasible samples
-    assert int(lib.qp.active.any(-1).any(0).sum()) >= 1000  # active constraints
-    assert _compare(run, trained, states, goals) <= 1e-6
-    for batch in (1, 3):
-        assert _compare(run, trained, states[:batch], goals[:batch]) <= 1e-6
+    states, goals = _matches_on_10000_states(run, trained, seed=9)
     # compiled code would read other memory: dtypes and sizes are checked before the call
     with pytest.raises(ValueError, match=r"state must be a \(B, 4\) torch.float64 tensor"):
         run(states[:2].float(), goals[:2])

@@ -279,7 +279,7 @@ def fit(
 
     Seed the global torch RNG before building ``model`` for a reproducible initialisation;
     the mini-batch order comes from a generator seeded with ``config.seed``. On glibc the
-    process's allocator is set to keep freed memory for reuse (ABNet-100's step 1.3-1.6x
+    process's allocator is set to keep freed memory for reuse (ABNet-100's step 1.2-1.4x
     faster; ``ABNET_KEEP_FREED_MEMORY=0`` opts out; ``abnet.train._memory``).
 
     Args:
