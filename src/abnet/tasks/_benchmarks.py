@@ -67,7 +67,7 @@ class ReproducePlan:
 
 _PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
 # torch's fused Adam runs on CPU from 2.4 (the package supports >= 2.2)
-_FUSED_ADAM_ON_CPU = tuple(int(v) for v in torch.__version__.split(".")[:2]) >= (2, 4)
+_FUSED_ADAM_ON_CPU = torch.__version__ >= (2, 4)  # (a TorchVersion: compares as versions)
 _PAPER_TRAJ = {"robot2d": 100, "manipulator": 1000}
 _AUTHORS_BATCH = {"robot2d": 64, "manipulator": 128}  # their released training scripts
 

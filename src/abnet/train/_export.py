@@ -651,7 +651,7 @@ def export_policy(
     if format not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
     if format == "aoti":
-        if tuple(int(v) for v in torch.__version__.split(".")[:2]) < (2, 6):
+        if torch.__version__ < (2, 6):
             raise ImportError(f"the aoti format needs torch >= 2.6 (this is {torch.__version__})")
         if Path(out).suffix != ".pt2":
             raise ValueError(f"an aoti package's file name must end in .pt2, got {str(out)!r}")
