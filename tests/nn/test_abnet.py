@@ -298,6 +298,32 @@ def test_reference_errors(robot_hocbf, make_states):
         model(x, z, reference=lambda o: 0.0)
 
 
+def test_detach_penalties_second_pass_draws_the_same_dropout_mask(robot_hocbf_bounded,
+                                                                   make_states):
+    plain = ABNet(robot_hocbf_bounded, 5, hidden=(16, 8), heads=3, dropout=0.5, dtype=DT)
+    detached = ABNet(robot_hocbf_bounded, 5, hidden=(16, 8), heads=3, dropout=0.5,
+                     detach_penalties=True, dtype=DT)
+    detached.load_state_dict(plain.state_dict())
+    plain.train()
+    detached.train()
+    x = make_states(32, seed=75)
+    z = observations(32, seed=76).requires_grad_()
+    torch.manual_seed(5)
+    u_a, info_a = plain(x, z, return_info=True)
+    after_a = torch.rand(4)
+    torch.manual_seed(5)
+    u_b, info_b = detached(x, z, return_info=True)
+    after_b = torch.rand(4)
+    # the penalties come from the same mask as the outputs, as in one pass
+    torch.testing.assert_close(info_b.top, info_a.top, rtol=0, atol=0)
+    torch.testing.assert_close(u_b, u_a, rtol=0, atol=0)
+    # and the random stream goes on from where one pass leaves it
+    torch.testing.assert_close(after_b, after_a, rtol=0, atol=0)
+    # dropout is active: another draw gives other penalties
+    _, info_c = detached(x, z, return_info=True)
+    assert not torch.equal(info_c.top, info_b.top)
+
+
 def test_detach_penalties_stops_their_gradient_at_z(robot_hocbf_bounded, make_states):
     torch.manual_seed(0)
     plain = scramble(ABNet(robot_hocbf_bounded, 5, hidden=(16, 8), heads=3, dtype=DT),

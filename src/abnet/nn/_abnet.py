@@ -6,7 +6,8 @@ and cross connection eq. 8, fusion eq. 9, loss-based weights eq. 10).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -413,13 +414,18 @@ class ABNet(nn.Module):
         self._check_inputs(x, z, z_lower)
         hocbf = self._batch_hocbf(hocbf)
         q, nc = self.control_dim, self.num_constraints
+        second_pass = self.detach_penalties and z.requires_grad
+        replay = _rng_state(z.device) if second_pass and self.training else None
         out = self.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
         outputs = out[..., :q]
         u_ref = outputs if reference is None else self._reference(reference, outputs)
         raw_top = out[..., q:q + nc]
-        if self.detach_penalties and z.requires_grad:
-            # the same values; their gradient trains the heads' MLPs but stops at z
-            raw_top = self.trunk(z.detach())[..., q:q + nc]
+        if second_pass:
+            # the same values; their gradient trains the heads' MLPs but stops at z. In
+            # training the pass replays the first pass's random stream, so dropout draws the
+            # same mask, and the stream ends where one pass would have left it.
+            with _replayed_rng(z.device, replay):
+                raw_top = self.trunk(z.detach())[..., q:q + nc]
         top = self._penalty_map(raw_top)  # eq. (8): p_{m,k} >= 0
         if self.learn_H:
             ltri = _tril_from_vector(out[..., q + nc:], q)
@@ -577,3 +583,26 @@ def _tril_from_vector(vec: Tensor, q: int) -> Tensor:
     diag = torch.diagonal(ltri, dim1=-2, dim2=-1)
     # A positive diagonal keeps L nonsingular, so L L^T is positive definite on its own.
     return ltri - torch.diag_embed(diag) + torch.diag_embed(nn.functional.softplus(diag))
+
+
+def _rng_state(device: torch.device) -> Tensor:
+    """The state of the random stream that dropout on ``device`` draws from."""
+    if device.type == "cuda":
+        return torch.cuda.get_rng_state(device)
+    return torch.get_rng_state()
+
+
+@contextlib.contextmanager
+def _replayed_rng(device: torch.device, state: Tensor | None) -> Iterator[None]:
+    """Run the block from the random ``state`` (None: as is), then restore the stream."""
+    if state is None:
+        yield
+        return
+    after = _rng_state(device)
+    set_state = ((lambda s: torch.cuda.set_rng_state(s, device)) if device.type == "cuda"
+                 else torch.set_rng_state)
+    set_state(state)
+    try:
+        yield
+    finally:
+        set_state(after)
