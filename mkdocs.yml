@@ -34,6 +34,7 @@ nav:
       - notes/2026-12-16-driving-training-steps-not-frames.md
       - notes/2026-12-16-robot-models-safe-but-not-competent.md
       - notes/2026-12-22-demo-stress.md
+      - notes/2026-12-22-one-sensor-uncertainty-split.md
   - Design: DESIGN.md
   - API reference:
       - abnet: api/abnet.md
