@@ -1,5 +1,7 @@
 """Closed-loop evaluation under input noise and the paper's metrics (Appendix B)."""
 
+from ..data._noise import InputNoise as InputNoise
+from ..data._noise import NoiseMode as NoiseMode
 from ._closed_loop import ClosedLoopResult as ClosedLoopResult
 from ._closed_loop import evaluate as evaluate
 from ._driving import DrivingEvalResult as DrivingEvalResult
@@ -11,5 +13,3 @@ from ._metrics import control_mse as control_mse
 from ._metrics import control_uncertainty as control_uncertainty
 from ._metrics import crash_rate as crash_rate
 from ._metrics import min_barrier as min_barrier
-from ._noise import InputNoise as InputNoise
-from ._noise import NoiseMode as NoiseMode

@@ -12,9 +12,9 @@ import torch
 from torch import Tensor
 
 from ..data import NormStats, ReferenceTrajectory
+from ..data._noise import InputNoise
 from ..envs import BatchedEnv
 from ._metrics import ClosedLoopMetrics, closed_loop_metrics
-from ._noise import InputNoise
 
 __all__ = ["ClosedLoopResult", "evaluate", "seeded_rollout"]
 

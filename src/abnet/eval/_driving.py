@@ -21,13 +21,13 @@ import torch
 from torch import Tensor
 
 from ..checkpoint import atomic_write_text, load_driving_model
+from ..data._noise import check_level
 from ..envs.driving import DrivingConfig, obstacle_barrier
 from ..models import DrivingModel
 from ..nn import FAILURES
 from ..tasks import DRIVING, DrivingTask
 from ._closed_loop import seeded_rollout
 from ._metrics import control_uncertainty, crash_rate, diverged_runs
-from ._noise import check_level
 
 __all__ = ["DrivingEvalResult", "closed_loop_driving", "evaluate_driving", "image_noise"]
 

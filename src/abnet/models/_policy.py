@@ -290,8 +290,16 @@ class Policy(nn.Module):
         return self.act(x, z, hocbf=hocbf).u
 
     def loss(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor:
-        """Scalar training loss on a batch (x (B, n), z (B, d), labels (B, q))."""
-        return self.loss_of(self.run(x, z, for_loss=True), state_error(u_star))
+        """Scalar training loss on a batch (x (B, n), labels (B, q)).
+
+        ``z``: ``(B, d)`` observations, or ``(input_copies, B, d)`` one (noisy) copy per member
+        as :meth:`act` takes them (noise-aware training, :class:`abnet.train.NoisySplit`).
+        """
+        z_lower = None
+        if z.dim() == 3:
+            z, z_lower = self._split(self._copies(z))
+        return self.loss_of(self.run(x, z, z_lower=z_lower, for_loss=True),
+                            state_error(u_star))
 
     def member_losses(self, x: Tensor, z: Tensor, u_star: Tensor) -> Tensor | None:
         """``(M,)`` MSE of each member's control, or ``None`` for single-member models."""

@@ -29,8 +29,8 @@ from ..checkpoint import (
     run_lock,
 )
 from ..data import TrajectoryDataset, select_test_trajectory
+from ..data._noise import InputNoise
 from ..eval._closed_loop import ClosedLoopResult, evaluate
-from ..eval._noise import InputNoise
 from ..models import MODELS
 from ..tasks import BENCHMARKS, TABLE_ROWS, robot_task
 from ..train import (

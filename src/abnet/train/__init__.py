@@ -15,6 +15,7 @@ from ._control import ControlInfo as ControlInfo
 from ._driving import DrivingTrainResult as DrivingTrainResult
 from ._driving import train_driving as train_driving
 from ._logs import read_metrics as read_metrics
+from ._loop import NoisySplit as NoisySplit
 from ._loop import Split as Split
 from ._loop import TrainConfig as TrainConfig
 from ._loop import TrainResult as TrainResult

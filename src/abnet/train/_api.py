@@ -34,11 +34,12 @@ from ..data import (
     split_every,
     split_trajectories,
 )
+from ..data._noise import InputNoise
 from ..models import MODELS, Policy, build_policy
 from ..tasks import Task, robot_task
 from ._control import policy_control
 from ._logs import require_tensorboard
-from ._loop import Split, TrainConfig, TrainResult, fit
+from ._loop import NoisySplit, Split, TrainConfig, TrainResult, fit
 
 __all__ = [
     "DATA_NAME",
@@ -238,6 +239,7 @@ def train(
     progress: bool = True,
     tensorboard: bool = False,
     device: str | torch.device | None = None,
+    train_noise: InputNoise | None = None,
 ) -> TrainedPolicy:
     """Train a registry model on a task (Appendix B: Adam, lr 1e-3, MSE, batch 64).
 
@@ -287,6 +289,10 @@ def train(
             validation tensors move there once; the expert data and DAgger's rollouts are
             simulated on the CPU. A run may resume on another device (bitwise only on the
             same one).
+        train_noise: noise-aware training: every mini-batch's inputs are drawn anew with
+            this :class:`abnet.eval.InputNoise` (one copy per member, or one shared draw),
+            as the closed-loop tests perturb them (:class:`abnet.train.NoisySplit`); the
+            validation loss reads clean inputs. ``None``: clean inputs.
 
     Returns:
         A :class:`TrainedPolicy` with the policy on ``device``.
@@ -308,6 +314,11 @@ def train(
     if dagger and resume:
         raise ValueError("resume is not supported with dagger > 0 (only the last DAgger round "
                          "writes a checkpoint); train again without resume")
+    if train_noise is not None and not isinstance(train_noise, InputNoise):
+        raise TypeError(f"train_noise must be an InputNoise or None, got "
+                        f"{type(train_noise).__name__}")
+    if train_noise is not None and dagger:
+        raise ValueError("train_noise is not supported with dagger > 0")
     if tensorboard:
         require_tensorboard()  # before any data is generated
     config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
@@ -329,6 +340,7 @@ def train(
             resume=resume, overwrite=overwrite, options=options,
             generate_trajectories=generate_trajectories, explore=explore, dagger=dagger,
             show=progress and rank0, rank0=rank0, tensorboard=tensorboard, device=device,
+            train_noise=train_noise,
         )
 
 
@@ -371,6 +383,7 @@ def _train(
     generate_trajectories: int | None, explore: float, dagger: int, show: bool, rank0: bool,
     tensorboard: bool = False,
     device: torch.device,
+    train_noise: InputNoise | None = None,
 ) -> TrainedPolicy:
     seed = config.seed
     source: str
@@ -410,7 +423,12 @@ def _train(
         "label": MODELS[model].label,
     }
     valid_split = to_split(valid_ds, stats, device=device)
-    result = fit(policy, to_split(train_ds, stats, device=device), valid_split, config=config,
+    train_split: Split | NoisySplit = to_split(train_ds, stats, device=device)
+    if train_noise is not None and train_noise.level != 0:
+        metadata["train_noise"] = train_noise.describe()
+        train_split = NoisySplit(train_split, train_ds.inputs.to(device), stats.mean.to(device),
+                                 stats.std.to(device), train_noise, int(policy.input_copies))
+    result = fit(policy, train_split, valid_split, config=config,
                  out=None if dagger else out_path, resume=resume, overwrite=overwrite,
                  metadata=metadata, tensorboard=tensorboard and not dagger)
     if dagger:

@@ -43,7 +43,8 @@ from ..checkpoint import (
 from ._logs import RunLog
 from ._memory import keep_freed_memory
 
-__all__ = ["Split", "TrainConfig", "TrainData", "TrainResult", "fit", "parameter_digest"]
+__all__ = ["NoisySplit", "Split", "TrainConfig", "TrainData", "TrainResult", "fit",
+           "parameter_digest"]
 
 _OPTIONS = {"lr": "--lr", "batch_size": "--batch-size", "seed": "--seed",
             "fused_adam": "--fused-adam"}
@@ -140,6 +141,71 @@ class Split:
     def digest(self) -> str:
         """SHA-256 of the tensors (dtype, shape and bytes)."""
         return _digest(self.x, self.z, self.u)
+
+
+@dataclass(frozen=True)
+class NoisySplit:
+    """A :class:`Split` whose model inputs are drawn anew with input noise at every batch.
+
+    Noise-aware training: the model is trained on inputs perturbed as the closed-loop tests
+    perturb them (:class:`abnet.eval.InputNoise`, one noisy copy per member or one shared
+    draw), so that it learns a control that the noise moves less. The draws come from the
+    global torch generator (the one :func:`fit` checkpoints, so a resumed run draws the same
+    noise). Validation, ``finalize`` and the HOCBF read the clean samples.
+
+    Attributes:
+        split: the clean samples.
+        obs: ``(N, d)`` raw observations of the rows (what uniform noise scales).
+        mean: ``(d,)`` normalisation mean of ``split.z``.
+        std: ``(d,)`` normalisation std.
+        noise: an :class:`abnet.eval.InputNoise`.
+        copies: noisy copies per sample, the model's ``input_copies``.
+    """
+
+    split: Split
+    obs: Tensor
+    mean: Tensor
+    std: Tensor
+    noise: Any
+    copies: int
+
+    def __post_init__(self) -> None:
+        if self.obs.shape != self.split.z.shape:
+            raise ValueError(f"obs must have the shape of split.z {tuple(self.split.z.shape)}, "
+                             f"got {tuple(self.obs.shape)}")
+        if isinstance(self.copies, bool) or not isinstance(self.copies, int) or self.copies < 1:
+            raise ValueError(f"copies must be a positive int, got {self.copies!r}")
+
+    def __len__(self) -> int:
+        return len(self.split)
+
+    def to(self, device: str | torch.device) -> NoisySplit:
+        """The same rows on ``device``."""
+        return NoisySplit(self.split.to(device), self.obs.to(device), self.mean.to(device),
+                          self.std.to(device), self.noise, self.copies)
+
+    def batches(self, batch_size: int, generator: torch.Generator) -> Sequence[Tensor]:
+        return self.split.batches(batch_size, generator)
+
+    def inputs(self, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(x, z, u)`` of the rows, ``z`` of shape ``(copies, B, d)`` with fresh noise."""
+        x, _, u = self.split.inputs(index)
+        z = self.noise.apply(self.obs[index], self.mean, self.std, self.copies)
+        return x, z.to(x.dtype), u
+
+    def validation_loss(self, model: nn.Module, chunk: int) -> float:
+        return self.split.validation_loss(model, chunk)
+
+    def finalize(self, model: nn.Module) -> dict[str, Any]:
+        return self.split.finalize(model)
+
+    def digest(self) -> str:
+        """The clean samples' digest with the noise settings and the copies."""
+        digest = hashlib.sha256(self.split.digest().encode())
+        digest.update(repr(sorted(self.noise.describe().items())).encode())
+        digest.update(f"copies={self.copies}".encode())
+        hash_tensor(digest, self.obs)
+        return digest.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -362,7 +428,7 @@ def fit(
     started = time.perf_counter()
     keep_freed_memory()  # every step reuses its freed blocks instead of faulting them in again
     device = _device_of(model)
-    train = train.to(device) if isinstance(train, Split) else train
+    train = train.to(device) if isinstance(train, (Split, NoisySplit)) else train
     valid = valid.to(device) if isinstance(valid, Split) else valid
     rank, world = _distributed(device)
     show = config.progress and rank == 0

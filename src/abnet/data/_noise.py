@@ -1,4 +1,4 @@
-"""Input noise of the closed-loop tests.
+"""Observation noise: the input noise of the closed-loop tests and of noise-aware training.
 
 Sec. 4.1: "uniformly distributed noise, 10% of the input magnitude".
 """
