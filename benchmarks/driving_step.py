@@ -7,15 +7,24 @@ training), the LSTM from zero at each window, the expert's controls as the teach
 reference and the next state's (v, delta) as target labels. Every trainable kind is built
 with its default members and options, its weights in channels-last order as in training.
 Each (threads, kind) is timed over ``--steps`` steps after one warm-up step on a batch of 2
-windows of 8 frames; the median step gives frames/s = batch x seq-len / step seconds.
+windows of 8 frames; the median step gives frames/s = batch x seq-len / step seconds. The
+process keeps freed memory as ``fit`` does (``abnet.train._memory``).
 
-``--profile`` adds a breakdown of one step of ``bnet`` and ``abnet`` (10 heads): frame
+``--strategies grouped members`` times the models with several CNNs (E2Es-DR, BNet-UP) both
+ways, side by side: their CNNs as one grouped convolution per layer, and member by member
+(``GroupedCNN.strategy``; ``"auto"``, the default, is what training runs). The strategies
+take turns step by step on the same batches, from the same initial weights, so a busy
+machine slows both alike; the ratio column is the first strategy's step over the last's.
+
+``--profile`` adds a breakdown of one step of ``bnet`` and ``abnet`` (10 heads; or of
+``--profile-kinds``): frame
 serving (cache) against rendering the same frames, the forward time spent in the CNN, the
 LSTM, the HOCBF rows and the QP (timed by wrapping those calls), the rest of the forward,
 the backward and the optimiser step.
 
 Run:  .venv/bin/python benchmarks/driving_step.py --data DIR [--threads 1 2] [--steps 3]
-      [--batch 16] [--seq-len 32] [--kinds bnet abnet] [--profile]
+      [--batch 16] [--seq-len 32] [--kinds bnet abnet] [--strategies grouped members]
+      [--profile]
 """
 
 from __future__ import annotations
@@ -36,6 +45,7 @@ from abnet.data import DrivingDataset
 from abnet.envs.driving import render_frames
 from abnet.models import DRIVING_MODELS, build_driving_model
 from abnet.train._driving import episode_windows
+from abnet.train._memory import keep_freed_memory
 
 
 def make_batch(data: DrivingDataset, generator: torch.Generator, batch: int,
@@ -65,26 +75,40 @@ def one_step(net, optimizer, batch) -> dict[str, float]:
     return {"forward": t1 - t0, "backward": t2 - t1, "optimizer": t3 - t2, "step": t3 - t0}
 
 
-def build(kind: str):
+def build(kind: str, strategy: str = "auto"):
     torch.manual_seed(0)
     net = build_driving_model(kind).train()
     net.to(memory_format=torch.channels_last)
+    net.cnn.strategy = strategy
     return net, torch.optim.Adam(net.parameters(), lr=1e-3)
 
 
-def time_kinds(data, kinds, threads, steps, batch, seq_len) -> dict[tuple[int, str], float]:
-    """Median step seconds of each (threads, kind)."""
+def time_kinds(data, kinds, threads, steps, batch, seq_len,
+               strategies=("auto",)) -> dict[tuple[int, str, str], float]:
+    """Median step seconds of each (threads, kind, strategy).
+
+    Kinds with one CNN run only ``"auto"``; the others every strategy, taking turns.
+    """
     result = {}
     for n in threads:
         torch.set_num_threads(n)
         for kind in kinds:
-            net, opt = build(kind)
+            nets = {s: build(kind, s) for s in strategies}
+            if next(iter(nets.values()))[0].cnn.heads == 1:
+                nets = {"auto": build(kind)}
             gen = torch.Generator().manual_seed(1)
-            one_step(net, opt, make_batch(data, gen, 2, 8))  # warm-up
-            times = [one_step(net, opt, make_batch(data, gen, batch, seq_len))["step"]
-                     for _ in range(steps)]
-            result[n, kind] = statistics.median(times)
-            print(f"  {n} thread(s) {kind:9s} {result[n, kind]:7.3f} s/step", flush=True)
+            warm = make_batch(data, gen, 2, 8)
+            for net, opt in nets.values():
+                one_step(net, opt, warm)
+            times: dict[str, list[float]] = {s: [] for s in nets}
+            for _ in range(steps):
+                b = make_batch(data, gen, batch, seq_len)
+                for s, (net, opt) in nets.items():
+                    times[s].append(one_step(net, opt, b)["step"])
+            for s, t in times.items():
+                result[n, kind, s] = statistics.median(t)
+                print(f"  {n} thread(s) {kind:9s} {s:8s} {result[n, kind, s]:7.3f} s/step "
+                      f"({' '.join(f'{v:.2f}' for v in t)})", flush=True)
     return result
 
 
@@ -145,9 +169,15 @@ def main() -> None:
     parser.add_argument("--seq-len", type=int, default=32, help="frames per window")
     parser.add_argument("--kinds", nargs="+", default=[k for k, v in DRIVING_MODELS.items()
                                                        if v[2]])
-    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--strategies", nargs="+", default=["auto"],
+                        choices=["auto", "grouped", "members"],
+                        help="GroupedCNN strategies of the several-CNN models, side by side")
+    parser.add_argument("--profile", action="store_true", help="a breakdown of one step")
+    parser.add_argument("--profile-kinds", nargs="+", default=["bnet", "abnet"],
+                        help="the kinds --profile breaks down")
     args = parser.parse_args()
     frames = args.batch * args.seq_len
+    keep_freed_memory()  # as fit does
 
     t0 = time.perf_counter()
     data = DrivingDataset(args.data)
@@ -158,19 +188,30 @@ def main() -> None:
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch "
           f"{torch.__version__}; batch {args.batch} windows x {args.seq_len} frames = "
           f"{frames} frames")
-    result = time_kinds(data, args.kinds, args.threads, args.steps, args.batch, args.seq_len)
-    head = "| model | members | " + " | ".join(
+    result = time_kinds(data, args.kinds, args.threads, args.steps, args.batch, args.seq_len,
+                        tuple(args.strategies))
+    several = len(args.strategies) > 1
+    head = "| model | members | strategy | " + " | ".join(
         f"{n} thread{'s' if n > 1 else ''}: s/step | frames/s" for n in args.threads) + " |"
+    if several:
+        head += f" {args.strategies[0]} / {args.strategies[-1]} |"
     print()
     print(head)
-    print("|" + "---|" * (2 + 2 * len(args.threads)))
+    print("|" + "---|" * (3 + 2 * len(args.threads) + several))
     for kind in args.kinds:
-        cells = [f"{result[n, kind]:.2f} | {frames / result[n, kind]:.0f}"
-                 for n in args.threads]
-        print(f"| {kind} | {DRIVING_MODELS[kind][1]} | " + " | ".join(cells) + " |")
+        names = [s for s in args.strategies if (args.threads[0], kind, s) in result] or ["auto"]
+        for s in names:
+            cells = [f"{result[n, kind, s]:.2f} | {frames / result[n, kind, s]:.0f}"
+                     for n in args.threads]
+            line = f"| {kind} | {DRIVING_MODELS[kind][1]} | {s} | " + " | ".join(cells) + " |"
+            if several:
+                ratio = (result[args.threads[0], kind, names[0]]
+                         / result[args.threads[0], kind, names[-1]])
+                line += f" {ratio:.2f}x |" if len(names) > 1 else " |"
+            print(line)
     if args.profile:
         torch.set_num_threads(args.threads[0])
-        for kind in ("bnet", "abnet"):
+        for kind in args.profile_kinds:
             parts = profile(data, kind, args.steps, args.batch, args.seq_len)
             print(f"\n{kind} step breakdown ({args.threads[0]} thread(s), mean of "
                   f"{args.steps} steps):")

@@ -605,3 +605,48 @@ def test_state_dict_of_earlier_key_names_loads(batch):
         with torch.no_grad():
             torch.testing.assert_close(fresh(frames, x, scenario).u, model(frames, x, scenario).u,
                                        rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("kind", ["e2e-dr", "bnet-up"])
+def test_ensemble_members_strategy_equals_grouped(kind, batch, tmp_path):
+    """The several-CNN models trained member by member compute what the grouped convolution
+    does (loss, every gradient, the features in eval mode, with per-member noisy copies),
+    from the same weights; the state dict and its checkpoint do not depend on the strategy."""
+    from abnet.checkpoint import load_driving_model, save_driving_model
+
+    frames, x, scenario = batch
+    u_star = torch.zeros(B, T, 2)
+    torch.manual_seed(24)
+    grouped = build_driving_model(kind, 3).train()
+    grouped.to(memory_format=torch.channels_last)
+    grouped.cnn.strategy = "grouped"
+    members = build_driving_model(kind, 3).train()
+    members.load_state_dict(grouped.state_dict())
+    members.to(memory_format=torch.channels_last)
+    members.cnn.strategy = "members"
+    losses, grads = [], []
+    for model in (grouped, members):
+        loss = model.training_loss(frames, x, scenario, u_star, x[..., 3:5])
+        loss.backward()
+        losses.append(loss.detach())
+        grads.append({n: p.grad for n, p in model.named_parameters() if p.grad is not None})
+    torch.testing.assert_close(losses[1], losses[0], rtol=1e-5, atol=0)
+    assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 0
+    scale = max(float(g.abs().max()) for g in grads[0].values())
+    for name, g in grads[0].items():
+        torch.testing.assert_close(grads[1][name], g, rtol=1e-4, atol=1e-5 * scale, msg=name)
+    state_g, state_m = grouped.state_dict(), members.state_dict()
+    assert {k: v.shape for k, v in state_g.items()} == {k: v.shape for k, v in state_m.items()}
+    for k, v in state_g.items():  # the running statistics moved alike
+        torch.testing.assert_close(state_m[k], v, rtol=1e-5, atol=1e-6, msg=k)
+    save_driving_model(grouped, tmp_path / "ckpt")
+    loaded, _ = load_driving_model(tmp_path / "ckpt")
+    noisy = (frames + 0.1 * torch.randn(3, *frames.shape,
+                                        generator=torch.Generator().manual_seed(2))).clamp(0, 1)
+    grouped.eval()
+    with torch.no_grad():
+        ref = grouped(noisy, x, scenario).targets
+        for strategy in ("grouped", "members", "auto"):
+            loaded.cnn.strategy = strategy
+            torch.testing.assert_close(loaded(noisy, x, scenario).targets, ref,
+                                       rtol=1e-5, atol=1e-5)

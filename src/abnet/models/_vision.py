@@ -547,6 +547,7 @@ class DrivingModel(nn.Module):
         self.register_buffer(
             "masks", attention_masks(camera, regions=config.regions), persistent=False
         )
+        self._unmasked = all(r == "full" for r in config.regions)  # masks of ones only
         self.cnn = GroupedCNN(cnns, dropout=config.dropout, image_shape=config.image_shape,
                               pool=config.pool, batch_norm=config.batch_norm)
         if shared:
@@ -639,8 +640,8 @@ class DrivingModel(nn.Module):
         if frames.dim() != 6 or frames.shape[0] != m:
             raise ValueError(f"frames must have shape (B, T, 3, H, W) or ({m}, B, T, 3, H, W), "
                              f"got {tuple(frames.shape)}")
-        if self.kind == "e2e-mcd" or self.shared_trunk:
-            return frames  # one CNN pass on the whole frame
+        if self.kind == "e2e-mcd" or self.shared_trunk or self._unmasked:
+            return frames  # one CNN pass on the whole frame, or every mask all ones
         return frames * self.masks[:, None, None, None]
 
     def _shared_features(self, images: Tensor) -> Tensor:
