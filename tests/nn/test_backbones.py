@@ -157,3 +157,21 @@ def test_members_strategy_dropout_draws_per_head():
     grouped = copy.deepcopy(cnn)
     grouped.strategy = "grouped"
     torch.testing.assert_close(cnn(images), grouped(images), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("strategy", ["grouped", "members"])
+@pytest.mark.parametrize("batch_norm", [True, False])
+def test_in_place_relu_changes_nothing(strategy, batch_norm):
+    """The CNN's in-place ReLU gives the features and gradients of an out-of-place one, bit
+    for bit (the module is run once each way on copies)."""
+    torch.manual_seed(25)
+    cnn = GroupedCNN(2, dropout=0.0, batch_norm=batch_norm, image_shape=(21, 37),
+                     strategy=strategy).train()
+    assert cnn.act.inplace
+    plain = copy.deepcopy(cnn)
+    plain.act = nn.ReLU()
+    images = torch.rand(2, MEMBER_MIN_BATCH, 3, 21, 37)
+    (out_a, grads_a, bufs_a), (out_b, grads_b, bufs_b) = _step(cnn, images), _step(plain, images)
+    torch.testing.assert_close(out_a, out_b, rtol=0, atol=0)
+    for a, b in zip(grads_a + bufs_a, grads_b + bufs_b, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -102,7 +102,9 @@ class GroupedCNN(nn.Module):
             nn.BatchNorm2d(heads * o) if batch_norm else nn.Identity()
             for _, o, _, _, _ in self.layers
         )
-        self.act = nn.ReLU()
+        # In place on the fresh convolution / batch-norm output (neither backward reads it; ReLU's
+        # reads its own output): the same values and gradients, one feature map less per layer.
+        self.act = nn.ReLU(inplace=True)
         self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
         h, w = image_shape
         for _, _, k, s, p in self.layers:
