@@ -16,6 +16,11 @@ ways, side by side: their CNNs as one grouped convolution per layer, and member 
 take turns step by step on the same batches, from the same initial weights, so a busy
 machine slows both alike; the ratio column is the first strategy's step over the last's.
 
+``--project`` turns the timed steps into the full plan's training time: seconds per model
+(its step x the plan's optimiser steps) and the wall time of the jobs started in the plan's
+order on ``--workers`` one-thread workers, per strategy. It is a projection: it leaves out
+the validation passes, and two processes side by side may run slower per step than one.
+
 ``--profile`` adds a breakdown of one step of ``bnet`` and ``abnet`` (10 heads; or of
 ``--profile-kinds``): frame
 serving (cache) against rendering the same frames, the forward time spent in the CNN, the
@@ -24,12 +29,13 @@ the backward and the optimiser step.
 
 Run:  .venv/bin/python benchmarks/driving_step.py --data DIR [--threads 1 2] [--steps 3]
       [--batch 16] [--seq-len 32] [--kinds bnet abnet] [--strategies grouped members]
-      [--profile]
+      [--project] [--profile]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import statistics
@@ -44,6 +50,7 @@ from abnet.cbf import HOCBF
 from abnet.data import DrivingDataset
 from abnet.envs.driving import render_frames
 from abnet.models import DRIVING_MODELS, build_driving_model
+from abnet.tasks._benchmarks import DRIVING_TRAIN_ORDER, driving_plan
 from abnet.train._driving import episode_windows
 from abnet.train._memory import keep_freed_memory
 
@@ -160,6 +167,40 @@ def profile(data, kind: str, steps: int, size: int, seq_len: int) -> dict[str, f
     return out
 
 
+def plan_steps(batch: int, seq_len: int) -> int:
+    """Optimiser steps of one model in the full driving plan (every episode kept)."""
+    plan = driving_plan(False)
+    val = max(1, round(0.1 * plan.episodes))  # train_driving's default val_fraction
+    windows = (plan.episodes - val) * math.ceil(plan.steps / seq_len)
+    return plan.epochs * math.ceil(windows / batch)
+
+
+def project(result, kinds, strategies, threads, batch, seq_len, workers) -> None:
+    """Training seconds per model of the full plan (timed step x steps) and the wall time of
+    its jobs started in the plan's order on ``workers`` one-thread workers, for each
+    strategy of the several-CNN models. A projection: no validation passes, no slowdown of
+    processes side by side."""
+    plan = driving_plan(False)
+    if (batch, seq_len) != (plan.batch_size, plan.seq_len):
+        print(f"\n(--project: the full plan trains batches of {plan.batch_size} x "
+              f"{plan.seq_len} frames; these steps are {batch} x {seq_len})")
+    steps = plan_steps(batch, seq_len)
+    order = [k for k in DRIVING_TRAIN_ORDER if k in kinds]
+    print(f"\nfull plan, {steps} steps per model, {workers} workers of 1 thread "
+          f"({threads} thread(s) timed), jobs in the order {', '.join(order)}:")
+    for s in dict.fromkeys(strategies):
+        seconds = {k: steps * result.get((threads, k, s), result.get((threads, k, "auto"),
+                                                                     math.nan))
+                   for k in order}
+        free = [0.0] * workers
+        for k in order:  # each job to the worker free first, as the pool hands them out
+            i = free.index(min(free))
+            free[i] += seconds[k]
+        print(f"  {s:8s}: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items())
+              + f" s; {sum(seconds.values()):.0f} core-s, wall {max(free):.0f} s "
+              f"= {max(free) / 60:.1f} min")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True, help="episode folder of generate_driving_dataset")
@@ -173,6 +214,9 @@ def main() -> None:
                         choices=["auto", "grouped", "members"],
                         help="GroupedCNN strategies of the several-CNN models, side by side")
     parser.add_argument("--profile", action="store_true", help="a breakdown of one step")
+    parser.add_argument("--project", action="store_true",
+                        help="the full plan's training time from the timed steps (--batch 4)")
+    parser.add_argument("--workers", type=int, default=2, help="workers of --project")
     parser.add_argument("--profile-kinds", nargs="+", default=["bnet", "abnet"],
                         help="the kinds --profile breaks down")
     args = parser.parse_args()
@@ -209,6 +253,9 @@ def main() -> None:
                          / result[args.threads[0], kind, names[-1]])
                 line += f" {ratio:.2f}x |" if len(names) > 1 else " |"
             print(line)
+    if args.project:
+        project(result, args.kinds, args.strategies, args.threads[0], args.batch, args.seq_len,
+                args.workers)
     if args.profile:
         torch.set_num_threads(args.threads[0])
         for kind in args.profile_kinds:
