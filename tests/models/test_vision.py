@@ -607,8 +607,9 @@ def test_state_dict_of_earlier_key_names_loads(batch):
                                        rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("kind", ["e2e-dr", "bnet-up"])
-def test_ensemble_members_strategy_equals_grouped(kind, batch, tmp_path):
+@pytest.mark.parametrize(("kind", "options"), [
+    ("e2e-dr", {}), ("bnet-up", {}), ("abnet-att", {"trunk": "per_head"})])
+def test_ensemble_members_strategy_equals_grouped(kind, options, batch, tmp_path):
     """The several-CNN models trained member by member compute what the grouped convolution
     does (loss, every gradient, the features in eval mode, with per-member noisy copies),
     from the same weights; the state dict and its checkpoint do not depend on the strategy."""
@@ -617,10 +618,10 @@ def test_ensemble_members_strategy_equals_grouped(kind, batch, tmp_path):
     frames, x, scenario = batch
     u_star = torch.zeros(B, T, 2)
     torch.manual_seed(24)
-    grouped = build_driving_model(kind, 3).train()
+    grouped = build_driving_model(kind, 3, **options).train()
     grouped.to(memory_format=torch.channels_last)
     grouped.cnn.strategy = "grouped"
-    members = build_driving_model(kind, 3).train()
+    members = build_driving_model(kind, 3, **options).train()
     members.load_state_dict(grouped.state_dict())
     members.to(memory_format=torch.channels_last)
     members.cnn.strategy = "members"
