@@ -230,6 +230,20 @@ static double max_abs(const double *x, int64_t n) {
     return nan ? NAN : mx;
 }
 
+/* Hsym = (H + H^T) / 2 and its inverse for one q x q matrix H (q <= 2); *gap = |h_01 - h_10|.
+ * Returns min(h_00, det Hsym) (> 0 iff Hsym is positive definite; h_00 for q = 1). */
+static double sym_inverse(const double *h, int64_t q, double *sym, double *inv, double *gap) {
+    if (q == 1) {
+        sym[0] = h[0], inv[0] = 1.0 / h[0], *gap = 0.0;
+        return h[0];
+    }
+    double off = (h[1] + h[2]) * 0.5, d = h[0] * h[3] - off * off;
+    *gap = fabs(h[1] - h[2]);
+    sym[0] = h[0], sym[1] = off, sym[2] = off, sym[3] = h[3];
+    inv[0] = h[3] / d, inv[1] = -off / d, inv[2] = -off / d, inv[3] = h[0] / d;
+    return h[0] < d ? h[0] : d;
+}
+
 /* The value checks of check_inputs for q <= 2 in one pass, and the symmetrised H and its
  * inverse. H (n, q, q) or NULL, F (n, q), A (n, m, q) with m >= 1, b (n, m). Unless H is NULL,
  * writes Hsym = (H + H^T) / 2 and Hinv (n, q, q). out = [max|H| (if H), max|F|, max|A|, max|b|,
@@ -248,18 +262,8 @@ void abnet_qp_check(int64_t n, int64_t m, int64_t q, const double *H, const doub
         for (int64_t i = 0; i < n; i++) {
             const double *h = H + i * q * q;
             double *sym = Hsym + i * q * q, *inv = Hinv + i * q * q;
-            double d;
-            if (q == 1) {
-                d = h[0];
-                sym[0] = h[0], inv[0] = 1.0 / h[0];
-            } else {
-                double off = (h[1] + h[2]) * 0.5, gap = fabs(h[1] - h[2]);
-                asym = gap > asym ? gap : asym;
-                d = h[0] * h[3] - off * off;
-                sym[0] = h[0], sym[1] = off, sym[2] = off, sym[3] = h[3];
-                inv[0] = h[3] / d, inv[1] = -off / d, inv[2] = -off / d, inv[3] = h[0] / d;
-                d = h[0] < d ? h[0] : d;
-            }
+            double gap, d = sym_inverse(h, q, sym, inv, &gap);
+            asym = gap > asym ? gap : asym;
             spd = d < spd ? d : spd;
         }
     }
@@ -293,5 +297,149 @@ void abnet_qp_info(int64_t n, int64_t m, int64_t q, const double *Hinv, const do
             active[i * m + j] = slack / (scale + tiny) >= -active_tol;
         }
         max_violation[i] = worst;
+    }
+}
+
+/* ---- The fused entry of solve_qp's small-batch path (_fast.py): checks, inverse, solve. ----
+ *
+ * Inputs are read in place, float64 or float32 (f32 != 0), with a batch stride per tensor (in
+ * elements, 0 for a tensor broadcast over the batch) and contiguous trailing dimensions; every
+ * value is computed in float64 as on the path through check_inputs and abnet_qp_forward, with
+ * the same formulas. */
+
+#define FAST_MAX_M 64
+
+static inline double load(const void *p, int f32, int64_t k) {
+    return f32 ? (double)((const float *)p)[k] : ((const double *)p)[k];
+}
+
+static inline double fmax_nan(double mx, double v, int *bad) {
+    double a = fabs(v);
+    *bad |= !(a <= 1.79769313486231570815e308); /* NaN or infinite */
+    return a > mx ? a : mx;
+}
+
+/* Checks and solves n QPs. lim = {kkt_tol, primal_tol, hadamard_tol, tiny, symmetry_tol,
+ * explicit_max_cond, scale_above, scale_below}. Writes u (n, q) in the input dtype and per
+ * sample `saved` = [H^-1 (q * q, with H) | u (q) | rows (2) | lam (2) | aux (4)] in float64
+ * (for the backward pass; NULL: not kept).
+ * Returns 0 when every check of check_inputs passes without rescaling, every H is well
+ * conditioned for the explicit method and every QP is solved and verified; otherwise 1 (the
+ * caller then takes the general path, which raises, rescales or falls back as it does). */
+int abnet_qp_fast(int64_t n, int64_t m, int64_t q, int f32, const void *H, int64_t sH,
+                  const void *F, int64_t sF, const void *A, int64_t sA, const void *b,
+                  int64_t sb, const double *lim, void *u, double *saved) {
+    if (m < 1 || m > FAST_MAX_M || q < 1 || q > 2) return 1;
+    tolerances tol = {lim[0], lim[1], lim[2], lim[3]};
+    double A_i[2 * FAST_MAX_M], b_i[FAST_MAX_M], G[2 * FAST_MAX_M], s[FAST_MAX_M];
+    double r[FAST_MAX_M + 1], F_i[2], h[4], sym[4];
+    double mH = 0.0, mF = 0.0, mA = 0.0, mb = 0.0, row_min = INFINITY, asym = 0.0;
+    double spd = INFINITY;
+    int bad = 0, ill = 0, missed = 0;
+    int64_t width = (H != NULL ? q * q : 0) + q + 8;
+    double scratch[12]; /* the saved values of one sample, when the caller keeps none */
+    for (int64_t i = 0; i < n; i++) {
+        double *keep = saved != NULL ? saved + i * width : scratch;
+        double *inv = H != NULL ? keep : NULL;
+        double *u_i = keep + (H != NULL ? q * q : 0);
+        int64_t *rows = (int64_t *)(u_i + q);
+        double *lam = u_i + q + 2, *aux = u_i + q + 4;
+        for (int64_t k = 0; k < q; k++) F_i[k] = load(F, f32, i * sF + k), mF = fmax_nan(mF, F_i[k], &bad);
+        for (int64_t j = 0; j < m; j++) {
+            double row = 0.0;
+            for (int64_t k = 0; k < q; k++) {
+                double a = load(A, f32, i * sA + j * q + k);
+                A_i[j * q + k] = a;
+                row = fmax_nan(row, a, &bad);
+            }
+            mA = row > mA ? row : mA;
+            row_min = row < row_min ? row : row_min;
+            b_i[j] = load(b, f32, i * sb + j);
+            mb = fmax_nan(mb, b_i[j], &bad);
+        }
+        if (H != NULL) {
+            double big = 0.0, gap;
+            for (int64_t k = 0; k < q * q; k++) h[k] = load(H, f32, i * sH + k), big = fmax_nan(big, h[k], &bad);
+            mH = big > mH ? big : mH;
+            double d = sym_inverse(h, q, sym, inv, &gap);
+            asym = gap > asym ? gap : asym;
+            spd = d < spd ? d : spd;
+            /* the explicit method's per-sample conditioning test (_ill_conditioned) */
+            double big_sym = 0.0, big_inv = 0.0;
+            for (int64_t k = 0; k < q * q; k++) {
+                big_sym = fabs(sym[k]) > big_sym ? fabs(sym[k]) : big_sym;
+                big_inv = fabs(inv[k]) > big_inv ? fabs(inv[k]) : big_inv;
+            }
+            ill |= !(big_sym * big_inv <= lim[5]);
+        }
+        uint8_t found;
+        if (m == 1)
+            solve_one_row(inv, F_i, A_i, b_i, q, &tol, u_i, &found, rows, lam, aux);
+        else
+            solve_small(inv, F_i, A_i, b_i, m, q, 0, &tol, G, s, r, u_i, &found, rows, lam,
+                        aux);
+        missed |= !found;
+        for (int64_t k = 0; k < q; k++) {
+            if (f32)
+                ((float *)u)[i * q + k] = (float)u_i[k];
+            else
+                ((double *)u)[i * q + k] = u_i[k];
+        }
+    }
+    if (n == 0) return 1;
+    double data = mF > mb ? mF : mb, biggest = mH > data ? mH : data;
+    biggest = mA > biggest ? mA : biggest;
+    int rescale = biggest > lim[6] || (0 < data && data < lim[7])
+                  || (H != NULL && 0 < mH && mH < lim[7]) || (!f32 && row_min < lim[7]);
+    int h_bad = H != NULL && (!(asym <= lim[4] * mH) || !(spd > 0));
+    return bad || row_min == 0.0 || rescale || h_bad || ill || missed;
+}
+
+/* The backward pass of abnet_qp_fast for dL/du g (n, q) with strides (gs0, gs1), as
+ * abnet_qp_backward. Each requested gradient (NULL: not wanted) is a float64 array shaped like
+ * its input with batch stride t_s (0: broadcast, summed over the batch) and `t_len` entries
+ * (zeroed first). */
+void abnet_qp_fast_backward(int64_t n, int64_t m, int64_t q, int f32, int has_H, const void *A,
+                            int64_t sA, const double *saved, const void *g, int64_t gs0,
+                            int64_t gs1, double *gH, int64_t gH_s, int64_t gH_len, double *gF,
+                            int64_t gF_s, int64_t gF_len, double *gA, int64_t gA_s,
+                            int64_t gA_len, double *gb, int64_t gb_s, int64_t gb_len) {
+    if (gH != NULL) memset(gH, 0, (size_t)gH_len * sizeof(double));
+    if (gF != NULL) memset(gF, 0, (size_t)gF_len * sizeof(double));
+    if (gA != NULL) memset(gA, 0, (size_t)gA_len * sizeof(double));
+    if (gb != NULL) memset(gb, 0, (size_t)gb_len * sizeof(double));
+    int64_t width = (has_H ? q * q : 0) + q + 8;
+    for (int64_t i = 0; i < n; i++) {
+        const double *keep = saved + i * width, *H_i = has_H ? keep : NULL;
+        const double *u_i = keep + (has_H ? q * q : 0);
+        const int64_t *rows = (const int64_t *)(u_i + q);
+        const double *lam = u_i + q + 2, *aux_i = u_i + q + 4;
+        double g_i[2], c = aux_i[0], det = aux_i[1];
+        for (int64_t k = 0; k < q; k++) g_i[k] = load(g, f32, i * gs0 + k * gs1);
+        double G[2][2] = {{0.0, 0.0}, {0.0, 0.0}}, x[2] = {0.0, 0.0}, w[2], a[2], a_row[2];
+        for (int t = 0; t < 2; t++) {
+            if (rows[t] >= m) continue;
+            for (int64_t k = 0; k < q; k++) a_row[k] = load(A, f32, i * sA + rows[t] * q + k);
+            apply(H_i, a_row, G[t], q);
+            x[t] = dot(G[t], g_i, q) * aux_i[2 + t];
+        }
+        for (int t = 0; t < 2; t++) w[t] = (x[t] - c * x[1 - t]) / det * aux_i[2 + t];
+        apply(H_i, g_i, a, q);
+        for (int64_t k = 0; k < q; k++) a[k] -= G[0][k] * w[0] + G[1][k] * w[1];
+        if (gF != NULL)
+            for (int64_t k = 0; k < q; k++) gF[i * gF_s + k] -= a[k];
+        if (gH != NULL) {
+            for (int64_t j = 0; j < q; j++)
+                for (int64_t k = 0; k < q; k++)
+                    gH[i * gH_s + j * q + k] += -0.5 * (a[j] * u_i[k] + u_i[j] * a[k]);
+        }
+        for (int t = 0; t < 2; t++) {
+            if (rows[t] >= m) continue;
+            if (gA != NULL) {
+                double *gA_row = gA + i * gA_s + rows[t] * q;
+                for (int64_t k = 0; k < q; k++) gA_row[k] -= lam[t] * a[k] + w[t] * u_i[k];
+            }
+            if (gb != NULL) gb[i * gb_s + rows[t]] += w[t];
+        }
     }
 }

@@ -54,6 +54,11 @@ _ARGS_FORWARD += [_f64p] * 5
 _ARGS_BACKWARD = [ctypes.c_int64] * 3 + [_f64p] * 11
 _ARGS_CHECK = [ctypes.c_int64] * 3 + [_f64p] * 7
 _ARGS_INFO = [ctypes.c_int64] * 3 + [_f64p] * 6 + [ctypes.c_double] * 2 + [_f64p] * 2
+# abnet_qp_fast / abnet_qp_fast_backward (see _fast.py): pointers and batch strides
+_ARGS_FAST = [ctypes.c_int64] * 3 + [ctypes.c_int] + [_f64p, ctypes.c_int64] * 4 + [_f64p] * 3
+_ARGS_FAST_BACKWARD = [ctypes.c_int64] * 3 + [ctypes.c_int] * 2 + [_f64p, ctypes.c_int64, _f64p]
+_ARGS_FAST_BACKWARD += [_f64p, ctypes.c_int64, ctypes.c_int64] + [_f64p] + [ctypes.c_int64] * 2
+_ARGS_FAST_BACKWARD += ([_f64p] + [ctypes.c_int64] * 2) * 3
 
 
 def _cache_dir() -> Path:
@@ -187,11 +192,25 @@ def _load(compiler: str) -> ctypes.CDLL | None:
     lib.abnet_qp_check.restype = None
     lib.abnet_qp_info.argtypes = _ARGS_INFO
     lib.abnet_qp_info.restype = None
+    lib.abnet_qp_fast.argtypes = _ARGS_FAST
+    lib.abnet_qp_fast.restype = ctypes.c_int
+    lib.abnet_qp_fast_backward.argtypes = _ARGS_FAST_BACKWARD
+    lib.abnet_qp_fast_backward.restype = None
     return lib
+
+
+# (the environment's own byte mapping where it has one, POSIX: a read of os.environ decodes
+# and encodes every key and value, which the batch-1 path of solve_qp would pay per call)
+_ENV_BYTES = getattr(os.environ, "_data", None) if os.name == "posix" else None
 
 
 def library() -> ctypes.CDLL | None:
     """The loaded C library, or None where the tensor code runs (see the module docstring)."""
+    if isinstance(_ENV_BYTES, dict) and os.environ._data is _ENV_BYTES:  # type: ignore[attr-defined]
+        if _ENV_BYTES.get(b"ABNET_NATIVE") == b"0":
+            return None
+        cc = _ENV_BYTES.get(b"CC")
+        return _load("cc" if cc is None else os.fsdecode(cc))
     if os.environ.get("ABNET_NATIVE", "1") == "0":
         return None
     return _load(os.environ.get("CC", "cc"))

@@ -8,7 +8,7 @@ from typing import Literal, overload
 import torch
 
 from .._errors import InfeasibleQPError
-from . import _native
+from . import _fast, _native
 from ._check import EXPLICIT_MAX_COND, Problem, _unravel, check_inputs, num_candidates
 from ._explicit import ExplicitQP
 from ._info import QPInfo
@@ -139,6 +139,10 @@ def solve_qp(
         >>> solve_qp(None, torch.tensor([-2.0, -2.0]), A, b)
         tensor([0.5000, 0.5000])
     """
+    if not return_info:  # small CPU problems: one C call each way, else None (see _fast.py)
+        u_fast = _fast.solve(H, F, A, b, method, on_infeasible)
+        if u_fast is not None:
+            return u_fast
     prob = check_inputs(H, F, A, b, method, on_infeasible)
     v, iterations, feasible = _solve(prob)  # v: solution of the stored (scaled) problem
     u = v if prob.u_scale is None else v * prob.u_scale[:, None]

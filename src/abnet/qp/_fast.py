@@ -1,0 +1,207 @@
+"""``solve_qp``'s small-problem path: the explicit method for ``q <= 2`` as one C call each way.
+
+A call of ``solve_qp`` on CPU tensors with ``q <= 2`` (``return_info=False``) first tries
+:func:`solve`: the shape checks in Python, then one C function (``abnet_qp_fast`` in
+``_native.c``) that reads the inputs in place (float32 or float64, broadcast leading
+dimensions as batch strides), runs ``check_inputs``' value checks, inverts ``H`` and solves and
+verifies every QP, and one more for the backward pass, wrapped in a single autograd node
+(:class:`FastQP`). It computes what the general path (``check_inputs`` -> ``ExplicitQP`` with
+``native``) computes, formula for formula, and declines, returning None, wherever that path
+would do anything else: refuse an input (so the general path raises its own error), rescale
+extreme magnitudes, meet a zero row, route an ill-conditioned ``H`` to the interior point, or
+re-select a sample whose dual selection is not verified. The C code has then run for nothing
+(microseconds) and the general path solves the problem from the start.
+
+What the general path spends at batch 1 besides the arithmetic (about 0.3 ms forward and
+backward): a ``Problem`` record, float64 copies, flattening views, the ``ExplicitQP`` node's
+saved tensors and a dozen ATen operations, each dispatched; here a call allocates the output
+and one buffer of saved values, and the backward pass one array per needed gradient.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from . import _native
+from ._check import AUTO_MAX_M, EXPLICIT_MAX_COND, ON_INFEASIBLE, SCALE_ABOVE, SCALE_BELOW
+from ._check import SYMMETRY_TOL
+from ._explicit import HADAMARD_TOL, KKT_TOL, PRIMAL_TOL
+
+# Most rows the C path takes (its work arrays live on the stack).
+MAX_M = 64
+_F64, _F32 = torch.float64, torch.float32
+_TINY = torch.finfo(_F64).tiny
+
+
+def _limits(dtype: torch.dtype) -> Any:
+    """The tolerances of ``abnet_qp_fast`` for inputs of ``dtype``, as a ctypes array."""
+    import ctypes
+
+    values = (KKT_TOL[_F64], PRIMAL_TOL[_F64], HADAMARD_TOL[_F64], _TINY, SYMMETRY_TOL[dtype],
+              EXPLICIT_MAX_COND, SCALE_ABOVE, SCALE_BELOW)
+    return (ctypes.c_double * len(values))(*values)
+
+
+_LIMITS = {_F64: _limits(_F64), _F32: _limits(_F32)}
+
+
+def _batch_stride(t: torch.Tensor, tail: int, batch: tuple[int, ...]) -> int | None:
+    """Elements between consecutive samples of ``t`` flattened over ``batch``, or None.
+
+    ``t`` has ``tail`` trailing dimensions, which must be contiguous; its leading ones
+    broadcast to ``batch`` (stride 0 along a broadcast dimension). None where the broadcast
+    batch is not one arithmetic progression of ``t``'s memory.
+    """
+    shape, strides = t.shape, t.stride()
+    dims = len(shape)
+    step = 1
+    for k in range(dims - 1, dims - 1 - tail, -1):
+        if shape[k] != 1 and strides[k] != step:
+            return None
+        step *= shape[k]
+    lead = dims - tail
+    flat = expect = None
+    for k in range(1, len(batch) + 1):
+        size = batch[-k]
+        if size == 1:
+            continue
+        stride = strides[lead - k] if k <= lead and shape[lead - k] != 1 else 0
+        if flat is None:
+            flat = stride
+        elif stride != expect:
+            return None
+        expect = stride * size
+    return 0 if flat is None else flat
+
+
+def _eligible(t: torch.Tensor) -> bool:
+    return (type(t) is torch.Tensor and t.is_cpu
+            and not torch._C._functorch.is_functorch_wrapped_tensor(t))
+
+
+def solve(
+    H: torch.Tensor | None, F: Any, A: Any, b: Any, method: object, on_infeasible: object
+) -> torch.Tensor | None:
+    """``solve_qp(H, F, A, b, method=..., on_infeasible=...)`` by the C path, or None.
+
+    None where the inputs are not plain CPU float tensors with ``q <= 2``, ``1 <= m <=``
+    :data:`MAX_M` and leading dimensions that broadcast to one strided batch, where
+    ``method`` is not ``"auto"`` (choosing the explicit method) or ``"explicit"``, where the
+    options are not valid, in traced or compiled code, without the C library, and where the C
+    code declines the values (see the module docstring).
+    """
+    if (method != "explicit" and method != "auto") or on_infeasible not in ON_INFEASIBLE:
+        return None
+    if not (type(F) is torch.Tensor and type(A) is torch.Tensor and type(b) is torch.Tensor):
+        return None
+    dtype = F.dtype
+    if (dtype is not _F64 and dtype is not _F32) or A.dtype is not dtype or b.dtype is not dtype:
+        return None
+    if F.dim() < 1 or A.dim() < 2 or b.dim() < 1:
+        return None
+    q, m = F.shape[-1], A.shape[-2]
+    if not (1 <= q <= 2 and 1 <= m <= MAX_M) or A.shape[-1] != q or b.shape[-1] != m:
+        return None
+    if method == "auto" and m > AUTO_MAX_M[q]:
+        return None
+    if H is not None and (type(H) is not torch.Tensor or H.dtype is not dtype or H.dim() < 2
+                          or H.shape[-1] != q or H.shape[-2] != q):
+        return None
+    if torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return None
+    if not (_eligible(F) and _eligible(A) and _eligible(b) and (H is None or _eligible(H))):
+        return None
+    lib = _native.library()
+    if lib is None:
+        return None
+    lead = F.shape[:-1]
+    if A.shape[:-2] == lead and b.shape[:-1] == lead and (H is None or H.shape[:-2] == lead) \
+            and F.is_contiguous() and A.is_contiguous() and b.is_contiguous() \
+            and (H is None or H.is_contiguous()):
+        strides = (q * q, q, m * q, m)  # (the common case: one batch, contiguous tensors)
+    else:
+        shapes = [F.shape[:-1], A.shape[:-2], b.shape[:-1]]
+        if H is not None:
+            shapes.append(H.shape[:-2])
+        try:
+            lead = torch.broadcast_shapes(*shapes)
+        except RuntimeError:
+            return None
+        strides = (0 if H is None else _batch_stride(H, 2, lead), _batch_stride(F, 1, lead),
+                   _batch_stride(A, 2, lead), _batch_stride(b, 1, lead))
+        if None in strides:
+            return None
+    n = lead.numel()
+    call = (lib, n, m, q, lead, strides)
+    if torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
+                                    or (H is not None and H.requires_grad)):
+        status: list[int] = []
+        u = FastQP.apply(H, F, A, b, call, status)
+        return u if status[0] == 0 else None
+    u = torch.empty((*lead, q), dtype=dtype)
+    status_0 = lib.abnet_qp_fast(
+        n, m, q, dtype is _F32, None if H is None else H.data_ptr(), strides[0],
+        F.data_ptr(), strides[1], A.data_ptr(), strides[2], b.data_ptr(), strides[3],
+        _LIMITS[dtype], u.data_ptr(), None,
+    )
+    return u if status_0 == 0 else None
+
+
+class FastQP(torch.autograd.Function):
+    """The autograd node of :func:`solve`: one C call forward, one backward.
+
+    ``forward(H, F, A, b, call, status) -> u`` appends the C code's status to the list
+    ``status`` (the caller discards ``u`` unless it is 0); backward differentiates the KKT
+    system of each sample's selected set exactly as ``ExplicitQP.backward`` (gradients of
+    broadcast inputs summed over the batch).
+    """
+
+    @staticmethod
+    def forward(  # noqa: D102
+        ctx: Any, H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor,
+        call: tuple, status: list[int],
+    ) -> torch.Tensor:
+        lib, n, m, q, lead, strides = call
+        dtype = F.dtype
+        u = torch.empty((*lead, q), dtype=dtype)
+        saved = torch.empty(n * ((q * q if H is not None else 0) + q + 8), dtype=_F64)
+        status.append(lib.abnet_qp_fast(
+            n, m, q, dtype is _F32, None if H is None else H.data_ptr(), strides[0],
+            F.data_ptr(), strides[1], A.data_ptr(), strides[2], b.data_ptr(), strides[3],
+            _LIMITS[dtype], u.data_ptr(), saved.data_ptr(),
+        ))
+        ctx.save_for_backward(A, saved)
+        # gradient layouts: an input's own strides where it is contiguous
+        ctx.call = call
+        ctx.shapes = tuple(None if t is None else (t.shape, t.is_contiguous())
+                           for t in (H, F, A, b))
+        return u
+
+    @staticmethod
+    def backward(ctx: Any, grad_u: torch.Tensor) -> tuple[Any, ...]:  # noqa: D102
+        A, saved = ctx.saved_tensors
+        lib, n, m, q, lead, strides = ctx.call
+        need = ctx.needs_input_grad
+        dtype = A.dtype
+        if grad_u.dtype is not dtype:
+            grad_u = grad_u.to(dtype)
+        if not grad_u.is_contiguous():
+            grad_u = grad_u.contiguous()
+        grads: list[torch.Tensor | None] = [None] * 4
+        args: list[int | None] = []
+        for k, shape in enumerate(ctx.shapes):
+            if need[k] and shape is not None:
+                grad = grads[k] = torch.empty(shape[0], dtype=_F64)
+                stride = strides[k] if shape[1] else _batch_stride(grad, (2, 1, 2, 1)[k], lead)
+                args += [grad.data_ptr(), stride, grad.numel()]
+            else:
+                args += [None, 0, 0]
+        lib.abnet_qp_fast_backward(
+            n, m, q, dtype is _F32, ctx.shapes[0] is not None, A.data_ptr(), strides[2],
+            saved.data_ptr(), grad_u.data_ptr(), q, 1, *args,
+        )
+        if dtype is not _F64:
+            grads = [None if t is None else t.to(dtype) for t in grads]
+        return (*grads, None, None)
