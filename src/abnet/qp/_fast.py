@@ -25,8 +25,14 @@ from typing import Any
 import torch
 
 from . import _native
-from ._check import AUTO_MAX_M, EXPLICIT_MAX_COND, ON_INFEASIBLE, SCALE_ABOVE, SCALE_BELOW
-from ._check import SYMMETRY_TOL
+from ._check import (
+    AUTO_MAX_M,
+    EXPLICIT_MAX_COND,
+    ON_INFEASIBLE,
+    SCALE_ABOVE,
+    SCALE_BELOW,
+    SYMMETRY_TOL,
+)
 from ._explicit import HADAMARD_TOL, KKT_TOL, PRIMAL_TOL
 
 # Most rows the C path takes (its work arrays live on the stack).

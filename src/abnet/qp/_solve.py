@@ -143,6 +143,14 @@ def solve_qp(
         u_fast = _fast.solve(H, F, A, b, method, on_infeasible)
         if u_fast is not None:
             return u_fast
+    return _solve_qp(H, F, A, b, method, on_infeasible, return_info)
+
+
+def _solve_qp(
+    H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor, method: str,
+    on_infeasible: str, return_info: bool,
+) -> torch.Tensor | tuple[torch.Tensor, QPInfo]:
+    """:func:`solve_qp` without its small-problem path (the general one, for every input)."""
     prob = check_inputs(H, F, A, b, method, on_infeasible)
     v, iterations, feasible = _solve(prob)  # v: solution of the stored (scaled) problem
     u = v if prob.u_scale is None else v * prob.u_scale[:, None]
