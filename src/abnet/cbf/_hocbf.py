@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 from torch.func import jvp
 
+from . import _trace
 from ._class_k import ClassK, resolve_class_k
 from ._system import ControlAffineSystem, SafetyConstraint, _default_probe, _label
 
@@ -398,6 +399,11 @@ class HOCBF:
         autodiff: ``"reverse"`` (nested ``torch.autograd.grad`` with ``create_graph``; the
             faster one for the paper's systems) or ``"forward"`` (nested ``torch.func.jvp``).
             Under ``torch.inference_mode`` forward mode is always used.
+        trace: evaluate :meth:`terms` of a single state (batch 1, CPU, no gradient wanted)
+            through a graph of the same operations, autodiff included, traced at the first
+            call of each shape (a few times faster; see ``abnet/cbf/_trace.py``). Only for
+            f, g and b that are pure functions of x: no branch on tensor values, no
+            randomness, no outside constants that change later.
 
     Example:
         >>> def f(x):  # double integrator, x = (position, velocity)
@@ -427,6 +433,7 @@ class HOCBF:
         probe: Tensor | None = None,
         max_relative_degree: int = 6,
         autodiff: str = "reverse",
+        trace: bool = False,
     ) -> None:
         if not isinstance(system, ControlAffineSystem):
             raise TypeError(
@@ -446,6 +453,9 @@ class HOCBF:
             raise ValueError(f"autodiff must be one of {list(_AUTODIFF)}, received {autodiff!r}")
         _check_max_order(max_relative_degree, "max_relative_degree")
         self.autodiff = autodiff
+        if not isinstance(trace, bool):
+            raise TypeError(f"trace must be a bool, received {type(trace).__name__}")
+        self.trace = trace
         x = _probe_states(system, probe)
         _guarded(system.check, x)
         degrees = []
@@ -473,6 +483,11 @@ class HOCBF:
         self._groups = self._group_by_degree()
         self._bounds64 = self._bound_rows(u_min, u_max)
         self._cache: dict[tuple[object, torch.device], object] = {}  # per-device constants
+        self._traced: dict[tuple[object, ...], object] = {}  # trace=True: graph per shape
+
+    def __getstate__(self) -> dict[str, object]:
+        """The state for pickling and ``copy.deepcopy``, without the traced graphs."""
+        return {**self.__dict__, "_traced": {}}
 
     # ----------------------------------------------------------------------------- properties
     @property
@@ -585,7 +600,8 @@ class HOCBF:
                 f"{self.relative_degrees}; received {_shape(p)}"
             )
         try:
-            torch.broadcast_shapes(batch, x.shape[:-1])
+            if batch != x.shape[:-1]:
+                torch.broadcast_shapes(batch, x.shape[:-1])
         except RuntimeError as err:
             raise ValueError(
                 f"leading dims of {name} {tuple(batch)} do not broadcast with those of x "
@@ -624,6 +640,22 @@ class HOCBF:
 
     def _terms(self, x: Tensor, pen: Tensor | None) -> HOCBFTerms:
         """terms() on checked inputs; pen (..., J, M_low) or None."""
+        if self.trace and _trace.usable(x, pen):
+            key = ("trace", x.shape, x.dtype, x.stride(),
+                   None if pen is None else (pen.shape, pen.dtype, pen.stride()))
+            if key not in self._traced:
+                self._traced[key] = _trace.trace(self._terms_tuple, x, pen)
+            traced = self._traced[key]
+            if traced is not None:
+                return HOCBFTerms(*(traced(x) if pen is None else traced(x, pen)))
+        return self._terms_eager(x, pen)
+
+    def _terms_tuple(self, x: Tensor, pen: Tensor | None) -> tuple[Tensor, ...]:
+        terms = self._terms_eager(x, pen)
+        return terms.psi, terms.lf, terms.lg, terms.alpha, terms.psi_all
+
+    def _terms_eager(self, x: Tensor, pen: Tensor | None) -> HOCBFTerms:
+        """:meth:`_terms` by eager autodiff."""
         outs = []
         m_top, nan = self.num_lower + 1, float("nan")
         for m, idx, fns in self._groups:
@@ -682,7 +714,9 @@ class HOCBF:
         if top.device != terms.lf.device:
             raise ValueError(f"top is on {top.device} but terms are on {terms.lf.device}")
         try:
-            batch = torch.broadcast_shapes(top.shape[:-1], terms.lf.shape[:-1])
+            batch = top.shape[:-1]
+            if batch != terms.lf.shape[:-1]:
+                batch = torch.broadcast_shapes(batch, terms.lf.shape[:-1])
         except RuntimeError as err:
             raise ValueError(
                 f"leading dims of top {tuple(top.shape[:-1])} do not broadcast with those of "

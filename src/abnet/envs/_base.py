@@ -311,6 +311,8 @@ class ObstacleGoalEnv(BatchedEnv):
         """Model input (state, goal); x (..., n), goal (..., goal_dim) -> (..., n + goal_dim)."""
         x = self.check_state(x)
         goal = self.check_goal(goal)
-        batch = torch.broadcast_shapes(x.shape[:-1], goal.shape[:-1])
+        batch = x.shape[:-1]
+        if batch != goal.shape[:-1]:
+            batch = torch.broadcast_shapes(batch, goal.shape[:-1])
         return torch.cat([x.expand(*batch, self.state_dim),
                           goal.to(x).expand(*batch, self.goal_dim)], dim=-1)

@@ -433,15 +433,18 @@ class ABNet(nn.Module):
         x_terms = x if lower is None or lower.dim() == 3 else x.expand(self.heads, -1, -1)
         terms = hocbf.terms(x_terms, lower)
         A, b = hocbf.rows(terms, top)  # b: (h, B, m), A broadcasts over heads
-        # eq. (7) for all heads and the whole batch in one solve.
+        # eq. (7) for all heads and the whole batch in one solve (without the info record
+        # when none is asked for: solve_qp then takes its small-problem path where it can)
+        if not return_info:
+            u_heads = solve_qp(H, F, A, b, method=self.qp_method,
+                               on_infeasible=self.on_infeasible)
+            return _fuse(self.weights, u_heads)
         u_heads, qp = solve_qp(
             H, F, A, b, method=self.qp_method, on_infeasible=self.on_infeasible,
             return_info=True,
         )
         w = self.weights
-        u = torch.einsum("h,hbq->bq", w, u_heads)  # eq. (9)
-        if not return_info:
-            return u
+        u = _fuse(w, u_heads)
         certificate = None
         # the terms of the shared lower branch serve the fused control
         if self.certifiable and getattr(terms, "psi_all", None) is not None:
@@ -545,6 +548,11 @@ class BarrierNet(ABNet):
             if name in kwargs:
                 raise TypeError(f"BarrierNet has one head and no '{name}' argument; use ABNet")
         super().__init__(hocbf, in_features, heads=1, lower="shared", **kwargs)
+
+
+def _fuse(w: Tensor, u_heads: Tensor) -> Tensor:
+    """Eq. (9): ``sum_k w_k u_k``; ``w (h,)``, ``u_heads (h, B, q)`` -> ``(B, q)``."""
+    return (w @ u_heads.flatten(1)).view(u_heads.shape[1:])
 
 
 def _lower_floor(value: object, num_constraints: int, num_lower: int) -> tuple[

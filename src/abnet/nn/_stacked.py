@@ -10,6 +10,10 @@ from torch import Tensor, nn
 
 __all__ = ["StackedMLP"]
 
+# A shared input of at most this many rows is expanded over the heads (one batched product);
+# more rows go through one (B, in) x (in, h * out) product (faster from a few dozen rows).
+_SHARED_MAX_EXPAND = 16
+
 
 class StackedMLP(nn.Module):
     """``heads`` independent MLPs whose layers are stored as stacked tensors.
@@ -116,16 +120,26 @@ class StackedMLP(nn.Module):
                 f"z must have shape (B, {self.in_features}) or ({self.heads}, B, "
                 f"{self.in_features}), got {tuple(z.shape)}"
             )
-        last = len(self.weights) - 1
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
-            if i == 0 and shared:
+        weights = self.weights._parameters.values()  # (the ParameterLists' own order)
+        biases = self.biases._parameters.values()
+        last = len(weights) - 1
+        relu = type(self.act) is nn.ReLU and not self.act._forward_hooks \
+            and not self.act._forward_pre_hooks
+        for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+            if i == 0 and shared and z.shape[0] > _SHARED_MAX_EXPAND:
                 # A shared input meets all heads' first layers in one (B, in) x (in, h*out)
                 # product instead of a batched product over an expanded input.
                 z = torch.einsum("bi,hio->hbo", z, weight) + bias
             else:
+                if i == 0 and shared:  # (a few rows: one batched product, no einsum plan)
+                    z = z.expand(self.heads, *z.shape)
                 z = torch.baddbmm(bias, z, weight)  # z_k <- b_k + z_k W_k for every head k
             if i < last:
-                z = self.drop(self.act(z))
+                # (the in-place ReLU called directly: the module call costs more than it
+                # at a few rows)
+                z = torch.relu_(z) if relu else self.act(z)
+                if self.dropout > 0:
+                    z = self.drop(z)
         return z
 
     def extra_repr(self) -> str:

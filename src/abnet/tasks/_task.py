@@ -61,7 +61,8 @@ class Task:
             lo, hi = env.control_bounds
             if all(math.isfinite(float(v)) for v in (*lo.tolist(), *hi.tolist())):
                 kwargs = {"u_min": lo, "u_max": hi}
-        return HOCBF(env.system, env.constraints, class_k="linear", **kwargs)
+        # (the robot envs' f, g and b are pure functions of the state: batch-1 terms traced)
+        return HOCBF(env.system, env.constraints, class_k="linear", trace=True, **kwargs)
 
 
 TASKS: dict[str, Task | DrivingTask] = {

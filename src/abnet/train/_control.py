@@ -28,9 +28,17 @@ class ControlInfo:
     feasible: Tensor
 
 
+def _env(trained: Any) -> Any:
+    """The task's simulator for the observation, made once per policy and task."""
+    cached = trained.__dict__.get("_control_env")
+    if cached is None or cached[0] is not trained.task:
+        cached = trained.__dict__["_control_env"] = (trained.task, trained.task.make_env())
+    return cached[1]
+
+
 def _observation(trained: Any, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
     """True state and normalised observation in the policy's dtype, ``(B, n)`` and ``(B, d)``."""
-    env = trained.task.make_env()
+    env = _env(trained)
     n, g = env.state_dim, env.goal_dim
     for name, t, dim in (("state", state, n), ("goal", goal, g)):
         if not isinstance(t, Tensor) or not t.is_floating_point():

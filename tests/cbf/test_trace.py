@@ -1,0 +1,89 @@
+"""HOCBF(trace=True): the batch-1 terms through a traced graph against eager autodiff."""
+
+import copy
+
+import pytest
+import torch
+
+from abnet.cbf import HOCBF, ControlAffineSystem, SafetyConstraint
+from abnet.tasks import get_task
+
+f64 = torch.float64
+
+
+def _terms_tuple(t):
+    return t.psi, t.lf, t.lg, t.alpha, t.psi_all
+
+
+def _equal(a, b):
+    return a.shape == b.shape and bool(((a == b) | (a.isnan() & b.isnan())).all())
+
+
+@pytest.mark.parametrize("task", ["robot2d", "manipulator"])
+@pytest.mark.parametrize("dtype", [torch.float32, f64])
+def test_traced_terms_equal_eager_terms(task, dtype):
+    env = get_task(task).make_env()
+    hocbf = get_task(task).hocbf(env)
+    assert hocbf.trace
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        x = (torch.randn(1, env.state_dim, generator=gen, dtype=f64) * 10).to(dtype)
+        lower = torch.rand(1, hocbf.num_constraints, hocbf.num_lower, generator=gen,
+                           dtype=f64).to(dtype) * 3
+        with torch.no_grad():
+            traced = hocbf.terms(x, lower)
+            hocbf.trace = False
+            eager = hocbf.terms(x, lower)
+            hocbf.trace = True
+        assert all(_equal(a, b) for a, b in zip(_terms_tuple(traced), _terms_tuple(eager),
+                                                 strict=True))
+    assert [v for v in hocbf._traced.values() if v is not None], "the graph was not used"
+
+
+def test_trace_is_not_used_where_a_gradient_or_a_batch_is_wanted():
+    env = get_task("robot2d").make_env()
+    hocbf = get_task("robot2d").hocbf(env)
+    x = torch.tensor([[30.0, 12.0, 0.3, 2.0]], dtype=f64, requires_grad=True)
+    lower = torch.tensor([[[1.5]]], dtype=f64)
+    terms = hocbf.terms(x, lower)
+    assert terms.lf.requires_grad and not hocbf._traced
+    (g,) = torch.autograd.grad(terms.lf.sum(), x)
+    assert torch.isfinite(g).all()
+    with torch.no_grad():
+        hocbf.terms(x.detach().expand(3, 4), lower)
+    assert not hocbf._traced
+    with torch.no_grad():
+        hocbf.terms(x.detach(), lower)
+    assert len(hocbf._traced) == 1
+    assert not copy.deepcopy(hocbf)._traced  # (graphs are not copied: retraced on use)
+
+
+def test_data_dependent_constraint_is_refused_and_runs_eagerly():
+    def f(x):
+        return torch.stack([x[..., 1], torch.zeros_like(x[..., 0])], -1)
+
+    def g(x):
+        return torch.tensor([[0.0], [1.0]], dtype=x.dtype).expand(*x.shape[:-1], 2, 1)
+
+    def b(x):  # a branch on a tensor value: a trace would keep one side only
+        if float(x[..., 0].detach().sum()) > 0:
+            return 1.0 - x[..., 0]
+        return 2.0 - 2.0 * x[..., 0]
+
+    system = ControlAffineSystem(f, g, state_dim=2, control_dim=1)
+    hocbf = HOCBF(system, [SafetyConstraint(b, relative_degree=2)], trace=True,
+                  probe=torch.rand(8, 2, dtype=f64) + 0.1)
+    lower = torch.tensor([[[1.0]]], dtype=f64)
+    with torch.no_grad():
+        pos = hocbf.terms(torch.tensor([[0.5, 0.2]], dtype=f64), lower)
+        neg = hocbf.terms(torch.tensor([[-0.5, 0.2]], dtype=f64), lower)
+    assert list(hocbf._traced.values()) == [None]
+    # psi_1 = grad b . f + p_1 b on each side of the branch (a trace would keep one side)
+    assert float(pos.psi) == pytest.approx(-0.2 + 0.5)
+    assert float(neg.psi) == pytest.approx(-0.4 + 3.0)
+
+
+def test_trace_must_be_a_bool():
+    env = get_task("robot2d").make_env()
+    with pytest.raises(TypeError, match="trace"):
+        HOCBF(env.system, env.constraints, trace=1)
