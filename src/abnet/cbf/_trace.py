@@ -71,6 +71,7 @@ def trace(fn: Callable[[Tensor, Tensor | None], tuple[Tensor, ...]], x: Tensor,
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             graph = make_fx(pure)(*args)
+            _drop_identities(graph.graph)
             graph.graph.eliminate_dead_code()
             graph.recompile()
             for node in graph.graph.nodes:
@@ -85,3 +86,24 @@ def trace(fn: Callable[[Tensor, Tensor | None], tuple[Tensor, ...]], x: Tensor,
     if len(want) != len(got) or not all(_same(a, b) for a, b in zip(want, got, strict=True)):
         return None
     return traced
+
+
+def _drop_identities(graph: Any) -> None:
+    """Bypass the graph's operations that return their input's values exactly.
+
+    ``alias`` and ``detach`` (no gradient is taken of a traced graph), ``x ** 1`` and ``x * 1``
+    (exact in IEEE arithmetic) are replaced by their input where the shape and dtype agree.
+    """
+    aten = torch.ops.aten
+    same = {aten.alias.default, aten.detach.default}
+    one = {aten.pow.Tensor_Scalar, aten.mul.Scalar}
+    for node in list(graph.nodes):
+        if node.op != "call_function":
+            continue
+        source = node.args[0] if node.args else None
+        if node.target in same or (node.target in one and len(node.args) == 2
+                                   and node.args[1] == 1):
+            value, given = node.meta.get("val"), getattr(source, "meta", {}).get("val")
+            if (isinstance(value, Tensor) and isinstance(given, Tensor)
+                    and value.shape == given.shape and value.dtype == given.dtype):
+                node.replace_all_uses_with(source)

@@ -345,7 +345,8 @@ class ABNet(nn.Module):
             )
         pen = self._lower_of(z.new_ones(z.shape[-2], 1) if self.constant_lower else z)
         if self.lower == "shared":
-            return pen.mean(dim=0)  # one branch, or tie="mean" of several (Algorithm 1)
+            # one branch (its penalties as they are), or tie="mean" of several (Algorithm 1)
+            return pen[0] if pen.shape[0] == 1 else pen.mean(dim=0)
         return pen
 
     def _lower_of(self, source: Tensor) -> Tensor:
