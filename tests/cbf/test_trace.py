@@ -87,3 +87,25 @@ def test_trace_must_be_a_bool():
     env = get_task("robot2d").make_env()
     with pytest.raises(TypeError, match="trace"):
         HOCBF(env.system, env.constraints, trace=1)
+
+
+def test_multiplications_by_ones_are_bypassed_exactly():
+    from abnet.cbf import _trace
+
+    def fn(x):
+        y = x * torch.ones_like(x)  # (x * ones: bypassed)
+        z = (y ** 0) * y  # (x ** 0 is ones for every x: bypassed)
+        w = torch.ones(2, 3, dtype=x.dtype) * z  # broadcasts to (2, 3): kept
+        return z, w
+
+    x = torch.tensor([-0.0, float("nan"), 2.5, -3.0], dtype=f64)[:3]
+    traced = _trace.trace_args(fn, (x,))
+    assert traced is not None
+    kinds = [n.kind() for n in traced.graph.nodes()]
+    assert kinds.count("aten::mul") == 1 and "aten::pow" not in kinds
+    z, w = traced(x)
+    assert w.shape == (2, 3)
+    for got in (z, w[0], w[1]):  # -0 stays -0, NaN stays NaN
+        assert torch.equal(got.isnan(), x.isnan())
+        assert torch.equal(torch.signbit(got), torch.signbit(x))
+        assert torch.equal(got[~x.isnan()], x[~x.isnan()])

@@ -53,7 +53,8 @@ def test_batch1_control_equals_the_reference(task, model, heads):
     u = torch.cat([trained.control(states[i:i + 1], goals[i:i + 1]) for i in range(40)])
     assert u.dtype == F64 and u.shape == u_ref.shape
     assert float((u - u_ref).abs().max()) <= 1e-12 * (1 + float(u_ref.abs().max()))
-    assert [g for g in hocbf._traced.values() if g is not None], "the traced terms were not used"
+    net = trained.policy.net
+    assert [g for k, (_, g) in _graphs(net)], "the traced step was not used"
     # the returned controls filter something: some state has an active constraint
     _, info = trained.policy.net(*_inputs(trained, states, goals), return_info=True)
     assert bool(info.qp.active.any())
@@ -63,3 +64,54 @@ def _inputs(trained, states, goals):
     from abnet.train._control import _observation
 
     return _observation(trained, states, goals)
+
+
+def _graphs(net):
+    return [(k, v) for k, v in net.__dict__.get("_traced_qp", {}).items() if k != "slots"]
+
+
+def test_traced_step_reads_the_current_parameters():
+    import copy
+
+    trained, env = _trained("robot2d", "abnet", 5)
+    states, goals = _states("robot2d", env, 6, torch.Generator().manual_seed(2))
+    net = trained.policy.net
+
+    def batch1():
+        return torch.cat([trained.control(states[i:i + 1], goals[i:i + 1]) for i in range(6)])
+
+    def reference():
+        hocbf = net.hocbf
+        hocbf.trace = False
+        try:
+            return trained.control(states, goals, return_info=True)[0]
+        finally:
+            hocbf.trace = True
+
+    before = batch1()
+    assert len(_graphs(net)) == 1
+    with torch.no_grad():  # in place, as an optimiser step: the same graph reads them
+        for p in net.parameters():
+            p.mul_(1.5).add_(0.01)
+    after = batch1()
+    assert len(_graphs(net)) == 1
+    assert float((after - before).abs().max()) > 1e-6
+    assert float((after - reference()).abs().max()) <= 1e-12
+    # a parameter replaced by another tensor: traced again for it
+    net.trunk.weights[0] = torch.nn.Parameter(net.trunk.weights[0].detach() * 0.5)
+    replaced = batch1()
+    assert len(_graphs(net)) == 2
+    assert float((replaced - reference()).abs().max()) <= 1e-12
+    assert not _graphs(copy.deepcopy(net))  # (graphs are not copied: retraced on use)
+
+
+def test_traced_step_is_not_used_with_gradients_or_a_batch():
+    trained, env = _trained("robot2d", "abnet", 3)
+    states, goals = _states("robot2d", env, 4, torch.Generator().manual_seed(3))
+    x, z = _inputs(trained, states, goals)
+    net = trained.policy.net
+    u = net(x[:1], z[:1])  # gradients on: eager, differentiable in the parameters
+    assert u.requires_grad and not _graphs(net)
+    with torch.no_grad():
+        net(x, z)  # a batch of 4: eager
+    assert not _graphs(net)

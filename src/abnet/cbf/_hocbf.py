@@ -600,8 +600,7 @@ class HOCBF:
                 f"{self.relative_degrees}; received {_shape(p)}"
             )
         try:
-            if batch != x.shape[:-1]:
-                torch.broadcast_shapes(batch, x.shape[:-1])
+            torch.broadcast_shapes(batch, x.shape[:-1])
         except RuntimeError as err:
             raise ValueError(
                 f"leading dims of {name} {tuple(batch)} do not broadcast with those of x "
@@ -714,9 +713,7 @@ class HOCBF:
         if top.device != terms.lf.device:
             raise ValueError(f"top is on {top.device} but terms are on {terms.lf.device}")
         try:
-            batch = top.shape[:-1]
-            if batch != terms.lf.shape[:-1]:
-                batch = torch.broadcast_shapes(batch, terms.lf.shape[:-1])
+            batch = torch.broadcast_shapes(top.shape[:-1], terms.lf.shape[:-1])
         except RuntimeError as err:
             raise ValueError(
                 f"leading dims of top {tuple(top.shape[:-1])} do not broadcast with those of "

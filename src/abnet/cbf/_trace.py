@@ -31,11 +31,19 @@ _REFUSED = ("_local_scalar_dense", "is_nonzero", "nonzero", "equal", "rand", "no
             "cauchy", "log_normal", "random_")
 
 
+# True while :func:`trace_args` records or checks a graph: traced paths met inside it (the
+# HOCBF terms inside a traced ABNet step) run eagerly, so the outer graph holds their operations.
+_ACTIVE = False
+
+
 def usable(x: Tensor, pen: Tensor | None) -> bool:
-    """Whether ``(x, pen)`` may run a traced graph: one CPU state, no gradient wanted."""
-    if x.shape[:-1].numel() != 1 or torch.is_inference_mode_enabled():
-        return False
-    if torch.compiler.is_compiling() or torch.jit.is_tracing():
+    """Whether ``(x, pen)`` may run a traced graph: one CPU state, no gradient wanted.
+
+    Checked first, before any shape is read (a symbolic size must not be specialised): not
+    inside a compiler, an export or a trace, plain CPU tensors.
+    """
+    if _ACTIVE or torch.compiler.is_compiling() or torch.jit.is_tracing() \
+            or torch.is_inference_mode_enabled():
         return False
     for t in (x, pen):
         if t is None:
@@ -44,7 +52,7 @@ def usable(x: Tensor, pen: Tensor | None) -> bool:
                 torch.is_grad_enabled() and t.requires_grad) or \
                 torch._C._functorch.is_functorch_wrapped_tensor(t):
             return False
-    return True
+    return x.shape[:-1].numel() == 1
 
 
 def _same(a: Tensor, b: Tensor) -> bool:
@@ -60,17 +68,27 @@ def trace(fn: Callable[[Tensor, Tensor | None], tuple[Tensor, ...]], x: Tensor,
     Refused: a graph with a refused operation (see :data:`_REFUSED`), a tracing error, or
     results other than ``fn``'s own at ``(x, pen)``.
     """
-    from torch.fx.experimental.proxy_tensor import make_fx
-
-    args = (x,) if pen is None else (x, pen)
-
     def pure(*inputs: Tensor) -> tuple[Tensor, ...]:
         return fn(inputs[0], inputs[1] if len(inputs) > 1 else None)
 
+    return trace_args(pure, (x,) if pen is None else (x, pen))
+
+
+def trace_args(fn: Callable[..., tuple[Tensor, ...]],
+               args: tuple[Tensor, ...]) -> Callable[..., tuple[Tensor, ...]] | None:
+    """``fn(*args)`` (tensors in, a tuple of tensors out) as a traced graph, or None.
+
+    The graph is checked against ``fn(*args)`` bit for bit, and refused as :func:`trace` says.
+    Tensors that ``fn`` reads from outside its arguments are folded in as constants.
+    """
+    global _ACTIVE
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    outer, _ACTIVE = _ACTIVE, True
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            graph = make_fx(pure)(*args)
+            graph = make_fx(fn)(*args)
             _drop_identities(graph.graph)
             graph.graph.eliminate_dead_code()
             graph.recompile()
@@ -80,9 +98,11 @@ def trace(fn: Callable[[Tensor, Tensor | None], tuple[Tensor, ...]], x: Tensor,
                     return None
             traced: Any = torch.jit.trace(graph, args, check_trace=False)
             traced = torch.jit.freeze(traced.eval())  # (state-independent parts folded)
-            want, got = fn(x, pen), traced(*args)
+            want, got = fn(*args), traced(*args)
     except Exception:  # noqa: BLE001 (any failure to trace means: run eagerly)
         return None
+    finally:
+        _ACTIVE = outer
     if len(want) != len(got) or not all(_same(a, b) for a, b in zip(want, got, strict=True)):
         return None
     return traced
@@ -91,19 +111,39 @@ def trace(fn: Callable[[Tensor, Tensor | None], tuple[Tensor, ...]], x: Tensor,
 def _drop_identities(graph: Any) -> None:
     """Bypass the graph's operations that return their input's values exactly.
 
-    ``alias`` and ``detach`` (no gradient is taken of a traced graph), ``x ** 1`` and ``x * 1``
-    (exact in IEEE arithmetic) are replaced by their input where the shape and dtype agree.
+    ``alias`` and ``detach`` (no gradient is taken of a traced graph), ``x ** 1``, ``x * 1``
+    and ``x * ones`` (exact in IEEE arithmetic, NaN and -0 included) are replaced by their
+    input where the shape and dtype agree. Known all-ones tensors: ``ones_like``, ``ones``,
+    ``x ** 0`` (1 for every x, NaN included) and views of them (autodiff seeds its gradients
+    with them).
     """
     aten = torch.ops.aten
     same = {aten.alias.default, aten.detach.default}
     one = {aten.pow.Tensor_Scalar, aten.mul.Scalar}
+    views = {aten.expand.default, aten.squeeze.dim, aten.squeeze.default, aten.unsqueeze.default,
+             aten.view.default, aten._unsafe_view.default, aten.select.int, aten.alias.default}
+    ones: set[Any] = set()
+
+    def like(node: Any, source: Any) -> bool:
+        value, given = node.meta.get("val"), getattr(source, "meta", {}).get("val")
+        return (isinstance(value, Tensor) and isinstance(given, Tensor)
+                and value.shape == given.shape and value.dtype == given.dtype)
+
     for node in list(graph.nodes):
         if node.op != "call_function":
             continue
-        source = node.args[0] if node.args else None
-        if node.target in same or (node.target in one and len(node.args) == 2
-                                   and node.args[1] == 1):
-            value, given = node.meta.get("val"), getattr(source, "meta", {}).get("val")
-            if (isinstance(value, Tensor) and isinstance(given, Tensor)
-                    and value.shape == given.shape and value.dtype == given.dtype):
+        target, args = node.target, node.args
+        source = args[0] if args else None
+        if target in (aten.ones_like.default, aten.ones.default) or (
+                target is aten.pow.Tensor_Scalar and len(args) == 2 and args[1] == 0):
+            ones.add(node)
+        elif target in views and source in ones:
+            ones.add(node)
+        elif target in same or (target in one and len(args) == 2 and args[1] == 1):
+            if like(node, source):
                 node.replace_all_uses_with(source)
+        elif target is aten.mul.Tensor and len(args) == 2 and not node.kwargs:
+            for kept, seed in (args, args[::-1]):
+                if seed in ones and like(node, kept):
+                    node.replace_all_uses_with(kept)
+                    break

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ..cbf import _trace
 from ..qp import QPInfo, solve_qp
 from ..qp._check import METHODS as QP_METHODS
 from ..qp._check import ON_INFEASIBLE as QP_ON_INFEASIBLE
@@ -378,6 +379,73 @@ class ABNet(nn.Module):
             )
         return hocbf
 
+    def _qp_data(self, x: Tensor, z: Tensor) -> tuple[Tensor, ...]:
+        """``(H,) F, A, b`` of eq. (7) for ``forward(x, z)``, as ``forward`` computes them."""
+        hocbf = self.hocbf
+        q, nc = self.control_dim, self.num_constraints
+        out = self.trunk(z)
+        top = self._penalty_map(out[..., q:q + nc])
+        lower = self.lower_penalties(z)
+        x_terms = x if lower is None or lower.dim() == 3 else x.expand(self.heads, -1, -1)
+        A, b = hocbf.rows(hocbf.terms(x_terms, lower), top)
+        if not self.learn_H:
+            return -out[..., :q], A, b
+        ltri = _tril_from_vector(out[..., q + nc:], q)
+        eye = torch.eye(q, dtype=out.dtype, device=out.device)
+        H = ltri @ ltri.transpose(-1, -2) + self.h_eps * eye
+        return H, -(H @ out[..., :q].unsqueeze(-1)).squeeze(-1), A, b
+
+    def _traced_qp_data(self, x: Tensor, z: Tensor) -> tuple[Tensor, ...] | None:
+        """:meth:`_qp_data` by a traced graph, or None where none applies.
+
+        Applies to one CPU state with gradients off, for an HOCBF built with ``trace=True``
+        (its f, g and b declared pure functions of x). The graph is traced once per input
+        layout, parameter set and mode, with the parameters and buffers as its inputs (so it
+        reads their current values), and checked bit for bit against :meth:`_qp_data` at
+        tracing (see ``abnet/cbf/_trace.py``); a refused graph leaves that layout eager.
+        """
+        hocbf = self.hocbf
+        if (torch.is_grad_enabled() or not getattr(hocbf, "trace", False)
+                or not _trace.usable(x, z) or z.dim() != 2):
+            return None  # (usable: one plain CPU state, outside compilers and traces)
+        cache = self.__dict__.get("_traced_qp")
+        if cache is None:  # where the parameters and buffers live: (module, kind, name)
+            slots = [(m, "_parameters" if kind == 0 else "_buffers", k)
+                     for kind, named in enumerate((self.named_parameters(),
+                                                   self.named_buffers()))
+                     for full, _ in named
+                     for m, k in [(self.get_submodule(full.rpartition(".")[0]),
+                                   full.rpartition(".")[2])]]
+            names = [*(k for k, _ in self.named_parameters()),
+                     *(k for k, _ in self.named_buffers())]
+            cache = self.__dict__["_traced_qp"] = {"slots": (slots, names)}
+        slots, names = cache["slots"]
+        tensors = tuple(getattr(m, kind)[k] for m, kind, k in slots)  # (their current tensors)
+        key = (x.shape, x.stride(), z.shape, z.stride(), x.dtype, self.training,
+               tuple(map(id, tensors)))
+        entry = cache.get(key)
+        if entry is None or entry[0] is not hocbf:
+            entry = cache[key] = (hocbf, self._trace_qp_data(x, z, tensors, names))
+        return None if entry[1] is None else entry[1](x, z, *tensors)
+
+    def _trace_qp_data(self, x: Tensor, z: Tensor, tensors: tuple[Tensor, ...],
+                       names: list[str]) -> Any:
+        if len(names) != len(tensors) or any(t is None for t in tensors):
+            return None
+        holder = _QPData(self)
+
+        def pure(x: Tensor, z: Tensor, *values: Tensor) -> tuple[Tensor, ...]:
+            state = {f"net.{k}": v for k, v in zip(names, values, strict=True)}
+            return torch.func.functional_call(holder, state, (x, z))
+
+        return _trace.trace_args(pure, (x, z, *tensors))
+
+    def __getstate__(self) -> dict[str, object]:
+        """The state for pickling and ``copy.deepcopy``, without the traced graphs."""
+        state = dict(self.__dict__)
+        state.pop("_traced_qp", None)
+        return state
+
     def forward(
         self,
         x: Tensor,
@@ -412,6 +480,14 @@ class ABNet(nn.Module):
             ``u`` of shape ``(B, q)``, or ``(u, info)``.
         """
         self._check_inputs(x, z, z_lower)
+        if not return_info and reference is None and z_lower is None and (
+                hocbf is None or hocbf is self.hocbf):
+            data = self._traced_qp_data(x, z)  # one state, no gradient: a traced graph
+            if data is not None:
+                H_t, (F_t, A_t, b_t) = (data[0], data[1:]) if self.learn_H else (None, data)
+                u_heads = solve_qp(H_t, F_t, A_t, b_t, method=self.qp_method,
+                                   on_infeasible=self.on_infeasible)
+                return _fuse(self.weights, u_heads)
         hocbf = self._batch_hocbf(hocbf)
         q, nc = self.control_dim, self.num_constraints
         out = self.trunk(z)  # (h, B, q + J [+ q(q+1)/2])
@@ -549,6 +625,17 @@ class BarrierNet(ABNet):
             if name in kwargs:
                 raise TypeError(f"BarrierNet has one head and no '{name}' argument; use ABNet")
         super().__init__(hocbf, in_features, heads=1, lower="shared", **kwargs)
+
+
+class _QPData(nn.Module):
+    """``net._qp_data`` as a module's forward (for ``functional_call`` at tracing)."""
+
+    def __init__(self, net: ABNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: Tensor, z: Tensor) -> tuple[Tensor, ...]:
+        return self.net._qp_data(x, z)
 
 
 def _fuse(w: Tensor, u_heads: Tensor) -> Tensor:

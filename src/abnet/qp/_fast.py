@@ -82,6 +82,20 @@ def _batch_stride(t: torch.Tensor, tail: int, batch: tuple[int, ...]) -> int | N
     return 0 if flat is None else flat
 
 
+def _broadcast(shapes: list[torch.Size]) -> torch.Size | None:
+    """The broadcast of ``shapes`` (as ``torch.broadcast_shapes``), or None where they clash."""
+    dims = max(len(shape) for shape in shapes)
+    out = [1] * dims
+    for shape in shapes:
+        for k, size in enumerate(shape, dims - len(shape)):
+            if size != 1:
+                if out[k] == 1:
+                    out[k] = size
+                elif out[k] != size:
+                    return None
+    return torch.Size(out)
+
+
 def _eligible(t: torch.Tensor) -> bool:
     return (type(t) is torch.Tensor and t.is_cpu
             and not torch._C._functorch.is_functorch_wrapped_tensor(t))
@@ -131,9 +145,8 @@ def solve(
         shapes = [F.shape[:-1], A.shape[:-2], b.shape[:-1]]
         if H is not None:
             shapes.append(H.shape[:-2])
-        try:
-            lead = torch.broadcast_shapes(*shapes)
-        except RuntimeError:
+        lead = _broadcast(shapes)
+        if lead is None:
             return None
         strides = (0 if H is None else _batch_stride(H, 2, lead), _batch_stride(F, 1, lead),
                    _batch_stride(A, 2, lead), _batch_stride(b, 1, lead))
