@@ -159,7 +159,7 @@ def solve(
         status: list[int] = []
         u = FastQP.apply(H, F, A, b, call, status)
         return u if status[0] == 0 else None
-    u = torch.empty((*lead, q), dtype=dtype)
+    u = F.new_empty((*lead, q))  # (on F's device: CPU, whatever the default)
     status_0 = lib.abnet_qp_fast(
         n, m, q, dtype is _F32, None if H is None else H.data_ptr(), strides[0],
         F.data_ptr(), strides[1], A.data_ptr(), strides[2], b.data_ptr(), strides[3],
@@ -184,8 +184,8 @@ class FastQP(torch.autograd.Function):
     ) -> torch.Tensor:
         lib, n, m, q, lead, strides = call
         dtype = F.dtype
-        u = torch.empty((*lead, q), dtype=dtype)
-        saved = torch.empty(n * ((q * q if H is not None else 0) + q + 8), dtype=_F64)
+        u = F.new_empty((*lead, q))
+        saved = F.new_empty(n * ((q * q if H is not None else 0) + q + 8), dtype=_F64)
         status.append(lib.abnet_qp_fast(
             n, m, q, dtype is _F32, None if H is None else H.data_ptr(), strides[0],
             F.data_ptr(), strides[1], A.data_ptr(), strides[2], b.data_ptr(), strides[3],
@@ -212,7 +212,7 @@ class FastQP(torch.autograd.Function):
         args: list[int | None] = []
         for k, shape in enumerate(ctx.shapes):
             if need[k] and shape is not None:
-                grad = grads[k] = torch.empty(shape[0], dtype=_F64)
+                grad = grads[k] = A.new_empty(shape[0], dtype=_F64)
                 stride = strides[k] if shape[1] else _batch_stride(grad, (2, 1, 2, 1)[k], lead)
                 args += [grad.data_ptr(), stride, grad.numel()]
             else:
