@@ -115,3 +115,30 @@ def test_traced_step_is_not_used_with_gradients_or_a_batch():
     with torch.no_grad():
         net(x, z)  # a batch of 4: eager
     assert not _graphs(net)
+
+
+@pytest.mark.parametrize("options", [{"learn_H": True}, {"lower": "per_head"},
+                                     {"constant_lower": True}, {"dropout": 0.2}])
+def test_traced_step_equals_eager_forward_for_each_architecture(options):
+    from abnet.nn import ABNet
+
+    task = get_task("robot2d")
+    hocbf = task.hocbf(task.make_env())
+    torch.manual_seed(0)
+    net = ABNet(hocbf, 5, heads=3, hidden=(16,), dtype=F64, **options).eval()
+    gen = torch.Generator().manual_seed(4)
+    x = torch.tensor([[38.0, 12.0, 0.1, 2.0]], dtype=F64)
+    for _ in range(4):
+        z = torch.randn(1, 5, generator=gen, dtype=F64)
+        with torch.no_grad():
+            u = net(x, z)
+            hocbf.trace = False
+            ref = net(x, z)
+            hocbf.trace = True
+        assert torch.equal(u, ref)
+    assert [g for _, (_, g) in _graphs(net)], "the traced step was not used"
+    if options.get("dropout"):  # training mode draws masks: refused, runs eagerly
+        net.train()
+        with torch.no_grad():
+            net(x, z)
+        assert [g for key, (_, g) in _graphs(net) if key[5]] == [None]  # (key[5]: training)
