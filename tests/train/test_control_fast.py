@@ -142,3 +142,29 @@ def test_traced_step_equals_eager_forward_for_each_architecture(options):
         with torch.no_grad():
             net(x, z)
         assert [g for key, (_, g) in _graphs(net) if key[5]] == [None]  # (key[5]: training)
+
+
+def test_traced_step_follows_a_replaced_submodule():
+    from abnet.nn import StackedMLP
+
+    trained, env = _trained("robot2d", "abnet", 3)
+    states, goals = _states("robot2d", env, 3, torch.Generator().manual_seed(6))
+    net = trained.policy.net
+
+    def batch1():
+        return torch.cat([trained.control(states[i:i + 1], goals[i:i + 1]) for i in range(3)])
+
+    before = batch1()
+    old = net.trunk
+    torch.manual_seed(7)
+    net.trunk = StackedMLP(old.in_features, (32, 16), old.out_features, heads=old.heads,
+                           dtype=F64)
+    after = batch1()
+    net.hocbf.trace = False
+    try:
+        reference = trained.control(states, goals, return_info=True)[0]
+    finally:
+        net.hocbf.trace = True
+    assert float((after - before).abs().max()) > 1e-6
+    assert float((after - reference).abs().max()) <= 1e-12
+    assert [key[6] for key, _ in _graphs(net)] == [1]  # (key[6]: generation; old ones dropped)

@@ -409,24 +409,37 @@ class ABNet(nn.Module):
                 or not _trace.usable(x, z) or z.dim() != 2):
             return None  # (usable: one plain CPU state, outside compilers and traces)
         cache = self.__dict__.get("_traced_qp")
-        if cache is None:  # where the parameters and buffers live: (module, kind, name)
-            slots = [(m, "_parameters" if kind == 0 else "_buffers", k)
-                     for kind, named in enumerate((self.named_parameters(),
-                                                   self.named_buffers()))
-                     for full, _ in named
-                     for m, k in [(self.get_submodule(full.rpartition(".")[0]),
-                                   full.rpartition(".")[2])]]
-            names = [*(k for k, _ in self.named_parameters()),
-                     *(k for k, _ in self.named_buffers())]
-            cache = self.__dict__["_traced_qp"] = {"slots": (slots, names)}
-        slots, names = cache["slots"]
+        if cache is None or not _same_tree(cache["slots"][2]):
+            cache = self._new_slots(cache)
+        slots, names, _, generation = cache["slots"]
         tensors = tuple(getattr(m, kind)[k] for m, kind, k in slots)  # (their current tensors)
-        key = (x.shape, x.stride(), z.shape, z.stride(), x.dtype, self.training,
+        key = (x.shape, x.stride(), z.shape, z.stride(), x.dtype, self.training, generation,
                tuple(map(id, tensors)))
         entry = cache.get(key)
         if entry is None or entry[0] is not hocbf:
             entry = cache[key] = (hocbf, self._trace_qp_data(x, z, tensors, names))
         return None if entry[1] is None else entry[1](x, z, *tensors)
+
+    def _new_slots(self, old: dict[Any, Any] | None) -> dict[Any, Any]:
+        """Where the parameters and buffers live, and the module tree they were read from.
+
+        ``slots``: ``(module, "_parameters" | "_buffers", name)`` per tensor; the tree: each
+        module with its parent, its name there and its numbers of children, parameters and
+        buffers (a module, parameter or buffer added, removed or replaced changes it: the
+        slots are read again, and the generation keeps graphs of the old tree from matching).
+        """
+        slots = [(m, "_parameters" if kind == 0 else "_buffers", k)
+                 for kind, named in enumerate((self.named_parameters(), self.named_buffers()))
+                 for full, _ in named
+                 for m, k in [(self.get_submodule(full.rpartition(".")[0]),
+                               full.rpartition(".")[2])]]
+        names = [*(k for k, _ in self.named_parameters()), *(k for k, _ in self.named_buffers())]
+        tree = [(m, self.get_submodule(full.rpartition(".")[0]) if full else None,
+                 full.rpartition(".")[2], len(m._modules), len(m._parameters), len(m._buffers))
+                for full, m in self.named_modules(remove_duplicate=False)]
+        generation = 0 if old is None else old["slots"][3] + 1
+        cache = self.__dict__["_traced_qp"] = {"slots": (slots, names, tree, generation)}
+        return cache
 
     def _trace_qp_data(self, x: Tensor, z: Tensor, tensors: tuple[Tensor, ...],
                        names: list[str]) -> Any:
@@ -625,6 +638,13 @@ class BarrierNet(ABNet):
             if name in kwargs:
                 raise TypeError(f"BarrierNet has one head and no '{name}' argument; use ABNet")
         super().__init__(hocbf, in_features, heads=1, lower="shared", **kwargs)
+
+
+def _same_tree(tree: list[tuple[Any, ...]]) -> bool:
+    """Whether the modules of ``tree`` (see ``ABNet._new_slots``) are still as recorded."""
+    return all((parent is None or parent._modules.get(name) is m) and len(m._modules) == n_mod
+               and len(m._parameters) == n_par and len(m._buffers) == n_buf
+               for m, parent, name, n_mod, n_par, n_buf in tree)
 
 
 class _QPData(nn.Module):

@@ -23,6 +23,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from . import _native
 from ._check import (
@@ -199,6 +200,7 @@ class FastQP(torch.autograd.Function):
         return u
 
     @staticmethod
+    @once_differentiable  # (first derivatives only, as ExplicitQP: a second one is refused)
     def backward(ctx: Any, grad_u: torch.Tensor) -> tuple[Any, ...]:  # noqa: D102
         A, saved = ctx.saved_tensors
         lib, n, m, q, lead, strides = ctx.call
