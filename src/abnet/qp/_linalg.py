@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import torch
 
-CLOSED_FORM_MAX = 3
-
 
 def sum_last(x: torch.Tensor) -> torch.Tensor:
     """Sum over the last dimension; unrolled for sizes <= 4, where CPU reductions are slow."""
@@ -29,21 +27,30 @@ def norm(x: torch.Tensor) -> torch.Tensor:
     return sum_last(x * x).sqrt()
 
 
-def _adjugate(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Adjugate ``(..., k, k)`` and determinant ``(...)`` of ``M`` for ``k <= 3``."""
-    k = M.shape[-1]
-    if k == 1:
-        return torch.ones_like(M), M[..., 0, 0]
-    if k == 2:
-        a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
-        adj = torch.stack((torch.stack((d, -b), -1), torch.stack((-c, a), -1)), -2)
-        return adj, a * d - b * c
-    # Rows of the adjugate are cross products of the columns.
-    c0, c1, c2 = M[..., 0], M[..., 1], M[..., 2]
-    adj = torch.stack(
-        (torch.linalg.cross(c1, c2), torch.linalg.cross(c2, c0), torch.linalg.cross(c0, c1)), -2
-    )
-    return adj, sum_last(c0 * adj[..., 0, :])
+def _ldl_inverse_3x3(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse ``(..., 3, 3)`` of symmetric ``H`` from its ``LDLᵀ`` factors, and ``D > 0``.
+
+    The factorisation without pivoting is backward stable for positive definite ``H``, so the
+    inverse is accurate to ``cond(H) · eps``; the adjugate's 2x2 minors cancel to
+    ``cond(H)² · eps`` when two eigenvalues are small (measured: the explicit method's ``u``
+    off by 3e-1 relatively at condition 1e9, 4e-8 with this inverse).
+    """
+    h00, h10, h11 = H[..., 0, 0], H[..., 1, 0], H[..., 1, 1]
+    h20, h21, h22 = H[..., 2, 0], H[..., 2, 1], H[..., 2, 2]
+    l10, l20 = h10 / h00, h20 / h00
+    d1 = h11 - l10 * h10
+    e21 = h21 - l20 * h10  # d1 * l21
+    l21 = e21 / d1
+    d2 = h22 - l20 * h20 - l21 * e21
+    # L⁻¹ = [[1, 0, 0], [x10, 1, 0], [x20, x21, 1]]; H⁻¹ = L⁻ᵀ D⁻¹ L⁻¹
+    x10, x21, x20 = -l10, -l21, l10 * l21 - l20
+    i0, i1, i2 = 1 / h00, 1 / d1, 1 / d2
+    c02, c12 = x20 * i2, x21 * i2
+    c01 = x10 * i1 + x20 * c12
+    c00 = i0 + x10 * x10 * i1 + x20 * c02
+    c11 = i1 + x21 * c12
+    inv = torch.stack((c00, c01, c02, c01, c11, c12, c02, c12, i2), -1).view(H.shape)
+    return inv, (h00 > 0) & (d1 > 0) & (d2 > 0)
 
 
 def dot(x: torch.Tensor, y: torch.Tensor, dim: int) -> torch.Tensor:
@@ -131,13 +138,10 @@ def spd_inverse(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         a, b, c, d = H.flatten(-2).unbind(-1)
         inv, det = inverse_2x2(a, b, c, d)
         return inv.view(H.shape), (a > 0) & (det > 0)
-    if q <= CLOSED_FORM_MAX:
-        adj, det = _adjugate(H)
-        # Sylvester's criterion: all leading principal minors positive.
-        spd = (H[..., 0, 0] > 0) & (det > 0)
-        if q == 3:
-            spd = spd & (H[..., 0, 0] * H[..., 1, 1] - H[..., 0, 1] * H[..., 1, 0] > 0)
-        return adj / det[..., None, None], spd
+    if q == 1:
+        return 1 / H, H[..., 0, 0] > 0
+    if q == 3:
+        return _ldl_inverse_3x3(H)
     chol, status = torch.linalg.cholesky_ex(H)
     spd = status == 0
     eye = torch.eye(q, dtype=H.dtype, device=H.device)
