@@ -188,10 +188,14 @@ def interior_point(
 def _polish(Q, p, G, h, x, lam, s):
     """Refine an interior-point solution by solving the KKT system of its active set exactly.
 
-    Rows with ``λ_i > s_i`` are taken as equalities and the others dropped; the resulting
-    ``(n + m)`` linear system is solved by LU. The polished point replaces the iterate where its
-    KKT residual is no worse or within ``10 * IP_TOL`` (it fails, and is discarded, e.g. for
-    dependent active rows).
+    Two guesses of the active set are tried: rows with ``λ_i > s_i``, and rows with
+    ``λ_i / max λ > s_i / max s`` (the same test free of the relative scale of multipliers and
+    slacks: on a problem whose multipliers are small against its bounds, e.g. a cost that
+    nearly balances the constraints, the iterate stalls with ``λ_i < s_i`` on active rows). For
+    each guess the rows are taken as equalities and the others dropped, and the resulting
+    ``(n + m)`` linear system is solved by LU. A polished point replaces the iterate where its
+    KKT residual is no worse or within ``10 * IP_TOL`` (a wrong guess fails, e.g. a dropped
+    active row is violated, and is discarded; so is a guess with dependent active rows).
     This brings non-degenerate solutions to round-off accuracy, which interior points alone
     reach slowly on badly scaled problems (the least-violation problem).
 
@@ -200,29 +204,32 @@ def _polish(Q, p, G, h, x, lam, s):
     """
     n = Q.shape[-1]
     _, _, err = _residuals(Q, p, G, h, x, lam, s)
-    active = (lam > s).to(Q.dtype)
-    K = torch.cat(
-        (
-            torch.cat((Q, G.mT * active[:, None, :]), -1),
-            torch.cat((G * active[..., None], torch.diag_embed(1 - active)), -1),
-        ),
-        -2,
-    )
-    rhs = torch.cat((-p, h * active), -1)
-    sol, _ = torch.linalg.solve_ex(K, rhs[..., None])
-    x_new, lam_new = sol[:, :n, 0], sol[:, n:, 0].clamp(min=0)
-    s_new = (h - (G @ x_new[..., None])[..., 0]).clamp(min=0)
-    _, _, err_new = _residuals(Q, p, G, h, x_new, lam_new, s_new)
-    # ``err`` is scaled by the largest terms, so it barely separates a near-solution from the
-    # exact one; any polished point within the tolerance is preferred.
-    better = torch.isfinite(err_new) & (err_new <= torch.clamp(err, min=10 * IP_TOL))
-    keep = better[:, None]
-    return (
-        torch.where(keep, x_new, x),
-        torch.where(keep, lam_new, lam),
-        torch.where(keep, s_new, s),
-        torch.where(better, err_new, err),
-    )
+    tiny = torch.finfo(Q.dtype).tiny
+    ratio = (lam / lam.amax(-1, keepdim=True).clamp(min=tiny)
+             > s / s.amax(-1, keepdim=True).clamp(min=tiny))
+    for active in (lam > s, ratio):
+        on = active.to(Q.dtype)
+        K = torch.cat(
+            (
+                torch.cat((Q, G.mT * on[:, None, :]), -1),
+                torch.cat((G * on[..., None], torch.diag_embed(1 - on)), -1),
+            ),
+            -2,
+        )
+        rhs = torch.cat((-p, h * on), -1)
+        sol, _ = torch.linalg.solve_ex(K, rhs[..., None])
+        x_new, lam_new = sol[:, :n, 0], sol[:, n:, 0].clamp(min=0)
+        s_new = (h - (G @ x_new[..., None])[..., 0]).clamp(min=0)
+        _, _, err_new = _residuals(Q, p, G, h, x_new, lam_new, s_new)
+        # ``err`` is scaled by the largest terms, so it barely separates a near-solution from
+        # the exact one; any polished point within the tolerance is preferred.
+        better = torch.isfinite(err_new) & (err_new <= torch.clamp(err, min=10 * IP_TOL))
+        keep = better[:, None]
+        x = torch.where(keep, x_new, x)
+        lam = torch.where(keep, lam_new, lam)
+        s = torch.where(keep, s_new, s)
+        err = torch.where(better, err_new, err)
+    return x, lam, s, err
 
 
 class _InteriorPointQP(torch.autograd.Function):
@@ -292,12 +299,34 @@ def solve_interior(
         G: ``(N, m, n)``.
         h: ``(N, m)``.
 
+    The residuals and the round-off floor of :func:`interior_point` have absolute terms (the
+    ``1 +`` of their scales), so each problem is first normalised exactly by powers of two:
+    the objective by ``c ~ max|Q|`` and the variables by ``σ ~ max(|p| / c, |h|)``, i.e. the
+    QP ``(Q / c, p / (cσ), G, h / σ)`` with ``x = σ y`` (same minimiser; the factors are
+    constants for autograd). Measured before: objectives times 2^-50 at condition 1e6 were off
+    by 9e-3 relatively while reported solved.
+
     Returns:
         ``(x (N, n), iterations (N,), solved (N,))``.
     """
     f64 = torch.float64
-    x, _, _, iters, solved = _InteriorPointQP.apply(Q.to(f64), p.to(f64), G.to(f64), h.to(f64))
-    return x.to(p.dtype), iters, solved
+    Q, p, G, h = Q.to(f64), p.to(f64), G.to(f64), h.to(f64)
+    with torch.no_grad():
+        c = _pow2(Q.abs().flatten(1).amax(1))
+        size = p.abs().amax(1) / c
+        if h.shape[1]:
+            size = torch.maximum(size, h.abs().amax(1))
+        sigma = _pow2(size)
+    x, _, _, iters, solved = _InteriorPointQP.apply(
+        Q / c[:, None, None], p / (c * sigma)[:, None], G, h / sigma[:, None]
+    )
+    return (x * sigma[:, None]).to(p.dtype), iters, solved
+
+
+def _pow2(x: torch.Tensor) -> torch.Tensor:
+    """A power of two ``t`` with ``t <= x < 2t`` (1 where ``x = 0``): scaling by it is exact."""
+    e = torch.frexp(x).exponent
+    return torch.ldexp(torch.ones_like(x), torch.where(x > 0, e - 1, 0))
 
 
 def solve_relaxed(
