@@ -175,3 +175,105 @@ def reference_relaxed(H, F, A, b) -> np.ndarray:
         # scaled by 1/ρ: quadprog's dual method fails on the unscaled problem
         out.append(quadprog.solve_qp(G / r, a / r, C, bb)[0][:q])
     return np.stack(out)
+
+
+def exact_solve(H, F, A, b, digits: int = 80) -> dict:
+    """The exact answer of one QP whose data are the given float64 numbers, by mpmath.
+
+    Independent of ``abnet.qp``: with ``u0 = -H⁻¹F`` and ``g_j = H⁻¹a_j`` solved to ``digits``
+    significant digits (any exponent, so magnitudes from 1e-300 to 1e308 need no scaling),
+    every candidate active set ``S`` (``|S| <= q``) of linearly independent rows gives
+    ``λ_S = (A_S H⁻¹ A_Sᵀ)⁻¹ (A_S u0 - b_S)`` and ``u = u0 - Σ λ_j g_j``; the KKT point
+    (``λ_S >= 0``, ``A u <= b``) is the minimiser, and none means the QP is infeasible. Rows
+    count as dependent where ``det`` of the unit-diagonal ``A_S H⁻¹ A_Sᵀ`` is below
+    ``1e-50`` (exactly parallel rows give ~1e-80; float64 rows at an angle of 1e-16, 1e-32).
+
+    Args:
+        H: ``(q, q)`` symmetric, F: ``(q,)``, A: ``(m, q)``, b: ``(m,)`` (float64 arrays, no
+            zero row).
+        digits: working precision.
+
+    Returns:
+        ``{"spd", "cond", "feasible", "u", "obj", "lam", "u0"}``: whether ``H`` is positive
+        definite (exactly, to ``digits``), the condition number of ``D H D`` with
+        ``D = diag(H)^-1/2`` (inf when not positive definite), and where ``H`` is positive
+        definite whether the QP is feasible, its minimiser, optimal objective, multipliers
+        ``(m,)`` and unconstrained minimiser ``-H⁻¹F`` (``mpf`` lists / values).
+    """
+    import itertools
+
+    import mpmath
+
+    with mpmath.workdps(digits):
+        mpf = mpmath.mpf
+        q, m = len(F), len(b)
+        Hm = mpmath.matrix([[mpf(float(x)) for x in row] for row in np.asarray(H)])
+        Fm = [mpf(float(x)) for x in np.asarray(F)]
+        Am = [[mpf(float(x)) for x in row] for row in np.asarray(A).reshape(m, q)]
+        bm = [mpf(float(x)) for x in np.asarray(b)]
+        out = {"spd": False, "cond": mpmath.inf}
+        if any(Hm[i, i] <= 0 for i in range(q)):
+            return out
+        d = [1 / mpmath.sqrt(Hm[i, i]) for i in range(q)]
+        eig = mpmath.eigsy(mpmath.matrix([[Hm[i, j] * d[i] * d[j] for j in range(q)]
+                                          for i in range(q)]), eigvals_only=True)
+        low, high = min(eig), max(eig)
+        if low <= 0:
+            return out
+        out.update(spd=True, cond=high / low)
+        dot = lambda x, y: mpmath.fsum(s * t for s, t in zip(x, y, strict=True))  # noqa: E731
+        solve = lambda rhs: list(mpmath.lu_solve(Hm, mpmath.matrix(rhs)))  # noqa: E731
+        u0 = solve([-x for x in Fm])
+        g = [solve(a) for a in Am]  # H⁻¹a_j
+        gram = [[dot(a, gj) for gj in g] for a in Am]
+        r = [dot(a, u0) - bj for a, bj in zip(Am, bm, strict=True)]
+        tol = mpf(10) ** (35 - digits)  # round-off, times a KKT condition number up to 1e35
+        best = None
+        for k in range(min(q, m) + 1):
+            for S in itertools.combinations(range(m), k):
+                lam_s = []
+                if k:
+                    scale = [1 / mpmath.sqrt(gram[i][i]) for i in S]
+                    M = mpmath.matrix([[gram[i][j] * scale[x] * scale[y]
+                                        for y, j in enumerate(S)] for x, i in enumerate(S)])
+                    if mpmath.det(M) < mpf(10) ** -50:  # dependent rows: not a candidate
+                        continue
+                    rhs = mpmath.matrix([r[i] * scale[x] for x, i in enumerate(S)])
+                    lam_s = [v * c for v, c in zip(mpmath.lu_solve(M, rhs), scale, strict=True)]
+                u = list(u0)
+                for lam_j, j in zip(lam_s, S, strict=True):
+                    u = [x - lam_j * y for x, y in zip(u, g[j], strict=True)]
+                size = sum(abs(x) for x in u)
+                lam_size = max((abs(x) for x in lam_s), default=0)
+                ok = all(x >= -tol * lam_size for x in lam_s) and all(
+                    dot(a, u) - bj <= tol * (abs(bj) + sum(abs(x) for x in a) * size)
+                    for a, bj in zip(Am, bm, strict=True)
+                )
+                if ok:
+                    lam = [mpf(0)] * m
+                    for t, row in enumerate(S):
+                        lam[row] = lam_s[t]
+                    best = (u, lam)
+                    break  # the minimiser of a strictly convex QP is unique
+            if best is not None:
+                break
+        out["u0"] = u0
+        out["feasible"] = best is not None
+        if best is not None:
+            u, lam = best
+            out.update(u=u, lam=lam, obj=exact_objective(Hm, Fm, u))
+        return out
+
+
+def exact_objective(H, F, u):
+    """``½uᵀHu + Fᵀu`` in mpmath (``H`` an ``mpmath.matrix`` or array, ``u`` any numbers)."""
+    import mpmath
+
+    q = len(F)
+    mpf = mpmath.mpf
+    h = (lambda i, j: H[i, j]) if isinstance(H, mpmath.matrix) else (
+        lambda i, j: mpf(float(H[i][j])))
+    u = [mpf(float(x)) if not isinstance(x, mpmath.mpf) else x for x in u]
+    F = [mpf(float(x)) if not isinstance(x, mpmath.mpf) else x for x in F]
+    quad = mpmath.fsum(u[i] * h(i, j) * u[j] for i in range(q) for j in range(q))
+    return quad / 2 + mpmath.fsum(f * x for f, x in zip(F, u, strict=True))

@@ -188,26 +188,30 @@ def interior_point(
 def _polish(Q, p, G, h, x, lam, s):
     """Refine an interior-point solution by solving the KKT system of its active set exactly.
 
-    Two guesses of the active set are tried: rows with ``λ_i > s_i``, and rows with
-    ``λ_i / max λ > s_i / max s`` (the same test free of the relative scale of multipliers and
-    slacks: on a problem whose multipliers are small against its bounds, e.g. a cost that
-    nearly balances the constraints, the iterate stalls with ``λ_i < s_i`` on active rows). For
-    each guess the rows are taken as equalities and the others dropped, and the resulting
-    ``(n + m)`` linear system is solved by LU. A polished point replaces the iterate where its
-    KKT residual is no worse or within ``10 * IP_TOL`` (a wrong guess fails, e.g. a dropped
-    active row is violated, and is discarded; so is a guess with dependent active rows).
+    Guesses of the active set: rows with ``λ_i > s_i``, and the ``k`` rows of largest
+    ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ... min(m, n)`` (free of the relative
+    scale of multipliers and slacks: on a problem whose multipliers are small against its
+    bounds, e.g. a cost nearly balanced by the constraints, or an ill-conditioned ``Q``, the
+    iterate stalls with ``λ_i < s_i`` on active rows, or with every ``λ_i`` of one size). For
+    each guess the rows are taken as equalities and the others dropped, and the ``(n + m)``
+    linear system is solved by LU; the guess with the smallest KKT residual replaces the
+    iterate where that residual is no worse or within ``10 * IP_TOL`` (a wrong guess leaves a
+    dropped active row violated or a multiplier negative; dependent active rows fail).
     This brings non-degenerate solutions to round-off accuracy, which interior points alone
     reach slowly on badly scaled problems (the least-violation problem).
 
     Returns:
         ``(x, λ, s, err)`` with ``err`` the scaled KKT residual of the returned point.
     """
-    n = Q.shape[-1]
+    n, m = Q.shape[-1], G.shape[-2]
     _, _, err = _residuals(Q, p, G, h, x, lam, s)
     tiny = torch.finfo(Q.dtype).tiny
-    ratio = (lam / lam.amax(-1, keepdim=True).clamp(min=tiny)
-             > s / s.amax(-1, keepdim=True).clamp(min=tiny))
-    for active in (lam > s, ratio):
+    score = (lam / lam.amax(-1, keepdim=True).clamp(min=tiny)) / (
+        s / s.amax(-1, keepdim=True).clamp(min=tiny)).clamp(min=tiny)
+    rank = torch.argsort(score, -1, descending=True).argsort(-1)  # 0 for the largest score
+    guesses = [lam > s] + [rank < k for k in range(min(m, n) + 1)]
+    best = (x, lam, s, torch.full_like(err, torch.inf))
+    for active in guesses:
         on = active.to(Q.dtype)
         K = torch.cat(
             (
@@ -221,15 +225,19 @@ def _polish(Q, p, G, h, x, lam, s):
         x_new, lam_new = sol[:, :n, 0], sol[:, n:, 0].clamp(min=0)
         s_new = (h - (G @ x_new[..., None])[..., 0]).clamp(min=0)
         _, _, err_new = _residuals(Q, p, G, h, x_new, lam_new, s_new)
-        # ``err`` is scaled by the largest terms, so it barely separates a near-solution from
-        # the exact one; any polished point within the tolerance is preferred.
-        better = torch.isfinite(err_new) & (err_new <= torch.clamp(err, min=10 * IP_TOL))
-        keep = better[:, None]
-        x = torch.where(keep, x_new, x)
-        lam = torch.where(keep, lam_new, lam)
-        s = torch.where(keep, s_new, s)
-        err = torch.where(better, err_new, err)
-    return x, lam, s, err
+        smaller = torch.isfinite(err_new) & (err_new < best[3])
+        best = tuple(torch.where(smaller[:, None] if new.dim() == 2 else smaller, new, old)
+                     for new, old in zip((x_new, lam_new, s_new, err_new), best, strict=True))
+    # ``err`` is scaled by the largest terms, so it barely separates a near-solution from the
+    # exact one; a polished point within the tolerance is preferred.
+    better = best[3] <= torch.clamp(err, min=10 * IP_TOL)
+    keep = better[:, None]
+    return (
+        torch.where(keep, best[0], x),
+        torch.where(keep, best[1], lam),
+        torch.where(keep, best[2], s),
+        torch.where(better, best[3], err),
+    )
 
 
 class _InteriorPointQP(torch.autograd.Function):
@@ -260,7 +268,10 @@ class _InteriorPointQP(torch.autograd.Function):
         active = (lam > s) & nonzero
         w = _consistent_solve(M, -(G @ Qg[..., None])[..., 0], active)
         a = -Qg - (QG @ w[..., None])[..., 0]
-        lam = torch.where(nonzero, lam, 0)
+        # Rows off S are absent from that system: their multipliers are zero in it. (The
+        # iterate's λ_i on such rows is small but not zero, and times ``a``, of size
+        # |Q⁻¹| |grad_x|, it gave A's gradient O(1) errors at cond(Q) 1e10.)
+        lam = torch.where(active, lam, 0)
         grad_Q = 0.5 * (a[:, :, None] * x[:, None, :] + x[:, :, None] * a[:, None, :])
         grad_G = lam[:, :, None] * a[:, None, :] + w[:, :, None] * x[:, None, :]
         return grad_Q, a, grad_G, -w, None
