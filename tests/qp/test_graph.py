@@ -121,10 +121,12 @@ def test_graph_qp_on_degenerate_rows_is_quadprog(kind, q):
     torch.testing.assert_close(u, solve_qp(H, F, A, b, method="explicit"), atol=1e-8, rtol=0)
 
 
-@pytest.mark.xfail(strict=True, reason="graph_qp's least-violation enumeration misses the "
-                   "elastic optimum on some infeasible QPs (8 of these 300, by up to 6.1)")
-def test_graph_qp_least_violation_is_the_elastic_problem():
-    H, F, A, b = infeasible_instances(300, gen(8))
+@pytest.mark.parametrize(("q", "m", "seed"), [(2, 4, 8), (1, 3, 13), (1, 4, 14), (2, 3, 23),
+                                             (3, 4, 34), (3, 2, 32)])
+def test_graph_qp_least_violation_is_the_elastic_problem(q, m, seed):
+    # (before its independence test followed the rows' scale: 8, 29, 53 of 300 missed at
+    # (q, m) = (2, 4), (1, 3), (1, 4), by up to 9.7)
+    H, F, A, b = infeasible_instances(300, gen(seed), q=q, m=m)
     u, feasible = graph_qp(H, F, A, b)
     assert not bool(feasible.any())
     u_ref, info = solve_qp(H, F, A, b, return_info=True)

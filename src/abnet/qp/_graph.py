@@ -76,7 +76,7 @@ def _spd_solve(M: Tensor, R: Tensor) -> Tensor:
 
 
 def _enumerate(
-    H_inv: Tensor | None, F: Tensor, A: Tensor, b: Tensor
+    H_inv: Tensor | None, F: Tensor, A: Tensor, b: Tensor, independent: Tensor | float | None = None
 ) -> tuple[Tensor, Tensor]:
     """Exact QP by evaluating every active set of at most ``q`` rows (float64, batch first).
 
@@ -95,6 +95,12 @@ def _enumerate(
         F: ``(N, q)``.
         A: ``(N, m, q)``.
         b: ``(N, m)``.
+        independent: the smallest Hadamard ratio of an independent set, a number or ``(N,)``
+            (default ``HADAMARD_TOL``). The least-violation problem needs less: its rows
+            ``(a_j, -e_j)`` are dominated by ``a_j`` in the metric ``blockdiag(ρH⁻¹, I)``, so a
+            vertex with more than ``q`` rows at their bounds has a ratio ~``1/ρ²`` although
+            its rows are independent (measured: 8 of 300 four-row problems missed by up to 6.1
+            with ``HADAMARD_TOL``).
 
     Returns:
         ``u (N, q)`` and ``found (N,)`` (False: no KKT point, the QP is infeasible; ``u`` is
@@ -103,6 +109,10 @@ def _enumerate(
     n_rows, q = A.shape[-2], A.shape[-1]
     tol = KKT_TOL[torch.float64]
     tiny = torch.finfo(torch.float64).tiny
+    if independent is None:
+        independent = HADAMARD_TOL[torch.float64]
+    elif isinstance(independent, Tensor):
+        independent = independent[:, None]
     if H_inv is None:
         u0 = -F
         AH = A
@@ -143,7 +153,7 @@ def _enumerate(
         # multipliers' rounding grows with their size
         good = slack.amax(-1) <= tol * (scale + (2 * obj).clamp(min=0.0).sqrt())
         good = good & ((-lam).amax(-1) <= tol * (scale + lam.abs().sum(-1)))
-        good = good & (ratio >= HADAMARD_TOL[torch.float64]) & ~zero[:, sets].any(-1)
+        good = good & (ratio >= independent) & ~zero[:, sets].any(-1)
         objs.append(torch.where(good, obj, inf[:, None]))
         us.append(u)
     best, choice = torch.cat(objs, 1).min(1)
@@ -236,6 +246,7 @@ def graph_qp(
     p = torch.cat((F64 / rho[:, None], F64.new_ones(n, m)), -1)
     G = torch.cat((torch.cat((A64, -eye_m), -1), torch.cat((zeros_qm.mT, -eye_m), -1)), -2)
     h = torch.cat((b64, b64.new_zeros(n, m)), -1)
-    y, _ = _enumerate(Q_inv, p, G, h)
+    # (independence to the scale of its rows: see ``independent`` of _enumerate)
+    y, _ = _enumerate(Q_inv, p, G, h, HADAMARD_TOL[f64] / rho.square())
     u = torch.where(found[:, None], u, y[:, :q])
     return u.to(F.dtype), found
