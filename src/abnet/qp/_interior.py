@@ -188,49 +188,45 @@ def interior_point(
 def _polish(Q, p, G, h, x, lam, s):
     """Refine an interior-point solution by solving the KKT system of its active set exactly.
 
-    Guesses of the active set: rows with ``λ_i > s_i``, and the ``k`` rows of largest
-    ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ... min(m, n)`` (free of the relative
-    scale of multipliers and slacks: on a problem whose multipliers are small against its
-    bounds, e.g. a cost nearly balanced by the constraints, or an ill-conditioned ``Q``, the
-    iterate stalls with ``λ_i < s_i`` on active rows, or with every ``λ_i`` of one size). For
+    The first guesses of the active set are the rows with ``λ_i > s_i`` and those with
+    ``λ_i / max λ > s_i / max s`` (the same test free of the relative scale of multipliers and
+    slacks: on a problem whose multipliers are small against its bounds, e.g. a cost nearly
+    balanced by the constraints, the iterate stalls with ``λ_i < s_i`` on active rows); where
+    both fail, the ``k`` rows of largest ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ...
+    min(m, n)`` (an ill-conditioned ``Q`` also stalls with every ``λ_i`` of one size). For
     each guess the rows are taken as equalities and the others dropped, and the ``(n + m)``
-    linear system is solved by LU; the guess with the smallest KKT residual replaces the
-    iterate where that residual is no worse or within ``10 * IP_TOL`` (a wrong guess leaves a
-    dropped active row violated or a multiplier negative; dependent active rows fail).
-    This brings non-degenerate solutions to round-off accuracy, which interior points alone
-    reach slowly on badly scaled problems (the least-violation problem).
+    linear system is solved by LU; of the guesses tried, the one with the smallest KKT residual
+    replaces the iterate where that residual is no worse or within ``10 * IP_TOL`` (a wrong
+    guess leaves a dropped active row violated or a multiplier negative; dependent active rows
+    fail). This brings non-degenerate solutions to round-off accuracy, which interior points
+    alone reach slowly on badly scaled problems (the least-violation problem).
 
     Returns:
         ``(x, λ, s, err)`` with ``err`` the scaled KKT residual of the returned point.
     """
     n, m = Q.shape[-1], G.shape[-2]
     _, _, err = _residuals(Q, p, G, h, x, lam, s)
-    tiny = torch.finfo(Q.dtype).tiny
-    score = (lam / lam.amax(-1, keepdim=True).clamp(min=tiny)) / (
-        s / s.amax(-1, keepdim=True).clamp(min=tiny)).clamp(min=tiny)
-    rank = torch.argsort(score, -1, descending=True).argsort(-1)  # 0 for the largest score
-    guesses = [lam > s] + [rank < k for k in range(min(m, n) + 1)]
-    best = (x, lam, s, torch.full_like(err, torch.inf))
-    for active in guesses:
-        on = active.to(Q.dtype)
-        K = torch.cat(
-            (
-                torch.cat((Q, G.mT * on[:, None, :]), -1),
-                torch.cat((G * on[..., None], torch.diag_embed(1 - on)), -1),
-            ),
-            -2,
-        )
-        rhs = torch.cat((-p, h * on), -1)
-        sol, _ = torch.linalg.solve_ex(K, rhs[..., None])
-        x_new, lam_new = sol[:, :n, 0], sol[:, n:, 0].clamp(min=0)
-        s_new = (h - (G @ x_new[..., None])[..., 0]).clamp(min=0)
-        _, _, err_new = _residuals(Q, p, G, h, x_new, lam_new, s_new)
-        smaller = torch.isfinite(err_new) & (err_new < best[3])
-        best = tuple(torch.where(smaller[:, None] if new.dim() == 2 else smaller, new, old)
-                     for new, old in zip((x_new, lam_new, s_new, err_new), best, strict=True))
     # ``err`` is scaled by the largest terms, so it barely separates a near-solution from the
     # exact one; a polished point within the tolerance is preferred.
-    better = best[3] <= torch.clamp(err, min=10 * IP_TOL)
+    limit = torch.clamp(err, min=10 * IP_TOL)
+    tiny = torch.finfo(Q.dtype).tiny
+    lam_n = lam / lam.amax(-1, keepdim=True).clamp(min=tiny)
+    s_n = s / s.amax(-1, keepdim=True).clamp(min=tiny)
+    best = _solve_guesses(Q, p, G, h, torch.stack((lam > s, lam_n > s_n)))
+    missed = ~(best[3] <= limit)
+    if m and (torch.compiler.is_compiling() or bool(missed.any())):
+        # (eager: only the samples the first guesses missed, usually none)
+        idx = torch.arange(len(x), device=x.device) if torch.compiler.is_compiling() else (
+            torch.nonzero(missed)[:, 0])
+        score = lam_n[idx] / s_n[idx].clamp(min=tiny)
+        rank = torch.argsort(score, -1, descending=True).argsort(-1)  # 0: the largest score
+        guesses = torch.stack([rank < k for k in range(min(m, n) + 1)])
+        later = _solve_guesses(Q[idx], p[idx], G[idx], h[idx], guesses)
+        take = missed[idx] & (later[3] < best[3][idx])
+        best = tuple(t.index_copy(0, idx, torch.where(take.view(-1, *[1] * (t.dim() - 1)),
+                                                      new, t[idx]))
+                     for t, new in zip(best, later, strict=True))
+    better = best[3] <= limit
     keep = better[:, None]
     return (
         torch.where(keep, best[0], x),
@@ -238,6 +234,33 @@ def _polish(Q, p, G, h, x, lam, s):
         torch.where(keep, best[2], s),
         torch.where(better, best[3], err),
     )
+
+
+def _solve_guesses(Q, p, G, h, active):
+    """The KKT point of each guess ``active (k, N, m)`` of the active set, all in one solve.
+
+    Returns:
+        ``(x (N, n), λ (N, m), s (N, m), err (N,))`` of the guess with the smallest KKT
+        residual per sample (``err`` infinite where every guess failed).
+    """
+    n, k = Q.shape[-1], len(active)
+    on = active.to(Q.dtype)
+    Qe, Ge = Q.expand(k, *Q.shape), G.expand(k, *G.shape)
+    K = torch.cat(
+        (
+            torch.cat((Qe, Ge.mT * on[..., None, :]), -1),
+            torch.cat((Ge * on[..., None], torch.diag_embed(1 - on)), -1),
+        ),
+        -2,
+    )
+    rhs = torch.cat((-p.expand(k, *p.shape), h * on), -1)
+    sol, _ = torch.linalg.solve_ex(K, rhs[..., None])
+    x, lam = sol[..., :n, 0], sol[..., n:, 0].clamp(min=0)
+    s = (h - (G @ x[..., None])[..., 0]).clamp(min=0)
+    _, _, err = _residuals(Q, p, G, h, x, lam, s)
+    err, pick = torch.where(torch.isfinite(err), err, torch.inf).min(0)
+    rows = torch.arange(Q.shape[0], device=Q.device)
+    return x[pick, rows], lam[pick, rows], s[pick, rows], err
 
 
 class _InteriorPointQP(torch.autograd.Function):
