@@ -188,41 +188,79 @@ def interior_point(
 def _polish(Q, p, G, h, x, lam, s):
     """Refine an interior-point solution by solving the KKT system of its active set exactly.
 
-    Rows with ``λ_i > s_i`` are taken as equalities and the others dropped; the resulting
-    ``(n + m)`` linear system is solved by LU. The polished point replaces the iterate where its
-    KKT residual is no worse or within ``10 * IP_TOL`` (it fails, and is discarded, e.g. for
-    dependent active rows).
-    This brings non-degenerate solutions to round-off accuracy, which interior points alone
-    reach slowly on badly scaled problems (the least-violation problem).
+    The first guesses of the active set are the rows with ``λ_i > s_i`` and those with
+    ``λ_i / max λ > s_i / max s`` (the same test free of the relative scale of multipliers and
+    slacks: on a problem whose multipliers are small against its bounds, e.g. a cost nearly
+    balanced by the constraints, the iterate stalls with ``λ_i < s_i`` on active rows); where
+    both fail, the ``k`` rows of largest ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ...
+    min(m, n)`` (an ill-conditioned ``Q`` also stalls with every ``λ_i`` of one size). For
+    each guess the rows are taken as equalities and the others dropped, and the ``(n + m)``
+    linear system is solved by LU; of the guesses tried, the one with the smallest KKT residual
+    replaces the iterate where that residual is no worse or within ``10 * IP_TOL`` (a wrong
+    guess leaves a dropped active row violated or a multiplier negative; dependent active rows
+    fail). This brings non-degenerate solutions to round-off accuracy, which interior points
+    alone reach slowly on badly scaled problems (the least-violation problem).
 
     Returns:
         ``(x, λ, s, err)`` with ``err`` the scaled KKT residual of the returned point.
     """
-    n = Q.shape[-1]
+    n, m = Q.shape[-1], G.shape[-2]
     _, _, err = _residuals(Q, p, G, h, x, lam, s)
-    active = (lam > s).to(Q.dtype)
+    # ``err`` is scaled by the largest terms, so it barely separates a near-solution from the
+    # exact one; a polished point within the tolerance is preferred.
+    limit = torch.clamp(err, min=10 * IP_TOL)
+    tiny = torch.finfo(Q.dtype).tiny
+    lam_n = lam / lam.amax(-1, keepdim=True).clamp(min=tiny)
+    s_n = s / s.amax(-1, keepdim=True).clamp(min=tiny)
+    best = _solve_guesses(Q, p, G, h, torch.stack((lam > s, lam_n > s_n)))
+    missed = ~(best[3] <= limit)
+    if m and (torch.compiler.is_compiling() or bool(missed.any())):
+        # (eager: only the samples the first guesses missed, usually none)
+        idx = torch.arange(len(x), device=x.device) if torch.compiler.is_compiling() else (
+            torch.nonzero(missed)[:, 0])
+        score = lam_n[idx] / s_n[idx].clamp(min=tiny)
+        rank = torch.argsort(score, -1, descending=True).argsort(-1)  # 0: the largest score
+        guesses = torch.stack([rank < k for k in range(min(m, n) + 1)])
+        later = _solve_guesses(Q[idx], p[idx], G[idx], h[idx], guesses)
+        take = missed[idx] & (later[3] < best[3][idx])
+        best = tuple(t.index_copy(0, idx, torch.where(take.view(-1, *[1] * (t.dim() - 1)),
+                                                      new, t[idx]))
+                     for t, new in zip(best, later, strict=True))
+    better = best[3] <= limit
+    keep = better[:, None]
+    return (
+        torch.where(keep, best[0], x),
+        torch.where(keep, best[1], lam),
+        torch.where(keep, best[2], s),
+        torch.where(better, best[3], err),
+    )
+
+
+def _solve_guesses(Q, p, G, h, active):
+    """The KKT point of each guess ``active (k, N, m)`` of the active set, all in one solve.
+
+    Returns:
+        ``(x (N, n), λ (N, m), s (N, m), err (N,))`` of the guess with the smallest KKT
+        residual per sample (``err`` infinite where every guess failed).
+    """
+    n, k = Q.shape[-1], len(active)
+    on = active.to(Q.dtype)
+    Qe, Ge = Q.expand(k, *Q.shape), G.expand(k, *G.shape)
     K = torch.cat(
         (
-            torch.cat((Q, G.mT * active[:, None, :]), -1),
-            torch.cat((G * active[..., None], torch.diag_embed(1 - active)), -1),
+            torch.cat((Qe, Ge.mT * on[..., None, :]), -1),
+            torch.cat((Ge * on[..., None], torch.diag_embed(1 - on)), -1),
         ),
         -2,
     )
-    rhs = torch.cat((-p, h * active), -1)
+    rhs = torch.cat((-p.expand(k, *p.shape), h * on), -1)
     sol, _ = torch.linalg.solve_ex(K, rhs[..., None])
-    x_new, lam_new = sol[:, :n, 0], sol[:, n:, 0].clamp(min=0)
-    s_new = (h - (G @ x_new[..., None])[..., 0]).clamp(min=0)
-    _, _, err_new = _residuals(Q, p, G, h, x_new, lam_new, s_new)
-    # ``err`` is scaled by the largest terms, so it barely separates a near-solution from the
-    # exact one; any polished point within the tolerance is preferred.
-    better = torch.isfinite(err_new) & (err_new <= torch.clamp(err, min=10 * IP_TOL))
-    keep = better[:, None]
-    return (
-        torch.where(keep, x_new, x),
-        torch.where(keep, lam_new, lam),
-        torch.where(keep, s_new, s),
-        torch.where(better, err_new, err),
-    )
+    x, lam = sol[..., :n, 0], sol[..., n:, 0].clamp(min=0)
+    s = (h - (G @ x[..., None])[..., 0]).clamp(min=0)
+    _, _, err = _residuals(Q, p, G, h, x, lam, s)
+    err, pick = torch.where(torch.isfinite(err), err, torch.inf).min(0)
+    rows = torch.arange(Q.shape[0], device=Q.device)
+    return x[pick, rows], lam[pick, rows], s[pick, rows], err
 
 
 class _InteriorPointQP(torch.autograd.Function):
@@ -253,7 +291,10 @@ class _InteriorPointQP(torch.autograd.Function):
         active = (lam > s) & nonzero
         w = _consistent_solve(M, -(G @ Qg[..., None])[..., 0], active)
         a = -Qg - (QG @ w[..., None])[..., 0]
-        lam = torch.where(nonzero, lam, 0)
+        # Rows off S are absent from that system: their multipliers are zero in it. (The
+        # iterate's λ_i on such rows is small but not zero, and times ``a``, of size
+        # |Q⁻¹| |grad_x|, it gave A's gradient O(1) errors at cond(Q) 1e10.)
+        lam = torch.where(active, lam, 0)
         grad_Q = 0.5 * (a[:, :, None] * x[:, None, :] + x[:, :, None] * a[:, None, :])
         grad_G = lam[:, :, None] * a[:, None, :] + w[:, :, None] * x[:, None, :]
         return grad_Q, a, grad_G, -w, None
@@ -292,12 +333,34 @@ def solve_interior(
         G: ``(N, m, n)``.
         h: ``(N, m)``.
 
+    The residuals and the round-off floor of :func:`interior_point` have absolute terms (the
+    ``1 +`` of their scales), so each problem is first normalised exactly by powers of two:
+    the objective by ``c ~ max|Q|`` and the variables by ``σ ~ max(|p| / c, |h|)``, i.e. the
+    QP ``(Q / c, p / (cσ), G, h / σ)`` with ``x = σ y`` (same minimiser; the factors are
+    constants for autograd). Measured before: objectives times 2^-50 at condition 1e6 were off
+    by 9e-3 relatively while reported solved.
+
     Returns:
         ``(x (N, n), iterations (N,), solved (N,))``.
     """
     f64 = torch.float64
-    x, _, _, iters, solved = _InteriorPointQP.apply(Q.to(f64), p.to(f64), G.to(f64), h.to(f64))
-    return x.to(p.dtype), iters, solved
+    Q, p, G, h = Q.to(f64), p.to(f64), G.to(f64), h.to(f64)
+    with torch.no_grad():
+        c = _pow2(Q.abs().flatten(1).amax(1))
+        size = p.abs().amax(1) / c
+        if h.shape[1]:
+            size = torch.maximum(size, h.abs().amax(1))
+        sigma = _pow2(size)
+    x, _, _, iters, solved = _InteriorPointQP.apply(
+        Q / c[:, None, None], p / (c * sigma)[:, None], G, h / sigma[:, None]
+    )
+    return (x * sigma[:, None]).to(p.dtype), iters, solved
+
+
+def _pow2(x: torch.Tensor) -> torch.Tensor:
+    """A power of two ``t`` with ``t <= x < 2t`` (1 where ``x = 0``): scaling by it is exact."""
+    e = torch.frexp(x).exponent
+    return torch.ldexp(torch.ones_like(x), torch.where(x > 0, e - 1, 0))
 
 
 def solve_relaxed(
