@@ -607,9 +607,12 @@ def _refuse_overwrite(out: Path | None, *inputs: Path | None, option: str = "--j
 
 def _check_output_file(path: Path, option: str) -> None:
     """Fail now, not after the work, when ``path`` cannot be written."""
+    from .checkpoint import check_output_folder
+
     if path.is_dir():
         raise ValueError(f"{option} {path} is a folder; give a file name")
     parent = path.parent
+    check_output_folder(parent, f"{option} {path}")
     if parent.exists() and not parent.is_dir():
         raise ValueError(f"{option} {path}: {parent} is a file, not a folder")
     parent.mkdir(parents=True, exist_ok=True)

@@ -8,6 +8,7 @@ from ._files import atomic_write_text as atomic_write_text
 from ._files import contiguous_state as contiguous_state
 from ._files import load_checkpoint as load_checkpoint
 from ._files import save_checkpoint as save_checkpoint
+from ._folders import check_output_folder as check_output_folder
 from ._format import FORMAT as FORMAT
 from ._format import OLD_FORMATS as OLD_FORMATS
 from ._format import format_problem as format_problem

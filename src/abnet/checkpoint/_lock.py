@@ -14,6 +14,8 @@ import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
+from ._folders import check_output_folder
+
 try:
     import fcntl
 except ImportError:  # pragma: no cover - not POSIX
@@ -146,11 +148,13 @@ def run_lock(folder: str | os.PathLike[str]) -> Iterator[Path]:
     it.
 
     Raises:
-        ValueError: when another process holds the folder, ``folder`` is a file, or its lock
-            file is not a regular file of this user.
+        ValueError: when another process holds the folder, ``folder`` is a file, its lock
+            file is not a regular file of this user, or another user could redirect the
+            folder (:func:`abnet.checkpoint.check_output_folder`).
         OSError: when the folder cannot be created or written (e.g. ``PermissionError``).
     """
     folder = Path(folder)
+    check_output_folder(folder, f"the run folder {folder}")
     if folder.exists() and not folder.is_dir():
         raise ValueError(f"the run folder {folder} is a file, not a folder")
     folder.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ..checkpoint import check_output_folder
 from ..qp import graph_qp
 from ..train import load_policy
 from ..train._control import ABNET_MODELS as _ABNET_MODELS
@@ -496,6 +497,7 @@ def export_policy(
             except ImportError as err:
                 raise ImportError(f"ONNX export needs the {module} package: pip install "
                                   "'abnet[export]'") from err
+    check_output_folder(path.parent, f"out {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
     with _output_lock(path):
         fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}",

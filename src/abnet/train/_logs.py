@@ -8,6 +8,12 @@ drawing costs little against the epoch (:data:`PLOT_SHARE`), and the TensorBoard
 (``tensorboard/``, optional: ``pip install 'abnet[logs]'``) of a resumed run replace those of
 the earlier sessions from the first epoch on (TensorBoard's ``purge_step``).
 
+The TensorBoard writer opens its event file by name (and again at every flush), so the
+``tensorboard`` folder must be one no other user can put a link into: it is created if
+missing and refused when it is a symbolic link, not a folder, another user's, or writable by
+every user without the sticky bit (:func:`event_folder`); each session's event file name ends
+in 16 random hexadecimal digits, so no link can be planted under it in advance.
+
 Columns of ``metrics.csv``: ``epoch``, ``train_loss``, ``val_loss`` (empty without validation
 data), ``seconds`` (the epoch's wall time: training and validation), ``cumulative_seconds``
 (sum of ``seconds`` up to the epoch, over every session of the run), ``lr`` (the optimiser's
@@ -21,12 +27,14 @@ import csv
 import io
 import math
 import os
+import secrets
+import stat
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from ..checkpoint import atomic_write, atomic_write_text
+from ..checkpoint import atomic_write, atomic_write_text, check_output_folder
 
 __all__ = [
     "COLUMNS",
@@ -36,6 +44,7 @@ __all__ = [
     "PLOT_SHARE",
     "TENSORBOARD_DIR",
     "RunLog",
+    "event_folder",
     "metrics_rows",
     "plot_loss",
     "read_metrics",
@@ -70,6 +79,40 @@ def require_tensorboard() -> Any:
         raise ImportError(f"tensorboard=True (--tensorboard) needs the tensorboard package: "
                           f"{_EXTRA} (or pip install tensorboard)") from err
     return SummaryWriter
+
+
+def event_folder(folder: str | os.PathLike[str]) -> Path:
+    """``folder/tensorboard``, created if missing: a folder of this user no one else can fill.
+
+    Raises:
+        ValueError: when it is a symbolic link, not a folder, belongs to another user, or may
+            be written by every user without the sticky bit (another user could then plant a
+            link where the writer opens its event file), or when ``folder`` itself could be
+            redirected (:func:`abnet.checkpoint.check_output_folder`).
+    """
+    folder = Path(folder)
+    check_output_folder(folder, f"the run folder {folder}")
+    events = folder / TENSORBOARD_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        os.mkdir(events)  # (fails on anything already there, a link included)
+    except FileExistsError:
+        pass
+    info = os.lstat(events)
+    why = None
+    if stat.S_ISLNK(info.st_mode):
+        why = "is a symbolic link"
+    elif not stat.S_ISDIR(info.st_mode):
+        why = "is not a folder"
+    elif hasattr(os, "geteuid") and info.st_uid != os.geteuid():
+        why = f"belongs to another user (uid {info.st_uid})"
+    elif info.st_mode & stat.S_IWOTH and not info.st_mode & stat.S_ISVTX:
+        why = (f"may be written by every user (mode {stat.S_IMODE(info.st_mode):04o}, no "
+               "sticky bit)")
+    if why is not None:
+        raise ValueError(f"the TensorBoard folder {events} {why}: abnet does not write event "
+                         "files there; remove it, or write to a folder only you can write")
+    return events
 
 
 def metrics_rows(history: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -233,7 +276,9 @@ class RunLog:
         if self._summary_writer is not None:
             # purge_step=1: events an earlier session wrote are hidden, and the history is
             # logged again, so the events equal the history whatever the earlier ones were
-            self.writer = self._summary_writer(str(self.folder / TENSORBOARD_DIR), purge_step=1)
+            # an unpredictable file name: no link can wait for it in the folder
+            self.writer = self._summary_writer(str(event_folder(self.folder)), purge_step=1,
+                                               filename_suffix="." + secrets.token_hex(8))
             for row in metrics_rows(history):
                 self._scalars(row)
             self.writer.flush()
