@@ -333,7 +333,7 @@ def test_output_that_is_the_input(tmp_path, capsys, tiny_data, monkeypatch):
         ("learn_H=2", "learn_H=2 of model 'bnet-up': expected a bool"),
         ("penalty_scale=true", "penalty_scale=True of model 'bnet-up': expected a float"),
         ("penalty_scale=big", "penalty_scale='big' of model 'bnet-up': expected a float"),
-        ("grid=1.5", "grid=1.5 of model 'bnet-up': expected a int"),
+        ("grid=1.5", "grid=1.5 of model 'bnet-up': expected an int"),
         ("dropout=0.1", "--option dropout: not an option of model 'bnet-up'; its options: "
          "grid, learn_H, penalty_scale"),
     ],
@@ -364,3 +364,28 @@ def test_bool_option_words(monkeypatch, tmp_path, text, value):
     assert main(["train", "robot2d", "--model", "bnet-up", "--out", str(tmp_path),
                  "--option", f"learn_H={text}"]) == 2
     assert seen == {"learn_H": value} and type(seen["learn_H"]) is bool
+
+
+@pytest.mark.parametrize(
+    ("option", "fragment"),
+    [
+        ("batch_norm=no", "batch_norm='no' of model 'bnet': expected a bool"),
+        ("dropout=NaN", "dropout=nan of model 'bnet': expected a finite number"),
+        ("formulation=foo", "formulation must be one of"),
+        ("dropuot=0.1", "--option dropuot: not an option of model 'bnet'"),
+    ],
+    ids=["bool-word", "nan", "choice", "unknown"],
+)
+def test_driving_option_refused_before_any_data(capsys, monkeypatch, tmp_path, option,
+                                                fragment):
+    # batch_norm=no used to build a model with batch norm (a non-empty string is true);
+    # an unknown name failed with a TypeError after the NMPC data were generated
+    import abnet.train._driving as driving
+
+    def no(*args, **kwargs):
+        raise AssertionError("data generation started before the options were checked")
+
+    monkeypatch.setattr(driving, "_fit_driving", no)
+    _one_line_error(capsys, ["train", "driving", "--model", "bnet", "--out", tmp_path / "run",
+                             "--option", option], "--option", fragment)
+    assert not (tmp_path / "run").exists()

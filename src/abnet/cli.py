@@ -353,7 +353,8 @@ def _train_driving(args: argparse.Namespace) -> dict[str, Any]:
     res = train_driving(
         args.model, out=args.out, heads=args.heads, data=args.data, episodes=args.episodes,
         epochs=args.epochs, batch_size=args.batch_size, seq_len=args.seq_len,
-        val_fraction=args.val_fraction, lr=args.lr, seed=args.seed, options=dict(args.option),
+        val_fraction=args.val_fraction, lr=args.lr, seed=args.seed,
+        options=_driving_options(args.model, args.option),
         progress=not args.no_progress, resume=args.resume, overwrite=args.overwrite,
         tensorboard=args.tensorboard,
     )
@@ -376,6 +377,16 @@ def _model_options(model: str, given: list[tuple[str, Any]]) -> dict[str, Any]:
     try:
         return {key: check_option(model, key, value, defaults[key], text=True)
                 for key, value in given}
+    except ValueError as err:
+        raise ValueError(f"--{err}") from None
+
+
+def _driving_options(model: str, given: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``--option`` values of a driving model, each parsed as its declared type (or refused)."""
+    from .models import check_driving_options
+
+    try:
+        return check_driving_options(model, dict(given), text=True)
     except ValueError as err:
         raise ValueError(f"--{err}") from None
 

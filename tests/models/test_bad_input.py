@@ -21,7 +21,7 @@ def _build(model, **options):
         ("bnet-up", {"learn_H": 0}, "learn_H=0 of model 'bnet-up': expected a bool"),
         ("bnet-up", {"penalty_scale": True}, "penalty_scale=True"),
         ("bnet-up", {"penalty_scale": "4"}, "expected a float, got str"),
-        ("bnet-up", {"grid": 64.0}, "grid=64.0 of model 'bnet-up': expected a int"),
+        ("bnet-up", {"grid": 64.0}, "grid=64.0 of model 'bnet-up': expected an int"),
         ("e2e-mcd", {"dropout": None}, "dropout=None"),
         ("abnet", {"aux": [1.0]}, "aux=[1.0]"),
         ("bnet-up", {"dropout": 0.1}, "unknown option(s) ['dropout'] for model 'bnet-up'"),
@@ -61,3 +61,69 @@ def test_command_line_text(value, default, expected):
 def test_command_line_text_refused(value, default):
     with pytest.raises(ValueError, match="option k="):
         check_option("m", "k", value, default, text=True)
+
+
+@pytest.mark.parametrize(
+    ("model", "options", "fragment"),
+    [
+        ("dfb", {"penalty": -1.0}, "penalty=-1.0 of model 'dfb': expected a number > 0"),
+        ("dfb", {"penalty": float("nan")}, "penalty=nan of model 'dfb': expected a finite"),
+        ("abnet", {"aux": float("inf")}, "aux=inf of model 'abnet': expected a finite"),
+        ("abnet", {"aux": -0.5}, "aux=-0.5 of model 'abnet': expected a number >= 0"),
+        ("bnet-up", {"grid": -3}, "grid=-3 of model 'bnet-up': expected in [0, 1e+06]"),
+        ("bnet-up", {"grid": 10**9}, "grid=1000000000 of model 'bnet-up': expected in"),
+        ("e2e-mcd", {"dropout": 1.0}, "dropout=1.0 of model 'e2e-mcd': expected in [0, 1)"),
+    ],
+    ids=["negative-gain", "nan-gain", "inf-aux", "negative-aux", "negative-grid", "huge-grid",
+         "dropout-one"],
+)
+def test_option_out_of_range(model, options, fragment):
+    # these built a model before (a negative DFB gain turns the barrier condition around)
+    with pytest.raises(ValueError) as err:
+        _build(model, **options)
+    assert fragment in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("options", "fragment"),
+    [
+        ({"batch_norm": "no"}, "batch_norm='no' of model 'bnet': expected a bool"),
+        ({"constant_lower": "False"}, "constant_lower='False' of model 'bnet': expected a bool"),
+        ({"dropout": "0.2x"}, "dropout='0.2x' of model 'bnet': expected a float"),
+        ({"dropout": float("nan")}, "dropout=nan of model 'bnet': expected a finite number"),
+        ({"aux": -1}, "aux=-1.0 of model 'bnet': expected a number >= 0"),
+        ({"lane_margin": -0.5}, "lane_margin=-0.5 of model 'bnet': expected a number >= 0"),
+        ({"target_loc": [1, 2, 3]}, "target_loc=[1, 2, 3] of model 'bnet': expected a list of 2"),
+        ({"image_shape": [45.5, 155]}, "image_shape=45.5 of model 'bnet': expected an int"),
+        ({"lower_floor": "abc"}, "lower_floor='abc' of model 'bnet': expected float or"),
+        ({"formulation": "foo"}, "formulation must be one of ('targets', 'direct')"),
+        ({"camera": {"fov": 1}}, "unexpected keyword argument 'fov'"),
+        ({"members": 3}, "option members of model 'bnet' is set by the training itself"),
+        ({"dropuot": 0.1}, "option dropuot: not an option of model 'bnet'; its options: aux,"),
+    ],
+    ids=["bool-word", "bool-text", "float-word", "nan", "negative", "negative-margin",
+         "tuple-length", "int-float", "union", "choice", "camera", "set-by-training",
+         "unknown"],
+)
+def test_driving_option_refused(options, fragment):
+    from abnet.models import check_driving_options
+
+    with pytest.raises(ValueError) as err:
+        check_driving_options("bnet", options)
+    assert fragment in str(err.value) and "\n" not in str(err.value)
+
+
+def test_driving_options_as_declared_types():
+    from abnet.models import DrivingModelConfig, check_driving_options
+
+    got = check_driving_options("bnet", {"batch_norm": "false", "aux": 1, "lane_margin": None,
+                                         "target_loc": [1, 2], "loss_scale": "std",
+                                         "lower_floor": [[0.5], [0.25]]}, text=True)
+    assert got == {"batch_norm": False, "aux": 1.0, "lane_margin": None,
+                   "target_loc": (1.0, 2.0), "loss_scale": "std",
+                   "lower_floor": ((0.5,), (0.25,))}
+    assert type(got["aux"]) is float and got["batch_norm"] is False
+    with pytest.raises(ValueError, match="batch_norm='false'"):  # text words only from the CLI
+        check_driving_options("bnet", {"batch_norm": "false"})
+    assert DrivingModelConfig(kind="bnet", members=1, **{k: v for k, v in got.items()
+                                                          if k != "loss_scale"}).batch_norm is False

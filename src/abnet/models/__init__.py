@@ -24,5 +24,6 @@ from ._vision import DrivingOutput as DrivingOutput
 from ._vision import attention_masks as attention_masks
 from ._vision import batch_hocbf as batch_hocbf
 from ._vision import build_driving_model as build_driving_model
+from ._vision import check_driving_options as check_driving_options
 from ._vision import merge_driving as merge_driving
 from ._vision import select_heads as select_heads

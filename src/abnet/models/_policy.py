@@ -28,6 +28,7 @@ abnet-sc    ABNet trained head by head (per-head losses and lower branches), the
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -104,6 +105,32 @@ def _all_members(out: PolicyOutput) -> Tensor:
 
 
 _TRUE, _FALSE = ("true", "True", "1"), ("false", "False", "0")
+# the values an option may take beyond its type: (low, low included, high, high included)
+OPTION_RANGES: dict[str, tuple[float, bool, float, bool]] = {
+    "dropout": (0.0, True, 1.0, False),
+    "penalty": (0.0, False, math.inf, False),        # DFB's fixed class-K gains
+    "penalty_scale": (0.0, False, math.inf, False),
+    "aux": (0.0, True, math.inf, False),
+    "grid": (0, True, 1_000_000, True),              # KDE candidates: memory grows with it
+    "dfb_penalty": (0.0, False, math.inf, False),
+    "tau": (0.0, False, math.inf, False),
+    "lane_margin": (0.0, True, math.inf, False),
+}
+
+
+def _range_problem(key: str, value: Any) -> str | None:
+    """Why ``value`` is out of option ``key``'s range (non-finite floats never are allowed)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "a finite number"
+    if key not in OPTION_RANGES or isinstance(value, bool):
+        return None
+    low, low_in, high, high_in = OPTION_RANGES[key]
+    ok = (value >= low if low_in else value > low) and (value <= high if high_in else value < high)
+    if ok:
+        return None
+    if high == math.inf:
+        return f"a number {'>=' if low_in else '>'} {low:g}"
+    return f"in {'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
 
 
 def check_option(model: str, key: str, value: Any, default: Any, *, text: bool = False) -> Any:
@@ -113,7 +140,8 @@ def check_option(model: str, key: str, value: Any, default: Any, *, text: bool =
     ``int`` option an integer (not a bool), a ``float`` option a real number (not a bool). With
     ``text`` (command line values), a bool option also takes ``"true"`` / ``"True"`` / ``"1"``
     and ``"false"`` / ``"False"`` / ``"0"`` (and the JSON numbers ``1`` / ``0``), and numbers
-    given as strings are parsed.
+    given as strings are parsed. A float option must be finite, and an option of
+    :data:`OPTION_RANGES` within its range (``penalty`` > 0, ``dropout`` in [0, 1), ...).
     """
     kind = type(default)  # an option is declared by its default
     if text and isinstance(value, str) and kind is not str:
@@ -136,9 +164,14 @@ def check_option(model: str, key: str, value: Any, default: Any, *, text: bool =
         ok = isinstance(value, kind)
     if not ok:
         hint = " (true or false)" if kind is bool else ""
-        raise ValueError(f"option {key}={value!r} of model {model!r}: expected a "
+        article = "an" if kind.__name__[0] in "aeiou" else "a"
+        raise ValueError(f"option {key}={value!r} of model {model!r}: expected {article} "
                          f"{kind.__name__}{hint}, got {type(value).__name__}")
-    return kind(value)
+    value = kind(value)
+    problem = _range_problem(key, value)
+    if problem is not None:
+        raise ValueError(f"option {key}={value!r} of model {model!r}: expected {problem}")
+    return value
 
 
 class Policy(nn.Module):

@@ -23,8 +23,10 @@ pools over the height only (``pool="width"``, 64 x 20 features), which keeps whe
 from __future__ import annotations
 
 import math
+import types
+import typing
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from functools import lru_cache
 from typing import Any
 
@@ -43,7 +45,7 @@ from ..envs.driving import (
 )
 from ..nn import ABNet, StackedMLP, merge
 from ..nn._vision import LSTM_SIZE, POOLS, GroupedCNN, StackedLSTM
-from ._policy import MODELS, ABNetOneShot, Policy, PolicyOutput, _ABNetPolicy
+from ._policy import MODELS, ABNetOneShot, Policy, PolicyOutput, _ABNetPolicy, check_option
 
 __all__ = [
     "DRIVING_MODELS",
@@ -55,6 +57,7 @@ __all__ = [
     "attention_masks",
     "batch_hocbf",
     "build_driving_model",
+    "check_driving_options",
     "merge_driving",
     "select_heads",
 ]
@@ -980,6 +983,104 @@ def select_heads(model: DrivingModel, index: Sequence[int]) -> DrivingModel:
     assert out.barrier is not None
     out.barrier.load_state_dict(state)
     out.train(model.training)
+    return out
+
+
+_SET_BY_TRAINING = ("kind", "members")  # --model and --heads, not options
+
+
+def _typed(key: str, value: Any, hint: Any, kind: str, text: bool) -> Any:
+    """``value`` as the declared type ``hint`` of option ``key`` (see check_driving_options)."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        arms = typing.get_args(hint)
+        if value is None and type(None) in arms:
+            return None
+        problems = []
+        for arm in arms:
+            if arm is type(None):
+                continue
+            try:
+                return _typed(key, value, arm, kind, text)
+            except ValueError as err:
+                problems.append(str(err))
+        raise ValueError(problems[0] if len(problems) == 1 else
+                         f"option {key}={value!r} of model {kind!r}: expected "
+                         f"{' or '.join(_hint_name(a) for a in arms)}")
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if isinstance(value, (list, tuple)):
+            if len(args) == 2 and args[1] is Ellipsis:
+                return tuple(_typed(key, v, args[0], kind, text) for v in value)
+            if len(value) == len(args):
+                return tuple(_typed(key, v, a, kind, text)
+                             for v, a in zip(value, args, strict=True))
+        raise ValueError(f"option {key}={value!r} of model {kind!r}: expected "
+                         f"{_hint_name(hint)}")
+    if origin is dict:
+        if isinstance(value, dict):
+            return dict(value)
+        raise ValueError(f"option {key}={value!r} of model {kind!r}: expected a JSON object")
+    if hint in (bool, int, float, str):
+        return check_option(kind, key, value, hint(), text=text)
+    return value  # pragma: no cover - every field is one of the above
+
+
+def _hint_name(hint: Any) -> str:
+    if hint is type(None):
+        return "null"
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_hint_name(args[0])}"
+        return f"a list of {len(args)} {_hint_name(args[0])}s"
+    return getattr(hint, "__name__", str(hint))
+
+
+def check_driving_options(kind: str, options: dict[str, Any] | None, *,
+                          text: bool = False) -> dict[str, Any]:
+    """Driving model options (:class:`DrivingModelConfig` fields) as their declared types.
+
+    Every value is checked against its field's annotation: ``bool`` fields take ``True`` /
+    ``False`` only (with ``text``, command line values: also ``true`` / ``false`` / ``1`` /
+    ``0``), numbers must be finite and within the option's range
+    (:data:`abnet.models._policy.OPTION_RANGES`), tuples are lists of the right length and
+    element type, ``None`` only where the field allows it. ``loss_scale`` also takes ``"std"``
+    (:func:`abnet.train.train_driving`).
+
+    Args:
+        kind: the model (a key of :data:`DRIVING_MODELS`), for the messages.
+        options: ``{field: value}``.
+        text: the values come from the command line (strings may spell booleans, numbers).
+
+    Returns:
+        The options with their values converted (ints to floats where a float is declared,
+        lists to tuples).
+
+    Raises:
+        ValueError: naming the first option that is unknown, of the wrong type or out of range.
+    """
+    hints = typing.get_type_hints(DrivingModelConfig)
+    known = [f.name for f in fields(DrivingModelConfig) if f.name not in _SET_BY_TRAINING]
+    out: dict[str, Any] = {}
+    for key, value in dict(options or {}).items():
+        if key in _SET_BY_TRAINING:
+            raise ValueError(f"option {key} of model {kind!r} is set by the training itself "
+                             "(--model / --heads), not as an option")
+        if key not in known:
+            raise ValueError(f"option {key}: not an option of model {kind!r}; its options: "
+                             f"{', '.join(sorted(known))}")
+        if key == "loss_scale" and value == "std":
+            out[key] = value
+            continue
+        out[key] = _typed(key, value, hints[key], kind, text)
+    given = {k: v for k, v in out.items() if not (k == "loss_scale" and v == "std")}
+    try:  # the choices and ranges the configuration checks (formulation, pool, camera, ...)
+        probe = DrivingModelConfig(kind=kind, members=1, **given)
+        if probe.camera:
+            Camera(**probe.camera)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"option {', '.join(given)} of model {kind!r}: {err}") from None
     return out
 
 

@@ -38,6 +38,7 @@ from ..models._vision import (
     KIND_LOSS_SCALE,
     DrivingModel,
     DrivingModelConfig,
+    check_driving_options,
 )
 from ..tasks import DRIVING, DrivingTask
 from ._logs import require_tensorboard
@@ -359,6 +360,7 @@ def train_driving(
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other: continue the run in out, "
                          "or replace it")
+    options = check_driving_options(model, options)  # before any data is generated
     if tensorboard:
         require_tensorboard()  # before any data is generated
     out = Path(out)
