@@ -93,3 +93,85 @@ def test_reproduce_ctrl_c_stops_its_workers_quietly(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert err.endswith("\ninterrupted\n") and "Traceback" not in err, err
+
+
+# ------------------------------------------------- the real command, signalled from outside
+
+# runs the command line as `python -m abnet` does, with the named function wrapped so that it
+# first creates the file $ABNET_TEST_MARK: the test then knows the command is at work
+_MARKED = """
+import importlib, os, sys
+module, name = os.environ["ABNET_TEST_WRAP"].rsplit(".", 1)
+module = importlib.import_module(module)
+real = getattr(module, name)
+def marked(*args, **kwargs):
+    open(os.environ["ABNET_TEST_MARK"], "w").close()
+    return real(*args, **kwargs)
+setattr(module, name, marked)
+from abnet.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _launch(argv, wrap=None, mark=None):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    if wrap is None:
+        cmd = [sys.executable, "-m", "abnet", *argv]
+    else:
+        env.update(ABNET_TEST_WRAP=wrap, ABNET_TEST_MARK=str(mark))
+        cmd = [sys.executable, "-c", _MARKED, *argv]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
+def _signalled(proc, sig, mark=None, wait=0.0):
+    deadline = time.monotonic() + 120
+    while mark is not None and not mark.exists():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.02)
+    time.sleep(wait)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, err
+
+
+_EVAL = ["eval", "robot2d", "--checkpoint", "pretrained:robot2d/bnet", "--runs", "100000"]
+
+
+@pytest.mark.parametrize(("sig", "status", "wait"), [(signal.SIGINT, 130, 0.3),
+                                                     (signal.SIGTERM, 143, 1.5)])
+def test_a_signal_while_the_command_starts(sig, status, wait):
+    # during Python's imports of torch: a Ctrl-C there used to end in a KeyboardInterrupt
+    # traceback (or an AttributeError of a half-imported torch), SIGTERM in status -15, and
+    # a signal caught inside an import was lost (the command went on)
+    code, err = _signalled(_launch(_EVAL), sig, wait=wait)
+    assert (code, err) == (status, "interrupted\n")
+
+
+# measured 4-6 s each on 2 shared cores: one signal of each command in the fast suite
+@pytest.mark.parametrize(("sig", "status"), [pytest.param(signal.SIGINT, 130,
+                                                          marks=pytest.mark.slow),
+                                             (signal.SIGTERM, 143)])
+def test_eval_interrupted_while_it_runs(tmp_path, sig, status):
+    mark = tmp_path / "working"
+    proc = _launch([*_EVAL, "--json", str(tmp_path / "m.json")], "abnet.eval.evaluate", mark)
+    code, err = _signalled(proc, sig, mark, wait=0.5)
+    assert (code, err) == (status, "interrupted\n")
+    assert list(tmp_path.iterdir()) == [mark]  # no metrics file, no temporary file
+
+
+@pytest.mark.parametrize(("sig", "status"), [(signal.SIGINT, 130),
+                                             pytest.param(signal.SIGTERM, 143,
+                                                          marks=pytest.mark.slow)])
+def test_export_interrupted_while_it_runs(tmp_path, sig, status):
+    mark, out = tmp_path / "working", tmp_path / "policy.pt2"
+    out.write_bytes(b"the previous export")
+    proc = _launch(["export", "--checkpoint", "pretrained:robot2d/bnet", "--format", "pt2",
+                    "--out", str(out), "--check", "100000"], "abnet.export.export_policy", mark)
+    code, err = _signalled(proc, sig, mark, wait=1.0)
+    assert (code, err) == (status, "interrupted\n")
+    assert out.read_bytes() == b"the previous export"  # the old file is kept
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert not [n for n in left if ".tmp" in n], left

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import importlib
 import json
 import os
 import pickle
@@ -28,9 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from ._device import DEVICE_HELP, device_option, resolve_device
 from ._version import __version__
-from .checkpoint import atomic_write_text
 
 __all__ = ["build_parser", "main"]
 
@@ -82,6 +81,7 @@ def _count(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``abnet`` argument parser."""
+    from ._device import DEVICE_HELP, device_option
     from .models import DRIVING_MODELS, model_names
 
     models = sorted(set(model_names()) | set(DRIVING_MODELS))
@@ -251,6 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _device(args: argparse.Namespace) -> Any:
     """``--device`` as a ``torch.device``; driving runs on the CPU (``auto`` picks it there)."""
+    from ._device import resolve_device
+
     if getattr(args, "task", None) == "driving":
         if args.device not in ("auto", "cpu"):
             raise ValueError(f"--device {args.device}: the driving task runs on the CPU (its "
@@ -294,6 +296,8 @@ def _run_settings(args: argparse.Namespace) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from .checkpoint import atomic_write_text
+
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other: continue the run in "
                          "--out, or replace it")
@@ -461,6 +465,7 @@ def _eval_driving(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from .checkpoint import atomic_write_text
     from .eval import InputNoise, evaluate
     from .models import MODELS
     from .train._pretrained import load_trained
@@ -650,19 +655,47 @@ class Terminated(BaseException):
     """Raised in the main process by ``SIGTERM`` (as ``KeyboardInterrupt`` by ``SIGINT``)."""
 
 
-def _raise_terminated(signum: int, frame: Any) -> NoReturn:
-    raise Terminated(signum)
+_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+_SIGNALLED: list[int] = []  # the signals raised as exceptions in this main() call
+# what each command imports (torch, matplotlib, scipy, ...): done while a signal still ends
+# the process at once, since an exception raised inside an import can be caught and dropped
+_COMMAND_MODULES = {"train": ("train", "train._driving", "checkpoint"),
+                    "eval": ("eval", "eval._driving", "train._pretrained", "checkpoint"),
+                    "reproduce": ("reproduce",), "export": ("export", "train._pretrained"),
+                    "pretrained": ("train",)}
 
 
-def _interrupted(args: argparse.Namespace) -> str:
+def _exit_at_once(signum: int, frame: Any) -> NoReturn:
+    """While the command starts (nothing written yet): the one line, then exit."""
+    os.write(2, b"interrupted\n")
+    os._exit(_STATUS.get(signum, 1))
+
+
+def _raise_signal(signum: int, frame: Any) -> NoReturn:
+    """At work: raise (``KeyboardInterrupt`` / :class:`Terminated`) so the command cleans up.
+
+    A second signal while the first is being handled, or after code that caught it, ends the
+    process at once (the operating system still releases the run folder's lock).
+    """
+    if _SIGNALLED:
+        _exit_at_once(signum, frame)
+    _SIGNALLED.append(signum)
+    if signum == signal.SIGTERM:
+        raise Terminated(signum)
+    raise KeyboardInterrupt
+
+
+def _interrupted(args: argparse.Namespace | None) -> str:
     """The one line an interrupted command ends with."""
-    from .checkpoint import CHECKPOINT_NAME
-
-    if args.command == "train" and (args.out / CHECKPOINT_NAME).is_file():
+    if args is None or args.command != "train":  # (None: while the command starts)
+        return "interrupted"
+    try:  # an import the signal cut short leaves modules half made: import nothing new
+        resumable = (args.out / "checkpoint.pt").is_file()
+    except OSError:
+        return "interrupted"
+    if resumable:
         return f"interrupted: the run in {args.out} can be resumed with --resume"
-    if args.command == "train":
-        return f"interrupted: no checkpoint was written in {args.out} yet"
-    return "interrupted"
+    return f"interrupted: no checkpoint was written in {args.out} yet"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -672,17 +705,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     ``error: ...`` line on stderr and returns 2; ``ABNET_DEBUG=1`` raises it instead.
     ``SIGINT`` (Ctrl-C) and ``SIGTERM`` end the command with one ``interrupted`` line and
     status 130 / 143, its run folder's lock released and temporary files removed (a
-    training run resumes from its last epoch's checkpoint with ``--resume``).
+    training run resumes from its last epoch's checkpoint with ``--resume``); while the
+    command starts (imports, nothing written yet) and at a second signal, at once.
     """
-    args = build_parser().parse_args(argv)
-    _set_threads(args.threads)
     handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce,
                 "export": _cmd_export, "pretrained": _cmd_pretrained}
-    previous = signal.getsignal(signal.SIGTERM)
     handle = threading.current_thread() is threading.main_thread()  # where signals land
-    if handle:
-        signal.signal(signal.SIGTERM, _raise_terminated)
+    previous = {s: signal.getsignal(s) for s in _STATUS} if handle else {}
+    # a SIGINT ignored (a background job of a shell without job control) stays ignored
+    watched = [s for s, h in previous.items() if s == signal.SIGTERM or h is not signal.SIG_IGN]
+    _SIGNALLED.clear()
+    for sig in watched:  # before the parser imports torch: a signal at any time: one line
+        signal.signal(sig, _exit_at_once)
+    args = None
     try:
+        args = build_parser().parse_args(argv)
+        _set_threads(args.threads)
+        for name in _COMMAND_MODULES[args.command]:
+            importlib.import_module(f"{__package__}.{name}")
+        for sig in watched:
+            signal.signal(sig, _raise_signal)
         return handlers[args.command](args)
     except (KeyboardInterrupt, Terminated) as err:
         if os.environ.get("ABNET_DEBUG"):
@@ -696,8 +738,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {message}", file=sys.stderr)
         return 2
     finally:
-        if handle:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            if handler is not None:  # (None: a handler not set from Python)
+                signal.signal(sig, handler)
+        _SIGNALLED.clear()
 
 
 if __name__ == "__main__":  # pragma: no cover
