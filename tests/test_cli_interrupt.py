@@ -175,3 +175,33 @@ def test_export_interrupted_while_it_runs(tmp_path, sig, status):
     assert out.read_bytes() == b"the previous export"  # the old file is kept
     left = sorted(p.name for p in tmp_path.iterdir())
     assert not [n for n in left if ".tmp" in n], left
+
+
+@pytest.mark.slow  # measured about 20 s on 2 shared cores (two ranks start, generate, train)
+def test_torchrun_sigterm_ends_the_workers_and_the_run_resumes(tmp_path):
+    import shutil
+
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
+    if torchrun is None:
+        pytest.skip("torchrun not installed")
+    out = tmp_path / "ddp"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "OMP_NUM_THREADS": "1"}
+    cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "abnet", "train",
+           "robot2d", "--model", "e2e", "--trajectories", "2", "--epochs", "100000", "--out",
+           str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not (out / "checkpoint.pt").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)  # to the launcher, which passes it on to the workers
+    _, err = proc.communicate(timeout=120)
+    # the workers: one line (rank 0); the launcher's own SignalException is torch's
+    assert err.count(f"interrupted: the run in {out} can be resumed with --resume\n") == 1
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp") or p.name == LOCK_NAME]
+    done = len((out / "metrics.csv").read_text().splitlines()) - 1
+    resumed = _start(out, "--epochs", str(done + 1), "--resume")
+    stdout, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    assert f'"resumed_from": {done}' in stdout

@@ -729,7 +729,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, Terminated) as err:
         if os.environ.get("ABNET_DEBUG"):
             raise
-        print(_interrupted(args), file=sys.stderr, flush=True)
+        if os.environ.get("RANK", "0") == "0":  # under torchrun: one line for all ranks
+            print(_interrupted(args), file=sys.stderr, flush=True)
         return 143 if isinstance(err, Terminated) else 130
     except _user_errors() as err:
         if os.environ.get("ABNET_DEBUG"):
