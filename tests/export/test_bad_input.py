@@ -255,3 +255,92 @@ def test_cli_export_over_the_input_checkpoint_is_refused(tmp_path, capsys):
                  str(checkpoint), "--check", "0"]) == 2
     assert "is the input" in capsys.readouterr().err
     assert checkpoint.read_bytes() == b"weights"
+
+
+# ------------------------------------------- overflow inside, the loaded file's input checks
+
+def test_a_finite_state_that_overflows_inside_is_infeasible_with_zero_control(exported,
+                                                                               abnet_policy):
+    """A state of 1e300 is finite but its control is not: u = 0, feasible False (it was NaN
+    flagged feasible); the finite rows beside it keep the eager control."""
+    _, path = exported
+    run = load_exported(path)
+    s = torch.tensor([[1e300, 15.0, 1.0, 1.0], [35.0, 12.0, 1.0, 2.0]], dtype=F64)
+    g = torch.tensor([[0.0], [2.0]], dtype=F64)
+    u, feasible = run(s, g)
+    assert u[0].tolist() == [0.0, 0.0] and not bool(feasible[0])
+    u_ref, info = abnet_policy.control(s[1:], g[1:], return_info=True)
+    torch.testing.assert_close(u[1:], u_ref, rtol=1e-9, atol=1e-9)
+    assert bool(feasible[1]) == bool(info.feasible[0])
+
+
+@pytest.mark.parametrize(("state", "goal", "error", "fragment"), [
+    (torch.zeros(2, 3, dtype=F64), torch.zeros(2, 1, dtype=F64), ValueError,
+     r"state must be a \(B, 4\) torch.float64 tensor for p\.\w+, got \(2, 3\)"),
+    (torch.zeros(2, 4), torch.zeros(2, 1), ValueError, r"got \(2, 4\) torch.float32"),
+    (torch.zeros(2, 4, dtype=F64), torch.zeros(3, 1, dtype=F64), ValueError,
+     "state and goal must have the same batch, got 2 and 3"),
+    ([[0.0] * 4], torch.zeros(1, 1, dtype=F64), TypeError, "state must be a torch.Tensor"),
+], ids=["state-size", "float32", "batch", "list"])
+def test_the_loaded_file_checks_its_inputs(exported, state, goal, error, fragment):
+    """Shapes, dtype and type are refused by abnet in one message (they were torch guard
+    failures, ONNX Runtime errors or an AttributeError)."""
+    with pytest.raises(error, match=fragment):
+        load_exported(exported[1])(state, goal)
+
+
+def test_an_empty_batch_gives_empty_outputs(exported):
+    u, feasible = load_exported(exported[1])(torch.zeros(0, 4, dtype=F64),
+                                             torch.zeros(0, 1, dtype=F64))
+    assert tuple(u.shape) == (0, 2) and u.dtype == F64
+    assert tuple(feasible.shape) == (0,) and feasible.dtype == torch.bool
+
+
+def _rewrite_record(src, dst, **changes):
+    import json
+
+    with zipfile.ZipFile(src) as archive:
+        items = {name: archive.read(name) for name in archive.namelist()}
+    name = next(n for n in items if n.endswith("/extra/abnet.json"))
+    items[name] = json.dumps({**json.loads(items[name]), **changes}).encode()
+    with zipfile.ZipFile(dst, "w") as archive:
+        for item, data in items.items():
+            archive.writestr(item, data)
+
+
+@pytest.mark.parametrize("change", [{"state_dim": 9}, {"dtype": "float32"}],
+                         ids=["state_dim", "dtype"])
+def test_a_record_that_disagrees_with_the_program_is_refused(small, tmp_path, change):
+    """The record and the program's inputs must agree (the program ran regardless)."""
+    path, _ = export_policy(small, tmp_path / "p.pt2", format="pt2", check=0)
+    _rewrite_record(path, tmp_path / "q.pt2", **change)
+    with pytest.raises(ValueError, match=r"its abnet record \(dtype, state_dim, goal_dim\)"):
+        load_exported(tmp_path / "q.pt2")
+
+
+def test_files_that_are_not_of_the_named_format_are_refused(small, tmp_path):
+    path, _ = export_policy(small, tmp_path / "p.pt2", format="pt2", check=0)
+    noise = tmp_path / "noise.onnx"
+    noise.write_bytes(os.urandom(300))
+    if _has_ort():
+        for source in (noise, path):  # ONNX Runtime's InvalidProtobuf
+            with pytest.raises(ValueError, match="is not a readable ONNX model"):
+                load_exported(source, format="onnx")
+    with pytest.raises(ValueError, match="is not a loadable AOTInductor package"):
+        load_exported(path, format="aoti")  # a program without compiled code
+    with pytest.raises(ValueError, match="is not a readable torch.export program"):
+        load_exported(noise, format="pt2")
+
+
+def _has_ort():
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def test_a_source_that_is_neither_a_path_nor_a_policy(tmp_path):
+    with pytest.raises(TypeError, match="source must be a checkpoint path or an "
+                       "abnet.train.TrainedPolicy, got int"):
+        export_policy(12, tmp_path / "p.pt2", format="pt2")

@@ -130,7 +130,8 @@ class SafePolicyGraph(nn.Module):
 
         A sample whose state or goal is not finite (NaN or ±inf anywhere) gets the fallback
         control ``u = 0`` and ``feasible = False``; it is computed from a zero input in its
-        place (masks, no data-dependent branch), so the other samples are unchanged.
+        place (masks, no data-dependent branch), so the other samples are unchanged. So does
+        a sample whose control comes out non-finite from finite inputs (an overflow inside).
 
         Args:
             state: ``(B, n)`` true states.
@@ -143,7 +144,9 @@ class SafePolicyGraph(nn.Module):
         state = torch.where(finite[:, None], state, torch.zeros_like(state))
         goal = torch.where(finite[:, None], goal, torch.zeros_like(goal))
         u, feasible = self._control(state, goal)
-        return torch.where(finite[:, None], u, torch.zeros_like(u)), feasible & finite
+        # a finite input can still overflow inside (e.g. a state of 1e300): not a control
+        ok = finite & torch.isfinite(u).all(-1)
+        return torch.where(ok[:, None], u, torch.zeros_like(u)), feasible & ok
 
     def _control(self, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
         """:meth:`forward` of finite inputs."""
@@ -223,6 +226,9 @@ class SafePolicyGraph(nn.Module):
 def _load_source(source: Any) -> Any:
     """A TrainedPolicy from a checkpoint path or as given; driving checkpoints refused."""
     if not isinstance(source, (str, os.PathLike)):
+        if not all(hasattr(source, a) for a in ("policy", "task", "stats")):
+            raise TypeError(f"source must be a checkpoint path or an abnet.train.TrainedPolicy, "
+                            f"got {type(source).__name__}")
         return source
     from ..checkpoint import load_checkpoint
     state = load_checkpoint(source)
@@ -355,13 +361,19 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
     if fmt == "aoti":
         from torch._inductor import aoti_load_package
 
-        compiled = aoti_load_package(str(path))
-        meta = compiled.get_metadata()
-        dtype = getattr(torch, meta.get("abnet.dtype", ""), None)
-        if not isinstance(dtype, torch.dtype):
+        try:
+            compiled = aoti_load_package(str(path))
+            meta = dict(compiled.get_metadata())
+        except Exception as err:  # torch's errors for a package without (loadable) code
+            raise ValueError(f"{path} is not a loadable AOTInductor package "
+                             f"({type(err).__name__}: {_first_line(err)})") from None
+        dtype = getattr(torch, str(meta.get("abnet.dtype", "")), None)
+        sizes = [str(meta.get(f"abnet.{k}_dim", "")) for k in ("state", "goal")]
+        if not isinstance(dtype, torch.dtype) or not all(v.isdigit() for v in sizes):
             raise ValueError(f"{path} is an AOTInductor package without abnet's metadata "
-                             "(abnet.dtype): not written by abnet export")
-        dims = int(meta["abnet.state_dim"]), int(meta["abnet.goal_dim"])
+                             "(abnet.dtype, abnet.state_dim, abnet.goal_dim): not written by "
+                             "abnet export")
+        dims = int(sizes[0]), int(sizes[1])
         if record is not None and (record.get("dtype"), record.get("state_dim"),
                                    record.get("goal_dim")) != (meta["abnet.dtype"], *dims):
             raise ValueError(f"{path}: its abnet record ({record.get('dtype')}, state_dim "
@@ -370,26 +382,28 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
                              f", {dims[0]}, {dims[1]}); refused")
 
         def run_aoti(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-            # compiled code reads its inputs' memory as laid out at export: check it first
-            for name, value, dim in (("state", state, dims[0]), ("goal", goal, dims[1])):
-                if value.dtype != dtype or value.ndim != 2 or value.shape[1] != dim:
-                    raise ValueError(f"{name} must be a (B, {dim}) {dtype} tensor for this "
-                                     f"package, got {tuple(value.shape)} {value.dtype}")
-            if state.shape[0] != goal.shape[0]:
-                raise ValueError(f"state and goal must have the same batch, got "
-                                 f"{state.shape[0]} and {goal.shape[0]}")
-            u, feasible = compiled(state.contiguous(), goal.contiguous())
+            u, feasible = compiled(state, goal)
             return u, feasible
 
-        return run_aoti
+        return _checked(run_aoti, path, dtype, dims)
     if fmt == "pt2":
-        module = torch.export.load(str(path)).module()
+        try:
+            program = torch.export.load(str(path))
+        except Exception as err:  # torch's errors for a damaged or foreign archive
+            raise ValueError(f"{path} is not a readable torch.export program "
+                             f"({type(err).__name__}: {_first_line(err)})") from None
+        inputs = {n.name: n.meta.get("val") for n in program.graph.nodes
+                  if n.op == "placeholder" and n.name in program.graph_signature.user_inputs}
+        dtype, dims = _program_inputs(path, [(name, getattr(inputs.get(name), "dtype", None),
+                                              getattr(inputs.get(name), "shape", ()))
+                                             for name in INPUT_NAMES], record)
+        module = program.module()
 
         def run_pt2(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
             with torch.no_grad():
                 return module(state, goal)
 
-        return run_pt2
+        return _checked(run_pt2, path, dtype, dims)
     try:
         import onnxruntime as ort
     except ImportError as err:
@@ -397,13 +411,76 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
                           "'abnet[export]'") from err
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    try:
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as err:  # ONNX Runtime's parse errors: not an ONNX model
+        raise ValueError(f"{path} is not a readable ONNX model ({type(err).__name__}: "
+                         f"{_first_line(err)})") from None
+    onnx_types = {"tensor(double)": torch.float64, "tensor(float)": torch.float32}
+    given = {i.name: i for i in session.get_inputs()}
+    dtype, dims = _program_inputs(
+        path, [(name, onnx_types.get(getattr(given.get(name), "type", "")),
+                getattr(given.get(name), "shape", ())) for name in INPUT_NAMES], record)
 
     def run_onnx(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-        u, ok = session.run(list(OUTPUT_NAMES), {"state": state.numpy(), "goal": goal.numpy()})
+        u, ok = session.run(list(OUTPUT_NAMES), {"state": state.cpu().numpy(),
+                                                 "goal": goal.cpu().numpy()})
         return torch.from_numpy(u), torch.from_numpy(ok)
 
-    return run_onnx
+    return _checked(run_onnx, path, dtype, dims)
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0][:200] if text else "no message"
+
+
+def _program_inputs(path: Path, inputs: list[tuple[str, Any, Any]],
+                    record: dict[str, Any] | None) -> tuple[torch.dtype, tuple[int, int]]:
+    """The dtype and the ``(state, goal)`` sizes of an exported program's inputs.
+
+    ``inputs``: ``(name, dtype, shape)`` of its ``state`` and ``goal`` inputs as the program
+    declares them. A program without these two ``(B, size)`` inputs of one float dtype, or
+    whose abnet record names other sizes or another dtype, is refused (ValueError).
+    """
+    dtypes = {dtype for _, dtype, _ in inputs}
+    sizes = [shape[1] if len(shape) == 2 else None for _, _, shape in inputs]
+    if (len(dtypes) != 1 or None in dtypes or not all(isinstance(n, int) for n in sizes)):
+        raise ValueError(f"{path}: its inputs are not the (B, n) state and (B, g) goal of one "
+                         f"float dtype that abnet export writes ({inputs}); refused")
+    dtype, dims = dtypes.pop(), (int(sizes[0]), int(sizes[1]))
+    if record is not None:
+        said = (record.get("dtype"), record.get("state_dim"), record.get("goal_dim"))
+        found = (str(dtype).removeprefix("torch."), *dims)
+        if said != found:
+            raise ValueError(f"{path}: its abnet record (dtype, state_dim, goal_dim) = {said} "
+                             f"disagrees with the program's inputs {found}; refused")
+    return dtype, dims
+
+
+def _checked(run: Any, path: Path, dtype: torch.dtype, dims: tuple[int, int]) -> Any:
+    """``run(state, goal)`` behind the checks of its inputs' type, dtype and shapes.
+
+    A batch of zero samples returns empty outputs (the program is run on one zero sample
+    and sliced: exported graphs need not support an empty batch).
+    """
+    def run_exported(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        for name, value, dim in (("state", state, dims[0]), ("goal", goal, dims[1])):
+            if not isinstance(value, Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor of shape (B, {dim}) and dtype "
+                                f"{dtype}, got {type(value).__name__}")
+            if value.dtype != dtype or value.ndim != 2 or value.shape[1] != dim:
+                raise ValueError(f"{name} must be a (B, {dim}) {dtype} tensor for {path.name}, "
+                                 f"got {tuple(value.shape)} {value.dtype}")
+        if state.shape[0] != goal.shape[0]:
+            raise ValueError(f"state and goal must have the same batch, got "
+                             f"{state.shape[0]} and {goal.shape[0]}")
+        if state.shape[0] == 0:
+            u, feasible = run(state.new_zeros(1, dims[0]), goal.new_zeros(1, dims[1]))
+            return u[:0], feasible[:0]
+        return run(state.contiguous(), goal.contiguous())
+
+    return run_exported
 
 
 def export_policy(
