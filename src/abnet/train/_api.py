@@ -8,6 +8,7 @@ import pickle
 import random
 import sys
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -303,6 +304,11 @@ def train(
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other: continue the run in out, "
                          "or replace it")
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise ValueError(f"epochs must be an int >= 1, got {epochs!r}")
+    if options is not None and not isinstance(options, Mapping):
+        raise TypeError(f"options must be a dict of model options, got "
+                        f"{type(options).__name__}")
     if isinstance(dagger, bool) or not isinstance(dagger, int) or dagger < 0:
         raise ValueError(f"dagger must be an int >= 0, got {dagger!r}")
     if dagger and resume:

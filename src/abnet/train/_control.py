@@ -42,6 +42,12 @@ def _observation(trained: Any, state: Tensor, goal: Tensor) -> tuple[Tensor, Ten
     if state.shape[0] != goal.shape[0]:
         raise ValueError(f"state and goal must have the same batch size, got {tuple(state.shape)}"
                          f" and {tuple(goal.shape)}")
+    for name, t in (("state", state), ("goal", goal)):
+        bad = ~torch.isfinite(t).all(-1)
+        if bool(bad.any()):
+            row = int(torch.nonzero(bad)[0, 0])
+            raise ValueError(f"{name} must be finite: sample {row} is {t[row].tolist()} "
+                             f"({int(bad.sum())} of {t.shape[0]} samples hold NaN or inf)")
     param = next(trained.policy.parameters())
     dtype, device = param.dtype, param.device  # the inputs go to the policy's device
     obs = env.observation(state.to(device, torch.float64), goal.to(device, torch.float64))
@@ -66,7 +72,9 @@ def policy_control(
 
     Raises:
         TypeError: non-tensor or non-floating inputs.
-        ValueError: shapes other than ``(B, n)`` and ``(B, g)`` with one ``B``.
+        ValueError: shapes other than ``(B, n)`` and ``(B, g)`` with one ``B``, or a state
+            or goal holding NaN or inf (``info.feasible`` is False where ``u`` itself comes
+            out non-finite from finite inputs).
     """
     x, z = _observation(trained, state, goal)
     policy = trained.policy
@@ -92,4 +100,5 @@ def policy_control(
         else:
             u = policy.act(x, z).u
             feasible = torch.ones(u.shape[0], dtype=torch.bool, device=u.device)
+    feasible = feasible & torch.isfinite(u).all(-1)  # an overflow inside is not a control
     return (u, ControlInfo(feasible)) if return_info else u

@@ -51,11 +51,47 @@ def _cards(root: Path) -> dict[str, dict[str, Any]]:
     """``{name: card}`` of the cards under ``root`` (``root/TASK/NAME.json``)."""
     cards = {}
     for path in sorted(root.glob("*/*.json")):
-        card = json.loads(path.read_text())
-        if card.get("format") != CARD_FORMAT:
+        try:
+            card = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as err:
+            raise ValueError(f"pretrained card {path}: not readable JSON ({err})") from None
+        if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
             continue
-        cards[f"{path.parent.name}/{path.stem}"] = card
+        name = f"{path.parent.name}/{path.stem}"
+        _check_card(card, name, path)
+        cards[name] = card
     return cards
+
+
+# a card's fields read by load_pretrained, with their types
+_CARD_FIELDS = {"weights": dict, "weights.file": str, "weights.sha256": str,
+                "normalization": dict, "checkpoint": dict, "checkpoint.model": dict,
+                "checkpoint.metadata": dict, "checkpoint.epoch": int,
+                "checkpoint.history": list, "checkpoint.finalized": bool,
+                "checkpoint.finalize_info": dict}
+
+
+def _check_card(card: dict[str, Any], name: str, path: Path) -> None:
+    """A ValueError naming the card and the field unless ``card`` holds what a load reads."""
+    def bad(field: str, problem: str) -> ValueError:
+        return ValueError(f"pretrained card {path}: {field} {problem}")
+
+    for field, kind in _CARD_FIELDS.items():
+        value: Any = card
+        for key in field.split("."):
+            value = value.get(key) if isinstance(value, dict) else None
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise bad(field, f"is {'missing' if value is None else type(value).__name__} "
+                      f"(must be a {kind.__name__})")
+    if card.get("name") != name or card.get("task") != name.split("/")[0]:
+        raise bad("name / task", f"are {card.get('name')!r} / {card.get('task')!r}, but the "
+                  f"card's place names {name!r}")
+    if card["checkpoint"]["metadata"].get("task") != card["task"]:
+        raise bad("checkpoint.metadata.task", f"is {card['checkpoint']['metadata'].get('task')!r}"
+                  f", the card's task is {card['task']!r}")
+    file = card["weights"]["file"]
+    if Path(file).name != file or file in ("", ".", ".."):
+        raise bad("weights.file", f"is {file!r}: must be a file name beside the card")
 
 
 def list_pretrained(*, root: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
