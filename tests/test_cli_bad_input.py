@@ -389,3 +389,50 @@ def test_driving_option_refused_before_any_data(capsys, monkeypatch, tmp_path, o
     _one_line_error(capsys, ["train", "driving", "--model", "bnet", "--out", tmp_path / "run",
                              "--option", option], "--option", fragment)
     assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------- numbers out of range, the other task's flags
+
+@pytest.mark.parametrize(("argv", "fragment"), [
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--lr", "inf"],
+     "argument --lr: expected a finite number > 0, got inf"),
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--lr", "abc"],
+     "argument --lr: expected a number, got 'abc'"),
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--seed", "-1"],
+     "argument --seed: expected an integer in [0, 2**63), got -1"),
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--seed", "99999999999999999999999"],
+     "argument --seed: expected an integer in [0, 2**63)"),
+    (["eval", "robot2d", "--checkpoint", "x", "--seed", "-3"], "argument --seed"),
+    (["reproduce", "robot2d", "--seed", str(2**63)], "argument --seed"),
+    (["eval", "robot2d", "--checkpoint", "x", "--noise", "nan"],
+     "argument --noise: expected a finite number >= 0, got nan"),
+    (["eval", "robot2d", "--checkpoint", "x", "--noise", "-1"], "argument --noise"),
+    (["train", "driving", "--model", "bnet", "--out", "x", "--val-fraction", "1.5"],
+     "argument --val-fraction: expected a number in [0, 1), got 1.5"),
+], ids=["lr-inf", "lr-word", "seed-negative", "seed-beyond-int64", "eval-seed", "reproduce-seed",
+        "noise-nan", "noise-negative", "val-fraction"])
+def test_numbers_out_of_range(capsys, argv, fragment):
+    """--lr inf trained into a non-finite-parameter stop; a huge --seed ended in 'Overflow when
+    unpacking long long'; --noise nan was refused naming 'level', not --noise."""
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    assert fragment in err
+
+
+@pytest.mark.parametrize(("task", "flags", "fragment"), [
+    ("robot2d", ["--val-fraction", "0.5"], "--val-fraction: for the driving task(s), not robot2d"),
+    ("manipulator", ["--episodes", "3", "--seq-len", "4"],
+     "--episodes, --seq-len: for the driving task(s), not manipulator"),
+    ("driving", ["--dagger", "2"], "--dagger: for the robot (robot2d, manipulator) task(s), not "
+     "driving"),
+    ("driving", ["--trajectories", "5"], "--trajectories: for the robot"),
+], ids=["robot2d-val-fraction", "manipulator-episodes", "driving-dagger", "driving-trajectories"])
+def test_flags_of_the_other_task_are_refused(tmp_path, capsys, task, flags, fragment):
+    """They were silently ignored (a robot2d run with --val-fraction 1.5 trained with exit 0)."""
+    model = "bnet"
+    _one_line_error(capsys, ["train", task, "--model", model, "--out", tmp_path / "o",
+                             "--no-progress", *flags], fragment)
+    assert not (tmp_path / "o").exists()

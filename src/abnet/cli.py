@@ -65,15 +65,44 @@ def _positive(text: str) -> int:
     return value
 
 
+def _number(text: str, kind: type = float) -> Any:
+    try:
+        return kind(text)
+    except ValueError:
+        what = "a number" if kind is float else "an integer"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
 def _fraction(text: str) -> float:
-    value = float(text)
+    value = _number(text)
     if not 0.0 <= value < float("inf"):
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
     return value
 
 
+def _rate(text: str) -> float:
+    value = _number(text)
+    if not 0.0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
+def _share(text: str) -> float:
+    value = _number(text)
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text}")
+    return value
+
+
+def _seed(text: str) -> int:
+    value = _number(text, int)
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2**63), got {text}")
+    return value
+
+
 def _count(text: str) -> int:
-    value = int(text)
+    value = _number(text, int)
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
     return value
@@ -124,14 +153,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "(driving)")
     tr.add_argument("--seq-len", type=_positive, default=None,
                     help="driving: frames per training window (default 32, the authors')")
-    tr.add_argument("--val-fraction", type=float, default=None,
+    tr.add_argument("--val-fraction", type=_share, default=None,
                     help="driving: share of the episodes held out for the validation loss "
                     "(default 0.1)")
-    tr.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    tr.add_argument("--lr", type=_rate, default=None, help="Adam learning rate (default 1e-3)")
     tr.add_argument("--fused-adam", action="store_true",
                     help="robots: torch's fused Adam kernel (a faster optimiser step for "
                     "many parameters, e.g. --heads 100; rounded differently)")
-    tr.add_argument("--seed", type=int, default=None, help="default 0")
+    tr.add_argument("--seed", type=_seed, default=None, help="default 0")
     tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out (same data, --lr, --seed, --batch-size; "
@@ -167,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--runs", type=_positive, default=100,
                     help="closed-loop runs, each with its own noise draws (driving: its own "
                     "scenario); default 100, as in the paper")
-    ev.add_argument("--noise", type=float, default=None,
+    ev.add_argument("--noise", type=_fraction, default=None,
                     help="input noise level (default 0.1); driving: image noise as a fraction "
                     "of the value range (default 0)")
     ev.add_argument("--noise-mode", choices=("uniform", "gaussian"), default="uniform",
@@ -178,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--steps", type=_positive, default=None,
                     help="control steps per run (default: the test trajectory's length; "
                     "driving: 100)")
-    ev.add_argument("--seed", type=int, default=0,
+    ev.add_argument("--seed", type=_seed, default=0,
                     help="seed of the noise and MC-dropout masks (driving: and of the "
                     "scenarios); default 0")
     ev.add_argument("--json", type=Path, default=None, help="write the metrics here")
@@ -203,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exploration noise of the generated training data, a fraction of the "
                     "control bounds (robots: default 0.1; driving: default 0, the expert's own "
                     "episodes)")
-    rp.add_argument("--seed", type=int, default=0,
+    rp.add_argument("--seed", type=_seed, default=0,
                     help="seed of data generation, training and the tests (default 0)")
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
@@ -304,6 +333,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.task == "driving" and args.fused_adam:
         raise ValueError("--fused-adam is for the robot tasks (robot2d, manipulator), not "
                          "driving")
+    other = ({"--episodes": args.episodes, "--seq-len": args.seq_len,
+              "--val-fraction": args.val_fraction} if args.task != "driving" else
+             {"--trajectories": args.trajectories, "--dagger": args.dagger or None})
+    given = [flag for flag, value in other.items() if value is not None]
+    if given:
+        family = "driving" if args.task != "driving" else "robot (robot2d, manipulator)"
+        raise ValueError(f"{', '.join(given)}: for the {family} task(s), not {args.task}")
     _check_tensorboard(args.tensorboard)
     _refuse_overwrite(args.out, args.data, args.valid, option="--out")
     _device(args)  # a bad --device fails before any work
