@@ -55,6 +55,22 @@ def test_runs_must_be_a_positive_int(robot, runs):
         evaluate(_policy("e2e", env), env, test, data.input_stats(), runs=runs)
 
 
+@pytest.mark.parametrize(("setting", "error", "fragment"), [
+    ({"goal_tol": math.nan}, ValueError, "goal_tol must be a finite number > 0, got nan"),
+    ({"goal_tol": -1.0}, ValueError, "goal_tol must be a finite number > 0, got -1.0"),
+    ({"seed": "0"}, ValueError, r"seed must be an int in \[0, 2\*\*63\), got '0'"),
+    ({"stats": None}, TypeError, "stats must be the NormStats the policy was trained with, "
+     "got NoneType"),
+], ids=["goal-tol-nan", "goal-tol-negative", "seed-str", "stats-none"])
+def test_evaluate_settings(robot, setting, error, fragment):
+    """goal_tol NaN / negative scored every run as not reaching its goal (exit 0); a str seed
+    and stats=None were RuntimeError / AttributeError from inside."""
+    env, data, test = robot
+    args = {"stats": data.input_stats(), **setting}
+    with pytest.raises(error, match=fragment):
+        evaluate(_policy("e2e", env), env, test, args.pop("stats"), runs=1, steps=2, **args)
+
+
 def test_noise_must_be_an_input_noise(robot):
     env, data, test = robot
     with pytest.raises(TypeError, match="noise must be an InputNoise .*got float"):

@@ -166,6 +166,15 @@ def evaluate(
         0.0 <= float(overtime) <= 10.0
     ):
         raise ValueError(f"overtime must be a number in [0, 10], got {overtime!r}")
+    if isinstance(goal_tol, bool) or not isinstance(goal_tol, (int, float)) or not (
+        0.0 < float(goal_tol) < math.inf
+    ):
+        raise ValueError(f"goal_tol must be a finite number > 0, got {goal_tol!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        raise ValueError(f"seed must be an int in [0, 2**63), got {seed!r}")
+    if not isinstance(stats, NormStats):
+        raise TypeError(f"stats must be the NormStats the policy was trained with, got "
+                        f"{type(stats).__name__}")
     run_steps = horizon + math.ceil(float(overtime) * horizon)
     param = next(policy.parameters())
     dtype, device = param.dtype, param.device
