@@ -102,6 +102,11 @@ ROBOT_CASES = [
      "metadata.stats_mean has 1 non-finite"),
     ("mean-strings", _set("metadata", "stats_mean", value=lambda v: [str(x) for x in v]),
      "metadata.stats_mean is a list"),
+    # beyond what data abnet reads can give: the noise level was blamed (eval) instead
+    ("mean-1e308", _set("metadata", "stats_mean", value=lambda v: [1e308, *v[1:]]),
+     "metadata.stats_mean has 1 values that are not at most 1e+06 in magnitude"),
+    ("std-subnormal", _set("metadata", "stats_std", value=lambda v: [1e-320, *v[1:]]),
+     "metadata.stats_std has 1 values that are not in [1e-30, 1e+06]"),
     # counters and history
     ("epoch-negative", _set("epoch", value=-5), "epoch is -5 (must be >= 0)"),
     ("epoch-missing", _drop("epoch"), "epoch is missing"),

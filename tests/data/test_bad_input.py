@@ -59,6 +59,12 @@ NPZ_CASES = {  # name: (array, change, fragments of the message)
     "float trajectory ids": ("trajectory_ids", lambda a: a + 0.5,
                              ["trajectory_ids must be integers"]),
     "rows differ": ("states", lambda a: a[:-1], ["states has", "rows, inputs"]),
+    # the steps order a trajectory's rows (the test trajectory's reference): they were
+    # accepted, and the order of repeated ones left to argsort
+    "negative steps": ("time_index", lambda a: a - 5, ["time_index is -5 at row 0",
+                                                       "must be >= 0"]),
+    "a step repeated": ("time_index", lambda a: np.where(np.arange(a.size) == 3, a[2], a),
+                        ["time_index 2 appears twice in trajectory 0", "row 3"]),
 }
 
 

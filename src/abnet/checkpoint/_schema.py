@@ -14,7 +14,12 @@ from typing import Any
 
 import torch
 
+from ..data._dataset import MAX_MAGNITUDE
+
 __all__ = ["check_checkpoint", "check_norm_stats", "check_state_dict", "checkpoint_error"]
+
+# far above the std (about 3e-33) at which inputs of the data's magnitude overflow float32
+STD_FLOOR = 1e-30
 
 
 def checkpoint_error(path: object, field: str, problem: str) -> ValueError:
@@ -220,3 +225,11 @@ def check_norm_stats(metadata: dict[str, Any], size: int, path: object) -> None:
             bad = sum(float(v) <= 0 for v in values)
             if bad:
                 raise checkpoint_error(path, field, f"has {bad} values <= 0 (must be positive)")
+        # what a data file abnet reads can give (values within MAX_MAGNITUDE); beyond it the
+        # normalised input overflows float32 or loses every digit
+        low, high = (STD_FLOOR, MAX_MAGNITUDE) if name == "stats_std" else (0.0, MAX_MAGNITUDE)
+        bad = sum(not low <= abs(float(v)) <= high for v in values)
+        if bad:
+            where = f"in [{low:g}, {high:g}]" if low else f"at most {high:g} in magnitude"
+            raise checkpoint_error(path, field, f"has {bad} values that are not {where} (the "
+                                   "range of the data abnet reads)")

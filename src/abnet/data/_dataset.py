@@ -104,6 +104,26 @@ def check_trajectory_rows(source: str, trajectory_ids: np.ndarray) -> None:
                          "row; a trajectory needs at least 2 (a start state and a step)")
 
 
+def check_time_index(source: str, trajectory_ids: np.ndarray, time_index: np.ndarray) -> None:
+    """A ValueError unless every row's step is ``>= 0`` and no step repeats in a trajectory.
+
+    (The rows of a trajectory are put in time order by these steps: a repeated one would
+    leave that order, and with it the test trajectory's reference controls, undefined.)
+    """
+    if time_index.size and int(time_index.min()) < 0:
+        row = int(np.argmin(time_index))
+        raise ValueError(f"{source}: time_index is {int(time_index[row])} at row {row}; steps "
+                         "must be >= 0")
+    order = np.lexsort((time_index, trajectory_ids))
+    same = ((trajectory_ids[order][1:] == trajectory_ids[order][:-1])
+            & (time_index[order][1:] == time_index[order][:-1]))
+    if same.any():
+        row = int(order[1:][same][0])
+        raise ValueError(f"{source}: time_index {int(time_index[row])} appears twice in "
+                         f"trajectory {int(trajectory_ids[row])} (row {row}); each step of a "
+                         "trajectory must appear once")
+
+
 def check_explore(value: object) -> float:
     """``explore`` as a float: a finite number ``>= 0``, else a ValueError.
 
@@ -393,6 +413,7 @@ class TrajectoryDataset:
                     raise ValueError(f"{source}: {key} has {arrays[key].shape[0]} rows, inputs "
                                      f"{rows}")
             check_trajectory_rows(source, index["trajectory_ids"])
+            check_time_index(source, index["trajectory_ids"], index["time_index"])
             stats = None
             if "stats_mean" in z.files:
                 mean, std = (check_values(source, k, z[k].reshape(1, -1)).reshape(-1)
