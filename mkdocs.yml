@@ -33,6 +33,7 @@ nav:
       - notes/2026-12-16-driving-teacher-forcing.md
       - notes/2026-12-16-driving-training-steps-not-frames.md
       - notes/2026-12-16-robot-models-safe-but-not-competent.md
+      - notes/2026-12-22-bad-input-audit.md
       - notes/2026-12-22-demo-stress.md
   - Design: DESIGN.md
   - API reference:
