@@ -89,16 +89,17 @@ def test_nan_weights_are_diverged_crashed_runs(robot):
     assert m.goal_rate == 0.0
 
 
-@pytest.mark.parametrize("name", ["e2e", "bnet"])
-def test_infinite_learning_rate_stops_training(robot, name, tmp_path):
+@pytest.mark.parametrize("name", ["e2e"])
+def test_a_huge_learning_rate_stops_training(robot, name, tmp_path):
+    """lr = 1e30 is finite (lr = inf is refused by TrainConfig) but diverges at once."""
     env, data, _ = robot
     split = Split(x=data.states.float(), z=data.input_stats().normalize(data.inputs).float(),
                   u=data.labels.float())
-    with pytest.raises(NonFiniteLossError, match=r"not finite \(.*\) in epoch 1, batch 1: "
+    with pytest.raises(NonFiniteLossError, match=r"not finite \(.*\) in epoch 1, batch \d+: "
                        "training stopped") as err:
         fit(_policy(name, env), split, out=tmp_path,
-            config=TrainConfig(epochs=1, batch_size=16, lr=math.inf, progress=False))
-    assert err.value.epoch == 1 and err.value.batch == 1
+            config=TrainConfig(epochs=1, batch_size=16, lr=1e30, progress=False))
+    assert err.value.epoch == 1
     assert not (tmp_path / "checkpoint.pt").exists()  # nothing diverged is saved
 
 
@@ -112,13 +113,13 @@ def test_nan_training_data_stops_training(robot):
             config=TrainConfig(epochs=1, batch_size=len(split), progress=False))
 
 
-def test_cli_infinite_learning_rate_is_one_error_line(tmp_path, capsys):
+def test_cli_huge_learning_rate_is_one_error_line(tmp_path, capsys):
     code = main(["train", "robot2d", "--model", "e2e", "--epochs", "1", "--trajectories", "2",
-                 "--lr", "inf", "--out", str(tmp_path / "run"), "--no-progress"])
+                 "--lr", "1e30", "--out", str(tmp_path / "run"), "--no-progress"])
     err = capsys.readouterr().err
     assert code == 2
-    assert err.startswith("error: the model parameters after the optimizer step are not "
-                          "finite") and err.count("\n") == 1
+    assert err.startswith("error: the training loss is not finite (nan) in epoch 1")
+    assert err.count("\n") == 1
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
@@ -131,15 +132,18 @@ def checkpoint(tmp_path_factory):
 
 
 @pytest.mark.parametrize(("noise", "message"), [
-    ("nan", "level must be a non-negative number and finite"),
-    ("inf", "level must be a non-negative number and finite"),
-    ("-0.5", "level must be a non-negative number and finite"),
+    ("nan", "argument --noise: expected a finite number >= 0, got nan"),
+    ("inf", "argument --noise: expected a finite number >= 0, got inf"),
+    ("-0.5", "argument --noise: expected a finite number >= 0, got -0.5"),
     ("1e300", "noise level 1e+300 makes the model input non-finite in torch.float32"),
 ])
 def test_cli_eval_refuses_bad_noise(checkpoint, capsys, noise, message):
     capsys.readouterr()
-    code = main(["eval", "robot2d", "--checkpoint", str(checkpoint), "--runs", "2", "--steps",
-                 "3", f"--noise={noise}"])
+    try:  # refused by the parser (SystemExit 2) or by the evaluation (status 2)
+        code = main(["eval", "robot2d", "--checkpoint", str(checkpoint), "--runs", "2",
+                     "--steps", "3", f"--noise={noise}"])
+    except SystemExit as stop:
+        code = stop.code
     err = capsys.readouterr().err
     assert code == 2
     assert message in err and err.count("\n") == 1

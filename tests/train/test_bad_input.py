@@ -24,14 +24,18 @@ def tiny():
 
 @pytest.mark.parametrize(("settings", "error", "fragment"), [
     ({"epochs": 0}, ValueError, r"epochs must be an int >= 1, got 0"),
-    ({"lr": INF}, ValueError, r"lr must be a positive finite number, got inf"),
+    ({"lr": INF}, ValueError, r"lr must be a positive finite number <= 1e\+30"),
+    ({"lr": 1e300}, ValueError,
+     r"\(Adam's step lr / \(1 - beta1\) must stay a float32\), got 1e\+300"),
     ({"seed": -1}, ValueError, r"seed must be an int in \[0, 2\*\*63\), got -1"),
     ({"seed": 2**70}, ValueError, r"seed must be an int in \[0, 2\*\*63\), got 1180591620"),
     ({"options": [("dropout", 0.2)]}, TypeError, "options must be a dict of model options, "
      "got list"),
-], ids=["epochs-0", "lr-inf", "seed-negative", "seed-beyond-int64", "options-list"])
+], ids=["epochs-0", "lr-inf", "lr-beyond-float32", "seed-negative", "seed-beyond-int64",
+        "options-list"])
 def test_train_settings_refused_before_any_work(tiny, settings, error, fragment):
-    """epochs=0 returned an untrained policy; lr=inf ran into a non-finite-parameter stop;
+    """epochs=0 returned an untrained policy; lr=inf ran into a non-finite-parameter stop and
+    lr=1e300 into torch's 'value cannot be converted to type float without overflow';
     a seed beyond int64 failed with 'Overflow when unpacking long long'; a list of options
     with "'list' object is not a mapping"."""
     with pytest.raises(error, match=fragment):

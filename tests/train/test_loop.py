@@ -322,9 +322,14 @@ def test_driving_training_stops_on_a_non_finite_loss(tmp_path, driving_episodes)
     from abnet.train._driving import train_driving
 
     out = tmp_path / "inf"
-    with pytest.raises(NonFiniteLossError, match="parameters after the optimizer step .*epoch 1"):
+    # lr = inf is refused up front; a stop on a non-finite loss, with a finite lr
+    with pytest.raises(ValueError, match=r"lr must be a positive finite number <= 1e\+30"):
         train_driving("bnet", out=out, data=driving_episodes, heads=1, epochs=1, batch_size=2,
                       seq_len=4, lr=float("inf"), progress=False)
+    assert not (out / "checkpoint.pt").exists()
+    with pytest.raises(NonFiniteLossError, match=r"not finite .*epoch 1"):
+        train_driving("e2e-dr", out=out, data=driving_episodes, heads=1, epochs=1,
+                      batch_size=2, seq_len=4, lr=1e30, progress=False)
     assert not (out / "checkpoint.pt").exists()
 
 

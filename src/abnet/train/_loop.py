@@ -177,13 +177,18 @@ class TrainConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
         if (isinstance(self.lr, bool) or not isinstance(self.lr, (int, float))
-                or not 0 < self.lr < math.inf):
-            raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
+                or not 0 < self.lr <= LR_MAX):
+            raise ValueError(f"lr must be a positive finite number <= {LR_MAX:g} (Adam's step "
+                             f"lr / (1 - beta1) must stay a float32), got {self.lr!r}")
         if (isinstance(self.seed, bool) or not isinstance(self.seed, int)
                 or not 0 <= self.seed < 2**63):
             raise ValueError(f"seed must be an int in [0, 2**63), got {self.seed!r}")
         if not isinstance(self.fused_adam, bool):
             raise ValueError(f"fused_adam must be a bool, got {self.fused_adam!r}")
+
+
+# far below the float32 limit (3.4e38) on Adam's step size lr / (1 - beta1^t), 10 lr at first
+LR_MAX = 1e30
 
 
 @dataclass
