@@ -411,9 +411,10 @@ def test_driving_option_refused_before_any_data(capsys, monkeypatch, tmp_path, o
      "argument --val-fraction: expected a number in [0, 1), got 1.5"),
 ], ids=["lr-inf", "lr-word", "seed-negative", "seed-beyond-int64", "eval-seed", "reproduce-seed",
         "noise-nan", "noise-negative", "val-fraction"])
-def test_numbers_out_of_range(capsys, argv, fragment):
+def test_numbers_out_of_range(tmp_path, monkeypatch, capsys, argv, fragment):
     """--lr inf trained into a non-finite-parameter stop; a huge --seed ended in 'Overflow when
     unpacking long long'; --noise nan was refused naming 'level', not --noise."""
+    monkeypatch.chdir(tmp_path)  # (a run that were not refused would write ./x)
     with pytest.raises(SystemExit) as stop:
         main(argv)
     assert stop.value.code == 2
