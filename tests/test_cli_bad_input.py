@@ -333,7 +333,7 @@ def test_output_that_is_the_input(tmp_path, capsys, tiny_data, monkeypatch):
         ("learn_H=2", "learn_H=2 of model 'bnet-up': expected a bool"),
         ("penalty_scale=true", "penalty_scale=True of model 'bnet-up': expected a float"),
         ("penalty_scale=big", "penalty_scale='big' of model 'bnet-up': expected a float"),
-        ("grid=1.5", "grid=1.5 of model 'bnet-up': expected a int"),
+        ("grid=1.5", "grid=1.5 of model 'bnet-up': expected an int"),
         ("dropout=0.1", "--option dropout: not an option of model 'bnet-up'; its options: "
          "grid, learn_H, penalty_scale"),
     ],
@@ -364,3 +364,76 @@ def test_bool_option_words(monkeypatch, tmp_path, text, value):
     assert main(["train", "robot2d", "--model", "bnet-up", "--out", str(tmp_path),
                  "--option", f"learn_H={text}"]) == 2
     assert seen == {"learn_H": value} and type(seen["learn_H"]) is bool
+
+
+@pytest.mark.parametrize(
+    ("option", "fragment"),
+    [
+        ("batch_norm=no", "batch_norm='no' of model 'bnet': expected a bool"),
+        ("dropout=NaN", "dropout=nan of model 'bnet': expected a finite number"),
+        ("formulation=foo", "formulation must be one of"),
+        ("dropuot=0.1", "--option dropuot: not an option of model 'bnet'"),
+    ],
+    ids=["bool-word", "nan", "choice", "unknown"],
+)
+def test_driving_option_refused_before_any_data(capsys, monkeypatch, tmp_path, option,
+                                                fragment):
+    # batch_norm=no used to build a model with batch norm (a non-empty string is true);
+    # an unknown name failed with a TypeError after the NMPC data were generated
+    import abnet.train._driving as driving
+
+    def no(*args, **kwargs):
+        raise AssertionError("data generation started before the options were checked")
+
+    monkeypatch.setattr(driving, "_fit_driving", no)
+    _one_line_error(capsys, ["train", "driving", "--model", "bnet", "--out", tmp_path / "run",
+                             "--option", option], "--option", fragment)
+    assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------- numbers out of range, the other task's flags
+
+@pytest.mark.parametrize(("argv", "fragment"), [
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--lr", "inf"],
+     "argument --lr: expected a finite number > 0, got inf"),
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--lr", "abc"],
+     "argument --lr: expected a number, got 'abc'"),
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--seed", "-1"],
+     "argument --seed: expected an integer in [0, 2**63), got -1"),
+    (["train", "robot2d", "--model", "e2e", "--out", "x", "--seed", "99999999999999999999999"],
+     "argument --seed: expected an integer in [0, 2**63)"),
+    (["eval", "robot2d", "--checkpoint", "x", "--seed", "-3"], "argument --seed"),
+    (["reproduce", "robot2d", "--seed", str(2**63)], "argument --seed"),
+    (["eval", "robot2d", "--checkpoint", "x", "--noise", "nan"],
+     "argument --noise: expected a finite number >= 0, got nan"),
+    (["eval", "robot2d", "--checkpoint", "x", "--noise", "-1"], "argument --noise"),
+    (["train", "driving", "--model", "bnet", "--out", "x", "--val-fraction", "1.5"],
+     "argument --val-fraction: expected a number in [0, 1), got 1.5"),
+], ids=["lr-inf", "lr-word", "seed-negative", "seed-beyond-int64", "eval-seed", "reproduce-seed",
+        "noise-nan", "noise-negative", "val-fraction"])
+def test_numbers_out_of_range(tmp_path, monkeypatch, capsys, argv, fragment):
+    """--lr inf trained into a non-finite-parameter stop; a huge --seed ended in 'Overflow when
+    unpacking long long'; --noise nan was refused naming 'level', not --noise."""
+    monkeypatch.chdir(tmp_path)  # (a run that were not refused would write ./x)
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    assert fragment in err
+
+
+@pytest.mark.parametrize(("task", "flags", "fragment"), [
+    ("robot2d", ["--val-fraction", "0.5"], "--val-fraction: for the driving task(s), not robot2d"),
+    ("manipulator", ["--episodes", "3", "--seq-len", "4"],
+     "--episodes, --seq-len: for the driving task(s), not manipulator"),
+    ("driving", ["--dagger", "2"], "--dagger: for the robot (robot2d, manipulator) task(s), not "
+     "driving"),
+    ("driving", ["--trajectories", "5"], "--trajectories: for the robot"),
+], ids=["robot2d-val-fraction", "manipulator-episodes", "driving-dagger", "driving-trajectories"])
+def test_flags_of_the_other_task_are_refused(tmp_path, capsys, task, flags, fragment):
+    """They were silently ignored (a robot2d run with --val-fraction 1.5 trained with exit 0)."""
+    model = "bnet"
+    _one_line_error(capsys, ["train", task, "--model", model, "--out", tmp_path / "o",
+                             "--no-progress", *flags], fragment)
+    assert not (tmp_path / "o").exists()

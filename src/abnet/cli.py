@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import importlib
 import json
 import os
 import pickle
@@ -28,9 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from ._device import DEVICE_HELP, device_option, resolve_device
 from ._version import __version__
-from .checkpoint import atomic_write_text
 
 __all__ = ["build_parser", "main"]
 
@@ -66,15 +65,44 @@ def _positive(text: str) -> int:
     return value
 
 
+def _number(text: str, kind: type = float) -> Any:
+    try:
+        return kind(text)
+    except ValueError:
+        what = "a number" if kind is float else "an integer"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
 def _fraction(text: str) -> float:
-    value = float(text)
+    value = _number(text)
     if not 0.0 <= value < float("inf"):
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
     return value
 
 
+def _rate(text: str) -> float:
+    value = _number(text)
+    if not 0.0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
+def _share(text: str) -> float:
+    value = _number(text)
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text}")
+    return value
+
+
+def _seed(text: str) -> int:
+    value = _number(text, int)
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2**63), got {text}")
+    return value
+
+
 def _count(text: str) -> int:
-    value = int(text)
+    value = _number(text, int)
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
     return value
@@ -82,6 +110,7 @@ def _count(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``abnet`` argument parser."""
+    from ._device import DEVICE_HELP, device_option
     from .models import DRIVING_MODELS, model_names
 
     models = sorted(set(model_names()) | set(DRIVING_MODELS))
@@ -124,14 +153,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "(driving)")
     tr.add_argument("--seq-len", type=_positive, default=None,
                     help="driving: frames per training window (default 32, the authors')")
-    tr.add_argument("--val-fraction", type=float, default=None,
+    tr.add_argument("--val-fraction", type=_share, default=None,
                     help="driving: share of the episodes held out for the validation loss "
                     "(default 0.1)")
-    tr.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    tr.add_argument("--lr", type=_rate, default=None, help="Adam learning rate (default 1e-3)")
     tr.add_argument("--fused-adam", action="store_true",
                     help="robots: torch's fused Adam kernel (a faster optimiser step for "
                     "many parameters, e.g. --heads 100; rounded differently)")
-    tr.add_argument("--seed", type=int, default=None, help="default 0")
+    tr.add_argument("--seed", type=_seed, default=None, help="default 0")
     tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out (same data, --lr, --seed, --batch-size; "
@@ -167,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--runs", type=_positive, default=100,
                     help="closed-loop runs, each with its own noise draws (driving: its own "
                     "scenario); default 100, as in the paper")
-    ev.add_argument("--noise", type=float, default=None,
+    ev.add_argument("--noise", type=_fraction, default=None,
                     help="input noise level (default 0.1); driving: image noise as a fraction "
                     "of the value range (default 0)")
     ev.add_argument("--noise-mode", choices=("uniform", "gaussian"), default="uniform",
@@ -178,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--steps", type=_positive, default=None,
                     help="control steps per run (default: the test trajectory's length; "
                     "driving: 100)")
-    ev.add_argument("--seed", type=int, default=0,
+    ev.add_argument("--seed", type=_seed, default=0,
                     help="seed of the noise and MC-dropout masks (driving: and of the "
                     "scenarios); default 0")
     ev.add_argument("--json", type=Path, default=None, help="write the metrics here")
@@ -203,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exploration noise of the generated training data, a fraction of the "
                     "control bounds (robots: default 0.1; driving: default 0, the expert's own "
                     "episodes)")
-    rp.add_argument("--seed", type=int, default=0,
+    rp.add_argument("--seed", type=_seed, default=0,
                     help="seed of data generation, training and the tests (default 0)")
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
@@ -251,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _device(args: argparse.Namespace) -> Any:
     """``--device`` as a ``torch.device``; driving runs on the CPU (``auto`` picks it there)."""
+    from ._device import resolve_device
+
     if getattr(args, "task", None) == "driving":
         if args.device not in ("auto", "cpu"):
             raise ValueError(f"--device {args.device}: the driving task runs on the CPU (its "
@@ -294,12 +325,21 @@ def _run_settings(args: argparse.Namespace) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from .checkpoint import atomic_write_text
+
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other: continue the run in "
                          "--out, or replace it")
     if args.task == "driving" and args.fused_adam:
         raise ValueError("--fused-adam is for the robot tasks (robot2d, manipulator), not "
                          "driving")
+    other = ({"--episodes": args.episodes, "--seq-len": args.seq_len,
+              "--val-fraction": args.val_fraction} if args.task != "driving" else
+             {"--trajectories": args.trajectories, "--dagger": args.dagger or None})
+    given = [flag for flag, value in other.items() if value is not None]
+    if given:
+        family = "driving" if args.task != "driving" else "robot (robot2d, manipulator)"
+        raise ValueError(f"{', '.join(given)}: for the {family} task(s), not {args.task}")
     _check_tensorboard(args.tensorboard)
     _refuse_overwrite(args.out, args.data, args.valid, option="--out")
     _device(args)  # a bad --device fails before any work
@@ -353,7 +393,8 @@ def _train_driving(args: argparse.Namespace) -> dict[str, Any]:
     res = train_driving(
         args.model, out=args.out, heads=args.heads, data=args.data, episodes=args.episodes,
         epochs=args.epochs, batch_size=args.batch_size, seq_len=args.seq_len,
-        val_fraction=args.val_fraction, lr=args.lr, seed=args.seed, options=dict(args.option),
+        val_fraction=args.val_fraction, lr=args.lr, seed=args.seed,
+        options=_driving_options(args.model, args.option),
         progress=not args.no_progress, resume=args.resume, overwrite=args.overwrite,
         tensorboard=args.tensorboard,
     )
@@ -376,6 +417,16 @@ def _model_options(model: str, given: list[tuple[str, Any]]) -> dict[str, Any]:
     try:
         return {key: check_option(model, key, value, defaults[key], text=True)
                 for key, value in given}
+    except ValueError as err:
+        raise ValueError(f"--{err}") from None
+
+
+def _driving_options(model: str, given: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``--option`` values of a driving model, each parsed as its declared type (or refused)."""
+    from .models import check_driving_options
+
+    try:
+        return check_driving_options(model, dict(given), text=True)
     except ValueError as err:
         raise ValueError(f"--{err}") from None
 
@@ -450,6 +501,7 @@ def _eval_driving(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from .checkpoint import atomic_write_text
     from .eval import InputNoise, evaluate
     from .models import MODELS
     from .train._pretrained import load_trained
@@ -607,9 +659,12 @@ def _refuse_overwrite(out: Path | None, *inputs: Path | None, option: str = "--j
 
 def _check_output_file(path: Path, option: str) -> None:
     """Fail now, not after the work, when ``path`` cannot be written."""
+    from .checkpoint import check_output_folder
+
     if path.is_dir():
         raise ValueError(f"{option} {path} is a folder; give a file name")
     parent = path.parent
+    check_output_folder(parent, f"{option} {path}")
     if parent.exists() and not parent.is_dir():
         raise ValueError(f"{option} {path}: {parent} is a file, not a folder")
     parent.mkdir(parents=True, exist_ok=True)
@@ -636,19 +691,47 @@ class Terminated(BaseException):
     """Raised in the main process by ``SIGTERM`` (as ``KeyboardInterrupt`` by ``SIGINT``)."""
 
 
-def _raise_terminated(signum: int, frame: Any) -> NoReturn:
-    raise Terminated(signum)
+_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+_SIGNALLED: list[int] = []  # the signals raised as exceptions in this main() call
+# what each command imports (torch, matplotlib, scipy, ...): done while a signal still ends
+# the process at once, since an exception raised inside an import can be caught and dropped
+_COMMAND_MODULES = {"train": ("train", "train._driving", "checkpoint"),
+                    "eval": ("eval", "eval._driving", "train._pretrained", "checkpoint"),
+                    "reproduce": ("reproduce",), "export": ("export", "train._pretrained"),
+                    "pretrained": ("train",)}
 
 
-def _interrupted(args: argparse.Namespace) -> str:
+def _exit_at_once(signum: int, frame: Any) -> NoReturn:
+    """While the command starts (nothing written yet): the one line, then exit."""
+    os.write(2, b"interrupted\n")
+    os._exit(_STATUS.get(signum, 1))
+
+
+def _raise_signal(signum: int, frame: Any) -> NoReturn:
+    """At work: raise (``KeyboardInterrupt`` / :class:`Terminated`) so the command cleans up.
+
+    A second signal while the first is being handled, or after code that caught it, ends the
+    process at once (the operating system still releases the run folder's lock).
+    """
+    if _SIGNALLED:
+        _exit_at_once(signum, frame)
+    _SIGNALLED.append(signum)
+    if signum == signal.SIGTERM:
+        raise Terminated(signum)
+    raise KeyboardInterrupt
+
+
+def _interrupted(args: argparse.Namespace | None) -> str:
     """The one line an interrupted command ends with."""
-    from .checkpoint import CHECKPOINT_NAME
-
-    if args.command == "train" and (args.out / CHECKPOINT_NAME).is_file():
+    if args is None or args.command != "train":  # (None: while the command starts)
+        return "interrupted"
+    try:  # an import the signal cut short leaves modules half made: import nothing new
+        resumable = (args.out / "checkpoint.pt").is_file()
+    except OSError:
+        return "interrupted"
+    if resumable:
         return f"interrupted: the run in {args.out} can be resumed with --resume"
-    if args.command == "train":
-        return f"interrupted: no checkpoint was written in {args.out} yet"
-    return "interrupted"
+    return f"interrupted: no checkpoint was written in {args.out} yet"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -658,22 +741,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     ``error: ...`` line on stderr and returns 2; ``ABNET_DEBUG=1`` raises it instead.
     ``SIGINT`` (Ctrl-C) and ``SIGTERM`` end the command with one ``interrupted`` line and
     status 130 / 143, its run folder's lock released and temporary files removed (a
-    training run resumes from its last epoch's checkpoint with ``--resume``).
+    training run resumes from its last epoch's checkpoint with ``--resume``); while the
+    command starts (imports, nothing written yet) and at a second signal, at once.
     """
-    args = build_parser().parse_args(argv)
-    _set_threads(args.threads)
     handlers = {"train": _cmd_train, "eval": _cmd_eval, "reproduce": _cmd_reproduce,
                 "export": _cmd_export, "pretrained": _cmd_pretrained}
-    previous = signal.getsignal(signal.SIGTERM)
     handle = threading.current_thread() is threading.main_thread()  # where signals land
-    if handle:
-        signal.signal(signal.SIGTERM, _raise_terminated)
+    previous = {s: signal.getsignal(s) for s in _STATUS} if handle else {}
+    # a SIGINT ignored (a background job of a shell without job control) stays ignored
+    watched = [s for s, h in previous.items() if s == signal.SIGTERM or h is not signal.SIG_IGN]
+    _SIGNALLED.clear()
+    for sig in watched:  # before the parser imports torch: a signal at any time: one line
+        signal.signal(sig, _exit_at_once)
+    args = None
     try:
+        args = build_parser().parse_args(argv)
+        _set_threads(args.threads)
+        for name in _COMMAND_MODULES[args.command]:
+            importlib.import_module(f"{__package__}.{name}")
+        for sig in watched:
+            signal.signal(sig, _raise_signal)
         return handlers[args.command](args)
     except (KeyboardInterrupt, Terminated) as err:
         if os.environ.get("ABNET_DEBUG"):
             raise
-        print(_interrupted(args), file=sys.stderr, flush=True)
+        if os.environ.get("RANK", "0") == "0":  # under torchrun: one line for all ranks
+            print(_interrupted(args), file=sys.stderr, flush=True)
         return 143 if isinstance(err, Terminated) else 130
     except _user_errors() as err:
         if os.environ.get("ABNET_DEBUG"):
@@ -682,8 +775,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {message}", file=sys.stderr)
         return 2
     finally:
-        if handle:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            if handler is not None:  # (None: a handler not set from Python)
+                signal.signal(sig, handler)
+        _SIGNALLED.clear()
 
 
 if __name__ == "__main__":  # pragma: no cover
