@@ -309,3 +309,22 @@ def test_fused_adam_option_is_recorded_and_kept_on_resume(tmp_path, capsys):
     assert main(["train", "driving", "--model", "bnet", "--out", str(tmp_path / "d"),
                  "--fused-adam", "--no-progress"]) == 2
     assert "--fused-adam is for the robot tasks" in capsys.readouterr().err
+
+
+def test_train_noise_flags_reach_train_and_the_checkpoint(tmp_path, capsys):
+    out = tmp_path / "na"
+    assert _train(out, "--train-noise", "0.1", "--train-noise-mode", "gaussian",
+                  "--train-noise-shared") == 0
+    recorded = load_checkpoint(out)["metadata"]["train_noise"]
+    assert "gaussian" in json.dumps(recorded) and "0.1" in json.dumps(recorded)
+    clean = tmp_path / "clean"
+    assert _train(clean) == 0
+    assert "train_noise" not in load_checkpoint(clean)["metadata"]
+    # the noisy run trained on other inputs: other parameters from the same seed
+    assert parameter_digest(load_policy(out).policy) != parameter_digest(load_policy(clean).policy)
+    capsys.readouterr()
+    assert _train(tmp_path / "x", "--train-noise-shared") == 2
+    assert "need --train-noise LEVEL" in capsys.readouterr().err
+    assert main(["train", "driving", "--model", "bnet", "--out", str(tmp_path / "d"),
+                 "--train-noise", "0.1", "--no-progress"]) == 2
+    assert "--train-noise: for the robot" in capsys.readouterr().err

@@ -175,6 +175,15 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--dagger", type=_count, default=0, metavar="K",
                     help="robots: K DAgger rounds (label the learner's visited states with "
                     "the HOCBF-QP expert and train on the aggregate); off by default")
+    tr.add_argument("--train-noise", type=_fraction, default=None, metavar="LEVEL",
+                    help="robots: noise-aware training, every mini-batch's inputs perturbed "
+                    "anew as abnet eval --noise perturbs them (off by default)")
+    tr.add_argument("--train-noise-mode", choices=("uniform", "gaussian"), default=None,
+                    help="robots: the noise of --train-noise, as eval's --noise-mode "
+                    "(default uniform)")
+    tr.add_argument("--train-noise-shared", action="store_true",
+                    help="robots: one draw of --train-noise for all heads (one sensor); "
+                    "otherwise every head gets its own")
     tr.add_argument("--no-progress", action="store_true",
                     help="no progress bar and no per-epoch lines")
     tr.add_argument("--tensorboard", action="store_true",
@@ -335,7 +344,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          "driving")
     other = ({"--episodes": args.episodes, "--seq-len": args.seq_len,
               "--val-fraction": args.val_fraction} if args.task != "driving" else
-             {"--trajectories": args.trajectories, "--dagger": args.dagger or None})
+             {"--trajectories": args.trajectories, "--dagger": args.dagger or None,
+              "--train-noise": args.train_noise, "--train-noise-mode": args.train_noise_mode,
+              "--train-noise-shared": args.train_noise_shared or None})
     given = [flag for flag, value in other.items() if value is not None]
     if given:
         family = "driving" if args.task != "driving" else "robot (robot2d, manipulator)"
@@ -370,6 +381,15 @@ def _train_robot(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--model must be one of {', '.join(model_names())} for {args.task}, "
                          f"got {args.model!r}")
     options = _model_options(args.model, args.option)
+    if args.train_noise is None and (args.train_noise_mode or args.train_noise_shared):
+        raise ValueError("--train-noise-mode and --train-noise-shared need --train-noise LEVEL")
+    train_noise = None
+    if args.train_noise is not None:
+        from .eval import InputNoise
+
+        train_noise = InputNoise(level=args.train_noise,
+                                 mode=args.train_noise_mode or "uniform",
+                                 shared=args.train_noise_shared)
     trained = train(
         args.task, args.model, heads=args.heads, data=args.data, valid=args.valid,
         epochs=args.epochs, seed=args.seed, out=args.out,
@@ -377,7 +397,7 @@ def _train_robot(args: argparse.Namespace) -> dict[str, Any]:
         batch_size=args.batch_size, lr=args.lr, options=options,
         generate_trajectories=args.trajectories, explore=args.explore, dagger=args.dagger,
         fused_adam=args.fused_adam, progress=not args.no_progress,
-        tensorboard=args.tensorboard,
+        tensorboard=args.tensorboard, train_noise=train_noise,
         device=_device(args),
     )
     res = trained.result

@@ -143,3 +143,17 @@ def test_graph_qp_float32_is_the_float64_answer_rounded():
     u64, feasible64 = graph_qp(*(t.double() for t in (H, F, A, b)))
     assert u.dtype == torch.float32 and torch.equal(feasible, feasible64)
     assert torch.equal(u, u64.float())
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_a_control_that_is_not_finite_is_not_found(m):
+    # finite inputs whose solution overflows (H = 1e-300 I, F = 1e300), and a NaN entry: the
+    # graph has no checks, so its flag must not call such an answer feasible
+    f64 = torch.float64
+    H = torch.diag(torch.tensor([1e-300, 1e-300], dtype=f64))[None].expand(2, 2, 2)
+    F = torch.tensor([[1e300, 1e300], [float("nan"), 1.0]], dtype=f64)
+    A = torch.ones(2, m, 2, dtype=f64)
+    b = torch.full((2, m), 1e308, dtype=f64)
+    u, found = graph_qp(H, F, A, b)
+    assert not bool(torch.isfinite(u).all(-1).any())
+    assert not bool(found.any())

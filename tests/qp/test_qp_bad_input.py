@@ -150,6 +150,22 @@ def test_empty_batch(method):
     assert u.shape == (0, 2) and info.feasible.shape == (0,) and info.active.shape == (0, 3)
 
 
+@pytest.mark.parametrize("method", ["auto", "explicit", "general"])
+@pytest.mark.parametrize("return_info", [False, True])
+def test_empty_batch_with_H_and_gradients(method, return_info):
+    # (an H of batch 0 ended in torch's "amax(): Expected reduction dim" in the value checks)
+    H = torch.eye(2, dtype=f64).expand(0, 2, 2).clone().requires_grad_()
+    F = torch.zeros(0, 2, dtype=f64, requires_grad=True)
+    out = solve_qp(H, F, torch.ones(0, 3, 2, dtype=f64), torch.ones(0, 3, dtype=f64),
+                   method=method, return_info=return_info)
+    u = out[0] if return_info else out
+    assert u.shape == (0, 2) and u.dtype == f64
+    u.sum().backward()
+    assert F.grad.shape == (0, 2) and H.grad.shape == (0, 2, 2)
+    u = solve_qp(H, F, torch.ones(4, 0, 3, 2, dtype=f64), torch.ones(1, 3, dtype=f64))
+    assert u.shape == (4, 0, 2)
+
+
 @pytest.mark.parametrize("method", ["explicit", "general"])
 def test_no_rows(method):
     H, F = good()["H"] * 2, good()["F"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -121,6 +122,29 @@ def _tensor(name: str, value: object, min_dim: int, layout: str) -> torch.Tensor
     return value
 
 
+class EmptyProblem(NamedTuple):
+    """What :func:`check_inputs` returns for a batch of no problems (a leading size 0)."""
+
+    batch_shape: torch.Size
+    q: int
+    m: int
+    method: str
+    on_infeasible: str
+    dtype: torch.dtype
+    F: torch.Tensor
+    H: torch.Tensor | None
+    A: torch.Tensor
+    b: torch.Tensor
+
+    def solution(self) -> torch.Tensor:
+        """``(*batch_shape, q)`` empty, in the graph of the inputs (a backward pass runs)."""
+        parts = [self.F.sum(-1), self.A.sum((-2, -1)), self.b.sum(-1)]
+        if self.H is not None:
+            parts.append(self.H.sum((-2, -1)))
+        total = sum(p.expand(self.batch_shape) for p in parts)
+        return (0 * total)[..., None].expand(*self.batch_shape, self.q)
+
+
 def check_inputs(
     H: torch.Tensor | None,
     F: torch.Tensor,
@@ -128,7 +152,7 @@ def check_inputs(
     b: torch.Tensor,
     method: str,
     on_infeasible: str,
-) -> Problem:
+) -> Problem | EmptyProblem:
     """Validate the arguments of ``solve_qp`` and bring them to standard form.
 
     Args:
@@ -140,7 +164,8 @@ def check_inputs(
         on_infeasible: ``"relax"`` or ``"raise"``.
 
     Returns:
-        The standard-form :class:`Problem` (float64; rescaled when entries are extreme).
+        The standard-form :class:`Problem` (float64; rescaled when entries are extreme), or
+        an :class:`EmptyProblem` when the batch holds no problem.
 
     Raises:
         TypeError: non-tensor arguments, non-floating or mixed dtypes.
@@ -212,6 +237,9 @@ def check_inputs(
             f"method='explicit' enumerates {num_candidates(m, q)} active sets for m = {m}, "
             f"q = {q} (at most {EXPLICIT_MAX_CANDIDATES} allowed); use method='general'"
         )
+
+    if n == 0:  # nothing to solve: no value checks, an empty answer of the batch's shape
+        return EmptyProblem(batch_shape, q, m, method, on_infeasible, dtype, F, H, A, b)
 
     compiling = torch.compiler.is_compiling()
     spd = None

@@ -215,7 +215,8 @@ def graph_qp(
         b: ``(N, m)``.
 
     Returns:
-        ``u (N, q)`` in the dtype of ``F`` (computed in float64) and ``feasible (N,)`` bool.
+        ``u (N, q)`` in the dtype of ``F`` (computed in float64) and ``feasible (N,)`` bool
+        (False wherever ``u`` is not finite, e.g. inputs whose solution overflows).
     """
     f64 = torch.float64
     F64, A64, b64 = F.to(f64), A.to(f64), b.to(f64)
@@ -235,7 +236,7 @@ def graph_qp(
     if m <= 1:
         # one row is infeasible only when a = 0 and b < 0: the least violation then leaves u
         # free, and its optimum is u0, which _enumerate returns where nothing is found
-        return u.to(F.dtype), found
+        return _finite(u.to(F.dtype), found)
     # least violation over (u, s): Hessian blockdiag(H/ρ, I), linear (F/ρ, 1)
     rho = RELAX_WEIGHT * (1 + h_norm + F64.square().sum(-1).sqrt())
     eye_m = torch.eye(m, dtype=f64, device=F.device).expand(n, m, m)
@@ -249,4 +250,9 @@ def graph_qp(
     # (independence to the scale of its rows: see ``independent`` of _enumerate)
     y, _ = _enumerate(Q_inv, p, G, h, HADAMARD_TOL[f64] / rho.square())
     u = torch.where(found[:, None], u, y[:, :q])
-    return u.to(F.dtype), found
+    return _finite(u.to(F.dtype), found)
+
+
+def _finite(u: Tensor, found: Tensor) -> tuple[Tensor, Tensor]:
+    """``u`` and ``found``, where a control that is not finite (overflow) is not found."""
+    return u, found & torch.isfinite(u).all(-1)

@@ -9,7 +9,14 @@ import torch
 
 from .._errors import InfeasibleQPError
 from . import _fast, _native
-from ._check import EXPLICIT_MAX_COND, Problem, _unravel, check_inputs, num_candidates
+from ._check import (
+    EXPLICIT_MAX_COND,
+    EmptyProblem,
+    Problem,
+    _unravel,
+    check_inputs,
+    num_candidates,
+)
 from ._explicit import ExplicitQP
 from ._info import QPInfo
 from ._interior import solve_interior, solve_relaxed
@@ -152,6 +159,8 @@ def _solve_qp(
 ) -> torch.Tensor | tuple[torch.Tensor, QPInfo]:
     """:func:`solve_qp` without its small-problem path (the general one, for every input)."""
     prob = check_inputs(H, F, A, b, method, on_infeasible)
+    if isinstance(prob, EmptyProblem):
+        return _empty(prob, return_info)
     v, iterations, feasible = _solve(prob)  # v: solution of the stored (scaled) problem
     u = v if prob.u_scale is None else v * prob.u_scale[:, None]
 
@@ -185,6 +194,23 @@ def _solve_qp(
         max_violation=max_violation.to(prob.dtype).reshape(shape),
         active=active.reshape(*shape, prob.m),
         iterations=None if iterations is None else iterations.reshape(shape),
+        method=prob.method,
+    )
+    return out, info
+
+
+def _empty(prob: EmptyProblem, return_info: bool) -> torch.Tensor | tuple[torch.Tensor, QPInfo]:
+    """:func:`solve_qp` of a batch of no problems: ``u (*batch, q)`` and its empty info."""
+    out = prob.solution()
+    if not return_info:
+        return out
+    shape, device = prob.batch_shape, out.device
+    info = QPInfo(
+        feasible=torch.ones(shape, dtype=torch.bool, device=device),
+        max_violation=torch.zeros(shape, dtype=prob.dtype, device=device),
+        active=torch.zeros(*shape, prob.m, dtype=torch.bool, device=device),
+        iterations=None if prob.method == "explicit" else torch.zeros(
+            shape, dtype=torch.long, device=device),
         method=prob.method,
     )
     return out, info
