@@ -127,3 +127,24 @@ def test_driving_options_as_declared_types():
         check_driving_options("bnet", {"batch_norm": "false"})
     assert DrivingModelConfig(kind="bnet", members=1, **{k: v for k, v in got.items()
                                                           if k != "loss_scale"}).batch_norm is False
+
+
+def test_constant_lower_option_makes_the_lower_penalties_independent_of_the_input():
+    import torch
+
+    t = get_task("robot2d")
+    env = t.make_env()
+    torch.manual_seed(0)
+    policy = _build("abnet", constant_lower=True)
+    default = _build("abnet")
+    assert policy.options["constant_lower"] is True and default.options["constant_lower"] is False
+    x = env.initial_state(4)
+    z = torch.randn(4, env.obs_dim, dtype=torch.float32)
+    _, info = policy.net(x.float(), z, return_info=True)
+    _, info_other = policy.net(x.float(), z * 3 + 1, return_info=True)
+    torch.testing.assert_close(info.lower, info_other.lower)
+    _, d1 = default.net(x.float(), z, return_info=True)
+    _, d2 = default.net(x.float(), z * 3 + 1, return_info=True)
+    assert not torch.allclose(d1.lower, d2.lower)
+    with pytest.raises(ValueError, match="constant_lower='yes' of model 'abnet'"):
+        _build("abnet", constant_lower="yes")

@@ -15,6 +15,7 @@ from ..data import NormStats, ReferenceTrajectory
 from ..data._noise import InputNoise
 from ..envs import BatchedEnv
 from ._metrics import ClosedLoopMetrics, closed_loop_metrics
+from ._filter import InputFilter
 
 __all__ = ["ClosedLoopResult", "evaluate", "seeded_rollout"]
 
@@ -117,6 +118,7 @@ def evaluate(
     goal_tol: float = 1.0,
     overtime: float = 0.0,
     hocbf: Any | None = None,
+    input_filter: InputFilter | None = None,
 ) -> ClosedLoopResult:
     """Run a model in closed loop from the test trajectory's start, ``runs`` times at once.
 
@@ -144,6 +146,9 @@ def evaluate(
         hocbf: the constraints the model's QPs use in this test instead of its own
             (``policy(x, z, hocbf=hocbf)``), e.g. ``task.hocbf(env)`` of an ``env`` whose
             obstacles differ from the training env's; ``None``: the model's own.
+        input_filter: an :class:`InputFilter` run on every member's noisy input over the
+            steps of each run (a low-pass ahead of the model); ``None``: each step's input
+            as drawn.
 
     Returns:
         A :class:`ClosedLoopResult`. A run whose state, control or ``b`` becomes non-finite
@@ -154,6 +159,9 @@ def evaluate(
     noise = InputNoise() if noise is None else noise
     if not isinstance(noise, InputNoise):
         raise TypeError(f"noise must be an InputNoise (or None), got {type(noise).__name__}")
+    if input_filter is not None and not isinstance(input_filter, InputFilter):
+        raise TypeError(f"input_filter must be an InputFilter (or None), got "
+                        f"{type(input_filter).__name__}")
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ValueError(f"runs must be a positive int, got {runs!r}")
     labels = test.labels.to(env.dtype)
@@ -184,6 +192,24 @@ def evaluate(
     x0 = test.x0.to(env.dtype).expand(runs, -1).clone()
     goal = test.goal.to(env.dtype).expand(runs, -1)
 
+    filtered: list[Tensor] = []  # the filter's state: the last filtered input
+    applied: list[Tensor] = []  # the last control (a predictive filter moves by it)
+    n_state = x0.shape[-1]
+    if input_filter is not None and input_filter.predict and not torch.equal(
+            env.observation(x0[:1], goal[:1])[..., :n_state], x0[:1]):
+        raise ValueError("input_filter with predict=True needs an observation that begins "
+                         "with the state (env.observation(x, goal)[..., :n] == x)")
+
+    def predicted(previous: Tensor) -> Tensor:
+        """The previous filtered input, its state moved one step under the applied control."""
+        c, n = previous.shape[0], previous.shape[1]
+        raw = previous.to(env.dtype) * std + mean
+        x_hat = raw[..., :n_state].reshape(c * n, n_state)
+        u = applied[0].to(env.dtype).expand(c, -1, -1).reshape(c * n, -1)
+        x_next, _ = env.step(x_hat, u, substeps=substeps)
+        obs = env.observation(x_next.view(c, n, n_state), raw[..., n_state:])
+        return ((obs - mean) / std).to(previous.dtype)
+
     def control(x: Tensor, t: int) -> Tensor:
         z = noise.apply(env.observation(x, goal), mean, std, copies, generator)
         z = z.to(dtype=dtype, device=device)
@@ -192,9 +218,17 @@ def evaluate(
                 f"noise level {noise.level!r} makes the model input non-finite in {dtype} at "
                 f"step {t} although the observation is finite; use a smaller noise level"
             )
+        if input_filter is not None:
+            previous = filtered[0] if filtered and t > 0 else None
+            if previous is not None and input_filter.predict:
+                previous = predicted(previous)
+            z = input_filter.step(previous, z)
+            filtered[:] = [z]
         x_in = x.to(dtype=dtype, device=device)
         u = policy(x_in, z) if hocbf is None else policy(x_in, z, hocbf=hocbf)
-        return u.to(dtype=env.dtype, device=x.device)
+        u = u.to(dtype=env.dtype, device=x.device)
+        applied[:] = [u]
+        return u
 
     was_training = policy.training
     policy.eval()
@@ -213,6 +247,7 @@ def evaluate(
     )
     settings = {
         **noise.describe(),
+        **({} if input_filter is None else input_filter.describe()),
         "reference_step_error": _reference_step_error(env, test, substeps),
         "noise_members": "shared" if noise.shared else "per member",
         "input_copies": copies,

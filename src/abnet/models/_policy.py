@@ -503,20 +503,24 @@ class DFB(E2E):
 class _ABNetPolicy(Policy):
     """Common part of the BarrierNet models: one :class:`abnet.nn.ABNet`.
 
-    Options (passed to ``ABNet``): ``penalty_scale`` (default 4.0), ``learn_H`` (False).
+    Options (passed to ``ABNet``): ``penalty_scale`` (default 4.0), ``learn_H`` (False),
+    ``constant_lower`` (False: the lower-order penalties are a function of the observation;
+    True: learned constants, which no input noise reaches).
     """
 
     uses_qp = True
     lower = "shared"
     loss_needs_info = True
-    defaults: ClassVar[dict[str, Any]] = {"penalty_scale": 4.0, "learn_H": False}
+    defaults: ClassVar[dict[str, Any]] = {"penalty_scale": 4.0, "learn_H": False,
+                                          "constant_lower": False}
 
     def __init__(self, hocbf: Any, in_features: int, **kwargs: Any) -> None:
         super().__init__(hocbf, in_features, **kwargs)
         self.net = ABNet(
             hocbf, self.in_features, hidden=self.hidden, heads=self.heads, lower=self.lower,
             penalty_scale=float(self.options["penalty_scale"]),
-            learn_H=bool(self.options["learn_H"]), **self.net_options,
+            learn_H=bool(self.options["learn_H"]),
+            constant_lower=bool(self.options["constant_lower"]), **self.net_options,
         )
 
     @property

@@ -560,9 +560,10 @@ class DrivingModel(nn.Module):
         factory = MODELS[_POLICY_NAME.get(kind, kind)].factory
         options: dict[str, Any] = {}
         if issubclass(factory, _ABNetPolicy):
-            options = {"penalty_scale": config.penalty_scale, "net_options": {
-                "dropout": config.dropout, "constant_lower": config.constant_lower,
-                "lower_floor": config.lower_floor, "detach_penalties": config.detach_penalties}}
+            options = {"penalty_scale": config.penalty_scale,
+                       "constant_lower": config.constant_lower, "net_options": {
+                           "dropout": config.dropout, "lower_floor": config.lower_floor,
+                           "detach_penalties": config.detach_penalties}}
             options.update({"aux": config.aux} if factory is ABNetOneShot else {})
         else:
             options = {"net_options": {"dropout": config.dropout}}
