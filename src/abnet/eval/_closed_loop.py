@@ -14,8 +14,8 @@ from torch import Tensor
 from ..data import NormStats, ReferenceTrajectory
 from ..data._noise import InputNoise
 from ..envs import BatchedEnv
-from ._metrics import ClosedLoopMetrics, closed_loop_metrics
 from ._filter import InputFilter
+from ._metrics import ClosedLoopMetrics, closed_loop_metrics
 
 __all__ = ["ClosedLoopResult", "evaluate", "seeded_rollout"]
 
