@@ -5,7 +5,8 @@ Usage::
     .venv/bin/python benchmarks/one_sensor.py --out /tmp/one_sensor            # all variants
     .venv/bin/python benchmarks/one_sensor.py --out /tmp/one_sensor --variants clean,na-shared
 
-Every variant trains a BNet and an ABNet-10 (20 epochs, seed 0, the authors' hyperparameters)
+Every variant trains a BNet and an ABNet-10 (20 epochs, each seed of ``--seeds``, the authors'
+hyperparameters)
 on the authors' ``dataM_train.mat`` / ``dataM_valid.mat`` with the trajectories of the held-out
 destinations removed from both files, then runs the closed-loop test (100 runs, as ``abnet
 eval``) from each held-out trajectory's start under three noise processes:
@@ -17,8 +18,10 @@ eval``) from each held-out trajectory's start under three noise processes:
 
 Two sets of destinations are held out: ``--tune`` (where options are compared and defaults
 picked) and ``--confirm`` (looked at only to confirm a choice). Neither is in any training
-file. The table gives, per process and set, the mean over destinations of MSE, crash rate,
-goal rate and UNCERTAINTY u1 / u2, and ABNet-10 / BNet ratios of u1 and u2 within a variant.
+file. The table gives, per process and set, the mean over destinations and seeds of MSE,
+crash rate, goal rate and UNCERTAINTY u1 / u2, and the ABNet-10 / BNet ratios of those means
+of u1 and u2 within a variant (and, with several seeds, the range of the per-seed ratios). The
+closed-loop tests of seed ``s`` draw their noise from seed ``s``.
 
 Variants (``--variants``, comma separated), a training and optionally ``+`` a filter:
 
@@ -99,21 +102,22 @@ def prepare(out: Path, data_dir: Path, dsts: list[float]) -> tuple[Path, Path, d
     return kept[0], kept[1], tests
 
 
-def train_variant(variant: str, out: Path, train_path: Path, valid_path: Path, epochs: int):
+def train_variant(variant: str, out: Path, train_path: Path, valid_path: Path, epochs: int,
+                  seed: int):
     """Train (or reload) the variant's BNet and ABNet-10."""
     from abnet.train import load_policy, train
 
     base = variant.split("+")[0]
     models = {}
     for label, name, heads in MODELS:
-        folder = out / base / label
+        folder = out / base / label if seed == 0 else out / f"seed{seed}" / base / label
         done = (folder / "train_summary.json").is_file()
         if done:
             models[label] = load_policy(folder)
             continue
         options = {"constant_lower": True} if base == "const-lower" else None
         trained = train("robot2d", name, heads=heads, data=train_path, valid=valid_path,
-                        epochs=epochs, seed=0, out=folder, progress=False,
+                        epochs=epochs, seed=seed, out=folder, progress=False,
                         options=options, train_noise=TRAIN_NOISE.get(base),
                         overwrite=folder.exists())
         (folder / "train_summary.json").write_text(json.dumps(
@@ -122,7 +126,8 @@ def train_variant(variant: str, out: Path, train_path: Path, valid_path: Path, e
     return models
 
 
-def test_variant(variant: str, models: dict, tests: dict, runs: int, alpha: float) -> dict:
+def test_variant(variant: str, models: dict, tests: dict, runs: int, alpha: float,
+                 seed: int) -> dict:
     """Closed-loop metrics per process, destination and model."""
     from abnet.eval import InputFilter, evaluate
 
@@ -134,7 +139,7 @@ def test_variant(variant: str, models: dict, tests: dict, runs: int, alpha: floa
             for label, trained in models.items():
                 env = trained.task.make_env()
                 res = evaluate(trained.policy, env, test, trained.stats, runs=runs,
-                               noise=noise, seed=0, goal_tol=trained.task.goal_tol,
+                               noise=noise, seed=seed, goal_tol=trained.task.goal_tol,
                                overtime=trained.task.overtime, input_filter=filt)
                 m = res.metrics.to_dict()
                 rows[f"{process}|{dst}|{label}"] = {
@@ -143,27 +148,39 @@ def test_variant(variant: str, models: dict, tests: dict, runs: int, alpha: floa
     return rows
 
 
-def table(results: dict, tune: list[float], confirm: list[float]) -> str:
+def table(results: dict, shown: list[str], seeds: list[int], tune: list[float],
+          confirm: list[float]) -> str:
     lines = ["| process | set | variant | model | MSE | crash | goal | u1 | u2 | "
              "u1 / BNet | u2 / BNet |", "|" + "---|" * 11]
+
+    def mean(cells: list[dict]) -> dict:
+        return {k: sum(c[k] for c in cells) / len(cells) for k in cells[0]}
+
     for process in PROCESSES:
         for set_name, dsts in (("tune", tune), ("confirm", confirm)):
             if not dsts:
                 continue
-            for variant, rows in results.items():
-                means = {}
+            for variant in shown:
+                per_seed = {}
+                for seed in seeds:
+                    rows = results[f"{variant}|seed{seed}"]
+                    per_seed[seed] = {label: mean([rows[f"{process}|{d}|{label}"] for d in dsts])
+                                      for label, _, _ in MODELS}
                 for label, _, _ in MODELS:
-                    cells = [rows[f"{process}|{d}|{label}"] for d in dsts]
-                    means[label] = {k: sum(c[k] for c in cells) / len(cells) for k in cells[0]}
-                for label in means:
-                    m, ref = means[label], means["BNet"]
-                    r1 = m["u1_uncertainty"] / max(ref["u1_uncertainty"], 1e-12)
-                    r2 = m["u2_uncertainty"] / max(ref["u2_uncertainty"], 1e-12)
+                    m = mean([per_seed[s][label] for s in seeds])
+                    ref = mean([per_seed[s]["BNet"] for s in seeds])
+                    ratios = []
+                    for key in ("u1_uncertainty", "u2_uncertainty"):
+                        r = m[key] / max(ref[key], 1e-12)
+                        each = [per_seed[s][label][key] / max(per_seed[s]["BNet"][key], 1e-12)
+                                for s in seeds]
+                        ratios.append(f"{r:.2f}" if len(seeds) == 1 or label == "BNet" else
+                                      f"{r:.2f} ({min(each):.2f}-{max(each):.2f})")
                     lines.append(
                         f"| {process} | {set_name} | {variant} | {label} | {m['mse']:.4f} | "
                         f"{m['crash_rate']:.0%} | {m['goal_rate']:.0%} | "
                         f"{m['u1_uncertainty']:.4f} | {m['u2_uncertainty']:.4f} | "
-                        f"{r1:.2f} | {r2:.2f} |")
+                        f"{ratios[0]} | {ratios[1]} |")
     return "\n".join(lines)
 
 
@@ -179,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--alpha", type=float, default=0.8, help="the filters' weight")
+    p.add_argument("--seeds", default="0", help="training (and test noise) seeds, e.g. 0,1,2")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     if not (args.data / "dataM_train.mat").is_file():
@@ -194,15 +212,18 @@ def main(argv: list[str] | None = None) -> int:
     train_path, valid_path, tests = prepare(args.out, args.data, tune + confirm)
     results_path = args.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    seeds = [int(s) for s in args.seeds.split(",") if s]
     shown: list[str] = []
     for variant in variants:
-        models = train_variant(variant, args.out, train_path, valid_path, args.epochs)
         key = variant if "+" not in variant else f"{variant}-{args.alpha:g}"
-        results[key] = test_variant(variant, models, tests, args.runs, args.alpha)
-        results_path.write_text(json.dumps(results, indent=1) + "\n")
-        print(f"{key}: done", flush=True)
+        for seed in seeds:
+            models = train_variant(variant, args.out, train_path, valid_path, args.epochs, seed)
+            results[f"{key}|seed{seed}"] = test_variant(variant, models, tests, args.runs,
+                                                        args.alpha, seed)
+            results_path.write_text(json.dumps(results, indent=1) + "\n")
+            print(f"{key}, seed {seed}: done", flush=True)
         shown.append(key)
-    print(table({k: results[k] for k in shown}, tune, confirm))
+    print(table(results, shown, seeds, tune, confirm))
     return 0
 
 

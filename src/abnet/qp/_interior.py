@@ -188,11 +188,12 @@ def interior_point(
 def _polish(Q, p, G, h, x, lam, s):
     """Refine an interior-point solution by solving the KKT system of its active set exactly.
 
-    The first guesses of the active set are the rows with ``λ_i > s_i`` and those with
-    ``λ_i / max λ > s_i / max s`` (the same test free of the relative scale of multipliers and
-    slacks: on a problem whose multipliers are small against its bounds, e.g. a cost nearly
-    balanced by the constraints, the iterate stalls with ``λ_i < s_i`` on active rows); where
-    both fail, the ``k`` rows of largest ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ...
+    The first guess of the active set is the rows with ``λ_i > s_i``; where its KKT point is
+    not exact (residual above ``EXACT_RESIDUAL``), also those
+    with ``λ_i / max λ > s_i / max s`` (the same test free of the relative scale of
+    multipliers and slacks: on a problem whose multipliers are small against its bounds, e.g.
+    a cost nearly balanced by the constraints, the iterate stalls with ``λ_i < s_i`` on active
+    rows; under ``torch.compile`` both are tried for every sample); where both fail, the ``k`` rows of largest ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ...
     min(m, n)`` (an ill-conditioned ``Q`` also stalls with every ``λ_i`` of one size). For
     each guess the rows are taken as equalities and the others dropped, and the ``(n + m)``
     linear system is solved by LU; of the guesses tried, the one with the smallest KKT residual
@@ -212,20 +213,26 @@ def _polish(Q, p, G, h, x, lam, s):
     tiny = torch.finfo(Q.dtype).tiny
     lam_n = lam / lam.amax(-1, keepdim=True).clamp(min=tiny)
     s_n = s / s.amax(-1, keepdim=True).clamp(min=tiny)
-    best = _solve_guesses(Q, p, G, h, torch.stack((lam > s, lam_n > s_n)))
+    compiling = torch.compiler.is_compiling()
+    if compiling:  # (one graph: both first guesses for every sample)
+        best = _solve_guesses(Q, p, G, h, torch.stack((lam > s, lam_n > s_n)))
+    else:  # the second guess only where the first is not exact (usually no sample)
+        best = _solve_guesses(Q, p, G, h, (lam > s)[None])
+        missed = ~(best[3] <= EXACT_RESIDUAL)
+        if m and bool(missed.any()):
+            idx = torch.nonzero(missed)[:, 0]
+            best = _keep_better(best, idx, _solve_guesses(
+                Q[idx], p[idx], G[idx], h[idx], (lam_n[idx] > s_n[idx])[None]))
     missed = ~(best[3] <= limit)
-    if m and (torch.compiler.is_compiling() or bool(missed.any())):
+    if m and (compiling or bool(missed.any())):
         # (eager: only the samples the first guesses missed, usually none)
-        idx = torch.arange(len(x), device=x.device) if torch.compiler.is_compiling() else (
+        idx = torch.arange(len(x), device=x.device) if compiling else (
             torch.nonzero(missed)[:, 0])
         score = lam_n[idx] / s_n[idx].clamp(min=tiny)
         rank = torch.argsort(score, -1, descending=True).argsort(-1)  # 0: the largest score
         guesses = torch.stack([rank < k for k in range(min(m, n) + 1)])
         later = _solve_guesses(Q[idx], p[idx], G[idx], h[idx], guesses)
-        take = missed[idx] & (later[3] < best[3][idx])
-        best = tuple(t.index_copy(0, idx, torch.where(take.view(-1, *[1] * (t.dim() - 1)),
-                                                      new, t[idx]))
-                     for t, new in zip(best, later, strict=True))
+        best = _keep_better(best, idx, later, missed[idx])
     better = best[3] <= limit
     keep = better[:, None]
     return (
@@ -234,6 +241,21 @@ def _polish(Q, p, G, h, x, lam, s):
         torch.where(keep, best[2], s),
         torch.where(better, best[3], err),
     )
+
+
+# A polished point's scaled KKT residual at round-off (~1e-16 for the KKT points of the right
+# active set): below it the first guess is taken without trying the second.
+EXACT_RESIDUAL = 1e-13
+
+
+def _keep_better(best, idx, later, where=None):
+    """``best`` with its samples ``idx`` replaced by ``later``'s where that has less error."""
+    take = later[3] < best[3][idx]
+    if where is not None:
+        take = take & where
+    return tuple(t.index_copy(0, idx, torch.where(take.view(-1, *[1] * (t.dim() - 1)), new,
+                                                  t[idx]))
+                 for t, new in zip(best, later, strict=True))
 
 
 def _solve_guesses(Q, p, G, h, active):
