@@ -36,6 +36,7 @@ nav:
       - notes/2026-12-22-bad-input-audit.md
       - notes/2026-12-22-demo-stress.md
       - notes/2026-12-22-one-sensor-uncertainty-split.md
+      - notes/2026-12-22-one-sensor-methods.md
   - Design: DESIGN.md
   - API reference:
       - abnet: api/abnet.md
