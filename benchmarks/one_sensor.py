@@ -30,6 +30,8 @@ Variants (``--variants``, comma separated), a training and optionally ``+`` a fi
   the test's uniform 10% noise, one shared draw / one draw per member; ``na-gauss-shared``
   with the Gaussian 0.1 noise, one shared draw;
 * ``const-lower``: the lower-order penalties learned constants (``constant_lower``);
+* ``subsets`` / ``na-shared-subsets``: each head reads the observation without one feature
+  (``input_subsets``; a no-op for BNet's one head), trained without / with shared noise;
 * ``+lowpass`` / ``+predictive``: the training's models tested behind a first-order
   low-pass on the observation (``abnet.eval.InputFilter``, ``--alpha``; ``predictive``
   moves the previous estimate by the dynamics), the same filter for both models.
@@ -60,8 +62,15 @@ TRAIN_NOISE = {
     "na-shared": InputNoise(0.1, "uniform", shared=True),
     "na-member": InputNoise(0.1, "uniform", shared=False),
     "na-gauss-shared": InputNoise(0.1, "gaussian", shared=True),
+    "na-shared-subsets": InputNoise(0.1, "uniform", shared=True),
 }
-TRAININGS = ("clean", "na-shared", "na-member", "na-gauss-shared", "const-lower")
+OPTIONS = {
+    "const-lower": {"constant_lower": True},
+    "subsets": {"input_subsets": True},
+    "na-shared-subsets": {"input_subsets": True},
+}
+TRAININGS = ("clean", "na-shared", "na-member", "na-gauss-shared", "const-lower", "subsets",
+             "na-shared-subsets")
 FILTERS = ("lowpass", "predictive")
 
 
@@ -115,7 +124,7 @@ def train_variant(variant: str, out: Path, train_path: Path, valid_path: Path, e
         if done:
             models[label] = load_policy(folder)
             continue
-        options = {"constant_lower": True} if base == "const-lower" else None
+        options = OPTIONS.get(base)
         trained = train("robot2d", name, heads=heads, data=train_path, valid=valid_path,
                         epochs=epochs, seed=seed, out=folder, progress=False,
                         options=options, train_noise=TRAIN_NOISE.get(base),

@@ -335,7 +335,7 @@ def test_output_that_is_the_input(tmp_path, capsys, tiny_data, monkeypatch):
         ("penalty_scale=big", "penalty_scale='big' of model 'bnet-up': expected a float"),
         ("grid=1.5", "grid=1.5 of model 'bnet-up': expected an int"),
         ("dropout=0.1", "--option dropout: not an option of model 'bnet-up'; its options: "
-         "constant_lower, grid, learn_H, penalty_scale"),
+         "constant_lower, grid, input_subsets, learn_H, penalty_scale"),
     ],
     ids=["bool-word", "bool-int", "float-bool", "float-word", "int-float", "unknown"],
 )

@@ -148,3 +148,29 @@ def test_constant_lower_option_makes_the_lower_penalties_independent_of_the_inpu
     assert not torch.allclose(d1.lower, d2.lower)
     with pytest.raises(ValueError, match="constant_lower='yes' of model 'abnet'"):
         _build("abnet", constant_lower="yes")
+
+
+def test_input_subsets_hide_one_feature_from_each_head():
+    import torch
+
+    t = get_task("robot2d")
+    env = t.make_env()
+    torch.manual_seed(0)
+    policy = _build("abnet", input_subsets=True)  # 2 heads, 5 features
+    assert policy.input_mask.tolist() == [[0, 1, 1, 1, 1], [1, 0, 1, 1, 1]]
+    assert "input_mask" not in policy.state_dict()
+    x = env.initial_state(3).float()
+    z = torch.randn(3, env.obs_dim)
+    out = policy.act(x, z)
+    # head 0 does not see feature 0, head 1 does; the lower branch sees all
+    z0 = z.clone()
+    z0[:, 0] += 5.0
+    moved = policy.act(x, z0)
+    assert torch.equal(out.info.outputs[0], moved.info.outputs[0])
+    assert not torch.equal(out.info.outputs[1], moved.info.outputs[1])
+    assert not torch.equal(out.info.lower, moved.info.lower)
+    per_head = policy.net(x, z.expand(2, -1, -1) * policy.input_mask[:, None, :], z_lower=z)
+    torch.testing.assert_close(out.u, per_head)
+    one = build_policy("bnet", t.hocbf(env), env.obs_dim, hidden=(8,), heads=1,
+                       options={"input_subsets": True})
+    assert one.input_mask.eq(1).all()  # one head sees everything

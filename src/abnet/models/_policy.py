@@ -505,14 +505,17 @@ class _ABNetPolicy(Policy):
 
     Options (passed to ``ABNet``): ``penalty_scale`` (default 4.0), ``learn_H`` (False),
     ``constant_lower`` (False: the lower-order penalties are a function of the observation;
-    True: learned constants, which no input noise reaches).
+    True: learned constants, which no input noise reaches), ``input_subsets`` (False; True:
+    with several heads, head ``k`` reads the features without feature ``k mod d``, set to 0,
+    the normalised mean: heads that attend to different parts of the observation; the
+    shared lower-order branch reads all of it).
     """
 
     uses_qp = True
     lower = "shared"
     loss_needs_info = True
     defaults: ClassVar[dict[str, Any]] = {"penalty_scale": 4.0, "learn_H": False,
-                                          "constant_lower": False}
+                                          "constant_lower": False, "input_subsets": False}
 
     def __init__(self, hocbf: Any, in_features: int, **kwargs: Any) -> None:
         super().__init__(hocbf, in_features, **kwargs)
@@ -522,6 +525,11 @@ class _ABNetPolicy(Policy):
             learn_H=bool(self.options["learn_H"]),
             constant_lower=bool(self.options["constant_lower"]), **self.net_options,
         )
+        mask = torch.ones(self.heads, self.in_features)
+        if self.options["input_subsets"] and self.heads > 1:
+            mask[torch.arange(self.heads), torch.arange(self.heads) % self.in_features] = 0.0
+        # (not in the state dict: rebuilt from the option)
+        self.register_buffer("input_mask", mask.to(self.net.theta.dtype), persistent=False)
 
     @property
     def shared_lower(self) -> bool:
@@ -546,6 +554,13 @@ class _ABNetPolicy(Policy):
             control: Callable[[Tensor], Tensor] | Tensor | None = None,
             for_loss: bool = False) -> PolicyOutput:
         reference = _reference_of(goals, control)
+        if self.options["input_subsets"] and self.heads > 1:
+            if z.dim() == 2:
+                z_lower = z if z_lower is None else z_lower
+                z = z.unsqueeze(0).expand(self.heads, -1, -1)
+            elif z_lower is None and self.shared_lower:
+                raise ValueError("input_subsets with per-head observations needs z_lower")
+            z = z * self.input_mask.to(z)[:, None, :]
         if for_loss and not self.loss_needs_info:
             return PolicyOutput(self.net(x, z, z_lower=z_lower, hocbf=hocbf,
                                          reference=reference))
