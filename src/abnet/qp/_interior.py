@@ -189,12 +189,13 @@ def _polish(Q, p, G, h, x, lam, s):
     """Refine an interior-point solution by solving the KKT system of its active set exactly.
 
     The first guess of the active set is the rows with ``λ_i > s_i``; where its KKT point is
-    not exact (residual above ``EXACT_RESIDUAL``), also those
-    with ``λ_i / max λ > s_i / max s`` (the same test free of the relative scale of
-    multipliers and slacks: on a problem whose multipliers are small against its bounds, e.g.
-    a cost nearly balanced by the constraints, the iterate stalls with ``λ_i < s_i`` on active
-    rows; under ``torch.compile`` both are tried for every sample); where both fail, the ``k`` rows of largest ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ...
-    min(m, n)`` (an ill-conditioned ``Q`` also stalls with every ``λ_i`` of one size). For
+    not exact (residual above ``EXACT_RESIDUAL``), also those with ``λ_i / max λ > s_i /
+    max s`` (the same test free of the relative scale of multipliers and slacks: on a problem
+    whose multipliers are small against its bounds, e.g. a cost nearly balanced by the
+    constraints, the iterate stalls with ``λ_i < s_i`` on active rows; under
+    ``torch.compile`` both are tried for every sample); where both fail, the ``k`` rows of
+    largest ``(λ_i / max λ) / (s_i / max s)`` for ``k = 0 ... min(m, n)`` (an
+    ill-conditioned ``Q`` also stalls with every ``λ_i`` of one size). For
     each guess the rows are taken as equalities and the others dropped, and the ``(n + m)``
     linear system is solved by LU; of the guesses tried, the one with the smallest KKT residual
     replaces the iterate where that residual is no worse or within ``10 * IP_TOL`` (a wrong
