@@ -307,11 +307,14 @@ def main():
                 tar.extractall(tmp / "baseline", filter="data")
             ckpt = args.checkpoint
             if ckpt is None:
+                # trained by the baseline tree: a newer tree reads older checkpoints, not the
+                # other way round (a checkpoint records every model option of its version)
                 ckpt = tmp / "abnet10"
-                from abnet.cli import main as cli
-
-                cli(["train", "robot2d", "--model", "abnet", "--heads", "10", "--trajectories",
-                     "10", "--epochs", "5", "--out", str(ckpt), "--no-progress"])
+                env = {**os.environ, "PYTHONPATH": str(tmp / "baseline" / "src")}
+                subprocess.run([sys.executable, "-m", "abnet", "train", "robot2d", "--model",
+                                "abnet", "--heads", "10", "--trajectories", "10", "--epochs", "5",
+                                "--out", str(ckpt), "--no-progress"], check=True, env=env,
+                               stdout=subprocess.DEVNULL)
             print("\nTrainedPolicy.control, robot2d ABNet-10, batch 1:")
             print(control_table(ckpt, tmp / "baseline" / "src", args.rounds))
     print(f"load average at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}")

@@ -95,6 +95,7 @@ def test_control_is_the_policy_on_normalised_observations(trained):
 
 @pytest.mark.parametrize("task, model, options", [
     ("robot2d", "abnet", {"learn_H": True}),
+    ("robot2d", "abnet", {"input_subsets": True}),
     ("robot2d", "dfb", None),
     ("robot2d", "e2e-dr", None),
     ("robot2d", "abnet-sc", None),

@@ -171,6 +171,18 @@ def test_input_subsets_hide_one_feature_from_each_head():
     assert not torch.equal(out.info.lower, moved.info.lower)
     per_head = policy.net(x, z.expand(2, -1, -1) * policy.input_mask[:, None, :], z_lower=z)
     torch.testing.assert_close(out.u, per_head)
+    # TrainedPolicy.control (its fast path calls the net itself) masks the heads too
+    from abnet.data import NormStats
+    from abnet.train import TrainedPolicy
+
+    tp = TrainedPolicy(policy.eval(), t, NormStats(torch.zeros(5, dtype=torch.float64),
+                                                   torch.ones(5, dtype=torch.float64)), {})
+    state, goal = env.initial_state(3), torch.zeros(3, 1, dtype=torch.float64)
+    obs = env.observation(state, goal).float()
+    with torch.no_grad():
+        expected = policy.act(state.float(), obs).u
+    torch.testing.assert_close(tp.control(state, goal), expected)
+    torch.testing.assert_close(tp.control(state, goal, return_info=True)[0], expected)
     one = build_policy("bnet", t.hocbf(env), env.obs_dim, hidden=(8,), heads=1,
                        options={"input_subsets": True})
     assert one.input_mask.eq(1).all()  # one head sees everything

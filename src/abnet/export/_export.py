@@ -156,7 +156,7 @@ class SafePolicyGraph(nn.Module):
         x = state
         policy = self.policy
         if self.name in _ABNET_MODELS:
-            u_heads, feasible = self._abnet(policy.net, x, z)
+            u_heads, feasible = self._abnet(policy.net, x, z, policy.head_mask)
             if self.name != "bnet-up":  # eq. (9), as a product and a sum (no ONNX Einsum)
                 u = (policy.net.weights[:, None, None] * u_heads).sum(0)
             elif policy.heads == 1:
@@ -175,8 +175,11 @@ class SafePolicyGraph(nn.Module):
         return u, torch.ones_like(u[:, 0], dtype=torch.bool)
 
     @staticmethod
-    def _abnet(net: Any, x: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+    def _abnet(net: Any, x: Tensor, z: Tensor, mask: Tensor | None = None) -> tuple[Tensor,
+                                                                                   Tensor]:
         """The heads of :class:`abnet.nn.ABNet` (eqs. 7-8) with :func:`graph_qp`.
+
+        ``mask``: ``(h, d)`` the features each head reads (``input_subsets``), or ``None``.
 
         Returns:
             ``u_heads (h, B, q)`` and ``feasible (B,)`` (every head's QP feasible).
@@ -186,7 +189,9 @@ class SafePolicyGraph(nn.Module):
         q, nc, h = net.control_dim, net.num_constraints, net.heads
         # a per-head input: batched products (ONNX MatMul) instead of the shared input's
         # einsum, which ONNX Runtime runs slower
-        out = net.trunk(z.expand(h, *z.shape))  # (h, B, q + J [+ q(q+1)/2])
+        z_heads = z.expand(h, *z.shape) if mask is None else (
+            z.expand(h, *z.shape) * mask.to(z)[:, None, :])
+        out = net.trunk(z_heads)  # (h, B, q + J [+ q(q+1)/2])
         u_ref = out[..., :q]
         top = net._penalty_map(out[..., q:q + nc])
         if net.learn_H:

@@ -546,6 +546,28 @@ class _ABNetPolicy(Policy):
             return (zs if self.heads > 1 else zs[0]), None
         return zs[: self.heads], zs[-1]
 
+    @property
+    def head_mask(self) -> Tensor | None:
+        """``(h, d)`` the features each head reads (``input_subsets``), or ``None``: all."""
+        return self.input_mask if self.options["input_subsets"] and self.heads > 1 else None
+
+    def head_inputs(self, z: Tensor, z_lower: Tensor | None = None) -> tuple[Tensor,
+                                                                             Tensor | None]:
+        """The net's ``(z, z_lower)`` for observations ``z`` (``(B, d)`` or ``(h, B, d)``).
+
+        Unchanged without ``input_subsets``; with it, every head's copy masked by
+        :attr:`head_mask` and the lower branch reading the unmasked observation.
+        """
+        mask = self.head_mask
+        if mask is None:
+            return z, z_lower
+        if z.dim() == 2:
+            z_lower = z if z_lower is None else z_lower
+            z = z.unsqueeze(0).expand(self.heads, -1, -1)
+        elif z_lower is None and self.shared_lower:
+            raise ValueError("input_subsets with per-head observations needs z_lower")
+        return z * mask.to(z)[:, None, :], z_lower
+
     def _fuse(self, u: Tensor, info: Any) -> Tensor:
         return u
 
@@ -554,13 +576,7 @@ class _ABNetPolicy(Policy):
             control: Callable[[Tensor], Tensor] | Tensor | None = None,
             for_loss: bool = False) -> PolicyOutput:
         reference = _reference_of(goals, control)
-        if self.options["input_subsets"] and self.heads > 1:
-            if z.dim() == 2:
-                z_lower = z if z_lower is None else z_lower
-                z = z.unsqueeze(0).expand(self.heads, -1, -1)
-            elif z_lower is None and self.shared_lower:
-                raise ValueError("input_subsets with per-head observations needs z_lower")
-            z = z * self.input_mask.to(z)[:, None, :]
+        z, z_lower = self.head_inputs(z, z_lower)
         if for_loss and not self.loss_needs_info:
             return PolicyOutput(self.net(x, z, z_lower=z_lower, hocbf=hocbf,
                                          reference=reference))
