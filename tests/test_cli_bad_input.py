@@ -41,6 +41,17 @@ def _one_line_error(capsys, argv, *fragments):
     return lines[0]
 
 
+def _parse_error(capsys, argv, fragment):
+    """Parse ``argv``; check the parser's exit status 2 and one ``error:`` line holding
+    ``fragment``."""
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    assert fragment in err
+
+
 def _train(out, *extra):
     return ["train", "robot2d", "--model", "e2e", "--epochs", "1", "--out", out,
             "--no-progress", *extra]
@@ -205,12 +216,7 @@ def test_random_checkpoint_through_the_real_entry_point(tmp_path):
          "unknown-command"],
 )
 def test_bad_options(capsys, argv, fragment):
-    with pytest.raises(SystemExit) as stop:
-        main(argv)
-    assert stop.value.code == 2
-    err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
-    assert fragment in err
+    _parse_error(capsys, argv, fragment)
 
 
 def test_resume_with_overwrite(tmp_path, capsys):
@@ -415,12 +421,7 @@ def test_numbers_out_of_range(tmp_path, monkeypatch, capsys, argv, fragment):
     """--lr inf trained into a non-finite-parameter stop; a huge --seed ended in 'Overflow when
     unpacking long long'; --noise nan was refused naming 'level', not --noise."""
     monkeypatch.chdir(tmp_path)  # (a run that were not refused would write ./x)
-    with pytest.raises(SystemExit) as stop:
-        main(argv)
-    assert stop.value.code == 2
-    err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
-    assert fragment in err
+    _parse_error(capsys, argv, fragment)
 
 
 @pytest.mark.parametrize(("task", "flags", "fragment"), [

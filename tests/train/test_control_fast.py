@@ -50,7 +50,7 @@ def test_batch1_control_equals_the_reference(task, model, heads):
     hocbf.trace = False
     u_ref, _ = trained.control(states, goals, return_info=True)
     hocbf.trace = True
-    u = torch.cat([trained.control(states[i:i + 1], goals[i:i + 1]) for i in range(40)])
+    u = _one_by_one(trained, states, goals)
     assert u.dtype == F64 and u.shape == u_ref.shape
     assert float((u - u_ref).abs().max()) <= 1e-12 * (1 + float(u_ref.abs().max()))
     net = trained.policy.net
@@ -66,6 +66,12 @@ def _inputs(trained, states, goals):
     return _observation(trained, states, goals)
 
 
+def _one_by_one(trained, states, goals):
+    """``trained.control`` of each sample at batch 1 (the traced step), stacked."""
+    return torch.cat([trained.control(states[i:i + 1], goals[i:i + 1])
+                      for i in range(len(states))])
+
+
 def _graphs(net):
     return [(k, v) for k, v in net.__dict__.get("_traced_qp", {}).items() if k != "slots"]
 
@@ -77,9 +83,6 @@ def test_traced_step_reads_the_current_parameters():
     states, goals = _states("robot2d", env, 6, torch.Generator().manual_seed(2))
     net = trained.policy.net
 
-    def batch1():
-        return torch.cat([trained.control(states[i:i + 1], goals[i:i + 1]) for i in range(6)])
-
     def reference():
         hocbf = net.hocbf
         hocbf.trace = False
@@ -88,18 +91,18 @@ def test_traced_step_reads_the_current_parameters():
         finally:
             hocbf.trace = True
 
-    before = batch1()
+    before = _one_by_one(trained, states, goals)
     assert len(_graphs(net)) == 1
     with torch.no_grad():  # in place, as an optimiser step: the same graph reads them
         for p in net.parameters():
             p.mul_(1.5).add_(0.01)
-    after = batch1()
+    after = _one_by_one(trained, states, goals)
     assert len(_graphs(net)) == 1
     assert float((after - before).abs().max()) > 1e-6
     assert float((after - reference()).abs().max()) <= 1e-12
     # a parameter replaced by another tensor: traced again for it
     net.trunk.weights[0] = torch.nn.Parameter(net.trunk.weights[0].detach() * 0.5)
-    replaced = batch1()
+    replaced = _one_by_one(trained, states, goals)
     assert len(_graphs(net)) == 2
     assert float((replaced - reference()).abs().max()) <= 1e-12
     assert not _graphs(copy.deepcopy(net))  # (graphs are not copied: retraced on use)
@@ -151,15 +154,12 @@ def test_traced_step_follows_a_replaced_submodule():
     states, goals = _states("robot2d", env, 3, torch.Generator().manual_seed(6))
     net = trained.policy.net
 
-    def batch1():
-        return torch.cat([trained.control(states[i:i + 1], goals[i:i + 1]) for i in range(3)])
-
-    before = batch1()
+    before = _one_by_one(trained, states, goals)
     old = net.trunk
     torch.manual_seed(7)
     net.trunk = StackedMLP(old.in_features, (32, 16), old.out_features, heads=old.heads,
                            dtype=F64)
-    after = batch1()
+    after = _one_by_one(trained, states, goals)
     net.hocbf.trace = False
     try:
         reference = trained.control(states, goals, return_info=True)[0]

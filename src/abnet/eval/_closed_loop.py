@@ -219,7 +219,7 @@ def evaluate(
                 f"step {t} although the observation is finite; use a smaller noise level"
             )
         if input_filter is not None:
-            previous = filtered[0] if filtered and t > 0 else None
+            previous = filtered[0] if filtered else None  # (None at a run's first step)
             if previous is not None and input_filter.predict:
                 previous = predicted(previous)
             z = input_filter.step(previous, z)

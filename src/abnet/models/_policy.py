@@ -525,11 +525,12 @@ class _ABNetPolicy(Policy):
             learn_H=bool(self.options["learn_H"]),
             constant_lower=bool(self.options["constant_lower"]), **self.net_options,
         )
-        mask = torch.ones(self.heads, self.in_features)
+        mask = None
         if self.options["input_subsets"] and self.heads > 1:
+            mask = torch.ones(self.heads, self.in_features, dtype=self.net.theta.dtype)
             mask[torch.arange(self.heads), torch.arange(self.heads) % self.in_features] = 0.0
-        # (not in the state dict: rebuilt from the option)
-        self.register_buffer("input_mask", mask.to(self.net.theta.dtype), persistent=False)
+        # (not in the state dict: rebuilt from the option; None: every head reads all)
+        self.register_buffer("input_mask", mask, persistent=False)
 
     @property
     def shared_lower(self) -> bool:
@@ -549,7 +550,7 @@ class _ABNetPolicy(Policy):
     @property
     def head_mask(self) -> Tensor | None:
         """``(h, d)`` the features each head reads (``input_subsets``), or ``None``: all."""
-        return self.input_mask if self.options["input_subsets"] and self.heads > 1 else None
+        return self.input_mask
 
     def head_inputs(self, z: Tensor, z_lower: Tensor | None = None) -> tuple[Tensor,
                                                                              Tensor | None]:

@@ -89,12 +89,11 @@ def policy_control(
     with torch.no_grad():
         if policy.name in ABNET_MODELS:
             z_heads, z_lower = policy.head_inputs(z)  # (z, None) unless input_subsets
-        if not return_info and policy.name in ABNET_MODELS and policy.name != "bnet-up":
-            # the same u (up to the rounding of the heads' products: the net sees one shared
-            # input, not per-head copies); without return_info the net skips its safety
-            # certificate and info record (~10% of a batch-1 call)
-            return policy.net(x, z_heads, z_lower=z_lower)
-        if policy.name in ABNET_MODELS:
+            if not return_info and policy.name != "bnet-up":
+                # the same u (up to the rounding of the heads' products: the net sees one
+                # shared input, not per-head copies); without return_info the net skips its
+                # safety certificate and info record (~10% of a batch-1 call)
+                return policy.net(x, z_heads, z_lower=z_lower)
             u, info = policy.net(x, z_heads, z_lower=z_lower, return_info=True)
             feasible = info.qp.feasible.all(0)
             if policy.name == "bnet-up":  # KDE-mode fusion of the heads' controls
