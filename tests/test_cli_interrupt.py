@@ -35,6 +35,35 @@ def test_one_line_and_status(monkeypatch, capsys, argv, sig, status):
     assert signal.getsignal(signal.SIGTERM) is before  # restored for the caller
 
 
+class _SignalledWhileNamed:
+    """A descriptor whose ``__set_name__`` is cut short by a signal (as a lazy import can be)."""
+
+    def __set_name__(self, owner, name):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+
+
+def _interrupted_inside_a_class_body(args):
+    class Late:  # noqa: F841 - Python 3.11 wraps the handler's exception in a RuntimeError
+        entry = _SignalledWhileNamed()
+    raise AssertionError("SIGTERM did not interrupt")
+
+
+def test_a_signal_re_raised_as_another_error_is_still_an_interrupt(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "_cmd_export", _interrupted_inside_a_class_body)
+    argv = ["export", "--checkpoint", "x", "--format", "pt2", "--out", "y.pt2"]
+    assert cli.main(argv) == 143
+    assert capsys.readouterr().err == "interrupted\n"
+
+
+def test_an_error_without_a_signal_is_not_an_interrupt(monkeypatch, capsys):
+    def broken(args):
+        raise RuntimeError("a bug")
+    monkeypatch.setattr(cli, "_cmd_export", broken)
+    with pytest.raises(RuntimeError, match="a bug"):
+        cli.main(["export", "--checkpoint", "x", "--format", "pt2", "--out", "y.pt2"])
+
+
 def test_train_without_a_checkpoint_yet(monkeypatch, capsys, tmp_path):
     monkeypatch.setattr(cli, "_cmd_train", _interrupting(signal.SIGTERM))
     argv = ["train", "robot2d", "--model", "e2e", "--out", str(tmp_path / "run")]

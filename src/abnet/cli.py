@@ -782,14 +782,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         for sig in watched:
             signal.signal(sig, _raise_signal)
         return handlers[args.command](args)
-    except (KeyboardInterrupt, Terminated) as err:
+    except (KeyboardInterrupt, Terminated, Exception) as err:
         if os.environ.get("ABNET_DEBUG"):
             raise
-        if os.environ.get("RANK", "0") == "0":  # under torchrun: one line for all ranks
-            print(_interrupted(args), file=sys.stderr, flush=True)
-        return 143 if isinstance(err, Terminated) else 130
-    except _user_errors() as err:
-        if os.environ.get("ABNET_DEBUG"):
+        # after a signal, any error is its exception re-raised as another by the code it cut
+        # short (Python wraps one raised inside a class body's __set_name__ in a RuntimeError)
+        if isinstance(err, (KeyboardInterrupt, Terminated)) or _SIGNALLED:
+            if os.environ.get("RANK", "0") == "0":  # under torchrun: one line for all ranks
+                print(_interrupted(args), file=sys.stderr, flush=True)
+            if _SIGNALLED:
+                return _STATUS[_SIGNALLED[0]]
+            return 143 if isinstance(err, Terminated) else 130
+        if not isinstance(err, _user_errors()):
             raise
         message = " ".join(str(err).split()) or type(err).__name__
         print(f"error: {message}", file=sys.stderr)
