@@ -253,3 +253,31 @@ def test_reproduce_passes_tensorboard_to_every_model(tmp_path, capsys):
     assert [s for s, _ in _scalars(folder / "tensorboard")["loss/train"]] == [1]
     assert _scalars(folder / "tensorboard")["loss/train"][0][1] == pytest.approx(
         rows[0]["train_loss"], rel=1e-6)
+
+
+def test_a_signal_right_after_the_checkpoint_still_logs_its_epoch(tmp_path, toy_hocbf,
+                                                                     toy_split, monkeypatch):
+    import os
+    import signal
+
+    import abnet.train._loop as loop
+
+    saved = loop.save_checkpoint
+
+    def save_then_signalled(state, target):
+        saved(state, target)
+        os.kill(os.getpid(), signal.SIGTERM)  # arrives before metrics.csv is written
+
+    def terminated(signum, frame):
+        raise SystemExit(143)
+
+    previous = signal.signal(signal.SIGTERM, terminated)
+    try:
+        monkeypatch.setattr(loop, "save_checkpoint", save_then_signalled)
+        with pytest.raises(SystemExit):
+            fit(_policy(toy_hocbf), toy_split, config=_cfg(3), out=tmp_path)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    history = load_checkpoint(tmp_path)["history"]
+    assert len(history) == 1  # the signal ended the run after its first epoch's checkpoint
+    assert read_metrics(tmp_path) == _expected_rows(history)

@@ -12,12 +12,15 @@ ranks, the ranks' losses weighted so that the averaged gradient is the whole bat
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -342,6 +345,33 @@ def _device_of(model: nn.Module) -> torch.device:
     return torch.device("cpu") if param is None else param.device
 
 
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold ``SIGINT`` / ``SIGTERM`` until the block ends, then raise them to their handlers.
+
+    A signal between an epoch's checkpoint and its ``metrics.csv`` left a run folder whose log
+    missed the checkpoint's last epoch. (Masking the signals would not do: torch's worker
+    threads would still take them.) Only the main thread can set handlers; elsewhere, and for
+    an ignored signal or a handler not set from Python, the block runs as is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(sig)
+        if handler is not None and handler is not signal.SIG_IGN:
+            previous[sig] = signal.signal(sig, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in pending[:1]:  # one signal, as if it came now
+            signal.raise_signal(sig)
+
+
 def _finite_parameters(module: nn.Module) -> bool:
     """Whether every parameter of ``module`` is finite (one device synchronisation).
 
@@ -572,8 +602,9 @@ def fit(
              f"{record['train_loss']:.4g}, val loss "
              f"{'-' if val_loss is None else f'{val_loss:.4g}'} ({record['seconds']:.1f} s)",
              show)
-        checkpoint(epoch + 1)
-        run_log.epoch(result.history)
+        with _signals_deferred():  # the checkpoint and metrics.csv of one epoch, or neither
+            checkpoint(epoch + 1)
+            run_log.epoch(result.history)
         if on_epoch is not None:
             on_epoch(record)
 
