@@ -132,7 +132,7 @@ def measure(run: Path, runs: int, only: list[str] | None) -> list[dict[str, Any]
         goal = change.get("goal", nominal_goal)
         reference = select_test_trajectory(generate_dataset(
             env, goals=torch.tensor([[goal]], dtype=env.dtype), seed=seed))
-        noise = InputNoise(change.get("noise", 0.1))
+        noise = InputNoise(change.get("noise", 0.1), shared=False)  # the note's protocol
         hocbf = task.hocbf(env) if "env" in change else None
         print(f"\n{name}: noise {noise.level:.0%} uniform per member, dst = {goal:.3f}, "
               f"expert min b {float(env.barrier(reference.states).min()):.2f}")

@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/driving_noise_spread.py CHECKPOINT [CHECKPOINT ...]
-        [--scenarios 10] [--repeats 10] [--noise 0 0.5] [--seed 1]
+        [--scenarios 10] [--repeats 10] [--noise 0 0.5] [--seed 1] [--noise-draws shared]
 
 ``CHECKPOINT`` is a driving model folder (e.g. ``DIR/models/bnet`` of ``abnet reproduce
 driving``). The paper's u_i UNCERTAINTY (Appendix B) is the standard deviation of u_i(t) over
@@ -14,8 +14,10 @@ moves it. This script draws ``--scenarios`` scenarios and runs each ``--repeats`
 independent image noise (``closed_loop_driving(..., repeats=R)``), and prints for every noise
 level:
 
-- the noise-induced spread: the std of u_i(t) over the copies of one scenario, averaged over
-  time and scenarios (0 without noise: the runs are deterministic);
+- the noise-induced spread (:func:`abnet.eval.noise_spread`): the std of u_i(t) over the copies
+  of one scenario, averaged over time and scenarios (0 without noise: the runs are
+  deterministic); ``abnet reproduce driving`` measures it at Table 4's noise
+  (``DrivingPlan.spread``);
 - the paper's metric over all ``scenarios x repeats`` runs.
 """
 
@@ -26,20 +28,8 @@ import argparse
 import torch
 
 from abnet.checkpoint import load_driving_model
+from abnet.eval import control_uncertainty, noise_spread
 from abnet.eval._driving import closed_loop_driving
-from abnet.eval._metrics import control_uncertainty
-
-
-def noise_spread(controls: torch.Tensor, repeats: int) -> torch.Tensor:
-    """``(q,)`` std over the ``repeats`` copies of each scenario, mean over time and scenarios.
-
-    Args:
-        controls: ``(T, G * repeats, q)`` controls of runs grouped by scenario.
-        repeats: copies per scenario.
-    """
-    t, n, q = controls.shape
-    # the paper's metric of each scenario's copies: every (step, scenario) is one "time"
-    return control_uncertainty(controls.reshape(t * (n // repeats), repeats, q))
 
 
 def main() -> None:
@@ -49,6 +39,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.5])
     parser.add_argument("--seed", type=int, default=1, help="scenario seed (Table 3: 1)")
+    parser.add_argument("--noise-draws", choices=("shared", "per-member"), default="shared",
+                        help="one noise draw per step for the whole model, or one per member")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -60,7 +52,8 @@ def main() -> None:
         model, _ = load_driving_model(path)
         for level in args.noise:
             res = closed_loop_driving(model, runs=runs, noise=level, seed=args.seed,
-                                      repeats=args.repeats)
+                                      repeats=args.repeats,
+                                      shared_noise=args.noise_draws == "shared")
             within = noise_spread(res.controls, args.repeats).tolist()
             paper = control_uncertainty(res.controls).tolist()
             print(f"| {model.kind} | {level:g} | {within[0]:.3f} / {within[1]:.3f} | "

@@ -6,9 +6,10 @@ Usage::
 
 ``RUN_DIR`` is the output folder of ``abnet reproduce`` (its ``models/*`` checkpoints). Each
 model is tested with 100 runs, noise 0.1, in three settings: uniform ±10% of the input
-magnitude with one draw per member (the paper's text; the setting of the reproduce tables),
-the same with one shared draw per step (one sensor), and Gaussian std 0.1 on the normalised
-input per member (the authors' code). Prints a markdown table of SAFETY, crash rate and the
+magnitude with one draw per member (the paper's text; the reproduce plans'
+``noise_draws="per-member"``), the same with one shared draw per step (one sensor; the plans'
+and ``abnet eval``'s default), and Gaussian std 0.1 on the normalised input per member (the
+authors' code). Prints a markdown table of SAFETY, crash rate and the
 control uncertainties.
 """
 
@@ -22,9 +23,9 @@ import tempfile
 from pathlib import Path
 
 SETTINGS = {
-    "uniform, per member": [],
-    "uniform, shared": ["--shared-noise"],
-    "gaussian, per member": ["--noise-mode", "gaussian"],
+    "uniform, per member": ["--noise-draws", "per-member"],
+    "uniform, shared": ["--noise-draws", "shared"],
+    "gaussian, per member": ["--noise-mode", "gaussian", "--noise-draws", "per-member"],
 }
 ORDER = ("e2e", "e2es-mcd", "e2es-dr", "dfb", "bnet", "bnet-up", "abnet-10-sc", "abnet-10",
          "abnet-100")

@@ -59,6 +59,9 @@ POLICIES = {
                               *MANIPULATOR], "manipulator --quick plan", 3),
 }
 RUNS, NOISE, EVAL_SEED = 100, 0.1, 0  # the plans' closed-loop tests
+# the shipped cards' noise process: one draw per head (the paper's protocol); the plans' and
+# abnet eval's default is "shared", one draw per step for the whole model
+NOISE_DRAWS = "per-member"
 
 
 def _sha256(path: Path) -> str:
@@ -143,7 +146,7 @@ def build(name: str, runs: Path, train: bool) -> dict:
         f"states of the test set (max |difference| {gap:g})")
     write_card(card)
     cmd = ["eval", argv[0], "--checkpoint", f"pretrained:{name}", "--runs", str(RUNS),
-           "--noise", str(NOISE), "--seed", str(EVAL_SEED)]
+           "--noise", str(NOISE), "--seed", str(EVAL_SEED), "--noise-draws", NOISE_DRAWS]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "eval.json"
         if abnet_main([*cmd, "--json", str(out)]) != 0:

@@ -39,9 +39,10 @@ def test_train_then_eval_smoke(tmp_path, capsys):
     assert rep["conservativeness_std"] == pytest.approx(0.0, abs=1e-9)
     assert rep["runs"] == 3 and rep["steps"] == 12 and rep["model"] == "abnet"
     assert main(["eval", "robot2d", "--checkpoint", str(out), "--runs", "3", "--steps", "12",
-                 "--noise-mode", "gaussian", "--shared-noise", "--json", str(js)]) == 0
+                 "--noise-mode", "gaussian", "--noise-draws", "per-member", "--json",
+                 str(js)]) == 0
     rep = json.loads(js.read_text())
-    assert rep["noise_mode"] == "gaussian" and rep["shared_noise"] is True
+    assert rep["noise_mode"] == "gaussian" and rep["shared_noise"] is False
     assert rep["u1_uncertainty"] > 0.0
     assert "SAFETY" in capsys.readouterr().out
 

@@ -34,6 +34,7 @@ from ._version import __version__
 __all__ = ["build_parser", "main"]
 
 _TASKS = ("robot2d", "manipulator", "driving")
+NOISE_DRAWS = ("shared", "per-member")  # abnet.data._noise.NOISE_DRAWS (no torch import here)
 DEFAULT_THREADS = 1  # measured: benchmarks/threads.py, BENCHMARKS.md
 
 
@@ -211,8 +212,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--noise-mode", choices=("uniform", "gaussian"), default="uniform",
                     help="uniform: ±noise·|input| on the raw input (the paper's text); "
                     "gaussian: std noise on the normalised input (the authors' code)")
-    ev.add_argument("--shared-noise", action="store_true",
-                    help="one noise draw per step for all heads (one sensor)")
+    ev.add_argument("--noise-draws", choices=NOISE_DRAWS, default="shared",
+                    help="shared: one noise draw per step for the whole model (one sensor; "
+                    "the default); per-member: one draw per head / ensemble member / dropout "
+                    "sample (the paper's protocol; driving: a model on one shared CNN trunk "
+                    "still takes one image copy)")
     ev.add_argument("--steps", type=_positive, default=None,
                     help="control steps per run (default: the test trajectory's length; "
                     "driving: 100)")
@@ -243,6 +247,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "episodes)")
     rp.add_argument("--seed", type=_seed, default=0,
                     help="seed of data generation, training and the tests (default 0)")
+    rp.add_argument("--noise-draws", choices=NOISE_DRAWS, default=None,
+                    help="noise process of every row's tests: shared, one draw per step for "
+                    "the whole model (one sensor; the plans' default), or per-member, one "
+                    "draw per head / ensemble member (the paper's protocol); the cached "
+                    "models are tested again, not trained again")
     rp.add_argument("--models", default=None,
                     help="comma-separated subset of the table rows, e.g. BNet,ABNet-10 "
                     "(driving: kinds or labels, e.g. bnet,ABNet-att)")
@@ -491,6 +500,7 @@ def _test_trajectory(args: argparse.Namespace, task: str) -> Any:
 
 
 def _eval_driving(args: argparse.Namespace) -> int:
+    from .data._noise import noise_process
     from .eval._driving import evaluate_driving
     from .train._pretrained import pretrained_name
 
@@ -504,12 +514,12 @@ def _eval_driving(args: argparse.Namespace) -> int:
     _refuse_overwrite(args.json, args.checkpoint, option="--json")
     if args.json is not None:
         _check_output_file(args.json, "--json")
+    shared = args.noise_draws == "shared"
     result = evaluate_driving(args.checkpoint, runs=args.runs, noise=noise, seed=args.seed,
-                              steps=args.steps, shared_noise=args.shared_noise,
-                              json_path=args.json)
+                              steps=args.steps, shared_noise=shared, json_path=args.json)
     m = result.metrics
     print(f"{m['label']} ({m['members']} members), {args.runs} runs, image noise {noise:g}"
-          f"{' shared' if args.shared_noise else ''}:")
+          + (f", {noise_process(m['noise_draws'] == 1)}" if noise else "") + ":")
     if m["diverged_rate"]:
         print(f"  {m['diverged_rate']:.0%} of the runs diverged (non-finite state or control); "
               "they count as crashes")
@@ -522,6 +532,7 @@ def _eval_driving(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from .checkpoint import atomic_write_text
+    from .data._noise import noise_process
     from .eval import InputNoise, evaluate
     from .models import MODELS
     from .train._pretrained import load_trained
@@ -539,7 +550,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.checkpoint} is a {trained.task.name!r} model, "
                          f"not {args.task!r}")
     test, source = _test_trajectory(args, args.task)
-    noise = InputNoise(args.noise, args.noise_mode, shared=args.shared_noise)
+    noise = InputNoise(args.noise, args.noise_mode, shared=args.noise_draws == "shared")
     env = trained.task.make_env()
     result = evaluate(trained.policy, env, test, trained.stats, runs=args.runs, noise=noise,
                       seed=args.seed, steps=args.steps, goal_tol=trained.task.goal_tol,
@@ -559,7 +570,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
     m = result.metrics
     print(f"{report['label']} ({trained.policy.heads} heads), {args.runs} runs, noise "
-          f"{args.noise} {args.noise_mode}{' shared' if args.shared_noise else ''}:")
+          f"{args.noise} {args.noise_mode}, {noise_process(noise.shared)}:")
     print(f"  MSE {m.mse:.4g} ± {m.mse_std:.3g} | SAFETY {m.safety:.3f} | CONSER. "
           f"{m.conservativeness_mean:.3f} ± {m.conservativeness_std:.3f} | "
           + " | ".join(f"u{i + 1} unc. {v:.4f}" for i, v in enumerate(m.uncertainty))
@@ -576,7 +587,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     models = None if args.models is None else [s.strip() for s in args.models.split(",")]
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
               runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories,
-              explore=args.explore, workers=args.workers, tensorboard=args.tensorboard,
+              explore=args.explore, noise_draws=args.noise_draws, workers=args.workers,
+              tensorboard=args.tensorboard,
               device=_device(args))
     return 0
 
@@ -629,6 +641,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_pretrained(args: argparse.Namespace) -> int:
+    from .data._noise import noise_process
     from .train import list_pretrained
     from .train._pretrained import NOT_SHIPPED
 
@@ -643,7 +656,8 @@ def _cmd_pretrained(args: argparse.Namespace) -> int:
         print(f"{card['name']:<24} {card['task']:<12} {card['heads']:>5} "
               f"{card['parameters']:>10,} {card['weights']['bytes'] / 1e6:>6.2f}  "
               f"MSE {m['mse']:.3g} | SAFETY {m['safety']:.3f} | crash {m['crash_rate']:.0%} | "
-              f"goal {m['goal_rate']:.0%} ({ev['runs']} runs, noise {ev['noise']:g})")
+              f"goal {m['goal_rate']:.0%} ({ev['runs']} runs, noise {ev['noise']:g}, "
+              f"{noise_process(ev['shared_noise'])})")
     for name, why in NOT_SHIPPED.items():
         print(f"not shipped: {name}: {why}")
     print("use: abnet eval TASK --checkpoint pretrained:NAME; "

@@ -55,16 +55,31 @@ def test_replaying_the_labels_reproduces_the_expert(robot_data):
 
 
 @pytest.mark.parametrize("shared", [False, True])
-def test_every_member_gets_its_own_noisy_copy(robot_data, shared):
+def test_shared_draws_give_every_member_one_input_per_member_draws_differ(robot_data, shared):
     env, data = robot_data
     test = pick_test(data)
     policy = Replay(test.labels, copies=3)
-    evaluate(policy, env, test, data.input_stats(), runs=2, steps=5,
-             noise=InputNoise(0.1, shared=shared))
-    z = policy.seen[0]
-    same = torch.equal(z[0], z[1]) and torch.equal(z[1], z[2])
-    assert same is shared
-    assert not torch.equal(z[0, 0], z[0, 1])  # runs always differ
+    res = evaluate(policy, env, test, data.input_stats(), runs=2, steps=5,
+                   noise=InputNoise(0.1, shared=shared))
+    for z in policy.seen:
+        same = torch.equal(z[0], z[1]) and torch.equal(z[1], z[2])
+        assert same is shared
+        assert not torch.equal(z[0, 0], z[0, 1])  # runs always differ
+    assert res.settings["shared_noise"] is shared
+    assert res.settings["noise_members"] == ("shared" if shared else "per member")
+
+
+def test_the_default_noise_is_one_draw_per_step_for_the_whole_model(robot_data):
+    env, data = robot_data
+    test = pick_test(data)
+    policy, per_member = Replay(test.labels, copies=3), Replay(test.labels, copies=3)
+    res = evaluate(policy, env, test, data.input_stats(), runs=2, steps=5)  # noise=None
+    evaluate(per_member, env, test, data.input_stats(), runs=2, steps=5,
+             noise=InputNoise(shared=False))
+    assert res.settings["shared_noise"] is True and res.settings["noise"] == 0.1
+    for z, other in zip(policy.seen, per_member.seen, strict=True):
+        assert torch.equal(z[0], z[1]) and torch.equal(z[1], z[2])
+        assert not torch.equal(other[0], other[1])
 
 
 def test_uniform_noise_is_relative_to_the_raw_input():

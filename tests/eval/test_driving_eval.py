@@ -59,13 +59,14 @@ def test_train_errors(tmp_path):
 def test_image_noise():
     gen = torch.Generator().manual_seed(0)
     frames = torch.full((2, 3, 4, 5), 0.5)
-    noisy = image_noise(frames, 0.3, 3, gen)
+    noisy = image_noise(frames, 0.3, 3, gen, shared=False)
     assert noisy.shape == (3, 2, 3, 4, 5)
     assert noisy.min() >= 0.2 - 1e-6 and noisy.max() <= 0.8 + 1e-6
     assert (noisy - 0.5).abs().max() > 0.25  # the whole ±0.3 range is used
     assert not torch.equal(noisy[0], noisy[1])  # one draw per member
-    shared = image_noise(frames, 0.3, 3, gen, shared=True)
-    assert torch.equal(shared[0], shared[2])
+    shared = image_noise(frames, 0.3, 3, gen)  # the default: one camera
+    assert torch.equal(shared[0], shared[1]) and torch.equal(shared[0], shared[2])
+    assert (shared - 0.5).abs().max() > 0.25
     clipped = image_noise(torch.ones(1, 3, 4, 5), 0.5, 1, gen)
     assert clipped.max() <= 1.0 and clipped.min() >= 0.5
     assert torch.equal(image_noise(frames, 0.0, 2), frames.expand(2, *frames.shape))
@@ -130,14 +131,40 @@ def test_noise_draws_per_step_follow_the_trunk():
     per_head = build_driving_model("abnet", 2, trunk="per_head")
     shared = build_driving_model("abnet", 2, trunk="shared")
     draws = {
-        "per_head": closed_loop_driving(per_head, runs=2, steps=1, noise=0.5).metrics,
-        "per_head_shared": closed_loop_driving(per_head, runs=2, steps=1, noise=0.5,
-                                               shared_noise=True).metrics,
-        "shared_trunk": closed_loop_driving(shared, runs=2, steps=1, noise=0.5).metrics,
-        "clean": closed_loop_driving(per_head, runs=2, steps=1).metrics,
+        "per_head": closed_loop_driving(per_head, runs=2, steps=1, noise=0.5,
+                                        shared_noise=False).metrics,
+        "per_head_shared": closed_loop_driving(per_head, runs=2, steps=1, noise=0.5).metrics,
+        "shared_trunk": closed_loop_driving(shared, runs=2, steps=1, noise=0.5,
+                                            shared_noise=False).metrics,
+        "clean": closed_loop_driving(per_head, runs=2, steps=1, shared_noise=False).metrics,
     }
     assert {k: m["noise_draws"] for k, m in draws.items()} == {
         "per_head": 2, "per_head_shared": 1, "shared_trunk": 1, "clean": 1}
+    assert draws["per_head_shared"]["shared_noise"] is True
+    assert draws["per_head"]["shared_noise"] is False
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_driving_members_see_one_image_draw_or_one_each(shared):
+    """The images the model takes: one noisy copy for all members by default (one camera),
+    one draw each with shared_noise=False."""
+    from abnet.eval._driving import closed_loop_driving
+    from abnet.models import build_driving_model
+
+    torch.manual_seed(0)
+    model = build_driving_model("e2e-dr", 3)
+    seen = []
+    model.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
+    kw = {} if shared else {"shared_noise": False}
+    res = closed_loop_driving(model, runs=2, steps=2, noise=0.5, **kw)
+    assert len(seen) == 2 and seen[0].shape[:3] == (3, 2, 1)  # (copies, N, 1, 3, H, W)
+    for images in seen:
+        same = torch.equal(images[0], images[1]) and torch.equal(images[1], images[2])
+        assert same is shared
+        assert not torch.equal(images[0, 0], images[0, 1])  # the runs differ
+    assert res.metrics["noise_draws"] == (1 if shared else 3)
+    with pytest.raises(TypeError, match="shared_noise must be a bool, got str"):
+        closed_loop_driving(model, runs=1, steps=1, shared_noise="per-member")
 
 
 def test_certificate_rates_count_runs_per_first_failure():

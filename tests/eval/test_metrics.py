@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -10,6 +11,7 @@ from abnet.eval._metrics import (
     crash_rate,
     diverged_runs,
     min_barrier,
+    noise_spread,
 )
 
 
@@ -147,3 +149,37 @@ def test_errors_name_argument():
         closed_loop_metrics(controls, labels, torch.ones(3, 2), states=torch.ones(3, 5, 4))
     with pytest.raises(ValueError, match=r"reached must have shape \(2,\)"):
         closed_loop_metrics(controls, labels, torch.ones(3, 2), reached=torch.ones(3, dtype=bool))
+
+
+def test_noise_spread_is_the_std_over_the_copies_of_each_scenario():
+    """Against numpy, scenario by scenario: runs g * R .. g * R + R - 1 are copies of g."""
+    gen = torch.Generator().manual_seed(0)
+    t, g, r, q = 5, 3, 4, 2
+    controls = torch.randn(t, g * r, q, generator=gen, dtype=torch.float64)
+    arr = controls.numpy()
+    expected = np.zeros(q)
+    for i in range(q):
+        per = [[np.std(arr[k, s * r:(s + 1) * r, i]) for s in range(g)] for k in range(t)]
+        expected[i] = np.mean(per)
+    np.testing.assert_allclose(noise_spread(controls, r).numpy(), expected, rtol=1e-12)
+    # copies that do not differ have no noise spread, whatever the spread over scenarios
+    scenario = torch.randn(t, g, 1, q, generator=gen, dtype=torch.float64)
+    same = scenario.expand(t, g, r, q).reshape(t, g * r, q)
+    assert torch.equal(noise_spread(same, r), torch.zeros(q, dtype=torch.float64))
+    assert bool((control_uncertainty(same) > 0).all())
+    # one copy per scenario: 0; all runs one scenario: the paper's uncertainty
+    assert torch.equal(noise_spread(controls, 1), torch.zeros(q, dtype=torch.float64))
+    torch.testing.assert_close(noise_spread(controls, g * r), control_uncertainty(controls))
+
+
+def test_noise_spread_errors():
+    controls = torch.zeros(3, 6, 2)
+    with pytest.raises(ValueError, match=r"repeats must be a positive int that divides the "
+                       r"N = 6 runs of controls \(T, N, q\) = \(3, 6, 2\), got 4"):
+        noise_spread(controls, 4)
+    for bad in (0, True, 2.0):
+        with pytest.raises(ValueError, match="repeats must be a positive int"):
+            noise_spread(controls, bad)
+    with pytest.raises(ValueError, match=r"controls must have shape \(T, N, q\), got shape "
+                       r"\(6, 2\)"):
+        noise_spread(torch.zeros(6, 2), 2)

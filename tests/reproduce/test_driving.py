@@ -89,7 +89,7 @@ def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_pa
     options = {k: {"trunk": trunk} for k in ("bnet", "abnet", "abnet-att")}
     plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=3,
                        eval_steps=4, members={"abnet": 2, "abnet-att": 2, "abnet-sc": 4},
-                       curve_heads=(1, 2, 4), options=options)
+                       curve_heads=(1, 2, 4), options=options, spread=(2, 2))
     out = tmp_path / "repro"
     summary = reproduce("driving", out=out, data=driving_episodes, plan=plan, workers=workers,
                                 models=["bnet", "abnet", "abnet-att", "abnet-sc"])
@@ -112,7 +112,8 @@ def test_reproduce_small_plan_writes_tables_and_figures(driving_episodes, tmp_pa
     assert saved["plan"]["runs"] == 3 and saved["plan"]["seq_len"] == 6
     table = (out / "tables.md").read_text()
     assert table.startswith("### Table 3 (image noise 0)")
-    assert "### Table 4 (image noise 0.5)" in table
+    assert "### Table 4 (image noise 0.5, one draw per step for the whole model)" in table
+    assert saved["noise_process"] == "one draw per step for the whole model"
     assert "| model | CRASH | PASS | SAFETY | CONSER. | u1 UNC. | u2 UNC. |" in table
     assert sum(line.startswith("| ABNet") for line in table.splitlines()) == 9
     # each model's held-out R² of its targets, on the validation episodes of its training
@@ -136,7 +137,7 @@ def test_worker_processes_reproduce_the_single_process_tables(driving_episodes, 
     """Training and evaluation jobs in two worker processes give the tables of one process
     (every job is seeded by itself), and the evaluation cache serves a rerun."""
     plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=2,
-                       eval_steps=3, curve_heads=())
+                       eval_steps=3, curve_heads=(), spread=(1, 2))
     kinds = ["v-e2e", "bnet"]
     one = reproduce("driving", out=tmp_path / "one", data=driving_episodes, plan=plan,
                             models=kinds, workers=1)
@@ -151,3 +152,73 @@ def test_worker_processes_reproduce_the_single_process_tables(driving_episodes, 
                               models=kinds, workers=2)
     assert again["tables"]["table3"]["BNet"]["seconds"] == two["tables"]["table3"]["BNet"][
         "seconds"]  # read from the cache, not run again
+
+
+def test_the_noise_process_and_the_noise_spread_are_tested_and_cached(driving_episodes,
+                                                                      tmp_path, capsys):
+    """Every row gets the plan's noise process; another process tests the models again at
+    Table 4's noise (the spread test too), not at Table 3's noise 0, and trains nothing; the
+    spread columns are abnet.eval.noise_spread of the saved copies of each scenario."""
+    plan = DrivingPlan(episodes=2, steps=12, epochs=1, seq_len=6, batch_size=2, runs=2,
+                       eval_steps=3, curve_heads=(), members={"e2e-dr": 2}, spread=(2, 3))
+    kw = dict(out=tmp_path / "run", data=driving_episodes, models=["v-e2e", "e2e-dr"],
+              workers=1)
+    shared = reproduce("driving", plan=plan, **kw)
+    ckpt = tmp_path / "run" / "models" / "e2e-dr" / "checkpoint.pt"
+    trained = ckpt.read_bytes(), ckpt.stat().st_mtime_ns
+    row = shared["tables"]["table4"]["E2Es-DR"]
+    assert row["noise_draws"] == 1 and row["shared_noise"] is True
+    saved = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert saved["plan"]["noise_draws"] == "shared" and saved["plan"]["spread"] == [2, 3]
+    assert saved["noise_spread"] == {"scenarios": 2, "repeats": 3, "noise": 0.5, "seed": 1}
+    folder = tmp_path / "run" / "models" / "e2e-dr"
+    spread = json.loads((folder / "eval_spread_noise0.5.json").read_text())
+    assert spread["runs"] == 6 and spread["repeats"] == 3 and spread["shared_noise"] is True
+    controls = np.load(folder / "rollout_spread_noise0.5.npz")["controls"]  # (T, 6, 2)
+    controls = controls.astype(np.float64)  # (float32 runs: the library sums in float32)
+    expected = [np.mean([np.std(controls[t, g * 3:(g + 1) * 3, i]) for t in range(3)
+                         for g in range(2)]) for i in range(2)]
+    assert [row["u1_noise_spread"], row["u2_noise_spread"]] == pytest.approx(
+        expected, rel=1e-4, abs=1e-10)
+    assert max(expected) > 0  # the copies differ in their noise
+    assert saved["tables"]["table4"]["E2Es-DR"]["u1_noise_spread"] == row["u1_noise_spread"]
+    assert "u1_noise_spread" not in saved["tables"]["table3"]["E2Es-DR"]
+    table = (tmp_path / "run" / "tables.md").read_text()
+    assert "| model | CRASH | PASS | SAFETY | CONSER. | u1 UNC. | u2 UNC. | u1 / u2 noise " \
+           "spread |" in table
+    table4 = table[table.index("### Table 4"):]
+    line = [ln for ln in table4.splitlines() if ln.startswith("| E2Es-DR |")][0]
+    assert line.endswith(f" {row['u1_noise_spread']:.3f} / {row['u2_noise_spread']:.3f} |")
+    capsys.readouterr()
+
+    per = reproduce("driving", plan=plan, noise_draws="per-member", **kw)
+    assert ckpt.read_bytes() == trained[0] and ckpt.stat().st_mtime_ns == trained[1]
+    a, b = shared["tables"], per["tables"]
+    for label in ("V-E2E", "E2Es-DR"):  # no noise in Table 3: the cached runs serve both
+        assert a["table3"][label]["seconds"] == b["table3"][label]["seconds"]
+    assert b["table4"]["E2Es-DR"]["noise_draws"] == 2
+    assert b["table4"]["E2Es-DR"]["shared_noise"] is False
+    assert b["table4"]["E2Es-DR"]["seconds"] != a["table4"]["E2Es-DR"]["seconds"]
+    assert json.loads((folder / "eval_spread_noise0.5.json").read_text())["shared_noise"] is False
+    assert per["noise_process"] == "one draw per member"
+    assert "### Table 4 (image noise 0.5, one draw per member)" in (
+        tmp_path / "run" / "tables.md").read_text()
+    # a rerun of the same process is served by the cache
+    again = reproduce("driving", plan=plan, noise_draws="per-member", **kw)
+    assert again["tables"]["table4"]["E2Es-DR"]["seconds"] == b["table4"]["E2Es-DR"]["seconds"]
+    assert again["tables"]["table4"]["E2Es-DR"]["u2_noise_spread"] == b["table4"]["E2Es-DR"][
+        "u2_noise_spread"]
+
+
+def test_a_shared_trunk_under_per_member_draws_is_named_in_the_title():
+    from abnet.reproduce._driving import _process
+
+    tables = {"table3": {"ABNet": {"noise": 0.0, "noise_draws": 1, "members": 10}},
+              "table4": {"ABNet": {"noise": 0.5, "noise_draws": 1, "members": 10},
+                         "BNet-UP": {"noise": 0.5, "noise_draws": 10, "members": 10},
+                         "BNet": {"noise": 0.5, "noise_draws": 1, "members": 1}}}
+    assert _process(True, tables) == "one draw per step for the whole model"
+    assert _process(False, tables) == ("one draw per member; ABNet: one shared CNN trunk, so "
+                                       "one draw")
+    del tables["table4"]["ABNet"]
+    assert _process(False, tables) == "one draw per member"

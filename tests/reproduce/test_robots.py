@@ -73,8 +73,10 @@ def test_the_stress_test_is_a_second_table_with_its_own_runs(tmp_path, capsys):
     printed = capsys.readouterr().out
     first, second = printed.index("Table 1 (robot2d)"), printed.index("Stress test (robot2d)")
     assert first < second
-    assert ("Stress test (robot2d): obstacle radius 6 -> 7; input noise 20% uniform, per "
-            "member, 3 runs.") in printed
+    assert ("Stress test (robot2d): obstacle radius 6 -> 7; input noise 20% uniform, one draw "
+            "per step for the whole model, 3 runs.") in printed
+    assert ("Table 1 (robot2d): ours [paper]; input noise 10% uniform, one draw per step for "
+            "the whole model, 3 runs") in printed
     table_md = (out / "table.md").read_text()
     assert "Table 1 (robot2d)" in table_md and "obstacle radius 6 -> 7" in table_md
     saved = json.loads((out / "results.json").read_text())
@@ -116,6 +118,45 @@ def test_the_stress_test_is_a_second_table_with_its_own_runs(tmp_path, capsys):
     # no stress test in the plan: no second table
     none = reproduce("robot2d", **{**kw, "plan": replace(plan, stress=None)})
     assert none["stress"] is None and "Stress test" not in capsys.readouterr().out
+
+
+def test_the_noise_process_is_in_the_tests_cache_key_not_the_trainings(tmp_path, capsys):
+    """Per-member draws after a shared run: the table, the scalable curve and the stress test
+    are tested again (their entries say so), the model is not trained again; a rerun of
+    either process is served by the cache."""
+    data = tmp_path / "train.npz"
+    generate_dataset(Robot2D(), n_trajectories=3, steps=60, seed=0).save(data)
+    out = tmp_path / "run"
+    kw = dict(quick=True, data=data, out=out, epochs=1, runs=3, models=["ABNet-10-sc"],
+              workers=1)
+    shared = reproduce("robot2d", **kw)
+    folder = out / "models" / "abnet-10-sc"
+    trained = (folder / "checkpoint.pt").read_bytes(), (folder / "plan.json").read_text()
+    assert "noise_draws" not in json.loads(trained[1])  # (the training's key)
+    capsys.readouterr()
+    per = reproduce("robot2d", **kw, noise_draws="per-member")
+    err = capsys.readouterr()
+    assert "done earlier, skipped" not in err.err and "training 1 model" not in err.err
+    assert (folder / "checkpoint.pt").read_bytes() == trained[0]
+    assert (folder / "plan.json").read_text() == trained[1]
+    a, b = shared["results"]["ABNet-10-sc"], per["results"]["ABNet-10-sc"]
+    assert (a["shared_noise"], b["shared_noise"]) == (True, False)
+    assert a["plan"]["noise_draws"] == "shared" and b["plan"]["noise_draws"] == "per-member"
+    assert a["u1_uncertainty"] != b["u1_uncertainty"]  # ten heads: other inputs
+    assert shared["scalable"][-1]["u1_uncertainty"] == a["u1_uncertainty"]
+    assert per["scalable"][-1]["u1_uncertainty"] == b["u1_uncertainty"]
+    assert per["stress"]["results"]["ABNet-10-sc"]["shared_noise"] is False
+    assert per["noise_process"] == "one draw per member"
+    assert json.loads((out / "results.json").read_text())["plan"]["noise_draws"] == "per-member"
+    table = (out / "table.md").read_text()
+    assert ("Table 1 (robot2d): ours [paper]; input noise 10% uniform, one draw per member, "
+            "3 runs") in table
+    assert "Stress test (robot2d): obstacle radius 6 -> 8; input noise 10% uniform, one draw " \
+           "per member, 3 runs." in table
+    reproduce("robot2d", **kw, noise_draws="per-member")
+    assert capsys.readouterr().err.count("done earlier, skipped") == 3  # table, curve, stress
+    with pytest.raises(ValueError, match="noise_draws must be 'shared'"):
+        reproduce("robot2d", **kw, noise_draws="per member")
 
 
 def test_format_table_layout():
@@ -264,18 +305,18 @@ def test_driving_eval_cache_recomputes_corrupt_entries(tmp_path, capsys):
                                  None)
 
     key = {"runs": 2, "parameters": "abc"}
-    first, _ = _eval_cached(tmp_path, run, key, 0.5, record=False)
-    again, roll = _eval_cached(tmp_path, run, key, 0.5, record=False)
+    first, _ = _eval_cached(tmp_path, run, key, "noise0.5", record=False)
+    again, roll = _eval_cached(tmp_path, run, key, "noise0.5", record=False)
     assert len(calls) == 1 and again == first and roll["states"].shape == (3, 2, 5)
     metrics = tmp_path / "eval_noise0.5.json"
     assert _mode(metrics) == _mode(tmp_path / "rollout_noise0.5.npz") == 0o666 & ~_umask()
     metrics.write_text(metrics.read_text()[:10])
-    _eval_cached(tmp_path, run, key, 0.5, record=False)
+    _eval_cached(tmp_path, run, key, "noise0.5", record=False)
     assert len(calls) == 2
     assert f"the cached file {metrics} is corrupt" in capsys.readouterr().err
     rollout = tmp_path / "rollout_noise0.5.npz"
     rollout.write_bytes(rollout.read_bytes()[:40])
-    _eval_cached(tmp_path, run, key, 0.5, record=False)
+    _eval_cached(tmp_path, run, key, "noise0.5", record=False)
     assert len(calls) == 3
     assert f"the cached rollout {rollout} is unreadable" in capsys.readouterr().err
 
@@ -384,7 +425,7 @@ def test_driving_eval_cache_recomputes_entries_of_the_wrong_schema(tmp_path, cap
 
     key = {"runs": 2, "parameters": "abc"}
     metrics, rollout = tmp_path / "eval_noise0.json", tmp_path / "rollout_noise0.npz"
-    _eval_cached(tmp_path, run, key, 0.0, record=False)
+    _eval_cached(tmp_path, run, key, "noise0", record=False)
     good = json.loads(metrics.read_text())
     cases = [
         (lambda: metrics.write_text(json.dumps({**good, "crash_rate": "0.5"})),
@@ -405,9 +446,9 @@ def test_driving_eval_cache_recomputes_entries_of_the_wrong_schema(tmp_path, cap
     ]
     for n, (corrupt, message) in enumerate(cases, start=2):
         corrupt()
-        saved, roll = _eval_cached(tmp_path, run, key, 0.0, record=False)
+        saved, roll = _eval_cached(tmp_path, run, key, "noise0", record=False)
         assert len(calls) == n, message
         assert message in capsys.readouterr().err
         assert saved == good and roll["controls"].shape == (3, 2, 2)
-    _eval_cached(tmp_path, run, key, 0.0, record=False)  # healed: read from the cache
+    _eval_cached(tmp_path, run, key, "noise0", record=False)  # healed: read from the cache
     assert len(calls) == len(cases) + 1 and capsys.readouterr().err == ""

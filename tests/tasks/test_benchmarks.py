@@ -1,5 +1,7 @@
 """The paper's benchmarks: table rows, the paper's numbers, full and quick plans."""
 
+import re
+
 import pytest
 import torch
 
@@ -9,6 +11,7 @@ from abnet.tasks import (
     PAPER_TABLES,
     TABLE_ROWS,
     DrivingPlan,
+    ReproducePlan,
     StressTest,
     driving_plan,
     plan_for,
@@ -75,6 +78,45 @@ def test_driving_plans():
         DrivingPlan(options={"bnets": {}})
     with pytest.raises(TypeError, match="plan must be a DrivingPlan for driving, got dict"):
         reproduce("driving", plan={"runs": 3})
+
+
+def test_every_plan_tests_every_row_with_one_draw_per_step_unless_asked():
+    from dataclasses import replace
+
+    from abnet.reproduce._api import reduced
+
+    plans = [plan_for(task, quick) for task in ("robot2d", "manipulator")
+             for quick in (False, True)] + [driving_plan(False), driving_plan(True)]
+    assert all(plan.noise_draws == "shared" for plan in plans)
+    robot = plan_for("robot2d", False)
+    per = replace(robot, noise_draws="per-member")
+    assert per.noise_draws == "per-member"
+    assert reduced(robot, per) == []  # a test setting, not a reduction of the paper's
+    for bad in ("per member", "paper", None, True):
+        with pytest.raises(ValueError, match=r"noise_draws must be 'shared' \(one draw per "
+                           r"step for the whole model\) or 'per-member' \(one draw per member, "
+                           r"the paper's protocol\), got " + repr(bad)):
+            replace(robot, noise_draws=bad)
+        with pytest.raises(ValueError, match="noise_draws must be 'shared'"):
+            DrivingPlan(noise_draws=bad)
+    with pytest.raises(ValueError, match="noise_draws must be 'shared'"):
+        ReproducePlan(trajectories=1, test_trajectories=1, epochs=1, runs=1, heads={},
+                      scalable_heads=(), noise_draws="each")
+
+
+def test_the_driving_plans_noise_spread_test():
+    from abnet.reproduce._api import reduced
+
+    full, quick = driving_plan(False), driving_plan(True)
+    assert full.spread == (10, 10) and quick.spread == (5, 4)
+    assert "spread (10, 10) -> (5, 4)" in reduced(full, quick)
+    assert DrivingPlan(spread=(0, 0)).spread == (0, 0)  # not measured
+    assert DrivingPlan(spread=(1, 2)).spread == (1, 2)
+    for bad in ((10, 1), (0, 10), (10, 0), [10, 10], (10,), (2.0, 2), (True, 2), 0):
+        with pytest.raises(ValueError, match=r"spread must be a tuple \(scenarios >= 1, repeats "
+                           r">= 2\), or \(0, 0\) for no noise-spread test, got "
+                           + re.escape(repr(bad))):
+            DrivingPlan(spread=bad)
 
 
 def test_every_benchmark_orders_its_rows_for_training_and_has_the_papers_numbers():

@@ -148,6 +148,7 @@ def test_abnet_pretrained_lists_them(capsys):
         line = next(row for row in out.splitlines() if row.startswith(name + " "))
         assert f"{card['parameters']:,}" in line and f"{card['heads']}" in line
         assert f"MSE {card['evaluation']['metrics']['mse']:.3g}" in line
+        assert line.endswith("noise 0.1, one draw per member)")  # (how the cards measured)
     assert "not shipped: manipulator/abnet-100" in out
     assert main(["pretrained", "--json"]) == 0
     assert [c["name"] for c in json.loads(capsys.readouterr().out)] == list(SHIPPED)

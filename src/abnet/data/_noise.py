@@ -12,7 +12,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["InputNoise", "NoiseMode"]
+__all__ = ["NOISE_DRAWS", "InputNoise", "NoiseMode", "noise_process"]
+
+# How many noise draws a model gets per step: one for the whole model (a sensor), or one per
+# member (head, ensemble member, dropout sample; the paper's protocol).
+NOISE_DRAWS = ("shared", "per-member")
 
 
 class NoiseMode(str, enum.Enum):
@@ -49,6 +53,20 @@ def check_level(level: object) -> None:
         raise ValueError(f"level must be a non-negative number and finite, got {level!r}")
 
 
+def check_noise_draws(value: object, name: str = "noise_draws") -> bool:
+    """``True`` for ``"shared"``, ``False`` for ``"per-member"``; else ``ValueError``."""
+    if not isinstance(value, str) or value not in NOISE_DRAWS:
+        raise ValueError(f"{name} must be 'shared' (one draw per step for the whole model) or "
+                         f"'per-member' (one draw per member, the paper's protocol), got "
+                         f"{value!r}")
+    return value == "shared"
+
+
+def noise_process(shared: bool) -> str:
+    """The noise process in words, as the tables state it."""
+    return "one draw per step for the whole model" if shared else "one draw per member"
+
+
 @dataclass(frozen=True)
 class InputNoise:
     """Noise applied to the model input at every closed-loop step.
@@ -57,16 +75,19 @@ class InputNoise:
         level: noise magnitude (0.1 in the paper), a finite number ``>= 0``; 0 disables
             noise.
         mode: a :class:`NoiseMode` (or its name).
-        shared: one draw per step shared by all heads / ensemble members of a run (a robot
-            has one sensor); otherwise every head receives its own noisy copy.
+        shared: one draw per step for the whole model, shared by all its heads / ensemble
+            members / dropout samples (a robot has one sensor; the default); ``False``: every
+            member receives its own noisy copy (the paper's protocol).
     """
 
     level: float = 0.1
     mode: NoiseMode | str = NoiseMode.UNIFORM
-    shared: bool = False
+    shared: bool = True
 
     def __post_init__(self) -> None:
         check_level(self.level)
+        if not isinstance(self.shared, bool):
+            raise TypeError(f"shared must be a bool, got {type(self.shared).__name__}")
         object.__setattr__(self, "mode", NoiseMode.resolve(self.mode))
 
     def apply(

@@ -14,3 +14,4 @@ from ._metrics import control_mse as control_mse
 from ._metrics import control_uncertainty as control_uncertainty
 from ._metrics import crash_rate as crash_rate
 from ._metrics import min_barrier as min_barrier
+from ._metrics import noise_spread as noise_spread

@@ -123,9 +123,10 @@ def evaluate(
     """Run a model in closed loop from the test trajectory's start, ``runs`` times at once.
 
     At every step each run's observation ``env.observation(x, goal)`` is normalised with
-    ``stats`` and perturbed by ``noise``; every member of the model (head, ensemble member,
-    dropout sample; ``policy.input_copies`` of them) gets its own noisy copy unless
-    ``noise.shared``. The model's HOCBF sees the true state. The controls are compared with
+    ``stats`` and perturbed by ``noise``: one draw per step for the whole model (a sensor;
+    ``noise.shared``, the default), or one per member (head, ensemble member, dropout sample;
+    ``policy.input_copies`` of them) with ``InputNoise(shared=False)``, the paper's protocol.
+    The model's HOCBF sees the true state. The controls are compared with
     the test trajectory's labels at the same step (as in the authors' evaluation).
 
     Args:
@@ -135,7 +136,8 @@ def evaluate(
         test: the reference trajectory (start state, goal, labels).
         stats: the normalisation statistics of the model's training data.
         runs: number of runs ``N`` (100 in the paper).
-        noise: input noise; default ``InputNoise()`` (uniform, 10% of the input magnitude).
+        noise: input noise; default ``InputNoise()`` (uniform, 10% of the input magnitude,
+            one draw per step for the whole model).
         seed: seed of the noise (and of MC-dropout masks).
         steps: closed-loop steps; default the length of the test trajectory.
         substeps: integrator sub-steps per step (SAFETY, CONSER. and the crash rate check

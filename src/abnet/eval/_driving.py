@@ -1,7 +1,8 @@
 """Closed-loop tests of the driving models (Appendix B.3, Tables 3 and 4).
 
 All ``N`` runs are simulated as one batch: at every step the camera frames are rendered,
-each model member gets its own noisy copy, the model (LSTM state carried over the steps)
+perturbed by one noise draw for the whole model (one camera; or one draw per member, the
+paper's protocol, with ``shared_noise=False``), the model (LSTM state carried over the steps)
 gives the controls, and the simulator advances. Metrics: CRASH, PASS
 (:func:`abnet.envs.driving.driving_metrics`), SAFETY, CONSER. and the ``u_i`` UNCERTAINTY
 (:mod:`abnet.eval` metric helpers).
@@ -33,7 +34,7 @@ __all__ = ["DrivingEvalResult", "closed_loop_driving", "evaluate_driving", "imag
 
 
 def image_noise(frames: Tensor, level: float, copies: int,
-                generator: torch.Generator | None = None, *, shared: bool = False) -> Tensor:
+                generator: torch.Generator | None = None, *, shared: bool = True) -> Tensor:
     """Noisy copies of camera frames: uniform ``±level`` of the value range, clamped to [0, 1].
 
     Appendix B.3 ablation: "random noise (50% magnitude of the image values)"; frames are in
@@ -44,7 +45,7 @@ def image_noise(frames: Tensor, level: float, copies: int,
         level: noise magnitude as a fraction of the value range (``>= 0``).
         copies: members that each receive a copy.
         generator: random generator.
-        shared: one draw for all copies (one camera) instead of one per copy.
+        shared: one draw for all copies (one camera, the default); ``False``: one per copy.
 
     Returns:
         ``(copies, N, 3, H, W)``.
@@ -104,7 +105,7 @@ def closed_loop_driving(
     seed: int = 0,
     steps: int | None = None,
     env_config: DrivingConfig | None = None,
-    shared_noise: bool = False,
+    shared_noise: bool = True,
     record_frames: bool = False,
     progress: bool = False,
     repeats: int = 1,
@@ -119,7 +120,9 @@ def closed_loop_driving(
         seed: seed of the scenarios, of the noise and of MC-dropout masks.
         steps: control steps per run (default: the env's ``steps``).
         env_config: scenario distribution (default :class:`DrivingConfig`).
-        shared_noise: one noise draw for all members (default: one per member).
+        shared_noise: one noise draw per step for the whole model (one camera, the
+            default); ``False``: one draw per member (the paper's protocol; a model on one
+            shared CNN trunk still takes one image copy, so one draw).
         record_frames: keep run 0's clean frames (for the GIF).
         progress: tqdm bar.
         repeats: run each of ``runs / repeats`` drawn scenarios (and initial states)
@@ -140,6 +143,8 @@ def closed_loop_driving(
                          f"{repeats!r}")
     if not isinstance(task, DrivingTask):
         raise TypeError(f"task must be an abnet.tasks.DrivingTask, got {type(task).__name__}")
+    if not isinstance(shared_noise, bool):
+        raise TypeError(f"shared_noise must be a bool, got {type(shared_noise).__name__}")
     env = task.make_env(env_config)
     steps = env.config.steps if steps is None else steps
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
@@ -231,7 +236,7 @@ def evaluate_driving(
     noise: float = 0.0,
     seed: int = 0,
     steps: int | None = None,
-    shared_noise: bool = False,
+    shared_noise: bool = True,
     json_path: str | os.PathLike[str] | None = None,
     progress: bool = True,
 ) -> DrivingEvalResult:
@@ -244,7 +249,8 @@ def evaluate_driving(
         noise: image noise level (fraction of the value range).
         seed: scenario and noise seed.
         steps: steps per run (default 100).
-        shared_noise: one noise draw for all members.
+        shared_noise: one noise draw per step for the whole model (default); ``False``: one
+            per member.
         json_path: write the metrics here as JSON.
         progress: tqdm bar.
 

@@ -28,6 +28,7 @@ __all__ = [
     "crash_rate",
     "diverged_runs",
     "min_barrier",
+    "noise_spread",
 ]
 
 
@@ -94,6 +95,33 @@ def control_uncertainty(controls: Tensor) -> Tensor:
     """
     _check("controls", controls, 3, "(T, N, q)")
     return controls.std(dim=1, correction=0).mean(dim=0)
+
+
+def noise_spread(controls: Tensor, repeats: int) -> Tensor:
+    """The spread of the controls that the input noise alone causes, on fixed scenarios.
+
+    The runs come in groups of ``repeats`` consecutive copies of one scenario (same start,
+    same world) that differ only in their noise draws (``closed_loop_driving(...,
+    repeats=R)``): run ``k`` is copy ``k % repeats`` of scenario ``k // repeats``. The
+    spread is the ``u_i`` UNCERTAINTY taken within each group: the standard deviation
+    (population) over the copies, averaged over time and scenarios. Over all runs
+    (:func:`control_uncertainty`) the uncertainty mixes it with the spread over scenarios.
+
+    Args:
+        controls: ``(T, G * repeats, q)`` closed-loop controls of ``G`` scenarios.
+        repeats: copies per scenario, ``>= 1``, a divisor of the run count.
+
+    Returns:
+        ``(q,)`` one value per control component (0 for runs that do not depend on the
+        noise; NaN where a run's control is NaN).
+    """
+    _check("controls", controls, 3, "(T, N, q)")
+    n = controls.shape[1]
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1 or n % repeats:
+        raise ValueError(f"repeats must be a positive int that divides the N = {n} runs of "
+                         f"controls (T, N, q) = {tuple(controls.shape)}, got {repeats!r}")
+    groups = controls.unflatten(1, (n // repeats, repeats))  # (T, G, R, q)
+    return groups.std(dim=2, correction=0).mean(dim=(0, 1))
 
 
 def crash_rate(run_min_barrier: Tensor) -> float:

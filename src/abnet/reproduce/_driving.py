@@ -2,9 +2,11 @@
 
 Generates NMPC episodes, trains the eight trained models, merges ABNet and ABNet-att into
 ABNet-sc (Theorem 3.2), tests all nine in closed loop at the default image noise (Table 3)
-and at 50% noise (Table 4), measures the head-scaling curve, prints both tables beside the
-paper's numbers and writes ``results.json``, ``tables.md`` and ``figures/``. Finished models
-and evaluations are skipped on a rerun with the same output folder.
+and at 50% noise (Table 4), every row under the plan's noise process (``noise_draws``), and
+at Table 4's noise the spread over noise on fixed scenarios (``spread``), measures the
+head-scaling curve, prints both tables beside the paper's numbers and writes
+``results.json``, ``tables.md`` and ``figures/``. Finished models and evaluations are skipped
+on a rerun with the same output folder.
 """
 
 from __future__ import annotations
@@ -28,8 +30,10 @@ from ..checkpoint import (
     save_driving_model,
 )
 from ..data import DrivingDataset, generate_driving_dataset
+from ..data._noise import check_noise_draws, noise_process
 from ..envs.driving import Camera, DrivingConfig
 from ..eval._driving import DrivingEvalResult, closed_loop_driving
+from ..eval._metrics import noise_spread
 from ..models import (
     DRIVING_MODELS,
     REGIONS,
@@ -55,12 +59,26 @@ __all__ = [
 _METRICS = ("pass_rate", "diverged_rate", "safety", "conservativeness_mean",
             "conservativeness_std", "u1_uncertainty", "u2_uncertainty", "off_road_rate",
             "min_edge_distance", "runs", "steps", "noise", "seconds", "certified_rate",
-            "outside_c_rate", "relaxed_rate")
+            "outside_c_rate", "relaxed_rate", "u1_noise_spread", "u2_noise_spread")
 
 
-def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], noise: float,
+SPREAD_KEYS = ("u1_noise_spread", "u2_noise_spread")
+
+
+def _process(shared: bool, tables: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """The tables' noise process in words; per member, the rows on one CNN trunk named."""
+    if shared:
+        return noise_process(True)
+    one = [label for table in tables.values() for label, m in table.items()
+           if m.get("noise") and m.get("noise_draws") == 1 and m.get("members", 1) > 1]
+    one = list(dict.fromkeys(one))
+    if not one:
+        return noise_process(False)
+    return f"{noise_process(False)}; {', '.join(one)}: one shared CNN trunk, so one draw"
+
+
+def _eval_cached(folder: Path, model_fn: Any, key: dict[str, Any], tag: str,
                  record: bool) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    tag = f"noise{noise:g}"
     metrics_path, roll_path = folder / f"eval_{tag}.json", folder / f"rollout_{tag}.npz"
     if metrics_path.is_file() and roll_path.is_file():
         saved = read_cached_json(metrics_path)
@@ -101,12 +119,18 @@ def _eval_job(job: dict[str, Any]) -> dict[str, Any]:
         model = select_heads(model, job["heads"])
 
     def run() -> DrivingEvalResult:
-        return closed_loop_driving(model, runs=job["runs"], noise=job["noise"],
-                                   seed=job["seed"], steps=job["steps"],
-                                   record_frames=job["record"], progress=job["progress"])
+        res = closed_loop_driving(model, runs=job["runs"], noise=job["noise"],
+                                  seed=job["seed"], steps=job["steps"],
+                                  shared_noise=job["shared"], repeats=job["repeats"],
+                                  record_frames=job["record"], progress=job["progress"])
+        if job["repeats"] > 1:  # the noise-spread test: copies of each scenario
+            spread = noise_spread(res.controls, job["repeats"]).tolist()
+            res.metrics.update(u1_noise_spread=spread[0], u2_noise_spread=spread[1],
+                               repeats=job["repeats"])
+        return res
 
-    metrics, roll = _eval_cached(job["cache"], run, job["key"], job["noise"],
-                                 record=job["record"])
+    tag = f"{'spread_' if job['repeats'] > 1 else ''}noise{job['noise']:g}"
+    metrics, roll = _eval_cached(job["cache"], run, job["key"], tag, record=job["record"])
     return {"id": job["id"], "metrics": metrics, "roll": roll if job["record"] else None}
 
 
@@ -118,10 +142,16 @@ def _fmt(v: float | None, pct: bool = False) -> str:
 
 def format_driving_table(title: str, ours: dict[str, dict[str, Any]],
                          paper: dict[str, dict[str, float]]) -> str:
-    """Markdown table of our metrics with the paper's in brackets."""
+    """Markdown table of our metrics with the paper's in brackets.
+
+    Rows whose metrics hold ``u1_noise_spread`` / ``u2_noise_spread`` (Table 4's noise-spread
+    test) add a "u1 / u2 noise spread" column (no paper value: the paper does not measure it).
+    """
+    spread = any("u1_noise_spread" in m for m in ours.values())
     lines = [f"### {title}", "",
-             "| model | CRASH | PASS | SAFETY | CONSER. | u1 UNC. | u2 UNC. |",
-             "|---|---|---|---|---|---|---|"]
+             "| model | CRASH | PASS | SAFETY | CONSER. | u1 UNC. | u2 UNC. |"
+             + (" u1 / u2 noise spread |" if spread else ""),
+             "|---|---|---|---|---|---|---|" + ("---|" if spread else "")]
     for label, p in paper.items():
         m = ours.get(label)
         if m is None:
@@ -134,9 +164,15 @@ def format_driving_table(title: str, ours: dict[str, dict[str, Any]],
             f"({_fmt(p['conservativeness_mean'])} ± {_fmt(p['conservativeness_std'])}) "
             f"| {_fmt(m['u1_uncertainty'])} ({_fmt(p['u1_uncertainty'])}) "
             f"| {_fmt(m['u2_uncertainty'])} ({_fmt(p['u2_uncertainty'])}) |"
+            + (f" {_fmt(m.get('u1_noise_spread'))} / {_fmt(m.get('u2_noise_spread'))} |"
+               if spread else "")
         )
     lines += ["", "Ours first, the paper's value in brackets. SAFETY / CONSER. are in the "
               "units of our b = (s - s0)^2 + (d - d0)^2 - R^2 (R = 2 m), not VISTA's."]
+    if spread:
+        lines.append("Noise spread: the u_i UNCERTAINTY within groups of runs of one scenario "
+                     "that differ only in their noise draws (std over the copies, mean over "
+                     "time and scenarios), apart from the spread over scenarios.")
     return "\n".join(lines)
 
 
@@ -238,25 +274,36 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
 
     # -------------------------------------- evaluation and the head-scaling curve
     digests = {kind: parameter_digest(model) for kind, model in trained.items()}
+    shared = check_noise_draws(plan.noise_draws, "plan.noise_draws")
+    scenarios, repeats = plan.spread
 
     def eval_job(kind: str, noise: float, cache: Path, record: bool,
-                 heads: list[int] | None = None, curve: list[int] | None = None
-                 ) -> dict[str, Any]:
+                 heads: list[int] | None = None, curve: list[int] | None = None,
+                 repeat: int = 1) -> dict[str, Any]:
         # a table run (curve None) or a head-scaling point (curve: its heads, the cache key;
-        # the model is the sub-ABNet of heads, or the whole model for heads None)
-        key = {"runs": plan.runs, "steps": plan.eval_steps, "noise": noise, "seed": seed,
-               "parameters": digests[kind]}
+        # the model is the sub-ABNet of heads, or the whole model for heads None); repeat > 1:
+        # the noise-spread test, plan.spread's scenarios each run `repeat` times
+        runs = plan.runs if repeat == 1 else scenarios * repeat
+        key: dict[str, Any] = {"runs": runs, "steps": plan.eval_steps, "noise": noise,
+                               "seed": seed, "parameters": digests[kind]}
+        if noise != 0:  # (without noise both processes are the same runs)
+            key["noise_draws"] = plan.noise_draws
         if curve is not None:
             key["heads"] = curve
+        if repeat > 1:
+            key["repeats"] = repeat
         return {"checkpoint": out / "models" / kind, "heads": heads, "cache": cache,
                 "key": key, "noise": noise, "record": record, "threads": threads,
-                "runs": plan.runs, "steps": plan.eval_steps, "seed": seed + 1,
-                "progress": not pooled}
+                "runs": runs, "steps": plan.eval_steps, "seed": seed + 1,
+                "shared": shared, "repeats": repeat, "progress": not pooled}
 
     evals: dict[tuple[str, str], dict[str, Any]] = {}
     for kind in kinds:
         for table, noise in zip(("table3", "table4"), plan.noises, strict=True):
             evals[(kind, table)] = eval_job(kind, noise, out / "models" / kind, True)
+        if scenarios:  # the spread over noise on fixed scenarios, at Table 4's noise
+            evals[(kind, "spread")] = eval_job(kind, plan.noises[1], out / "models" / kind,
+                                               False, repeat=repeats)
     curve_k: list[int] = []
     if "abnet-sc" in trained:
         sc = trained["abnet-sc"]
@@ -281,6 +328,10 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
         if what == "curve":
             say(f"head scaling {table} heads: u1 unc. {m['u1_uncertainty']:.3f}, u2 unc. "
                 f"{m['u2_uncertainty']:.3f}, crash {m['crash_rate']:.0%}")
+        elif table == "spread":
+            say(f"{DRIVING_MODELS[what][0]} noise spread at noise {m['noise']:g} ({scenarios} "
+                f"scenarios x {repeats}): u1 {m['u1_noise_spread']:.3f}, u2 "
+                f"{m['u2_noise_spread']:.3f} ({m['seconds']:.0f} s)")
         else:
             say(f"{DRIVING_MODELS[what][0]} noise {m['noise']:g}: crash {m['crash_rate']:.0%}, "
                 f"pass {m['pass_rate']:.0%}, SAFETY {m['safety']:.3f}, CONSER. "
@@ -297,6 +348,11 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
             timing[kind][f"eval_seconds_{table}"] = done["metrics"]["seconds"]
             if table == "table3":
                 rollouts[label] = done["roll"]
+        if scenarios:
+            spread = results[(kind, "spread")]["metrics"]
+            tables["table4"][label] = {**tables["table4"][label],
+                                       **{k: spread[k] for k in SPREAD_KEYS}}
+            timing[kind]["eval_seconds_spread"] = spread["seconds"]
     whole = trained["abnet-sc"].members if "abnet-sc" in trained else None
     curve = [{"heads": k, **{m: results[("abnet-sc", "table4") if k == whole
                                         else ("curve", str(k))]["metrics"][m]
@@ -304,10 +360,16 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
              for k in curve_k]
 
     # ----------------------------------------------------------------- outputs
+    process = _process(shared, tables)
+
+    def title(number: int, noise: float) -> str:
+        what = f"image noise {noise:g}"
+        return f"Table {number} ({what}, {process})" if noise else f"Table {number} ({what})"
+
     text = "\n\n".join([
-        format_driving_table(f"Table 3 (image noise {plan.noises[0]:g})", tables["table3"],
+        format_driving_table(title(3, plan.noises[0]), tables["table3"],
                              BENCHMARKS["driving"].paper["table3"]),
-        format_driving_table(f"Table 4 (image noise {plan.noises[1]:g})", tables["table4"],
+        format_driving_table(title(4, plan.noises[1]), tables["table4"],
                              BENCHMARKS["driving"].paper["table4"]),
         *([format_r2_table(target_r2, len(val_episodes))] if target_r2 else []),
     ])
@@ -316,7 +378,11 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
     figures = _figures(out / "figures", dataset, rollouts, curve, trained)
     summary = {
         "task": "driving", "quick": quick, "plan": asdict(plan), "reductions": notes,
-        "data": str(root), "data_seconds": data_seconds, "tables": tables,
+        "data": str(root), "data_seconds": data_seconds, "noise_process": process,
+        "noise_spread": None if not scenarios else {
+            "scenarios": scenarios, "repeats": repeats, "noise": plan.noises[1],
+            "seed": seed + 1},
+        "tables": tables,
         "paper": BENCHMARKS["driving"].paper, "head_scaling": curve, "target_r2": target_r2,
         "timing": timing,
         "workers": workers, "train_wall_seconds": train_wall, "eval_wall_seconds": eval_wall,

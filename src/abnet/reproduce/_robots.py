@@ -29,7 +29,7 @@ from ..checkpoint import (
     run_lock,
 )
 from ..data import TrajectoryDataset, select_test_trajectory
-from ..data._noise import InputNoise
+from ..data._noise import InputNoise, check_noise_draws, noise_process
 from ..eval._closed_loop import ClosedLoopResult, evaluate
 from ..models import MODELS
 from ..tasks import BENCHMARKS, TABLE_ROWS, robot_task
@@ -256,15 +256,22 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
     test = select_test_trajectory(test_set)
     say(f"test trajectory {test.trajectory_id} of {test_path} (goal {test.goal.tolist()}, "
         f"{len(test.labels)} steps)")
-    noise = InputNoise(plan.noise)
+    shared = check_noise_draws(plan.noise_draws, "plan.noise_draws")
+    noise = InputNoise(plan.noise, shared=shared)
 
     # ------------------------------------------------------------- models
-    def want_of(label: str) -> dict[str, Any]:
+    def trained_of(label: str) -> dict[str, Any]:
+        # the cache key of a model's training (plan.json)
         return {"epochs": plan.epochs, "runs": plan.runs, "heads": plan.heads[label],
                 "seed": seed, "data": data_key, "overtime": spec.overtime,
                 "batch_size": plan.batch_size,
                 # (only when set: the entries cached before the option still match)
                 **({"fused_adam": True} if plan.fused_adam else {})}
+
+    def want_of(label: str) -> dict[str, Any]:
+        # the cache key of its tests (eval.json, the scalable curve, stress.json): the
+        # training's and the noise process (a per-member result never serves a shared run)
+        return {**trained_of(label), "noise_draws": plan.noise_draws}
 
     def evaluated(label: str) -> dict[str, Any] | None:
         # the cached table entry of a model, when it is this plan's and its rollout reads
@@ -291,13 +298,13 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
         if cached_entries[label] is not None:
             continue
         plan_file = folder / "plan.json"
-        same_plan = _same_plan(read_cached_json(plan_file), want_of(label), data_desc)
+        same_plan = _same_plan(read_cached_json(plan_file), trained_of(label), data_desc)
         status = _checkpoint_status(folder)
         if same_plan and status == "finished":
             continue
         resume = same_plan and status == "partial"
         folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(plan_file, json.dumps(want_of(label)) + "\n")
+        atomic_write_text(plan_file, json.dumps(trained_of(label)) + "\n")
         solo = workers > 1 and label in plan.solo
         jobs.append({"label": label, "task": task, "model": name, "solo": solo,
                      "threads": torch.get_num_threads() * (workers if solo else 1),
@@ -405,7 +412,7 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
         figures.append(_stress_figure(task, env, out, rollouts, stress))
     summary = {
         "task": task, "quick": quick, "plan": asdict(plan), "reductions": notes,
-        "data": data_desc, "test_data": str(test_path),
+        "data": data_desc, "test_data": str(test_path), "noise_process": noise_process(shared),
         "test_trajectory": int(test.trajectory_id), "results": results,
         "paper": BENCHMARKS[task].paper, "scalable": scalable,
         "stress": None if stress is None else {k: v for k, v in stress.items()
@@ -458,9 +465,11 @@ def _stress_test(
     reference_info = {"goal": goal[0].tolist(), "start": start[0].tolist(),
                       "steps": int(reference.labels.shape[0]),
                       "expert_min_barrier": float(stress_env.barrier(reference.states).min())}
-    noise = InputNoise(plan.noise if stress.noise is None else stress.noise)
+    noise = InputNoise(plan.noise if stress.noise is None else stress.noise,
+                       shared=check_noise_draws(plan.noise_draws, "plan.noise_draws"))
     hocbf = spec.hocbf(stress_env) if stress.env else None
-    say(f"stress test: {stress.name} ({noise.level:.0%} input noise, {plan.runs} runs)")
+    say(f"stress test: {stress.name} ({noise.level:.0%} input noise, "
+        f"{noise_process(noise.shared)}, {plan.runs} runs)")
     results: dict[str, dict[str, Any]] = {}
     rollouts: dict[str, Path] = {}
     for label, name, _ in rows:
@@ -503,14 +512,9 @@ def format_stress_table(task: str, stress: dict[str, Any]) -> str:
         stress: ``{"name", "setting", "results" {label: entry}}`` as in ``results.json``.
     """
     results = stress["results"]
-    first = next(iter(results.values()), {})
-    noise = first.get("noise")
-    protocol = ("" if noise is None else
-                f"; input noise {noise:.0%} {first.get('noise_mode', 'uniform')}, "
-                f"{first.get('noise_members', 'per member')}, {first.get('runs')} runs")
-    lines = [f"Stress test ({task}): {stress['name']}{protocol}. The barrier models' QPs read "
-             "b(x) of this setting; the other models only what they learned from data. MSE "
-             "against the expert's run in it.", "",
+    lines = [f"Stress test ({task}): {stress['name']}{_protocol(results)}. The barrier models' "
+             "QPs read b(x) of this setting; the other models only what they learned from "
+             "data. MSE against the expert's run in it.", "",
              "| Model | MSE | Safety (>=0) | Conser. | u1 unc. | u2 unc. | crash | goal | "
              "guar. | eval s |", "|" + "---|" * 10]
     for label, _, _ in TABLE_ROWS:
@@ -599,12 +603,30 @@ def _fmt(value: float | None, digits: int = 3) -> str:
     return f"{value:.{digits}f}"
 
 
+def _protocol(results: dict[str, dict[str, Any]]) -> str:
+    """``"; input noise 10% uniform, <noise process>, N runs"`` of a table's entries."""
+    first = next(iter(results.values()), {})
+    noise = first.get("noise")
+    if noise is None:
+        return ""
+    shared = first.get("shared_noise")
+    process = (noise_process(shared) if isinstance(shared, bool)
+               else first.get("noise_members", "noise process not recorded"))
+    return (f"; input noise {noise:.0%} {first.get('noise_mode', 'uniform')}, {process}, "
+            f"{first.get('runs')} runs")
+
+
 def format_table(task: str, results: dict[str, dict[str, Any]]) -> str:
-    """Markdown table in the paper's layout: ours, with the paper's value in brackets."""
+    """Markdown table in the paper's layout: ours, with the paper's value in brackets.
+
+    The title states the test's protocol (noise level and mode, noise process, runs) when the
+    entries record it.
+    """
     paper = BENCHMARKS[task].paper
     head = ("| Model | MSE | Safety (>=0) | Conser. | u1 unc. | u2 unc. | crash | goal | "
             "guar. | train s | eval s |")
-    lines = [f"{'Table 1' if task == 'robot2d' else 'Table 2'} ({task}): ours [paper]", "",
+    lines = [f"{'Table 1' if task == 'robot2d' else 'Table 2'} ({task}): ours [paper]"
+             f"{_protocol(results)}", "",
              head, "|" + "---|" * 11]
     for label, _, _ in TABLE_ROWS:
         if label not in results:

@@ -10,6 +10,7 @@ from typing import Any
 import torch
 
 from ..data._dataset import check_explore
+from ..data._noise import check_noise_draws
 from ..models import DRIVING_MODELS
 from ._paper import DRIVING_PAPER, PAPER_TABLES, TABLE_ROWS
 
@@ -51,7 +52,7 @@ class StressTest:
             (``task.make_env(**env)``), e.g. ``{"obstacles": ((40, 15, 8),)}``; as many
             constraints as the training environment's.
         noise: input noise level of the test (the plan's ``noise`` when ``None``), in the
-            table's mode (uniform, a draw per member).
+            table's mode (uniform) and with its draws (the plan's ``noise_draws``).
         goal: ``(goal_dim,)`` destination of the runs; ``None``: the nominal test's.
         start: ``(state_dim,)`` start state of the runs; ``None``: the nominal test's.
     """
@@ -95,6 +96,10 @@ class ReproducePlan:
         heads: ``{table label: heads}``.
         scalable_heads: head counts of the scalable-training curve (prefixes of ABNet-10-sc).
         noise: input noise of the tests.
+        noise_draws: the noise process of every row: ``"shared"`` (default), one draw per
+            step for the whole model (a robot has one sensor), or ``"per-member"``, one draw
+            per head / ensemble member / dropout sample (the paper's protocol). It is part of
+            the evaluations' cache key, not of the trainings'.
         explore: exploration noise of the generated training data (see
             :func:`abnet.experts.generate_dataset`; the test trajectories never explore).
         batch_size: training mini-batch. The full manipulator plan uses the authors' 128
@@ -129,6 +134,10 @@ class ReproducePlan:
     solo: tuple[str, ...] = field(default=(), metadata={"reduction": False})
     fused_adam: bool = field(default=False, metadata={"reduction": False})
     stress: StressTest | None = field(default=None, metadata={"reduction": False})
+    noise_draws: str = field(default="shared", metadata={"reduction": False})
+
+    def __post_init__(self) -> None:
+        check_noise_draws(self.noise_draws)
 
 
 _PAPER_EPOCHS = {"robot2d": 20, "manipulator": 10}  # Appendix B
@@ -187,6 +196,18 @@ class DrivingPlan:
         curve_heads: head counts of the head-scaling curve (sub-ABNets of ABNet-sc).
         options: ``{kind: DrivingModelConfig fields}`` of the trained models (e.g.
             ``{"abnet": {"trunk": "shared"}}``); a kind not named gets the model defaults.
+        noise_draws: the image-noise process of every row: ``"shared"`` (default), one draw
+            per step for the whole model (one camera), or ``"per-member"``, one draw per
+            member (the paper's protocol; an ABNet on one shared CNN trunk still takes one
+            image copy, so one draw, as its ``noise_draws`` metric records).
+        spread: ``(scenarios, repeats)`` of the noise-spread test at Table 4's noise: each of
+            ``scenarios`` scenarios run ``repeats`` times, the copies differing only in their
+            noise draws; Table 4's "noise spread" columns are
+            :func:`abnet.eval.noise_spread` of those runs (the spread over noise on a fixed
+            scenario, apart from the spread over scenarios of the u_i UNCERTAINTY).
+            ``(0, 0)``: not measured. Its cost is that of ``scenarios * repeats`` closed-loop
+            runs per model (measured in :func:`driving_plan`: about 9 minutes of one core for
+            the full plan's nine models at 10 x 10; ``--quick``'s 5 x 4 about one).
     """
 
     episodes: int = 200
@@ -202,6 +223,8 @@ class DrivingPlan:
     noises: tuple[float, float] = (0.0, 0.5)
     curve_heads: tuple[int, ...] = (1, 2, 5, 10, 20)
     options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    noise_draws: str = field(default="shared", metadata={"reduction": False})
+    spread: tuple[int, int] = (10, 10)
 
     def __post_init__(self) -> None:
         for name in ("episodes", "steps", "epochs", "seq_len", "batch_size", "runs",
@@ -215,6 +238,13 @@ class DrivingPlan:
             if unknown:
                 raise ValueError(f"{name} names unknown kind(s) {unknown}; kinds are "
                                  f"{', '.join(DRIVING_MODELS)}")
+        check_noise_draws(self.noise_draws)
+        spread = self.spread
+        if (not isinstance(spread, tuple) or len(spread) != 2
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in spread)
+                or not (spread == (0, 0) or (spread[0] >= 1 and spread[1] >= 2))):
+            raise ValueError(f"spread must be a tuple (scenarios >= 1, repeats >= 2), or (0, 0) "
+                             f"for no noise-spread test, got {spread!r}")
 
 
 def driving_plan(quick: bool) -> DrivingPlan:
@@ -241,6 +271,16 @@ def driving_plan(quick: bool) -> DrivingPlan:
     330 frames/s per CNN forward + backward on one thread) 5 to 15 minutes: ``--quick`` at
     100 runs does not end within 15 minutes on 2 cores until the closed-loop step (rendering
     and the QPs) is several times faster.
+
+    The noise-spread test (``spread``, Table 4's "noise spread" columns) costs
+    ``scenarios * repeats`` closed-loop runs per model. Measured on untrained models, one
+    torch thread, the shared 2-core machine, 100 steps at 50% noise, one draw per step for the
+    whole model: the full plan's 10 x 10 took V-E2E 11 s, DFB 16, BNet 16, ABNet 21 (one
+    trunk), ABNet-att 25, E2Es-DR (10 CNNs) 69, BNet-UP (10) 78 and E2Es-MCD (10 dropout
+    samples) 250 s, about 9 minutes of one core for the nine models (ABNet-sc estimated as
+    ABNet + ABNet-att), 4-5 minutes of wall time on 2 workers. ``--quick`` measures 5 x 4
+    (20 runs): 4-16 s per model with its 3-member ensembles (E2Es-MCD 16 s), about a minute
+    for the nine.
     """
     full = DrivingPlan()
     if not quick:
@@ -248,7 +288,7 @@ def driving_plan(quick: bool) -> DrivingPlan:
     members = dict(full.members)
     members.update({"e2e-mcd": 3, "e2e-dr": 3, "bnet-up": 3})
     return replace(full, episodes=60, steps=100, epochs=5, batch_size=2, runs=100,
-                   eval_steps=100, members=members)
+                   eval_steps=100, members=members, spread=(5, 4))
 
 
 @dataclass(frozen=True)
