@@ -5,6 +5,7 @@ Usage::
     .venv/bin/python benchmarks/batch1.py                         # QP table, then control()
     .venv/bin/python benchmarks/batch1.py --peers-python /tmp/qp-peers/bin/python  # + qpax
     .venv/bin/python benchmarks/batch1.py --baseline REV --checkpoint DIR
+    .venv/bin/python benchmarks/batch1.py --skip-qp --other /tmp/abnet-base/src  # a tree
 
 Part 1, ``solve_qp`` forward + backward (the call of ``benchmarks/qp.py``: CBF-shaped QPs,
 q = 2, float64, 1 thread, gradients to F, A, b) at batch 1, 8, 64 and 1024, m = 1, 2, 4,
@@ -27,7 +28,8 @@ one call right after a 50 ms sleep.
 
 Part 2, ``TrainedPolicy.control(state, goal)`` of a robot2d ABNet-10 at batch 1 (float64
 states in, the policy's float32 inside), before and after: the baseline source tree
-(``git archive BASELINE src``, by default the last commit before the batch-1 paths) and this
+(``git archive BASELINE src``, by default the last commit before the batch-1 paths, or the
+``src`` folder given by ``--other``, e.g. of a ``git worktree`` of another branch) and this
 tree, each in its own worker process on the same checkpoint and states, timed in alternating
 blocks of ``BLOCK`` calls. Without ``--checkpoint`` one is trained first (``abnet train
 robot2d --model abnet --heads 10 --trajectories 10 --epochs 5``, a few seconds), as
@@ -257,9 +259,11 @@ def control_table(checkpoint: Path, baseline_src: Path, rounds: int) -> str:
          for k, v in times.items()}
     lines = ["| code | p10 [ms] | p50 [ms] | p90 [ms] |", "|---|---|---|---|"]
     lines += [f"| {k} | {v[10]:.3f} | {v[50]:.3f} | {v[90]:.3f} |" for k, v in p.items()]
-    lines += ["", f"before / after at the median: {p['before'][50] / p['after'][50]:.2f}x over "
-              f"{rounds * BLOCK} calls each; largest difference of the 64 controls "
-              f"(float32 policy): {diff:.1e}"]
+    lines += ["", f"before / after at the median: {p['before'][50] / p['after'][50]:.2f}x "
+              f"(p10 {p['before'][10] / p['after'][10]:.2f}x, p90 "
+              f"{p['before'][90] / p['after'][90]:.2f}x; after / before at the median "
+              f"{p['after'][50] / p['before'][50]:.3f}) over {rounds * BLOCK} calls each; "
+              f"largest difference of the 64 controls (float32 policy): {diff:.1e}"]
     return "\n".join(lines)
 
 
@@ -275,6 +279,9 @@ def main():
                         help="also compare the fast path against quadprog (needs quadprog)")
     parser.add_argument("--baseline", default=BASELINE,
                         help="git revision of the 'before' control() column")
+    parser.add_argument("--other", type=Path, default=None,
+                        help="the 'before' column's src folder (the one holding abnet/) "
+                        "instead of --baseline's revision")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="a robot2d checkpoint for control() (default: train one)")
     parser.add_argument("--rounds", type=int, default=20, help="control() blocks per worker")
@@ -300,23 +307,30 @@ def main():
     if not args.skip_control:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
-            archive = subprocess.run(["git", "-C", str(ROOT), "archive", args.baseline, "src"],
-                                     check=True, capture_output=True).stdout
-            (tmp / "src.tar").write_bytes(archive)
-            with tarfile.open(tmp / "src.tar") as tar:
-                tar.extractall(tmp / "baseline", filter="data")
+            if args.other is not None:
+                before = args.other.resolve()
+                if not (before / "abnet" / "__init__.py").is_file():
+                    raise SystemExit(f"--other {args.other}: no abnet package there")
+            else:
+                archive = subprocess.run(["git", "-C", str(ROOT), "archive", args.baseline,
+                                          "src"], check=True, capture_output=True).stdout
+                (tmp / "src.tar").write_bytes(archive)
+                with tarfile.open(tmp / "src.tar") as tar:
+                    tar.extractall(tmp / "baseline", filter="data")
+                before = tmp / "baseline" / "src"
+            print(f"before: {before}, after: {ROOT / 'src'}")
             ckpt = args.checkpoint
             if ckpt is None:
                 # trained by the baseline tree: a newer tree reads older checkpoints, not the
                 # other way round (a checkpoint records every model option of its version)
                 ckpt = tmp / "abnet10"
-                env = {**os.environ, "PYTHONPATH": str(tmp / "baseline" / "src")}
+                env = {**os.environ, "PYTHONPATH": str(before)}
                 subprocess.run([sys.executable, "-m", "abnet", "train", "robot2d", "--model",
                                 "abnet", "--heads", "10", "--trajectories", "10", "--epochs", "5",
                                 "--out", str(ckpt), "--no-progress"], check=True, env=env,
                                stdout=subprocess.DEVNULL)
             print("\nTrainedPolicy.control, robot2d ABNet-10, batch 1:")
-            print(control_table(ckpt, tmp / "baseline" / "src", args.rounds))
+            print(control_table(ckpt, before, args.rounds))
     print(f"load average at the end: {' / '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
 

@@ -109,3 +109,66 @@ def test_multiplications_by_ones_are_bypassed_exactly():
         assert torch.equal(got.isnan(), x.isnan())
         assert torch.equal(torch.signbit(got), torch.signbit(x))
         assert torch.equal(got[~x.isnan()], x[~x.isnan()])
+
+
+def test_constants_built_in_place_are_folded_and_later_inputs_read():
+    from abnet.cbf import _trace
+
+    def fn(x):
+        g = torch.zeros(3, 2, dtype=x.dtype)  # a constant built in place, as autodiff's g(x)
+        g[1, 0] = 1.0
+        g[2, 1] = 2.0
+        return (x @ g, x.expand(2, 3).view(2, 3))
+
+    x = torch.tensor([[1.0, -2.0, 3.0]], dtype=f64)
+    traced = _trace.trace_args(fn, (x,))
+    assert traced is not None
+    kinds = [n.kind() for n in traced.graph.nodes()]
+    assert "aten::zeros" not in kinds and "aten::copy_" not in kinds
+    assert "aten::view" not in kinds  # (a view that keeps shape and strides: bypassed)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(3):  # other inputs than at tracing
+        y = torch.randn(1, 3, generator=gen, dtype=f64)
+        assert all(torch.equal(a, b) for a, b in zip(traced(y), fn(y), strict=True))
+
+
+def test_a_constant_written_after_an_input_read_it_is_not_folded():
+    from abnet.cbf import _trace
+
+    def fn(x):
+        c = torch.zeros(3, dtype=x.dtype)
+        c[0] = 1.0
+        y = x * c  # reads c = (1, 0, 0)
+        c[1] = 5.0  # then c changes: folding c's final value into y would be wrong
+        return (y + c,)
+
+    traced = _trace.trace_args(fn, (torch.tensor([2.0, 3.0, 4.0], dtype=f64),))
+    assert traced is not None
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        y = torch.randn(3, generator=gen, dtype=f64)
+        assert torch.equal(traced(y)[0], fn(y)[0])
+    assert _trace._fold_constants(_graph_of(fn, y)) is None
+
+
+def test_a_constant_output_is_not_folded():
+    from abnet.cbf import _trace
+
+    def fn(x):
+        c = torch.zeros(2, dtype=x.dtype)
+        c[0] = 1.0
+        return (x + c, c)  # (a folded c would be the same tensor on every call)
+
+    x = torch.tensor([2.0, 3.0], dtype=f64)
+    assert _trace._fold_constants(_graph_of(fn, x)) is None
+    traced = _trace.trace_args(fn, (x,))
+    first, second = traced(x)[1], traced(x)[1]
+    assert torch.equal(first, torch.tensor([1.0, 0.0], dtype=f64))
+    first.add_(1.0)
+    assert torch.equal(second, torch.tensor([1.0, 0.0], dtype=f64))
+
+
+def _graph_of(fn, *args):
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    return make_fx(fn)(*args)

@@ -190,3 +190,37 @@ def test_gradients_match_finite_differences(identity):
             numeric.view(-1)[i] = (loss(*args_up) - loss(*args_down)) / (2 * eps)
         want = 0.5 * (g + g.mT) if t is H else g
         torch.testing.assert_close(numeric, want, rtol=1e-5, atol=1e-6)
+
+
+def test_a_prepared_solver_equals_solve_and_declines_other_layouts():
+    # as an ABNet at batch 1: A shared by the heads, F and b per head
+    H, F0, A0, b0 = cbf_instances(4, 3, 2, gen(12))
+    F, b, A = F0.view(4, 1, 2), b0.view(4, 1, 3), A0[:1]
+    run = _fast.solver_for(None, F, A, b, "auto", "relax")
+    solved = 0
+    for seed in range(8):  # other values of the same layout
+        _, F2, A2, b2 = cbf_instances(4, 3, 2, gen(20 + seed))
+        F2, b2, A2 = F2.view(4, 1, 2), b2.view(4, 1, 3), A2[:1].clone()
+        u, want = run(None, F2, A2, b2), _fast.solve(None, F2, A2, b2, "auto", "relax")
+        assert (u is None and want is None) or torch.equal(u, want)
+        solved += u is not None
+    assert solved >= 4
+    with_H = _fast.solver_for(H, F0, A0, b0, "explicit", "relax")
+    assert torch.equal(with_H(H, F0, A0, b0), _fast_solve(H, F0, A0, b0))
+    assert with_H(None, F0, A0, b0) is None  # (H = I instead of H)
+    # another dtype, shape, layout or kind of tensor, a gradient wanted: declined
+    assert run(None, F.float(), A.float(), b.float()) is None
+    assert run(None, F[:2], A, b[:2]) is None
+    assert run(None, F, A.expand(4, 3, 2), b) is None
+    assert run(None, torch.nn.Parameter(F.clone()), A, b) is None
+    assert run(None, F.clone().requires_grad_(), A, b) is None
+    with torch.no_grad():
+        assert torch.equal(run(None, F.clone().requires_grad_(), A, b), _fast_solve(None, F, A, b))
+    # values the C code declines: None, as solve gives (solve_qp answers then)
+    nan_F = F.clone()
+    nan_F[1, 0, 0] = float("nan")
+    assert _fast.solve(None, nan_F, A, b, "auto", "relax") is None
+    assert run(None, nan_F, A, b) is None
+    # what solve does not take is not prepared
+    assert _fast.solver_for(None, F, A, b, "general", "relax") is None
+    assert _fast.solver_for(*cbf_instances(2, 40, 2, gen(8)), "auto", "relax") is None

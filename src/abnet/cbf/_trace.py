@@ -55,6 +55,25 @@ def usable(x: Tensor, pen: Tensor | None) -> bool:
     return x.shape[:-1].numel() == 1
 
 
+def module_tree(module: torch.nn.Module) -> list[tuple[Any, ...]]:
+    """``module``'s tree as :func:`same_tree` checks it.
+
+    Each module with its parent, its name there and its numbers of children, parameters and
+    buffers: a module, parameter or buffer added, removed or replaced (as an attribute of its
+    parent) changes it.
+    """
+    return [(m, module.get_submodule(full.rpartition(".")[0]) if full else None,
+             full.rpartition(".")[2], len(m._modules), len(m._parameters), len(m._buffers))
+            for full, m in module.named_modules(remove_duplicate=False)]
+
+
+def same_tree(tree: list[tuple[Any, ...]]) -> bool:
+    """Whether the modules of ``tree`` (see :func:`module_tree`) are still as recorded."""
+    return all((parent is None or parent._modules.get(name) is m) and len(m._modules) == n_mod
+               and len(m._parameters) == n_par and len(m._buffers) == n_buf
+               for m, parent, name, n_mod, n_par, n_buf in tree)
+
+
 def _same(a: Tensor, b: Tensor) -> bool:
     """Equal shapes and values, NaN equal to NaN (``psi_all`` pads missing orders with NaN)."""
     return a.shape == b.shape and a.dtype == b.dtype and bool(
@@ -79,7 +98,9 @@ def trace_args(fn: Callable[..., tuple[Tensor, ...]],
     """``fn(*args)`` (tensors in, a tuple of tensors out) as a traced graph, or None.
 
     The graph is checked against ``fn(*args)`` bit for bit, and refused as :func:`trace` says.
-    Tensors that ``fn`` reads from outside its arguments are folded in as constants.
+    Tensors that ``fn`` reads from outside its arguments are folded in as constants, and so
+    are the operations that read no argument (:func:`_fold_constants`; where the folded graph
+    fails the check, the graph as recorded is tried instead).
     """
     global _ACTIVE
     from torch.fx.experimental.proxy_tensor import make_fx
@@ -96,16 +117,104 @@ def trace_args(fn: Callable[..., tuple[Tensor, ...]],
                 name = str(node.target)
                 if node.op == "call_function" and any(word in name for word in _REFUSED):
                     return None
-            traced: Any = torch.jit.trace(graph, args, check_trace=False)
-            traced = torch.jit.freeze(traced.eval())  # (state-independent parts folded)
-            want, got = fn(*args), traced(*args)
+            want = fn(*args)
+            for candidate in (_folded(graph), graph):
+                traced = _checked(candidate, args, want)
+                if traced is not None:
+                    return traced
     except Exception:  # noqa: BLE001 (any failure to trace means: run eagerly)
         return None
     finally:
         _ACTIVE = outer
+    return None
+
+
+def _checked(graph: Any, args: tuple[Tensor, ...], want: tuple[Tensor, ...]) -> Any:
+    """``graph`` handed to TorchScript, or None where that fails or its results differ."""
+    if graph is None:
+        return None
+    try:
+        traced: Any = torch.jit.trace(graph, args, check_trace=False)
+        traced = torch.jit.freeze(traced.eval())  # (state-independent parts folded)
+        got = traced(*args)
+    except Exception:  # noqa: BLE001
+        return None
     if len(want) != len(got) or not all(_same(a, b) for a, b in zip(want, got, strict=True)):
         return None
     return traced
+
+
+def _folded(module: Any) -> Any:
+    """:func:`_fold_constants` of ``module``, or None where it declines or fails."""
+    try:
+        return _fold_constants(module)
+    except Exception:  # noqa: BLE001 (the graph as recorded is used then)
+        return None
+
+
+def _fold_constants(module: Any) -> Any:
+    """A copy of the graph module ``module`` with the operations that read no input folded.
+
+    Such operations (autodiff's seeds, a constant ``g(x)`` built in place by ``zeros`` and
+    ``copy_``) are run once here, and their values, where inputs meet them, become constants
+    of the graph. ``torch.jit.freeze`` folds pure operations of constants as well, but not
+    those that write into a tensor. None where there is nothing to fold or folding is not
+    known to be safe: a graph output that reads no input (it would return the same tensor on
+    every call), an operation of unknown effects, an input-dependent operation writing into a
+    constant, or a constant written after an input-dependent operation first reads one.
+    """
+    import copy
+
+    import torch.fx as fx
+
+    nodes = list(module.graph.nodes)
+    dependent: set[Any] = set()
+    for node in nodes:
+        if node.op not in ("placeholder", "get_attr", "call_function", "output") or (
+                node.op == "output" and node is not nodes[-1]):
+            return None
+        if node.op == "placeholder" or any(a in dependent for a in node.all_input_nodes):
+            dependent.add(node)
+    const = [n for n in nodes if n.op != "output" and n not in dependent]
+    if not any(n.op == "call_function" for n in const):
+        return None
+
+    def writes(node: Any) -> bool | None:  # None: unknown
+        schema = getattr(node.target, "_schema", None)
+        return None if schema is None else schema.is_mutable
+
+    order = {n: i for i, n in enumerate(nodes)}
+    meets = [n for n in nodes if n in dependent and n.op == "call_function"
+             and any(a not in dependent for a in n.all_input_nodes)]
+    if not meets or any(a not in dependent for a in nodes[-1].all_input_nodes) or any(
+            writes(n) is not False for n in meets) or any(
+            order[n] > order[meets[0]] and writes(n) is not False
+            for n in const if n.op == "call_function"):
+        return None
+    values: dict[Any, Any] = {}
+    for n in const:
+        if n.op == "get_attr":
+            value = getattr(module, n.target)
+            values[n] = value.clone() if isinstance(value, Tensor) else value
+        else:
+            values[n] = n.target(*fx.node.map_arg(n.args, values.__getitem__),
+                                 **fx.node.map_arg(n.kwargs, values.__getitem__))
+    read = [n for n in const if any(u in dependent for u in n.users)]
+    if not all(isinstance(values[n], Tensor) for n in read):
+        return None
+    folded = fx.GraphModule(module, copy.deepcopy(module.graph))
+    graph = folded.graph
+    twin = dict(zip(nodes, graph.nodes, strict=True))  # (the copy's nodes, in the same order)
+    kept = {twin[n] for n in const}
+    for k, n in enumerate(read):
+        folded.register_buffer(f"_folded_{k}", values[n])
+        with graph.inserting_before(twin[meets[0]]):
+            attr = graph.get_attr(f"_folded_{k}")
+        twin[n].replace_all_uses_with(attr, delete_user_cb=lambda user: user not in kept)
+    for n in reversed(const):  # (each is read by later constants only, or by none now)
+        graph.erase_node(twin[n])
+    folded.recompile()
+    return folded
 
 
 def _drop_identities(graph: Any) -> None:
@@ -113,7 +222,8 @@ def _drop_identities(graph: Any) -> None:
 
     ``alias`` and ``detach`` (no gradient is taken of a traced graph), ``x ** 1``, ``x * 1``
     and ``x * ones`` (exact in IEEE arithmetic, NaN and -0 included) are replaced by their
-    input where the shape and dtype agree. Known all-ones tensors: ``ones_like``, ``ones``,
+    input where the shape and dtype agree, and views (``expand``, ``view``, ...) that keep
+    their input's shape and strides. Known all-ones tensors: ``ones_like``, ``ones``,
     ``x ** 0`` (1 for every x, NaN included) and views of them (autodiff seeds its gradients
     with them).
     """
@@ -142,6 +252,9 @@ def _drop_identities(graph: Any) -> None:
         elif target in same or (target in one and len(args) == 2 and args[1] == 1):
             if like(node, source):
                 node.replace_all_uses_with(source)
+        elif target in views and like(node, source) and \
+                node.meta["val"].stride() == source.meta["val"].stride():
+            node.replace_all_uses_with(source)  # (the same shape and strides: no change)
         elif target is aten.mul.Tensor and len(args) == 2 and not node.kwargs:
             for kept, seed in (args, args[::-1]):
                 if seed in ones and like(node, kept):

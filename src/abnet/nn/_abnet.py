@@ -380,13 +380,14 @@ class ABNet(nn.Module):
             )
         return hocbf
 
-    def _qp_data(self, x: Tensor, z: Tensor) -> tuple[Tensor, ...]:
-        """``(H,) F, A, b`` of eq. (7) for ``forward(x, z)``, as ``forward`` computes them."""
+    def _qp_data(self, x: Tensor, z: Tensor, z_lower: Tensor | None = None
+                 ) -> tuple[Tensor, ...]:
+        """``(H,) F, A, b`` of eq. (7) as ``forward(x, z, z_lower=z_lower)`` computes them."""
         hocbf = self.hocbf
         q, nc = self.control_dim, self.num_constraints
         out = self.trunk(z)
         top = self._penalty_map(out[..., q:q + nc])
-        lower = self.lower_penalties(z)
+        lower = self.lower_penalties(z if z_lower is None else z_lower)
         x_terms = x if lower is None or lower.dim() == 3 else x.expand(self.heads, -1, -1)
         A, b = hocbf.rows(hocbf.terms(x_terms, lower), top)
         if not self.learn_H:
@@ -410,7 +411,7 @@ class ABNet(nn.Module):
                 or not _trace.usable(x, z) or z.dim() != 2):
             return None  # (usable: one plain CPU state, outside compilers and traces)
         cache = self.__dict__.get("_traced_qp")
-        if cache is None or not _same_tree(cache["slots"][2]):
+        if cache is None or not _trace.same_tree(cache["slots"][2]):
             cache = self._new_slots(cache)
         slots, names, _, generation = cache["slots"]
         tensors = tuple(getattr(m, kind)[k] for m, kind, k in slots)  # (their current tensors)
@@ -424,10 +425,10 @@ class ABNet(nn.Module):
     def _new_slots(self, old: dict[Any, Any] | None) -> dict[Any, Any]:
         """Where the parameters and buffers live, and the module tree they were read from.
 
-        ``slots``: ``(module, "_parameters" | "_buffers", name)`` per tensor; the tree: each
-        module with its parent, its name there and its numbers of children, parameters and
-        buffers (a module, parameter or buffer added, removed or replaced changes it: the
-        slots are read again, and the generation keeps graphs of the old tree from matching).
+        ``slots``: ``(module, "_parameters" | "_buffers", name)`` per tensor; the tree: as
+        ``abnet.cbf._trace.module_tree`` records it (a module, parameter or buffer added,
+        removed or replaced changes it: the slots are read again, and the generation keeps
+        graphs of the old tree from matching).
         """
         slots = [(m, "_parameters" if kind == 0 else "_buffers", k)
                  for kind, named in enumerate((self.named_parameters(), self.named_buffers()))
@@ -435,9 +436,7 @@ class ABNet(nn.Module):
                  for m, k in [(self.get_submodule(full.rpartition(".")[0]),
                                full.rpartition(".")[2])]]
         names = [*(k for k, _ in self.named_parameters()), *(k for k, _ in self.named_buffers())]
-        tree = [(m, self.get_submodule(full.rpartition(".")[0]) if full else None,
-                 full.rpartition(".")[2], len(m._modules), len(m._parameters), len(m._buffers))
-                for full, m in self.named_modules(remove_duplicate=False)]
+        tree = _trace.module_tree(self)
         generation = 0 if old is None else old["slots"][3] + 1
         cache = self.__dict__["_traced_qp"] = {"slots": (slots, names, tree, generation)}
         return cache
@@ -646,13 +645,6 @@ class BarrierNet(ABNet):
         super().__init__(hocbf, in_features, heads=1, lower="shared", **kwargs)
 
 
-def _same_tree(tree: list[tuple[Any, ...]]) -> bool:
-    """Whether the modules of ``tree`` (see ``ABNet._new_slots``) are still as recorded."""
-    return all((parent is None or parent._modules.get(name) is m) and len(m._modules) == n_mod
-               and len(m._parameters) == n_par and len(m._buffers) == n_buf
-               for m, parent, name, n_mod, n_par, n_buf in tree)
-
-
 class _QPData(nn.Module):
     """``net._qp_data`` as a module's forward (for ``functional_call`` at tracing)."""
 
@@ -666,7 +658,8 @@ class _QPData(nn.Module):
 
 def _fuse(w: Tensor, u_heads: Tensor) -> Tensor:
     """Eq. (9): ``sum_k w_k u_k``; ``w (h,)``, ``u_heads (h, B, q)`` -> ``(B, q)``."""
-    return (w @ u_heads.flatten(1)).view(u_heads.shape[1:])
+    # (w @ M as matmul computes it, with one dispatch less)
+    return torch.mm(w.unsqueeze(0), u_heads.flatten(1)).view(u_heads.shape[1:])
 
 
 def _lower_floor(value: object, num_constraints: int, num_lower: int) -> tuple[

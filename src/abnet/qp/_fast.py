@@ -102,17 +102,9 @@ def _eligible(t: torch.Tensor) -> bool:
             and not torch._C._functorch.is_functorch_wrapped_tensor(t))
 
 
-def solve(
-    H: torch.Tensor | None, F: Any, A: Any, b: Any, method: object, on_infeasible: object
-) -> torch.Tensor | None:
-    """``solve_qp(H, F, A, b, method=..., on_infeasible=...)`` by the C path, or None.
-
-    None where the inputs are not plain CPU float tensors with ``q <= 2``, ``1 <= m <=``
-    :data:`MAX_M` and leading dimensions that broadcast to one strided batch, where
-    ``method`` is not ``"auto"`` (choosing the explicit method) or ``"explicit"``, where the
-    options are not valid, in traced or compiled code, without the C library, and where the C
-    code declines the values (see the module docstring).
-    """
+def _call(H: torch.Tensor | None, F: Any, A: Any, b: Any, method: object,
+          on_infeasible: object) -> tuple[Any, ...] | None:
+    """``(lib, n, m, q, lead, strides)`` of the C path for these inputs, or None (see solve)."""
     if (method != "explicit" and method != "auto") or on_infeasible not in ON_INFEASIBLE:
         return None
     if not (type(F) is torch.Tensor and type(A) is torch.Tensor and type(b) is torch.Tensor):
@@ -153,20 +145,81 @@ def solve(
                    _batch_stride(A, 2, lead), _batch_stride(b, 1, lead))
         if None in strides:
             return None
-    n = lead.numel()
-    call = (lib, n, m, q, lead, strides)
+    return lib, lead.numel(), m, q, lead, strides
+
+
+def solve(
+    H: torch.Tensor | None, F: Any, A: Any, b: Any, method: object, on_infeasible: object
+) -> torch.Tensor | None:
+    """``solve_qp(H, F, A, b, method=..., on_infeasible=...)`` by the C path, or None.
+
+    None where the inputs are not plain CPU float tensors with ``q <= 2``, ``1 <= m <=``
+    :data:`MAX_M` and leading dimensions that broadcast to one strided batch, where
+    ``method`` is not ``"auto"`` (choosing the explicit method) or ``"explicit"``, where the
+    options are not valid, in traced or compiled code, without the C library, and where the C
+    code declines the values (see the module docstring).
+    """
+    call = _call(H, F, A, b, method, on_infeasible)
+    if call is None:
+        return None
+    lib, n, m, q, lead, strides = call
     if torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
                                     or (H is not None and H.requires_grad)):
         status: list[int] = []
         u = FastQP.apply(H, F, A, b, call, status)
         return u if status[0] == 0 else None
+    return _forward(lib, n, m, q, lead, strides, H, F, A, b)
+
+
+def _forward(lib: Any, n: int, m: int, q: int, lead: torch.Size, strides: tuple[int, ...],
+             H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
+             ) -> torch.Tensor | None:
+    """The C call without an autograd node: ``u (*lead, q)``, or None where it declines."""
+    dtype = F.dtype
     u = F.new_empty((*lead, q))  # (on F's device: CPU, whatever the default)
-    status_0 = lib.abnet_qp_fast(
+    status = lib.abnet_qp_fast(
         n, m, q, dtype is _F32, None if H is None else H.data_ptr(), strides[0],
         F.data_ptr(), strides[1], A.data_ptr(), strides[2], b.data_ptr(), strides[3],
         _LIMITS[dtype], u.data_ptr(), None,
     )
-    return u if status_0 == 0 else None
+    return u if status == 0 else None
+
+
+def _layout(H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
+            ) -> tuple[Any, ...]:
+    return tuple(None if t is None else (type(t), t.dtype, t.shape, t.stride())
+                 for t in (H, F, A, b))
+
+
+def solver_for(
+    H: torch.Tensor | None, F: Any, A: Any, b: Any, method: object, on_infeasible: object
+) -> Any:
+    """:func:`solve` without gradients for inputs laid out as these, its checks made once.
+
+    Returns None where :func:`solve` would not take these inputs; else ``run(H, F, A, b)``,
+    which gives :func:`solve`'s ``u`` where its inputs have the same types, dtypes, shapes
+    and strides as these (and are CPU tensors that need no gradient, with the C library on),
+    and None otherwise or where the C code declines the values. For callers in eager mode
+    (it does not look for a compiler or a trace).
+    """
+    call = _call(H, F, A, b, method, on_infeasible)
+    if call is None:
+        return None
+    _, n, m, q, lead, strides = call
+    layout = _layout(H, F, A, b)
+
+    def run(H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
+            ) -> torch.Tensor | None:
+        if _layout(H, F, A, b) != layout or not (
+                _eligible(F) and _eligible(A) and _eligible(b) and (H is None or _eligible(H))):
+            return None
+        if torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
+                                        or (H is not None and H.requires_grad)):
+            return None
+        lib = _native.library()
+        return None if lib is None else _forward(lib, n, m, q, lead, strides, H, F, A, b)
+
+    return run
 
 
 class FastQP(torch.autograd.Function):

@@ -38,7 +38,7 @@ from ..data import (
 from ..data._noise import InputNoise
 from ..models import MODELS, Policy, build_policy
 from ..tasks import Task, robot_task
-from ._control import policy_control
+from ._control import CONTROL_PLAN, policy_control
 from ._logs import require_tensorboard
 from ._loop import NoisySplit, Split, TrainConfig, TrainResult, fit
 
@@ -90,6 +90,12 @@ class TrainedPolicy:
             or ``(u, info)``.
         """
         return policy_control(self, state, goal, return_info=return_info)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state for pickling and ``copy.deepcopy``, without :meth:`control`'s graphs."""
+        state = dict(self.__dict__)
+        state.pop(CONTROL_PLAN, None)
+        return state
 
 
 def seed_everything(seed: int) -> None:
