@@ -167,7 +167,7 @@ def format_driving_table(title: str, ours: dict[str, dict[str, Any]],
             + (f" {_fmt(m.get('u1_noise_spread'))} / {_fmt(m.get('u2_noise_spread'))} |"
                if spread else "")
         )
-    lines += ["", "Ours first, the paper's value in brackets. SAFETY / CONSER. are in the "
+    lines += ["", "Ours first, the paper's value in parentheses. SAFETY / CONSER. are in the "
               "units of our b = (s - s0)^2 + (d - d0)^2 - R^2 (R = 2 m), not VISTA's."]
     if spread:
         lines.append("Noise spread: the u_i UNCERTAINTY within groups of runs of one scenario "
