@@ -185,4 +185,4 @@ def test_input_subsets_hide_one_feature_from_each_head():
     torch.testing.assert_close(tp.control(state, goal, return_info=True)[0], expected)
     one = build_policy("bnet", t.hocbf(env), env.obs_dim, hidden=(8,), heads=1,
                        options={"input_subsets": True})
-    assert one.head_mask is None  # one head sees everything
+    assert one.input_mask is None  # one head sees everything

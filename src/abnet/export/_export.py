@@ -156,7 +156,10 @@ class SafePolicyGraph(nn.Module):
         x = state
         policy = self.policy
         if self.name in _ABNET_MODELS:
-            u_heads, feasible = self._abnet(policy.net, x, z, policy.head_mask)
+            # a per-head input: batched products (ONNX MatMul) instead of the shared input's
+            # einsum, which ONNX Runtime runs slower; input_subsets masks each head's copy
+            z_heads = policy.head_inputs(z.expand(policy.heads, *z.shape), z)[0]
+            u_heads, feasible = self._abnet(policy.net, x, z, z_heads)
             if self.name != "bnet-up":  # eq. (9), as a product and a sum (no ONNX Einsum)
                 u = (policy.net.weights[:, None, None] * u_heads).sum(0)
             elif policy.heads == 1:
@@ -175,11 +178,11 @@ class SafePolicyGraph(nn.Module):
         return u, torch.ones_like(u[:, 0], dtype=torch.bool)
 
     @staticmethod
-    def _abnet(net: Any, x: Tensor, z: Tensor, mask: Tensor | None = None) -> tuple[Tensor,
-                                                                                   Tensor]:
+    def _abnet(net: Any, x: Tensor, z: Tensor, z_heads: Tensor) -> tuple[Tensor, Tensor]:
         """The heads of :class:`abnet.nn.ABNet` (eqs. 7-8) with :func:`graph_qp`.
 
-        ``mask``: ``(h, d)`` the features each head reads (``input_subsets``), or ``None``.
+        ``z`` ``(B, d)`` is what the lower-order branch reads, ``z_heads`` ``(h, B, d)`` each
+        head's input (the policy's ``head_inputs``).
 
         Returns:
             ``u_heads (h, B, q)`` and ``feasible (B,)`` (every head's QP feasible).
@@ -187,10 +190,6 @@ class SafePolicyGraph(nn.Module):
         from ..nn._abnet import _tril_from_vector
 
         q, nc, h = net.control_dim, net.num_constraints, net.heads
-        # a per-head input: batched products (ONNX MatMul) instead of the shared input's
-        # einsum, which ONNX Runtime runs slower
-        z_heads = z.expand(h, *z.shape) if mask is None else (
-            z.expand(h, *z.shape) * mask.to(z)[:, None, :])
         out = net.trunk(z_heads)  # (h, B, q + J [+ q(q+1)/2])
         u_ref = out[..., :q]
         top = net._penalty_map(out[..., q:q + nc])

@@ -547,19 +547,15 @@ class _ABNetPolicy(Policy):
             return (zs if self.heads > 1 else zs[0]), None
         return zs[: self.heads], zs[-1]
 
-    @property
-    def head_mask(self) -> Tensor | None:
-        """``(h, d)`` the features each head reads (``input_subsets``), or ``None``: all."""
-        return self.input_mask
-
     def head_inputs(self, z: Tensor, z_lower: Tensor | None = None) -> tuple[Tensor,
                                                                              Tensor | None]:
         """The net's ``(z, z_lower)`` for observations ``z`` (``(B, d)`` or ``(h, B, d)``).
 
         Unchanged without ``input_subsets``; with it, every head's copy masked by
-        :attr:`head_mask` and the lower branch reading the unmasked observation.
+        ``input_mask`` ``(h, d)`` (the features each head reads) and the lower branch reading
+        the unmasked observation.
         """
-        mask = self.head_mask
+        mask = self.input_mask
         if mask is None:
             return z, z_lower
         if z.dim() == 2:

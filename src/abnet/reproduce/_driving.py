@@ -30,7 +30,7 @@ from ..checkpoint import (
     save_driving_model,
 )
 from ..data import DrivingDataset, generate_driving_dataset
-from ..data._noise import check_noise_draws, noise_process
+from ..data._noise import noise_process
 from ..envs.driving import Camera, DrivingConfig
 from ..eval._driving import DrivingEvalResult, closed_loop_driving
 from ..eval._metrics import noise_spread
@@ -274,7 +274,7 @@ def reproduce_driving(request: Request) -> dict[str, Any]:
 
     # -------------------------------------- evaluation and the head-scaling curve
     digests = {kind: parameter_digest(model) for kind, model in trained.items()}
-    shared = check_noise_draws(plan.noise_draws, "plan.noise_draws")
+    shared = plan.noise_draws == "shared"  # (the plan checked it)
     scenarios, repeats = plan.spread
 
     def eval_job(kind: str, noise: float, cache: Path, record: bool,

@@ -29,7 +29,7 @@ from ..checkpoint import (
     run_lock,
 )
 from ..data import TrajectoryDataset, select_test_trajectory
-from ..data._noise import InputNoise, check_noise_draws, noise_process
+from ..data._noise import InputNoise, noise_process
 from ..eval._closed_loop import ClosedLoopResult, evaluate
 from ..models import MODELS
 from ..tasks import BENCHMARKS, TABLE_ROWS, robot_task
@@ -256,7 +256,7 @@ def reproduce_robots(request: Request) -> dict[str, Any]:
     test = select_test_trajectory(test_set)
     say(f"test trajectory {test.trajectory_id} of {test_path} (goal {test.goal.tolist()}, "
         f"{len(test.labels)} steps)")
-    shared = check_noise_draws(plan.noise_draws, "plan.noise_draws")
+    shared = plan.noise_draws == "shared"  # (the plan checked it)
     noise = InputNoise(plan.noise, shared=shared)
 
     # ------------------------------------------------------------- models
@@ -466,7 +466,7 @@ def _stress_test(
                       "steps": int(reference.labels.shape[0]),
                       "expert_min_barrier": float(stress_env.barrier(reference.states).min())}
     noise = InputNoise(plan.noise if stress.noise is None else stress.noise,
-                       shared=check_noise_draws(plan.noise_draws, "plan.noise_draws"))
+                       shared=plan.noise_draws == "shared")
     hocbf = spec.hocbf(stress_env) if stress.env else None
     say(f"stress test: {stress.name} ({noise.level:.0%} input noise, "
         f"{noise_process(noise.shared)}, {plan.runs} runs)")
