@@ -14,14 +14,17 @@ side by side in the interleaved repeats of ``qp.py``:
 * ``general``: solve_qp's general path (``abnet.qp._solve._solve_qp``: ``check_inputs``, the
   ``Problem`` record, ``ExplicitQP`` around the compiled kernels), which every call took
   before the small-problem path;
-* ``fast``: ``solve_qp`` as called, i.e. its small-problem path (``abnet/qp/_fast.py``: one
-  C call forward, one backward, one autograd node);
+* ``node``: the small-problem path through its Python autograd node
+  (``abnet.qp._fast.solve_in_python``: the shape checks in Python, one C call forward by
+  ctypes, one backward), which ``solve_qp`` took before the C++ operator;
+* ``fast``: ``solve_qp`` as called, i.e. its small-problem path through the C++ operator
+  (``abnet/qp/_op.py``: the checks, the C call and the autograd node in C++);
 * ``harness``: the same timed harness around ``u = F * 1`` (three input copies, a loss, the
   autograd engine): the part of every number that is not the solver;
 * ``qpax`` (with ``--peers-python``, as in ``qp.py``): jit-compiled ``value_and_grad`` of
   qpax at its defaults, timed inside its worker.
 
-Both columns of abnet are checked against each other (same u and gradients to 1e-12) before
+The columns of abnet are checked against each other (same u and gradients to 1e-12) before
 timing, and ``--check`` compares ``fast`` against quadprog on 6400 problems per m (the
 accuracy table of ``qp.py``). Warm: seconds per call in a block of back-to-back calls; cold:
 one call right after a 50 ms sleep.
@@ -55,6 +58,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 
 from abnet.qp import solve_qp  # noqa: E402
+from abnet.qp._fast import solve_in_python  # noqa: E402
+from abnet.qp._op import operator  # noqa: E402
 from abnet.qp._solve import _solve_qp  # noqa: E402
 from qp import (  # noqa: E402
     cbf_batch,
@@ -79,19 +84,25 @@ def fast(H, F, A, b):
     return solve_qp(H, F, A, b, method="explicit")
 
 
+def node(H, F, A, b):
+    return solve_in_python(H, F, A, b, "explicit", "relax")
+
+
 def harness(H, F, A, b):
     return F * 1.0
 
 
 def _same(H, F, A, b, c) -> float:
-    """Largest difference of u and the gradients between the general and the fast path."""
+    """Largest difference of u and the gradients between the general path and the fast path
+    (either way: through the C++ operator and through the Python node)."""
     out = []
-    for solve in (general, fast):
+    for solve in (general, fast, node):
         leaves = [t.clone().requires_grad_() for t in (F, A, b)]
         u = solve(H, *leaves)
         (u * c).sum().backward()
         out.append([u.detach()] + [t.grad for t in leaves])
-    return max(float((x - y).abs().max()) for x, y in zip(*out, strict=True))
+    return max(float((x - y).abs().max()) for other in out[1:]
+               for x, y in zip(out[0], other, strict=True))
 
 
 def qp_table(batches, ms, repeats, peers, check):
@@ -104,41 +115,44 @@ def qp_table(batches, ms, repeats, peers, check):
             if diff > 1e-12:
                 raise SystemExit(f"general and fast paths differ by {diff:.1e} (m {m}, n {n})")
             fns = {name: (lambda s=s, p=(H, F, A, b, c): forward_backward(s, *p))
-                   for name, s in (("general", general), ("fast", fast), ("harness", harness))}
+                   for name, s in (("general", general), ("node", node), ("fast", fast),
+                                   ("harness", harness))}
             if peers is not None and "qpax" in peers.load(H, F, A, b, c):
                 fns["qpax"] = peers.timer("qpax", "fwd+bwd")
             cold, warm = interleaved(fns, repeats)
             # cold: one call after a 50 ms sleep (interleaved() pauses less between repeats)
             for _ in range(repeats):
-                for name in ("general", "fast"):
+                for name in ("general", "node", "fast"):
                     time.sleep(0.05)
                     start = time.perf_counter()
                     fns[name]()
                     cold[name].append(time.perf_counter() - start)
             med = {k: 1e3 * statistics.median(v) for k, v in warm.items()}
-            cold_ms = {k: 1e3 * statistics.median(cold[k][repeats:]) for k in ("general", "fast")}
-            ratio = [g / f for g, f in zip(warm["general"], warm["fast"], strict=True)]
+            cold_ms = {k: 1e3 * statistics.median(cold[k][repeats:])
+                       for k in ("general", "node", "fast")}
+            ratio = [g / f for g, f in zip(warm["node"], warm["fast"], strict=True)]
             peer = ([p / f for p, f in zip(warm["qpax"], warm["fast"], strict=True)]
                     if "qpax" in warm else None)
             rows.append((m, n, med, cold_ms, min(ratio), max(ratio), peer))
-            print(f"m {m} batch {n:4d}: general {med['general']:.3f} ms, fast "
-                  f"{med['fast']:.3f} ms ({med['general'] / med['fast']:.2f}x), harness "
-                  f"{med['harness']:.3f} ms" + (f", qpax {med['qpax']:.3f} ms" if "qpax" in med
-                                                else "") + f"; cold general "
-                  f"{cold_ms['general']:.3f} / fast {cold_ms['fast']:.3f} ms", flush=True)
-    lines = ["| m | batch | general [ms] | fast [ms] | general / fast (per repeat) | harness "
-             "alone [ms] | fast - harness [ms] | qpax [ms] | qpax / fast (per repeat) | "
-             "cold general / fast [ms] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+            print(f"m {m} batch {n:4d}: general {med['general']:.3f} ms, node "
+                  f"{med['node']:.3f} ms, fast {med['fast']:.3f} ms "
+                  f"({med['node'] / med['fast']:.2f}x), harness {med['harness']:.3f} ms"
+                  + (f", qpax {med['qpax']:.3f} ms" if "qpax" in med else "")
+                  + f"; cold general {cold_ms['general']:.3f} / node {cold_ms['node']:.3f} / "
+                  f"fast {cold_ms['fast']:.3f} ms", flush=True)
+    lines = ["| m | batch | general [ms] | Python node [ms] | fast [ms] | node / fast (per "
+             "repeat) | harness alone [ms] | fast - harness [ms] | qpax [ms] | qpax / fast "
+             "(per repeat) | cold general / node / fast [ms] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m, n, med, cold_ms, lo, hi, peer in rows:
         qpax = f"{med['qpax']:.3f}" if "qpax" in med else "—"
         vs = (f"{med['qpax'] / med['fast']:.2f}x ({min(peer):.2f}-{max(peer):.2f})"
               if peer else "—")
         lines.append(
-            f"| {m} | {n} | {med['general']:.3f} | {med['fast']:.3f} | "
-            f"{med['general'] / med['fast']:.2f}x ({lo:.2f}-{hi:.2f}) | {med['harness']:.3f} | "
+            f"| {m} | {n} | {med['general']:.3f} | {med['node']:.3f} | {med['fast']:.3f} | "
+            f"{med['node'] / med['fast']:.2f}x ({lo:.2f}-{hi:.2f}) | {med['harness']:.3f} | "
             f"{med['fast'] - med['harness']:.3f} | {qpax} | {vs} | {cold_ms['general']:.3f} / "
-            f"{cold_ms['fast']:.3f} |")
+            f"{cold_ms['node']:.3f} / {cold_ms['fast']:.3f} |")
     if check:
         lines += ["", "Accuracy of the fast path against quadprog (6400 problems per m):"]
         for m in ms:
@@ -297,6 +311,8 @@ def main():
     if args.breakdown:
         print(breakdown(1))
     if not args.skip_qp:
+        if operator() is None:
+            raise SystemExit("the C++ operator of solve_qp could not be built here")
         peers = None if args.peers_python is None else jax_peers(args.peers_python, ["qpax"])
         try:
             print(qp_table(args.batches, args.ms, args.repeats, peers, args.check))

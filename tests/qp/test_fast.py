@@ -13,12 +13,24 @@ import torch
 from qp_problems import cbf_instances, degenerate_instances, infeasible_instances
 
 from abnet import InfeasibleQPError
-from abnet.qp import _fast, _native, solve_qp
+from abnet.qp import _fast, _native, _op, solve_qp
 from abnet.qp._solve import _solve_qp
 
 f64 = torch.float64
 
 pytestmark = pytest.mark.skipif(_native.library() is None, reason="no C compiler")
+OP_NODE = "torch::autograd::CppNode<abnet_qp::FastQP>"
+
+
+@pytest.fixture(autouse=True, params=["operator", "python"])
+def backend(request, monkeypatch):
+    """Every test twice: through the C++ operator (_op.py) and through the Python node."""
+    if request.param == "operator":
+        if _op.operator() is None:
+            pytest.skip("no C++ compiler for the operator")
+    else:
+        monkeypatch.setattr(_op, "operator", lambda build=True: None)
+    return request.param
 
 
 def gen(seed):
@@ -61,13 +73,33 @@ def test_fast_path_matches_general_path(q, m, n, identity):
     _assert_same(_grads(_fast_solve, H, F, A, b), _grads(_general, H, F, A, b))
 
 
-def test_solve_qp_takes_the_fast_path_and_returns_the_same():
+def test_solve_qp_takes_the_fast_path_and_returns_the_same(backend):
     H, F, A, b = cbf_instances(5, 3, 2, gen(1))
     u = solve_qp(H, F, A, b)
     assert type(u.grad_fn).__name__ != "ExplicitQPBackward"
     assert torch.equal(u, _fast_solve(H, F, A, b))
     leaf = F.clone().requires_grad_()
-    assert type(solve_qp(H, leaf, A, b).grad_fn).__name__ == "FastQPBackward"
+    node = solve_qp(H, leaf, A, b).grad_fn
+    if backend == "operator":
+        assert node.name() == OP_NODE
+    else:
+        assert type(node).__name__ == "FastQPBackward"
+
+
+def test_a_negated_view_is_read_as_its_values():
+    # torch._neg_view shares memory with a negation flag: read raw, its data would be -F
+    H, F, A, b = cbf_instances(5, 3, 2, gen(14))
+    torch.testing.assert_close(solve_qp(H, torch._neg_view(F), A, b), solve_qp(H, -F, A, b),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_second_derivatives_are_refused():
+    H, F, A, b = cbf_instances(4, 3, 2, gen(11))
+    F = F.clone().requires_grad_()
+    u = solve_qp(H, F, A, b, method="explicit")
+    (g,) = torch.autograd.grad((u**2).sum(), F, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        g.sum().backward()
 
 
 def test_broadcast_leading_dimensions_sum_their_gradients():

@@ -18,7 +18,7 @@ import pytest
 import torch
 from qp_problems import cbf_instances
 
-from abnet.qp import _native, solve_qp
+from abnet.qp import _native, _op, solve_qp
 
 pytestmark = [
     pytest.mark.skipif(os.name != "posix", reason="POSIX file modes"),
@@ -29,10 +29,14 @@ SRC = str(Path(_native.__file__).parents[2])
 
 
 @pytest.fixture(autouse=True)
-def fresh_load():
+def fresh_load(monkeypatch):
+    # as in a fresh process: neither the C library nor the C++ operator loaded
+    monkeypatch.setattr(_op, "_registered", [])
     _native._load.cache_clear()
+    _op._load.cache_clear()
     yield
     _native._load.cache_clear()
+    _op._load.cache_clear()
 
 
 def _plant(folder: Path, marker: Path) -> Path:
@@ -132,7 +136,7 @@ _CHILD = """
 import torch, sys
 sys.path.insert(0, "qp_tests")
 from qp_problems import cbf_instances
-from abnet.qp import _native, solve_qp
+from abnet.qp import _native, _op, solve_qp
 assert _native.library() is not None, "not rebuilt"
 H, F, A, b = cbf_instances(200, 3, 2, torch.Generator().manual_seed(4))
 u = solve_qp(H, F, A, b, method="explicit")

@@ -119,7 +119,8 @@ def _tensor(name: str, value: object, min_dim: int, layout: str) -> torch.Tensor
             f"{name} must have shape {layout} (at least {min_dim} dimensions), "
             f"received shape {tuple(value.shape)}"
         )
-    return value
+    # a negated view (torch._neg_view) holds -value in memory: the compiled code reads memory
+    return value.resolve_neg()
 
 
 class EmptyProblem(NamedTuple):

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
-from . import _native
+from . import _native, _op
 from ._check import (
     AUTO_MAX_M,
     EXPLICIT_MAX_COND,
@@ -97,17 +97,22 @@ def _broadcast(shapes: list[torch.Size]) -> torch.Size | None:
     return torch.Size(out)
 
 
+_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
+
+
 def _eligible(t: torch.Tensor) -> bool:
-    return (type(t) is torch.Tensor and t.is_cpu
-            and not torch._C._functorch.is_functorch_wrapped_tensor(t))
+    return type(t) is torch.Tensor and t.is_cpu and not _wrapped(t) and not t.is_neg()
+
+
+def _options(F: Any, A: Any, b: Any, method: object, on_infeasible: object) -> bool:
+    return (method == "explicit" or method == "auto") and on_infeasible in ON_INFEASIBLE and (
+        type(F) is torch.Tensor and type(A) is torch.Tensor and type(b) is torch.Tensor)
 
 
 def _call(H: torch.Tensor | None, F: Any, A: Any, b: Any, method: object,
           on_infeasible: object) -> tuple[Any, ...] | None:
     """``(lib, n, m, q, lead, strides)`` of the C path for these inputs, or None (see solve)."""
-    if (method != "explicit" and method != "auto") or on_infeasible not in ON_INFEASIBLE:
-        return None
-    if not (type(F) is torch.Tensor and type(A) is torch.Tensor and type(b) is torch.Tensor):
+    if not _options(F, A, b, method, on_infeasible):
         return None
     dtype = F.dtype
     if (dtype is not _F64 and dtype is not _F32) or A.dtype is not dtype or b.dtype is not dtype:
@@ -159,6 +164,22 @@ def solve(
     options are not valid, in traced or compiled code, without the C library, and where the C
     code declines the values (see the module docstring).
     """
+    if _options(F, A, b, method, on_infeasible) and (H is None or type(H) is torch.Tensor) \
+            and not (torch.compiler.is_compiling() or torch.jit.is_tracing()) \
+            and not (_wrapped(F) or _wrapped(A) or _wrapped(b) or (H is not None and _wrapped(H))):
+        grad = torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
+                                            or (H is not None and H.requires_grad))
+        op = _op.operator(build=grad)
+        if op is not None:  # the C++ operator: these checks, and everything below, in C++
+            u, status = op(H, F, A, b, method == "auto")
+            return u if status == 0 else None
+    return solve_in_python(H, F, A, b, method, on_infeasible)
+
+
+def solve_in_python(
+    H: torch.Tensor | None, F: Any, A: Any, b: Any, method: object, on_infeasible: object
+) -> torch.Tensor | None:
+    """:func:`solve` without the C++ operator: the checks in Python, the node :class:`FastQP`."""
     call = _call(H, F, A, b, method, on_infeasible)
     if call is None:
         return None

@@ -141,6 +141,33 @@ def _atomic(folder: Path, name: str, build: Callable[[str], None]) -> None:
             os.unlink(tmp)
 
 
+def cached_build(stem: str, build: Callable[[str], object]) -> Path:
+    """The verified library ``<cache>/<stem>.so``, built by ``build(path)`` where it is not.
+
+    The cache folder is checked (:func:`_private_folder`); a file that fails
+    :func:`_verified` against its record ``<stem>.json`` is rebuilt into a temporary file and
+    renamed, so that other processes never load a half-written one, and the new record lets
+    every later load check the file it maps. Raises ``_Unsafe``, ``OSError`` or
+    ``subprocess.SubprocessError`` (from ``build``).
+    """
+    folder = _cache_dir()
+    path, record = folder / f"{stem}.so", folder / f"{stem}.json"
+    _private_folder(folder)
+    if not _verified(path, record):
+        built: dict[str, object] = {}
+
+        def build_to(tmp: str) -> None:
+            build(tmp)
+            os.chmod(tmp, 0o700)
+            built.update(_digest(Path(tmp).read_bytes()))
+
+        _atomic(folder, path.name, build_to)
+        _atomic(folder, record.name, lambda tmp: Path(tmp).write_text(json.dumps(built)))
+        if not _verified(path, record):
+            raise _Unsafe(f"the library built in {folder} changed before it was loaded")
+    return path
+
+
 def _tag(compiler: str) -> str:
     source = SOURCE.read_bytes()
     return hashlib.sha256(source + " ".join((compiler, *FLAGS)).encode()).hexdigest()[:16]
@@ -152,26 +179,10 @@ def _load(compiler: str) -> ctypes.CDLL | None:
     cc = shutil.which(compiler)
     if cc is None or sys.platform == "win32":
         return None
-    tag = _tag(compiler)
-    folder = _cache_dir()
-    path, record = folder / f"qp_native_{tag}.so", folder / f"qp_native_{tag}.json"
     try:
-        _private_folder(folder)
-        if not _verified(path, record):
-            built: dict[str, object] = {}
-
-            def compile_to(tmp: str) -> None:
-                subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], check=True,
-                               capture_output=True, timeout=120)
-                os.chmod(tmp, 0o700)
-                built.update(_digest(Path(tmp).read_bytes()))
-
-            # built next to its final name and renamed: other processes never load a
-            # half-written file; the record lets every later load check the file it maps
-            _atomic(folder, path.name, compile_to)
-            _atomic(folder, record.name, lambda tmp: Path(tmp).write_text(json.dumps(built)))
-            if not _verified(path, record):
-                raise _Unsafe(f"the library built in {folder} changed before it was loaded")
+        path = cached_build(f"qp_native_{_tag(compiler)}", lambda tmp: subprocess.run(
+            [cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], check=True, capture_output=True,
+            timeout=120))
         lib = ctypes.CDLL(str(path))
     except _Unsafe as err:
         warnings.warn(f"abnet.qp: {err}; the C path is off and the tensor code runs instead "

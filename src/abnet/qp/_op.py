@@ -1,0 +1,152 @@
+"""``solve_qp``'s small-problem path as one C++ operator with its own autograd node.
+
+:func:`operator` gives ``abnet_qp::fast_qp(H, F, A, b, auto_method) -> (u, status)``
+(``_op.cpp``), which does in C++ what :func:`abnet.qp._fast.solve` does in Python after its
+type checks: the shape, dtype, device and stride checks, the call of ``abnet_qp_fast``
+(``_native.c``, compiled with the C library's flags and linked in) and, where an input needs a
+gradient, an autograd node implemented in C++ whose backward calls
+``abnet_qp_fast_backward``. The numbers are the C library's, bit for bit; what it removes is
+the Python around them: at batch 1 a forward and backward pass costs ~0.13 ms instead of
+~0.21 ms on the development machine, of which ~0.10 ms is the caller's own clones, loss and
+``backward()`` (BENCHMARKS.md, section 1, "Batch 1").
+
+The library is compiled on first use against the installed torch (its headers ship with every
+wheel) with ``$CXX`` (default ``c++``) and ``$CC``, once per source, torch version and
+compiler, into the private cache of the C library (``$ABNET_CACHE``, see
+:mod:`abnet.qp._native`: same folder checks, temporary file and rename, size and SHA-256
+checked before it is loaded). The build takes ~15 s on one core and prints one line to stderr
+when it starts. Where it fails, a ``qp_op_<tag>.failed`` file beside it keeps later processes
+from trying again (delete it to retry) and the Python node of :mod:`abnet.qp._fast` runs (the
+same numbers). Linux only; ``ABNET_NATIVE=0`` turns it off with the C library.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from . import _native
+
+SOURCE = Path(__file__).with_name("_op.cpp")
+CXX_FLAGS = ("-O2", "-std=c++17", "-fPIC", "-shared", "-w")
+# the C source as the C library compiles it, to an object file
+_C_FLAGS = tuple(flag for flag in _native.FLAGS if flag != "-shared") + ("-c",)
+
+# the library registered in this process (a namespace can be registered once per process)
+_registered: list[Any] = []
+
+
+def _torch_paths() -> tuple[list[Path], Path]:
+    root = Path(torch.__file__).resolve().parent
+    return [root / "include", root / "include" / "torch" / "csrc" / "api" / "include"], root / "lib"
+
+
+def _abi() -> str:
+    return f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
+
+
+def _tag(cc: str, cxx: str) -> str:
+    parts = [SOURCE.read_bytes(), _native.SOURCE.read_bytes(),
+             " ".join((cc, *_C_FLAGS, cxx, *CXX_FLAGS, _abi(), torch.__version__,
+                       str(_torch_paths()[1]))).encode()]
+    return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
+
+
+def _build(cc: str, cxx: str, out: str) -> None:
+    includes, lib = _torch_paths()
+    print("abnet.qp: compiling the C++ operator of solve_qp's small-problem path "
+          "(once per torch version, ~15 s)", file=sys.stderr, flush=True)
+    with tempfile.TemporaryDirectory(prefix="abnet-op-") as work:
+        obj = os.path.join(work, "native.o")
+        subprocess.run([cc, *_C_FLAGS, str(_native.SOURCE), "-o", obj], check=True,
+                       capture_output=True, timeout=120)
+        subprocess.run([cxx, *CXX_FLAGS, _abi(), *(f"-I{p}" for p in includes), str(SOURCE),
+                        obj, "-o", out, f"-L{lib}", "-lc10", "-ltorch_cpu", "-lm"],
+                       check=True, capture_output=True, timeout=900)
+
+
+def _limits() -> None:
+    from ._check import AUTO_MAX_M
+    from ._fast import _LIMITS
+
+    f64, f32 = (list(_LIMITS[dtype]) for dtype in (torch.float64, torch.float32))
+    torch.ops.abnet_qp.set_limits(f64, f32, [AUTO_MAX_M[1], AUTO_MAX_M[2]])
+
+
+@functools.cache
+def _load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
+    """Build (once per tag) and load the operator; None where it cannot (see the docstring)."""
+    if _registered:
+        return _registered[0]
+    c, cpp = shutil.which(cc), shutil.which(cxx)
+    if c is None or cpp is None or not sys.platform.startswith("linux"):
+        return None
+    stem = f"qp_op_{_tag(cc, cxx)}"
+    failed = _native._cache_dir() / f"{stem}.failed"
+    if failed.is_file():
+        return None
+    try:
+        path = _native.cached_build(stem, functools.partial(_build, c, cpp))
+        torch.ops.load_library(str(path))
+    except _native._Unsafe as err:
+        warnings.warn(f"abnet.qp: {err}; the C++ operator is off and the Python node runs "
+                      "instead (same results, slower)", RuntimeWarning, stacklevel=2)
+        return None
+    except (OSError, subprocess.SubprocessError) as err:
+        detail = getattr(err, "stderr", b"") or b""
+        detail = detail.decode(errors="replace").strip().splitlines()[-1:] or [str(err)]
+        try:  # (a folder that cannot be written gets no marker: tried again next process)
+            failed.write_text(f"{detail[0]}\n")
+        except OSError:
+            pass
+        warnings.warn(f"abnet.qp: the C++ operator could not be built or loaded with {cpp} "
+                      f"({detail[0]}); the Python node runs instead (same results, slower); "
+                      f"delete {failed} to try again", RuntimeWarning, stacklevel=2)
+        return None
+    _limits()
+    _registered.append(torch.ops.abnet_qp.fast_qp.default)
+    _registered.append((path, path.with_suffix(".json")))
+    return _registered[0]
+
+
+def _registered_files() -> tuple[Path, Path]:
+    """The library this process loaded and its record (after :func:`operator`)."""
+    return _registered[1]
+
+
+def operator(build: bool = True) -> Callable[..., tuple[torch.Tensor, int]] | None:
+    """``abnet_qp::fast_qp``, built and loaded on first use, or None (see the docstring).
+
+    ``fast_qp(H | None, F, A, b, auto_method) -> (u, status)``: status 0 where ``u`` is
+    ``solve_qp(H, F, A, b, method="auto" if auto_method else "explicit")``; 1 where the
+    inputs' shapes, dtypes, devices or strides are not the small-problem path's, 2 where its
+    C code declines their values (the caller then solves by the general path).
+
+    With ``build=False`` only an operator this process has already loaded is returned: the
+    calls without gradients (where the Python around the C call is small) never build it.
+    """
+    env = _native._ENV_BYTES
+    if isinstance(env, dict) and os.environ._data is env:  # type: ignore[attr-defined]
+        if env.get(b"ABNET_NATIVE") == b"0":
+            return None
+        if not build:
+            return _registered[0] if _registered else None
+        cc, cxx = env.get(b"CC"), env.get(b"CXX")
+        return _load("cc" if cc is None else os.fsdecode(cc),
+                     "c++" if cxx is None else os.fsdecode(cxx))
+    if os.environ.get("ABNET_NATIVE", "1") == "0":
+        return None
+    if not build:
+        return _registered[0] if _registered else None
+    return _load(os.environ.get("CC", "cc"), os.environ.get("CXX", "c++"))
