@@ -188,17 +188,24 @@ def breakdown(m: int, calls: int = 3000) -> str:
             u.backward(c)
         return run
 
-    def no_grad():
-        with torch.no_grad():
-            fast(H, F, A, b)
+    def no_grad(solve):
+        def run():
+            with torch.no_grad():
+                solve(H, F, A, b)
+        return run
 
     pieces = {
         "harness of the fwd+bwd table (clones, u = F * 1, loss, backward)":
             lambda: forward_backward(harness, H, F, A, b, c),
         "fast path, whole fwd+bwd of the table": lambda: forward_backward(fast, H, F, A, b, c),
-        "fast path forward, no gradient (checks + C call + output)": no_grad,
+        "fast path forward, no gradient (checks + C call + output)": no_grad(fast),
         "fast path forward, building its autograd node": lambda: fast(H, *leaves),
         "fast path forward + backward(c) into 3 leaves": plain(fast),
+        "Python node, whole fwd+bwd of the table": lambda: forward_backward(node, H, F, A, b,
+                                                                            c),
+        "Python node forward, no gradient": no_grad(node),
+        "Python node forward, building its autograd node": lambda: node(H, *leaves),
+        "Python node forward + backward(c) into 3 leaves": plain(node),
         "u = F * 1, backward(c) (the engine's floor)": plain(lambda H, F, A, b: F * 1.0),
         "a Python autograd node around F * 1, backward(c)": plain(
             lambda H, F, A, b: _Identity.apply(F, A, b)),

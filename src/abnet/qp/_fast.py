@@ -12,6 +12,11 @@ extreme magnitudes, meet a zero row, route an ill-conditioned ``H`` to the inter
 re-select a sample whose dual selection is not verified. The C code has then run for nothing
 (microseconds) and the general path solves the problem from the start.
 
+Where the C++ operator of :mod:`abnet.qp._op` is loaded (Linux, built on the first call that
+needs a gradient) :func:`solve` hands the inputs to it after the type checks: the same checks,
+C call and backward in C++ (:func:`solve_in_python` is the same path in Python, with the node
+:class:`FastQP`; their numbers are equal bit for bit).
+
 What the general path spends at batch 1 besides the arithmetic (about 0.3 ms forward and
 backward): a ``Problem`` record, float64 copies, flattening views, the ``ExplicitQP`` node's
 saved tensors and a dozen ATen operations, each dispatched; here a call allocates the output
@@ -26,28 +31,18 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from . import _native, _op
-from ._check import (
-    AUTO_MAX_M,
-    EXPLICIT_MAX_COND,
-    ON_INFEASIBLE,
-    SCALE_ABOVE,
-    SCALE_BELOW,
-    SYMMETRY_TOL,
-)
-from ._explicit import HADAMARD_TOL, KKT_TOL, PRIMAL_TOL
+from ._check import AUTO_MAX_M, ON_INFEASIBLE
 
 # Most rows the C path takes (its work arrays live on the stack).
 MAX_M = 64
 _F64, _F32 = torch.float64, torch.float32
-_TINY = torch.finfo(_F64).tiny
 
 
 def _limits(dtype: torch.dtype) -> Any:
     """The tolerances of ``abnet_qp_fast`` for inputs of ``dtype``, as a ctypes array."""
     import ctypes
 
-    values = (KKT_TOL[_F64], PRIMAL_TOL[_F64], HADAMARD_TOL[_F64], _TINY, SYMMETRY_TOL[dtype],
-              EXPLICIT_MAX_COND, SCALE_ABOVE, SCALE_BELOW)
+    values = _op.limits(dtype)
     return (ctypes.c_double * len(values))(*values)
 
 

@@ -10,7 +10,8 @@ the Python around them: at batch 1 a forward and backward pass costs ~0.13 ms in
 ~0.21 ms on the development machine, of which ~0.10 ms is the caller's own clones, loss and
 ``backward()`` (BENCHMARKS.md, section 1, "Batch 1").
 
-The library is compiled on first use against the installed torch (its headers ship with every
+The library is compiled on the first call that needs a gradient (calls without one use it
+once it is loaded, and never build it) against the installed torch (its headers ship with every
 wheel) with ``$CXX`` (default ``c++``) and ``$CC``, once per source, torch version and
 compiler, into the private cache of the C library (``$ABNET_CACHE``, see
 :mod:`abnet.qp._native`: same folder checks, temporary file and rename, size and SHA-256
@@ -37,6 +38,8 @@ from typing import Any
 import torch
 
 from . import _native
+from ._check import AUTO_MAX_M, EXPLICIT_MAX_COND, SCALE_ABOVE, SCALE_BELOW, SYMMETRY_TOL
+from ._explicit import HADAMARD_TOL, KKT_TOL, PRIMAL_TOL
 
 SOURCE = Path(__file__).with_name("_op.cpp")
 CXX_FLAGS = ("-O2", "-std=c++17", "-fPIC", "-shared", "-w")
@@ -76,12 +79,16 @@ def _build(cc: str, cxx: str, out: str) -> None:
                        check=True, capture_output=True, timeout=900)
 
 
-def _limits() -> None:
-    from ._check import AUTO_MAX_M
-    from ._fast import _LIMITS
+def limits(dtype: torch.dtype) -> tuple[float, ...]:
+    """The tolerances of ``abnet_qp_fast`` (``_native.c``) for inputs of ``dtype``."""
+    f64 = torch.float64
+    return (KKT_TOL[f64], PRIMAL_TOL[f64], HADAMARD_TOL[f64], torch.finfo(f64).tiny,
+            SYMMETRY_TOL[dtype], EXPLICIT_MAX_COND, SCALE_ABOVE, SCALE_BELOW)
 
-    f64, f32 = (list(_LIMITS[dtype]) for dtype in (torch.float64, torch.float32))
-    torch.ops.abnet_qp.set_limits(f64, f32, [AUTO_MAX_M[1], AUTO_MAX_M[2]])
+
+def _set_limits() -> None:
+    torch.ops.abnet_qp.set_limits(list(limits(torch.float64)), list(limits(torch.float32)),
+                                  [AUTO_MAX_M[1], AUTO_MAX_M[2]])
 
 
 @functools.cache
@@ -114,7 +121,7 @@ def _load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
                       f"({detail[0]}); the Python node runs instead (same results, slower); "
                       f"delete {failed} to try again", RuntimeWarning, stacklevel=2)
         return None
-    _limits()
+    _set_limits()
     _registered.append(torch.ops.abnet_qp.fast_qp.default)
     _registered.append((path, path.with_suffix(".json")))
     return _registered[0]
