@@ -164,6 +164,47 @@ def qp_table(batches, ms, repeats, peers, check):
     return "\n".join(lines)
 
 
+def cold_causes(m: int = 2, calls: int = 40, rounds: int = 3) -> str:
+    """What makes a batch-1 fwd+bwd cold: the median call after each kind of pause (ms).
+
+    If a call after a 50 ms busy loop (the core kept running) costs as much as one after a
+    50 ms sleep while a call after sweeping 32 MB through the caches costs little more than a
+    warm one, the penalty grows with the time since the last call, not with what left the
+    caches.
+    """
+    H, F, A, b = cbf_batch(1, m, seed=3)
+    c = torch.randn(1, 2, generator=torch.Generator().manual_seed(3), dtype=f64)
+    big = torch.zeros(4 * 1024 * 1024)  # 16 MB of float32, read and written: 32 MB of traffic
+
+    def spin(seconds):
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            pass
+
+    pauses = {"none (warm)": lambda: None, "sleep 1 ms": lambda: time.sleep(0.001),
+              "sleep 5 ms": lambda: time.sleep(0.005), "sleep 50 ms": lambda: time.sleep(0.05),
+              "busy loop 50 ms": lambda: spin(0.05), "sweep 32 MB": lambda: big.add_(1.0)}
+    for _ in range(500):
+        forward_backward(fast, H, F, A, b, c)
+    got: dict[str, list[float]] = {name: [] for name in pauses}
+    for _ in range(rounds):
+        for name, pause in pauses.items():
+            times = []
+            for _ in range(calls):
+                pause()
+                start = time.perf_counter()
+                forward_backward(fast, H, F, A, b, c)
+                times.append(time.perf_counter() - start)
+            got[name].append(1e3 * statistics.median(times))
+    lines = [f"Batch-1 fwd+bwd after a pause, m = {m} (median of {calls} calls per round, ms):",
+             "", "| pause before each call | " + " | ".join(f"round {k + 1}"
+                                                          for k in range(rounds)) + " |",
+             "|---|" + "---|" * rounds]
+    lines += [f"| {name} | " + " | ".join(f"{t:.3f}" for t in v) + " |"
+              for name, v in got.items()]
+    return "\n".join(lines)
+
+
 class _Identity(torch.autograd.Function):
     """``u = F * 1`` as a Python autograd node: what any such node costs around its kernel."""
 
@@ -310,6 +351,8 @@ def main():
     parser.add_argument("--skip-control", action="store_true", help="only the QP table")
     parser.add_argument("--breakdown", action="store_true",
                         help="also time the pieces of a batch-1 fwd+bwd (m = 1)")
+    parser.add_argument("--cold-causes", action="store_true",
+                        help="also time a batch-1 fwd+bwd after pauses of each kind")
     args = parser.parse_args()
     torch.set_num_threads(1)
     header = (f"`benchmarks/batch1.py {' '.join(sys.argv[1:])}` — "
@@ -317,6 +360,8 @@ def main():
     print(header)
     if args.breakdown:
         print(breakdown(1))
+    if args.cold_causes:
+        print(cold_causes())
     if not args.skip_qp:
         if operator() is None:
             raise SystemExit("the C++ operator of solve_qp could not be built here")
