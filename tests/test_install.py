@@ -101,7 +101,7 @@ def test_wheel_contents_and_size(built):
     # every file of the source package is in the wheel: modules and package data alike
     shipped = {n[len("abnet/"):] for n in names if n.startswith("abnet/")}
     expected = _package_files(ROOT / "src" / "abnet")
-    assert {"qp/_native.c", "py.typed"} <= expected
+    assert {"qp/_native.c", "qp/_op.cpp", "py.typed"} <= expected
     assert expected - shipped == set()
 
 
@@ -114,7 +114,7 @@ def test_version_and_import_outside_the_tree(venv):
         "here = pathlib.Path(abnet.__file__).resolve().parent\n"
         "print(here)\n"
         "print(abnet.__version__, md.version('abnet'))\n"
-        "for f in ('qp/_native.c', 'py.typed'):\n"
+        "for f in ('qp/_native.c', 'qp/_op.cpp', 'py.typed'):\n"
         "    assert res.files('abnet').joinpath(f).is_file(), f\n"
     )
     out = _run([bin_dir / "python", "-c", script], cwd=work).splitlines()

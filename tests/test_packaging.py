@@ -39,7 +39,7 @@ def test_pyproject_reads_the_version_and_ships_the_data():
     assert tool["dynamic"]["version"] == {"attr": "abnet._version.__version__"}
     assert project["project"]["license"] == "MIT"
     data = tool["package-data"]
-    assert "py.typed" in data["abnet"] and "_native.c" in data["abnet.qp"]
+    assert "py.typed" in data["abnet"] and {"_native.c", "_op.cpp"} <= set(data["abnet.qp"])
     assert (ROOT / "src" / "abnet" / "py.typed").is_file()
     # the entry point names the function the fast suite tests (tests/envs/test_gym.py)
     module, attr = project["project"]["entry-points"]["gymnasium.envs"]["abnet"].split(":")

@@ -61,8 +61,7 @@ def _abi() -> str:
 
 def _tag(cc: str, cxx: str) -> str:
     parts = [SOURCE.read_bytes(), _native.SOURCE.read_bytes(),
-             " ".join((cc, *_C_FLAGS, cxx, *CXX_FLAGS, _abi(), torch.__version__,
-                       str(_torch_paths()[1]))).encode()]
+             " ".join((cc, *_C_FLAGS, cxx, *CXX_FLAGS, _abi(), torch.__version__)).encode()]
     return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
 
 
