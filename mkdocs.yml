@@ -38,6 +38,7 @@ nav:
       - notes/2026-12-22-one-sensor-uncertainty-split.md
       - notes/2026-12-22-one-sensor-methods.md
       - notes/2026-12-22-one-noise-process-per-table.md
+      - notes/2026-12-22-speed-floors.md
   - Design: DESIGN.md
   - API reference:
       - abnet: api/abnet.md
