@@ -30,6 +30,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -90,11 +91,17 @@ def _set_limits() -> None:
                                   [AUTO_MAX_M[1], AUTO_MAX_M[2]])
 
 
+_lock = threading.Lock()
+
+
 @functools.cache
 def _load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
     """Build (once per tag) and load the operator; None where it cannot (see the docstring)."""
-    if _registered:
-        return _registered[0]
+    with _lock:  # (threads calling first at once: one build, one registration)
+        return _registered[0] if _registered else _build_and_load(cc, cxx)
+
+
+def _build_and_load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
     c, cpp = shutil.which(cc), shutil.which(cxx)
     if c is None or cpp is None or not sys.platform.startswith("linux"):
         return None
