@@ -106,10 +106,12 @@ def _build_and_load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]
     if c is None or cpp is None or not sys.platform.startswith("linux"):
         return None
     stem = f"qp_op_{_tag(cc, cxx)}"
-    failed = _native._cache_dir() / f"{stem}.failed"
-    if failed.is_file():
-        return None
+    folder = _native._cache_dir()
+    failed = folder / f"{stem}.failed"
     try:
+        _native._private_folder(folder)  # (a marker counts only in a folder no one else writes)
+        if failed.is_file():
+            return None
         path = _native.cached_build(stem, functools.partial(_build, c, cpp))
         torch.ops.load_library(str(path))
     except _native._Unsafe as err:
