@@ -10,3 +10,14 @@ def single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+@pytest.fixture
+def failing_compiler(tmp_path):
+    """``make(name)``: a compiler script that prints ``<name>: no such thing`` and fails."""
+    def make(name):
+        path = tmp_path / f"broken-{name}"
+        path.write_text(f"#!/bin/sh\necho '{name}: no such thing' >&2\nexit 1\n")
+        path.chmod(0o755)
+        return path
+    return make

@@ -166,11 +166,9 @@ def test_without_a_compiler_the_tensor_code_runs(monkeypatch, tmp_path):
     torch.testing.assert_close(u, solve_qp(H, F, A, b), atol=1e-12, rtol=0)
 
 
-def test_a_failing_compiler_warns_once_and_the_tensor_code_runs(monkeypatch, tmp_path):
-    broken = tmp_path / "broken-cc"
-    broken.write_text("#!/bin/sh\necho 'cc: no such thing' >&2\nexit 1\n")
-    broken.chmod(0o755)
-    monkeypatch.setenv("CC", str(broken))
+def test_a_failing_compiler_warns_once_and_the_tensor_code_runs(monkeypatch, tmp_path,
+                                                                failing_compiler):
+    monkeypatch.setenv("CC", str(failing_compiler("cc")))
     monkeypatch.setenv("ABNET_CACHE", str(tmp_path / "cache"))
     with pytest.warns(RuntimeWarning, match="no such thing"):
         assert _native.library() is None

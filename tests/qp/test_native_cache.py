@@ -31,7 +31,7 @@ SRC = str(Path(_native.__file__).parents[2])
 @pytest.fixture(autouse=True)
 def fresh_load(monkeypatch):
     # as in a fresh process: neither the C library nor the C++ operator loaded
-    monkeypatch.setattr(_op, "_registered", [])
+    monkeypatch.setattr(_op, "_loaded", None)
     _native._load.cache_clear()
     _op._load.cache_clear()
     yield

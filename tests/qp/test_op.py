@@ -82,7 +82,7 @@ def test_the_status_says_why_it_declined():
 
 
 def test_calls_without_gradients_do_not_build_it(monkeypatch):
-    monkeypatch.setattr(_op, "_registered", [])
+    monkeypatch.setattr(_op, "_loaded", None)
     assert _op.operator(build=False) is None  # a fresh process: not loaded, not built
     monkeypatch.setenv("ABNET_NATIVE", "0")
     assert _op.operator() is None
@@ -102,7 +102,7 @@ print(solve_qp(H, F, A, b).grad_fn.name())
 def test_built_once_then_loaded_from_the_cache(tmp_path):
     cache = tmp_path / "cache"
     cache.mkdir(mode=0o700)
-    for path in _op._registered_files():  # this process's build, as a later process finds it
+    for path in _op._loaded_files():  # this process's build, as a later process finds it
         shutil.copy2(path, cache / path.name)
     stamps = {p.name: p.stat().st_mtime_ns for p in cache.iterdir()}
     (tmp_path / "qp_tests").symlink_to(Path(__file__).parent)
@@ -117,13 +117,11 @@ def test_built_once_then_loaded_from_the_cache(tmp_path):
     assert op_files and all((cache / n).stat().st_mtime_ns == s for n, s in op_files.items())
 
 
-def test_a_failed_build_warns_once_and_is_not_tried_again(tmp_path, monkeypatch):
-    broken = tmp_path / "broken-cxx"
-    broken.write_text("#!/bin/sh\necho 'c++: no such thing' >&2\nexit 1\n")
-    broken.chmod(0o755)
-    monkeypatch.setenv("CXX", str(broken))
+def test_a_failed_build_warns_once_and_is_not_tried_again(tmp_path, monkeypatch,
+                                                          failing_compiler):
+    monkeypatch.setenv("CXX", str(failing_compiler("c++")))
     monkeypatch.setenv("ABNET_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(_op, "_registered", [])
+    monkeypatch.setattr(_op, "_loaded", None)
     _op._load.cache_clear()
     try:
         with pytest.warns(RuntimeWarning, match="no such thing"):

@@ -99,6 +99,13 @@ def _eligible(t: torch.Tensor) -> bool:
     return type(t) is torch.Tensor and t.is_cpu and not _wrapped(t) and not t.is_neg()
 
 
+def _needs_grad(H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
+                ) -> bool:
+    """Whether a call on these tensors builds an autograd node."""
+    return torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
+                                        or (H is not None and H.requires_grad))
+
+
 def _options(F: Any, A: Any, b: Any, method: object, on_infeasible: object) -> bool:
     return (method == "explicit" or method == "auto") and on_infeasible in ON_INFEASIBLE and (
         type(F) is torch.Tensor and type(A) is torch.Tensor and type(b) is torch.Tensor)
@@ -162,9 +169,7 @@ def solve(
     if _options(F, A, b, method, on_infeasible) and (H is None or type(H) is torch.Tensor) \
             and not (torch.compiler.is_compiling() or torch.jit.is_tracing()) \
             and not (_wrapped(F) or _wrapped(A) or _wrapped(b) or (H is not None and _wrapped(H))):
-        grad = torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
-                                            or (H is not None and H.requires_grad))
-        op = _op.operator(build=grad)
+        op = _op.operator(build=_needs_grad(H, F, A, b))
         if op is not None:  # the C++ operator: these checks, and everything below, in C++
             u, status = op(H, F, A, b, method == "auto")
             return u if status == 0 else None
@@ -179,8 +184,7 @@ def solve_in_python(
     if call is None:
         return None
     lib, n, m, q, lead, strides = call
-    if torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
-                                    or (H is not None and H.requires_grad)):
+    if _needs_grad(H, F, A, b):
         status: list[int] = []
         u = FastQP.apply(H, F, A, b, call, status)
         return u if status[0] == 0 else None
@@ -229,8 +233,7 @@ def solver_for(
         if _layout(H, F, A, b) != layout or not (
                 _eligible(F) and _eligible(A) and _eligible(b) and (H is None or _eligible(H))):
             return None
-        if torch.is_grad_enabled() and (F.requires_grad or A.requires_grad or b.requires_grad
-                                        or (H is not None and H.requires_grad)):
+        if _needs_grad(H, F, A, b):
             return None
         lib = _native.library()
         return None if lib is None else _forward(lib, n, m, q, lead, strides, H, F, A, b)

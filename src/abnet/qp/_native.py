@@ -168,6 +168,12 @@ def cached_build(stem: str, build: Callable[[str], object]) -> Path:
     return path
 
 
+def failure(err: OSError | subprocess.SubprocessError) -> str:
+    """One line saying why a build failed: the compiler's last line of stderr, or the error."""
+    detail = getattr(err, "stderr", b"") or b""
+    return (detail.decode(errors="replace").strip().splitlines()[-1:] or [str(err)])[0]
+
+
 def _tag(compiler: str) -> str:
     source = SOURCE.read_bytes()
     return hashlib.sha256(source + " ".join((compiler, *FLAGS)).encode()).hexdigest()[:16]
@@ -189,10 +195,8 @@ def _load(compiler: str) -> ctypes.CDLL | None:
                       "(same results, slower)", RuntimeWarning, stacklevel=2)
         return None
     except (OSError, subprocess.SubprocessError) as err:
-        detail = getattr(err, "stderr", b"") or b""
-        detail = detail.decode(errors="replace").strip().splitlines()[-1:] or [str(err)]
         warnings.warn(f"abnet.qp: the C path could not be built or loaded with {cc} "
-                      f"({detail[0]}); the tensor code runs instead (same results, slower)",
+                      f"({failure(err)}); the tensor code runs instead (same results, slower)",
                       RuntimeWarning, stacklevel=2)
         return None
     lib.abnet_qp_forward.argtypes = _ARGS_FORWARD
@@ -215,16 +219,19 @@ def _load(compiler: str) -> ctypes.CDLL | None:
 _ENV_BYTES = getattr(os.environ, "_data", None) if os.name == "posix" else None
 
 
+def env(name: str, default: str) -> str:
+    """``os.environ.get(name, default)``, reading the one entry where the platform allows."""
+    if isinstance(_ENV_BYTES, dict) and os.environ._data is _ENV_BYTES:  # type: ignore[attr-defined]
+        value = _ENV_BYTES.get(name.encode())
+        return default if value is None else os.fsdecode(value)
+    return os.environ.get(name, default)
+
+
 def library() -> ctypes.CDLL | None:
     """The loaded C library, or None where the tensor code runs (see the module docstring)."""
-    if isinstance(_ENV_BYTES, dict) and os.environ._data is _ENV_BYTES:  # type: ignore[attr-defined]
-        if _ENV_BYTES.get(b"ABNET_NATIVE") == b"0":
-            return None
-        cc = _ENV_BYTES.get(b"CC")
-        return _load("cc" if cc is None else os.fsdecode(cc))
-    if os.environ.get("ABNET_NATIVE", "1") == "0":
+    if env("ABNET_NATIVE", "1") == "0":
         return None
-    return _load(os.environ.get("CC", "cc"))
+    return _load(env("CC", "cc"))
 
 
 def usable(*tensors: torch.Tensor | None) -> bool:

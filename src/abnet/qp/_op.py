@@ -34,7 +34,6 @@ import threading
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -47,8 +46,9 @@ CXX_FLAGS = ("-O2", "-std=c++17", "-fPIC", "-shared", "-w")
 # the C source as the C library compiles it, to an object file
 _C_FLAGS = tuple(flag for flag in _native.FLAGS if flag != "-shared") + ("-c",)
 
-# the library registered in this process (a namespace can be registered once per process)
-_registered: list[Any] = []
+# (the operator, its library file) registered in this process (a namespace can be registered
+# once per process), or None
+_loaded: tuple[Callable[..., tuple[torch.Tensor, int]], Path] | None = None
 
 
 def _torch_paths() -> tuple[list[Path], Path]:
@@ -98,7 +98,7 @@ _lock = threading.Lock()
 def _load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
     """Build (once per tag) and load the operator; None where it cannot (see the docstring)."""
     with _lock:  # (threads calling first at once: one build, one registration)
-        return _registered[0] if _registered else _build_and_load(cc, cxx)
+        return _loaded[0] if _loaded is not None else _build_and_load(cc, cxx)
 
 
 def _build_and_load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
@@ -119,25 +119,25 @@ def _build_and_load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]
                       "instead (same results, slower)", RuntimeWarning, stacklevel=2)
         return None
     except (OSError, subprocess.SubprocessError) as err:
-        detail = getattr(err, "stderr", b"") or b""
-        detail = detail.decode(errors="replace").strip().splitlines()[-1:] or [str(err)]
+        detail = _native.failure(err)
         try:  # (a folder that cannot be written gets no marker: tried again next process)
-            failed.write_text(f"{detail[0]}\n")
+            failed.write_text(f"{detail}\n")
         except OSError:
             pass
         warnings.warn(f"abnet.qp: the C++ operator could not be built or loaded with {cpp} "
-                      f"({detail[0]}); the Python node runs instead (same results, slower); "
+                      f"({detail}); the Python node runs instead (same results, slower); "
                       f"delete {failed} to try again", RuntimeWarning, stacklevel=2)
         return None
     _set_limits()
-    _registered.append(torch.ops.abnet_qp.fast_qp.default)
-    _registered.append((path, path.with_suffix(".json")))
-    return _registered[0]
+    global _loaded
+    _loaded = (torch.ops.abnet_qp.fast_qp.default, path)
+    return _loaded[0]
 
 
-def _registered_files() -> tuple[Path, Path]:
+def _loaded_files() -> tuple[Path, Path]:
     """The library this process loaded and its record (after :func:`operator`)."""
-    return _registered[1]
+    assert _loaded is not None
+    return _loaded[1], _loaded[1].with_suffix(".json")
 
 
 def operator(build: bool = True) -> Callable[..., tuple[torch.Tensor, int]] | None:
@@ -151,17 +151,8 @@ def operator(build: bool = True) -> Callable[..., tuple[torch.Tensor, int]] | No
     With ``build=False`` only an operator this process has already loaded is returned: the
     calls without gradients (where the Python around the C call is small) never build it.
     """
-    env = _native._ENV_BYTES
-    if isinstance(env, dict) and os.environ._data is env:  # type: ignore[attr-defined]
-        if env.get(b"ABNET_NATIVE") == b"0":
-            return None
-        if not build:
-            return _registered[0] if _registered else None
-        cc, cxx = env.get(b"CC"), env.get(b"CXX")
-        return _load("cc" if cc is None else os.fsdecode(cc),
-                     "c++" if cxx is None else os.fsdecode(cxx))
-    if os.environ.get("ABNET_NATIVE", "1") == "0":
+    if _native.env("ABNET_NATIVE", "1") == "0":
         return None
     if not build:
-        return _registered[0] if _registered else None
-    return _load(os.environ.get("CC", "cc"), os.environ.get("CXX", "c++"))
+        return None if _loaded is None else _loaded[0]
+    return _load(_native.env("CC", "cc"), _native.env("CXX", "c++"))
