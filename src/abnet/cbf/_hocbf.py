@@ -505,6 +505,20 @@ class HOCBF:
         """Rows of A: J HOCBF rows plus one per finite control bound entry."""
         return self.num_constraints + self._bounds64[0].shape[0]
 
+    def control_limits(self) -> tuple[Tensor, Tensor]:
+        """``(u_min, u_max)``, each ``(q,)`` float64 on the CPU; ``-inf``/``inf`` where unbounded."""
+        a, b = self._bounds64
+        q = self.system.control_dim
+        lo = torch.full((q,), -torch.inf, dtype=torch.float64)
+        hi = torch.full((q,), torch.inf, dtype=torch.float64)
+        for row, bound in zip(a, b, strict=True):
+            k = int(row.abs().argmax())
+            if float(row[k]) > 0:
+                hi[k] = bound
+            else:
+                lo[k] = -bound
+        return lo, hi
+
     def __repr__(self) -> str:
         names = [c.name or f"b{j}" for j, c in enumerate(self.constraints)]
         return (

@@ -3,10 +3,10 @@
 from ._abnet import ABNet as ABNet
 from ._abnet import ABNetInfo as ABNetInfo
 from ._abnet import BarrierNet as BarrierNet
-from ._certify import CERTIFY_TOL as CERTIFY_TOL
-from ._certify import FAILURES as FAILURES
-from ._certify import Certificate as Certificate
-from ._certify import certify as certify
+from ..cbf import CERTIFY_TOL as CERTIFY_TOL
+from ..cbf import FAILURES as FAILURES
+from ..cbf import Certificate as Certificate
+from ..cbf import certify as certify
 from ._merge import merge as merge
 from ._merge import tie_lower as tie_lower
 from ._stacked import StackedMLP as StackedMLP

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..cbf._hocbf import _top_for
+from ._hocbf import _top_for
 
 __all__ = ["CERTIFY_TOL", "FAILURES", "Certificate", "certify"]
 
