@@ -1,0 +1,150 @@
+"""A Gymnasium wrapper that passes every action through a :class:`~abnet.cbf.SafetyFilter`."""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ..cbf import SafetyFilter
+
+__all__ = ["SafetyFilterWrapper"]
+
+
+def _vector(value: Any, name: str, dim: int) -> np.ndarray:
+    """A float64 (dim,) vector, or a ValueError naming the function that produced it."""
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must give {dim} real numbers, gave {type(value).__name__}") from err
+    if arr.shape != (dim,):
+        raise ValueError(f"{name} must give {dim} numbers, gave shape {np.shape(value)}")
+    return arr
+
+
+class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Filter every action of a Gymnasium env through a safety filter before ``env.step``.
+
+    At each step the wrapper reads the state ``x`` of the system the filter models, turns the
+    agent's action into a nominal control ``u_nom``, applies ``u, _ = filt(x, u_nom)`` and
+    steps the env with the action of ``u``. The agent keeps the env's action and observation
+    spaces; what the filter did is ``info["safety_filter"]``:
+
+    * ``"intervened"``, ``"feasible"``, ``"relaxed"``, ``"fallback"``, ``"certified"``: bools
+      (see :class:`~abnet.cbf.FilterInfo`; ``certified``: the certificate held at ``x``);
+    * ``"u_nom"``, ``"u"``: ``(q,)`` float64, the nominal and applied controls;
+    * ``"barrier"``, ``"psi"``, ``"margin"``: ``(J,)`` float64, ``b_j(x)``, ``ψ_{m_j-1}(x)``
+      and the top-order margin of ``u`` at the state the filter saw (before the step).
+
+    Args:
+        env: the Gymnasium env.
+        filt: the :class:`~abnet.cbf.SafetyFilter` of the env's dynamics (e.g.
+            ``SafetyFilter.from_env(env.unwrapped.env)`` for the library's envs). The wrapper
+            keeps its own copy, so one filter can serve many wrapped envs (vector envs).
+        obs_to_state: ``(obs, info) -> (n,)``, the filter's state from the last observation
+            and info. Default: ``info["state"]`` where the env reports one (the library's
+            envs do), else the observation itself.
+        action_to_control: ``action -> (q,)`` nominal control; default: the action.
+        control_to_action: ``(q,) -> action``; default: the control as an array of the action
+            space's dtype and shape.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> import abnet.envs
+        >>> env = gym.make("abnet/Robot2D-v0")
+        >>> filt = SafetyFilter.from_env(env.unwrapped.env)
+        >>> env = SafetyFilterWrapper(env, filt)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        >>> sorted(info["safety_filter"])[:3]
+        ['barrier', 'certified', 'fallback']
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        filt: SafetyFilter,
+        *,
+        obs_to_state: Callable[[Any, dict[str, Any]], Any] | None = None,
+        action_to_control: Callable[[Any], Any] | None = None,
+        control_to_action: Callable[[np.ndarray], Any] | None = None,
+    ) -> None:
+        if not isinstance(env, gym.Env):
+            raise TypeError(f"env must be a gymnasium.Env, received {type(env).__name__}")
+        if not isinstance(filt, SafetyFilter):
+            raise TypeError(f"filt must be an abnet.cbf.SafetyFilter, received "
+                            f"{type(filt).__name__}")
+        for name, fn in (("obs_to_state", obs_to_state), ("action_to_control", action_to_control),
+                         ("control_to_action", control_to_action)):
+            if fn is not None and not callable(fn):
+                raise TypeError(f"{name} must be callable or None, received {type(fn).__name__}")
+        q = filt.hocbf.system.control_dim
+        if control_to_action is None and not (
+                isinstance(env.action_space, gym.spaces.Box) and env.action_space.shape == (q,)):
+            raise ValueError(
+                f"the env's action space {env.action_space} is not a ({q},) Box of the filter's "
+                "controls; pass control_to_action= (and action_to_control=)"
+            )
+        gym.utils.RecordConstructorArgs.__init__(
+            self, filt=filt, obs_to_state=obs_to_state, action_to_control=action_to_control,
+            control_to_action=control_to_action)
+        gym.Wrapper.__init__(self, env)
+        self.filter = copy.copy(filt)  # its own held control ("hold")
+        self.filter.reset()
+        self.obs_to_state = obs_to_state
+        self.action_to_control = action_to_control
+        self.control_to_action = control_to_action
+        self._last: tuple[Any, dict[str, Any]] | None = None
+
+    def _state(self) -> np.ndarray:
+        n = self.filter.hocbf.system.state_dim
+        obs, info = self._last
+        if self.obs_to_state is not None:
+            return _vector(self.obs_to_state(obs, info), "obs_to_state", n)
+        if isinstance(info, dict) and "state" in info:
+            return _vector(info["state"], 'info["state"]', n)
+        return _vector(obs, "the observation (pass obs_to_state=)", n)
+
+    def _action(self, u: np.ndarray) -> Any:
+        if self.control_to_action is not None:
+            return self.control_to_action(u)
+        space = self.env.action_space
+        return u.astype(space.dtype).reshape(space.shape)
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and the filter's held control."""
+        obs, info = self.env.reset(**kwargs)
+        self.filter.reset()
+        self._last = (obs, info)
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """Filter ``action``, step the env with the result; ``info["safety_filter"]`` says how."""
+        if self._last is None:
+            raise RuntimeError("call reset() before step()")
+        q = self.filter.hocbf.system.control_dim
+        u_nom = (action if self.action_to_control is None else self.action_to_control(action))
+        u_nom = np.asarray(u_nom, dtype=np.float64).reshape(-1)
+        if u_nom.shape != (q,):
+            raise ValueError(f"the nominal control must have {q} entries, received shape "
+                             f"{np.shape(u_nom)}")
+        x = torch.from_numpy(self._state())
+        u, fi = self.filter(x, torch.from_numpy(u_nom))
+        u = u.detach().numpy().astype(np.float64)
+        obs, reward, terminated, truncated, info = self.env.step(self._action(u))
+        cert = fi.certificate
+        info = dict(info)
+        info["safety_filter"] = {
+            "intervened": bool(fi.intervened), "feasible": bool(fi.feasible),
+            "relaxed": bool(fi.relaxed), "fallback": bool(fi.fallback),
+            "certified": bool(cert.holds), "u_nom": u_nom, "u": u,
+            "barrier": cert.psi[..., 0].numpy().astype(np.float64),
+            "psi": fi.psi.numpy().astype(np.float64),
+            "margin": fi.margin.numpy().astype(np.float64),
+        }
+        self._last = (obs, info)
+        return obs, reward, terminated, truncated, info
