@@ -325,6 +325,37 @@ class SafetyFilter:
         _, _, _, lo, hi = self._constants(u_nom.dtype, u_nom.device)
         return torch.maximum(torch.minimum(out, hi), lo)
 
+    @staticmethod
+    def _least_violation(H: Tensor | None, F: Tensor, A: Tensor, b: Tensor, rows: Tensor,
+                         J: int) -> Tensor:
+        """(B, q) controls of least HOCBF-row violation within the control bounds.
+
+        ``min ½uᵀHu + Fᵀu + ρ (1ᵀs + ½|s|²)  s.t.  A_j u <= b_j + s_j (the J HOCBF rows),
+        the bound rows exactly, s >= 0``, with ``ρ = 1e6 (1 + |H| + |F|)`` per sample: the
+        actuator limits are physical, so only the barrier conditions give way. Solved for the
+        samples in ``rows`` only; the other rows of the result are zero.
+        """
+        idx = rows.nonzero().squeeze(-1)
+        k, q = idx.numel(), F.shape[-1]
+        Fk, Ak, bk = F[idx], A[idx], b[idx]
+        eye = torch.eye(q, dtype=F.dtype, device=F.device).expand(k, q, q)
+        Hk = eye if H is None else H.expand(k, q, q)
+        rho = 1e6 * (1 + torch.linalg.matrix_norm(Hk.detach()) + Fk.detach().norm(dim=-1))
+        n_b = Ak.shape[-2] - J
+        Hs = torch.zeros(k, q + J, q + J, dtype=F.dtype, device=F.device)
+        Hs[:, :q, :q] = Hk
+        Hs[:, q:, q:] = rho.view(k, 1, 1) * torch.eye(J, dtype=F.dtype, device=F.device)
+        Fs = torch.cat([Fk, rho.view(k, 1).expand(k, J)], -1)
+        slack = -torch.eye(J, dtype=F.dtype, device=F.device).expand(k, J, J)
+        As = torch.cat([
+            torch.cat([Ak[:, :J], slack], -1),  # A_j u - s_j <= b_j
+            torch.cat([Ak[:, J:], Ak.new_zeros(k, n_b, J)], -1),  # the bounds, exact
+            torch.cat([Ak.new_zeros(k, J, q), slack], -1),  # -s <= 0
+        ], -2)
+        bs = torch.cat([bk, bk.new_zeros(k, J)], -1)
+        us = solve_qp(Hs, Fs, As, bs)
+        return F.new_zeros(F.shape).index_put((idx,), us[:, :q])
+
     # --------------------------------------------------------------------------------- call
     def __call__(self, x: Tensor, u_nom: Tensor) -> tuple[Tensor, FilterInfo]:
         """Filter nominal controls at states.
@@ -343,6 +374,7 @@ class SafetyFilter:
         x, u_nom, batch = self._check(x, u_nom)
         top, lower, H, _, _ = self._constants(x.dtype, x.device)
         B, q = u_nom.shape
+        J = self.hocbf.num_constraints
         finite_in = x.isfinite().all(-1) & u_nom.isfinite().all(-1)
         xs = torch.where(finite_in.unsqueeze(-1), x, torch.zeros_like(x))
         terms = self.hocbf.terms(xs, None if lower is None else lower.expand(B, *lower.shape))
@@ -362,17 +394,19 @@ class SafetyFilter:
             indices = tuple(tuple(int(i) for i in np.unravel_index(k, shape))[: len(batch)]
                             for k in flat)
             raise InfeasibleQPError(indices, tuple(float(qp.max_violation[k]) for k in flat))
+        relax = good & ~qp.feasible
+        if self.on_infeasible == "relax" and bool(relax.any()) and A.shape[-2] > J:
+            u = torch.where(relax.unsqueeze(-1), self._least_violation(H, F, A, b, relax, J), u)
         use_fb = ~good | (~qp.feasible if self.on_infeasible == "fallback" else torch.zeros_like(
             good))
         if bool(use_fb.any()):
             u = torch.where(use_fb.unsqueeze(-1), self._fallback(x, u_nom, use_fb, batch), u)
-        relaxed = good & ~qp.feasible & ~use_fb
+        relaxed = relax & ~use_fb
         with torch.no_grad():
             diff = (u - u_nom).abs().amax(-1)
             intervened = use_fb | ~(diff <= self.tol * (1 + u_nom.abs().amax(-1)))
         if self.fallback == "hold":
             self._held = u.detach().clone()
-        J = self.hocbf.num_constraints
         with torch.no_grad():  # a state that is not finite is outside every set
             seen = finite_in.view(B, 1)
             terms = replace(

@@ -506,7 +506,7 @@ class HOCBF:
         return self.num_constraints + self._bounds64[0].shape[0]
 
     def control_limits(self) -> tuple[Tensor, Tensor]:
-        """``(u_min, u_max)``, each ``(q,)`` float64 on the CPU; ``-inf``/``inf`` where unbounded."""
+        """``(u_min, u_max)``, each ``(q,)`` float64 on the CPU (``-inf``/``inf``: unbounded)."""
         a, b = self._bounds64
         q = self.system.control_dim
         lo = torch.full((q,), -torch.inf, dtype=torch.float64)

@@ -20,7 +20,8 @@ def _vector(value: Any, name: str, dim: int) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError) as err:
-        raise TypeError(f"{name} must give {dim} real numbers, gave {type(value).__name__}") from err
+        raise TypeError(f"{name} must give {dim} real numbers, gave {type(value).__name__}"
+                        ) from err
     if arr.shape != (dim,):
         raise ValueError(f"{name} must give {dim} numbers, gave shape {np.shape(value)}")
     return arr
