@@ -9,6 +9,7 @@ from abnet.cbf import (
     HOCBF,
     ControlAffineSystem,
     SafetyConstraint,
+    SafetyFilter,
     check_feasibility,
     detect_relative_degree,
 )
@@ -152,3 +153,77 @@ def test_correct_results_for_edge_inputs(robot):
     # float32 states in check_feasibility are computed in float64
     frac, info = check_feasibility(robot, x.float(), lower=1.0, top=1.0, worst=0)
     assert frac.dtype == DT and info.worst.shape == (0, 4)
+
+
+def _u(count: int = 3) -> torch.Tensor:
+    return torch.zeros(count, 2, dtype=DT)
+
+
+# (name, call(hocbf) -> anything, exception, message)
+SAFETY_FILTER = [
+    ("not an HOCBF", lambda h: SafetyFilter(None), TypeError,
+     r"hocbf must be an abnet.cbf.HOCBF, received NoneType"),
+    ("penalties of the wrong shape", lambda h: SafetyFilter(h, (1.0, 1.0, 1.0)), ValueError,
+     r"penalties must be a float, \(2,\) \(one per order 1..2\) or \(1, 2\) \(per constraint "
+     r"and order\), received shape \(3,\)"),
+    ("negative penalties", lambda h: SafetyFilter(h, -1.0), ValueError,
+     r"penalties must be finite and >= 0, received \[\[-1.0, -1.0\]\]"),
+    ("NaN penalties", lambda h: SafetyFilter(h, (1.0, float("nan"))), ValueError,
+     r"penalties must be finite and >= 0"),
+    ("penalties of a string", lambda h: SafetyFilter(h, "one"), TypeError,
+     r"penalties must be a float, \(2,\) or \(1, 2\) values \(orders 1..2\), received str"),
+    ("penalties a bool", lambda h: SafetyFilter(h, True), TypeError,
+     r"penalties must be a float, \(2,\) or \(1, 2\) values, received a bool"),
+    ("H not positive definite", lambda h: SafetyFilter(h, H=[[1.0, 2.0], [2.0, 1.0]]),
+     ValueError, r"H must be positive definite"),
+    ("H not symmetric", lambda h: SafetyFilter(h, H=[[1.0, 0.5], [0.0, 1.0]]), ValueError,
+     r"H must be a finite symmetric matrix"),
+    ("H weights not positive", lambda h: SafetyFilter(h, H=[1.0, 0.0]), ValueError,
+     r"H as weights must be 2 finite positive values, received \[1.0, 0.0\]"),
+    ("H of the wrong shape", lambda h: SafetyFilter(h, H=torch.ones(3, 3)), ValueError,
+     r"H must be a float, \(2,\) weights or a \(2, 2\) matrix, received shape \(3, 3\)"),
+    ("unknown on_infeasible", lambda h: SafetyFilter(h, on_infeasible="ignore"), ValueError,
+     r"on_infeasible must be one of \['relax', 'fallback', 'raise'\], received 'ignore'"),
+    ("unknown fallback", lambda h: SafetyFilter(h, fallback="brake"), ValueError,
+     r"fallback must be one of \['zero', 'hold'\] or a callable"),
+    ("negative tol", lambda h: SafetyFilter(h, tol=-1e-3), ValueError,
+     r"tol must be a finite number >= 0, received -0.001"),
+    ("x of ints", lambda h: SafetyFilter(h)(_x().long(), _u()), TypeError,
+     r"x must be a floating-point tensor of shape \(\.\.\., 4\) \(the state\), received dtype "
+     r"torch.int64"),
+    ("complex u_nom", lambda h: SafetyFilter(h)(_x(), _u().to(torch.complex128)), TypeError,
+     r"u_nom must be a floating-point tensor of shape \(\.\.\., 2\)"),
+    ("x of the wrong size", lambda h: SafetyFilter(h)(_x()[:, :3], _u()), ValueError,
+     r"x must have shape \(\.\.\., 4\) \(the state\), received \(3, 3\)"),
+    ("u_nom of the wrong size", lambda h: SafetyFilter(h)(_x(), torch.zeros(3, 3, dtype=DT)),
+     ValueError, r"u_nom must have shape \(\.\.\., 2\) \(the nominal control\), received \(3, 3\)"),
+    ("leading dims that do not broadcast", lambda h: SafetyFilter(h)(_x(3), _u(2)), ValueError,
+     r"the leading dims of x \(3, 4\) and u_nom \(2, 2\) do not broadcast"),
+    ("u_nom of text", lambda h: SafetyFilter(h)(_x(), "fast"), ValueError,
+     r"could not convert string to float"),
+    ("x on the meta device", lambda h: SafetyFilter(h)(_x().to("meta"), _u().to("meta")),
+     ValueError, r"x must be a dense tensor with values, received layout torch.strided on meta"),
+    ("sparse x", lambda h: SafetyFilter(h)(_x().to_sparse(), _u()), ValueError,
+     r"x must be a dense tensor with values, received layout torch.sparse_coo"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "error", "message"), SAFETY_FILTER,
+                         ids=[c[0] for c in SAFETY_FILTER])
+def test_safety_filter(robot, case, call, error, message):
+    with pytest.raises(error, match=message):
+        call(robot)
+
+
+def test_safety_filter_edge_inputs(robot):
+    filt = SafetyFilter(robot)
+    # an empty batch gives an empty result
+    u, info = filt(torch.zeros(0, 4, dtype=DT), torch.zeros(0, 2, dtype=DT))
+    assert u.shape == (0, 2) and info.feasible.shape == (0,) and info.margin.shape == (0, 1)
+    # a nominal control of 1e300 is solved (rescaled by the QP) and meets the bound
+    u, info = filt(_x(2), torch.tensor([[1e300, 0.0], [0.1, 0.1]], dtype=DT))
+    assert u[0].tolist() == [1.0, 0.0] and info.feasible.tolist() == [True, True]
+    # penalties as a (J, M) tensor and one per order give the same filter
+    a = SafetyFilter(robot, torch.tensor([[0.5, 2.0]]))(_x(), _u())[0]
+    b = SafetyFilter(robot, (0.5, 2.0))(_x(), _u())[0]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
