@@ -242,15 +242,15 @@ class SafetyFilter:
         *,
         use_bounds: bool = True,
         class_k: Any = "linear",
-        trace: bool = False,
+        trace: bool = True,
         **kwargs: Any,
     ) -> SafetyFilter:
         """The filter of a library simulator (:class:`abnet.envs.BatchedEnv`).
 
         Its HOCBF is built from the env's ``system`` and ``constraints`` and, with
         ``use_bounds``, its control box; the other keyword arguments go to the constructor.
-        ``trace=True`` traces the HOCBF terms of single states (a few times faster at batch
-        1; the library's envs are pure functions of the state).
+        ``trace`` (default True) traces the HOCBF terms of single states, 2-3x faster at
+        batch 1 (the library's envs are pure functions of the state, as tracing needs).
         """
         for attr in ("system", "constraints", "control_bounds"):
             if not hasattr(env, attr):
@@ -376,30 +376,35 @@ class SafetyFilter:
         B, q = u_nom.shape
         J = self.hocbf.num_constraints
         finite_in = x.isfinite().all(-1) & u_nom.isfinite().all(-1)
-        xs = torch.where(finite_in.unsqueeze(-1), x, torch.zeros_like(x))
+        all_finite = bool(finite_in.all())  # the common case skips every mask below
+        xs = x if all_finite else torch.where(finite_in.unsqueeze(-1), x, torch.zeros_like(x))
         terms = self.hocbf.terms(xs, None if lower is None else lower.expand(B, *lower.shape))
         A, b = self.hocbf.rows(terms, top)
         F = -(u_nom if H is None else u_nom @ H)  # H is symmetric
         good = (finite_in & A.isfinite().flatten(-2).all(-1) & b.isfinite().all(-1)
                 & F.isfinite().all(-1))
-        keep = good.unsqueeze(-1)
-        A = torch.where(keep.unsqueeze(-1), A, torch.zeros_like(A))
-        b = torch.where(keep, b, torch.ones_like(b))
-        F = torch.where(keep, F, torch.zeros_like(F))
+        all_good = all_finite and bool(good.all())
+        if not all_good:
+            keep = good.unsqueeze(-1)
+            A = torch.where(keep.unsqueeze(-1), A, torch.zeros_like(A))
+            b = torch.where(keep, b, torch.ones_like(b))
+            F = torch.where(keep, F, torch.zeros_like(F))
         u, qp = solve_qp(None if H is None else H.expand(B, q, q), F, A, b, return_info=True)
         solved = qp.feasible & good
-        if self.on_infeasible == "raise" and bool((good & ~qp.feasible).any()):
-            flat = (good & ~qp.feasible).nonzero().squeeze(-1).tolist()
+        relax = good & ~qp.feasible
+        any_relax = bool(relax.any())
+        if self.on_infeasible == "raise" and any_relax:
+            flat = relax.nonzero().squeeze(-1).tolist()
             shape = tuple(batch) or (1,)
             indices = tuple(tuple(int(i) for i in np.unravel_index(k, shape))[: len(batch)]
                             for k in flat)
             raise InfeasibleQPError(indices, tuple(float(qp.max_violation[k]) for k in flat))
-        relax = good & ~qp.feasible
-        if self.on_infeasible == "relax" and bool(relax.any()) and A.shape[-2] > J:
+        if self.on_infeasible == "relax" and any_relax and A.shape[-2] > J:
             u = torch.where(relax.unsqueeze(-1), self._least_violation(H, F, A, b, relax, J), u)
-        use_fb = ~good | (~qp.feasible if self.on_infeasible == "fallback" else torch.zeros_like(
-            good))
-        if bool(use_fb.any()):
+        use_fb = ~good
+        if self.on_infeasible == "fallback":
+            use_fb = use_fb | relax
+        if not all_good or (any_relax and self.on_infeasible == "fallback"):
             u = torch.where(use_fb.unsqueeze(-1), self._fallback(x, u_nom, use_fb, batch), u)
         relaxed = relax & ~use_fb
         with torch.no_grad():
@@ -407,17 +412,18 @@ class SafetyFilter:
             intervened = use_fb | ~(diff <= self.tol * (1 + u_nom.abs().amax(-1)))
         if self.fallback == "hold":
             self._held = u.detach().clone()
-        with torch.no_grad():  # a state that is not finite is outside every set
-            seen = finite_in.view(B, 1)
-            terms = replace(
-                terms, psi=torch.where(seen, terms.psi.detach(), math.nan),
-                lf=torch.where(seen, terms.lf.detach(), math.nan),
-                psi_all=torch.where(seen.unsqueeze(-1), terms.psi_all.detach(), math.nan))
+        if not all_finite:
+            with torch.no_grad():  # a state that is not finite is outside every set
+                seen = finite_in.view(B, 1)
+                terms = replace(
+                    terms, psi=torch.where(seen, terms.psi.detach(), math.nan),
+                    lf=torch.where(seen, terms.lf.detach(), math.nan),
+                    psi_all=torch.where(seen.unsqueeze(-1), terms.psi_all.detach(), math.nan))
         cert = _certificate(self.hocbf, terms, u, top, solved, None)
         info = FilterInfo(
             intervened=intervened.reshape(batch),
             margin=cert.margin.reshape(*batch, J),
-            psi=terms.psi.reshape(*batch, J),
+            psi=terms.psi.detach().reshape(*batch, J),
             feasible=solved.reshape(batch),
             relaxed=relaxed.reshape(batch),
             fallback=use_fb.reshape(batch),
