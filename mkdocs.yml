@@ -15,6 +15,7 @@ nav:
   - Getting started: getting_started.md
   - The layers: layers.md
   - Safety contract: safety.md
+  - A safety filter for any policy: safety_filter.md
   - Your own task: your_own_task.md
   - Reproducing: reproducing.md
   - Pretrained policies: pretrained.md
