@@ -87,30 +87,36 @@ def run(env, starts, policy, filt, steps: int, substeps: int, seed: int) -> dict
     }
 
 
-def speed_limited(env: Manipulator, penalties: float, w_max: float) -> SafetyFilter:
+def speed_limited(env: Manipulator, penalties: float, w_max: float, margin: float
+                  ) -> SafetyFilter:
     """The manipulator's filter plus joint-speed limits |ω_k| <= w_max (relative degree 1)."""
     limits = [SafetyConstraint(lambda x, k=k: w_max**2 - x[..., k] ** 2, relative_degree=1,
                                name=f"speed{k}") for k in (1, 3)]
     lo, hi = env.control_bounds
     return SafetyFilter(HOCBF(env.system, [*env.constraints, *limits], u_min=lo, u_max=hi),
-                        penalties)
+                        penalties, margin=margin)
 
 
-# (env, dt, penalties, filter): the settings measured
-CASES = [("robot2d", 0.1, 1.0, "env"), ("robot2d", 0.1, 5.0, "env"),
-         ("robot2d", 0.5, 1.0, "env"), ("robot2d", 0.5, 5.0, "env"),
-         ("manipulator", 0.1, 1.0, "env"), ("manipulator", 0.1, 1.0, "speed limit 1 rad/s"),
-         ("manipulator", 0.5, 1.0, "speed limit 1 rad/s")]
+# (env, dt, penalties, filter, margin δ): the settings measured
+CASES = [("robot2d", 0.1, 1.0, "env", 0.0), ("robot2d", 0.1, 5.0, "env", 0.0),
+         ("robot2d", 0.5, 1.0, "env", 0.0), ("robot2d", 0.5, 1.0, "env", 1.0),
+         ("robot2d", 0.5, 5.0, "env", 0.0),
+         ("manipulator", 0.1, 1.0, "env", 0.0),
+         ("manipulator", 0.1, 1.0, "speed limit 1 rad/s", 0.0),
+         ("manipulator", 0.1, 1.0, "speed limit 1 rad/s", 0.01),
+         ("manipulator", 0.5, 1.0, "speed limit 1 rad/s", 0.01)]
 
 
 def table(record: dict) -> str:
     """The Markdown table of a results record (docs/safety_filter.md)."""
-    lines = ["| env | dt (s) | penalties | filter | nominal control | runs with b < 0 | "
-             "min b | relaxed steps |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| env | dt (s) | penalties | filter | margin δ | nominal control | runs with b < 0 | "
+             "min b | relaxed steps |", "|---|---|---|---|---|---|---|---|---|"]
     for r in record["rows"]:
         kind = ("none" if not r["filtered"] else
                 "HOCBF" if r["filter"] == "env" else f"HOCBF + {r['filter']}")
-        lines.append(f"| {r['env']} | {r['dt']} | {r['penalties']:g} | {kind} | {r['policy']} | "
+        delta = f"{r['margin']:g}" if r["filtered"] else ""
+        lines.append(f"| {r['env']} | {r['dt']} | {r['penalties']:g} | {kind} | {delta} | "
+                     f"{r['policy']} | "
                      f"{r['violating_runs']} / {r['runs']} | {r['min_barrier']:.3g} | "
                      f"{r['relaxed_steps']} |")
     return "\n".join(lines)
@@ -131,25 +137,29 @@ def main() -> None:
         return
     rows = []
     t0 = time.perf_counter()
-    for name, dt, penalties, kind in CASES:
+    unfiltered = set()
+    for name, dt, penalties, kind, margin in CASES:
         env = Robot2D(dt=dt) if name == "robot2d" else Manipulator(dt=dt)
         gen = torch.Generator().manual_seed(args.seed)
         starts = (robot_starts(env, args.runs, gen) if name == "robot2d"
                   else env.initial_state(args.runs, generator=gen))
-        filt = (SafetyFilter.from_env(env, penalties) if kind == "env"
-                else speed_limited(env, penalties, 1.0))
+        filt = (SafetyFilter.from_env(env, penalties, margin=margin) if kind == "env"
+                else speed_limited(env, penalties, 1.0, margin))
         policies = {"aggressive": robot_aggressive if name == "robot2d"
                     else manipulator_aggressive, "random": random_controls}
         for pname, policy in policies.items():
             for filtered in (False, True):
-                if not filtered and kind != "env":
-                    continue  # the same unfiltered runs as the row above
+                if not filtered and (name, dt, pname) in unfiltered:
+                    continue  # the same unfiltered runs as a row above
+                if not filtered:
+                    unfiltered.add((name, dt, pname))
                 row = run(env, starts, policy, filt if filtered else None, args.steps, 10,
                           args.seed)
-                row.update(env=name, dt=dt, penalties=penalties, filter=kind, policy=pname,
-                           filtered=filtered)
+                row.update(env=name, dt=dt, penalties=penalties, filter=kind, margin=margin,
+                           policy=pname, filtered=filtered)
                 rows.append(row)
-                print(f"{name:11s} dt={dt:<4} p={penalties:<4} {kind:20s} {pname:10s} "
+                print(f"{name:11s} dt={dt:<4} p={penalties:<4} {kind:20s} d={margin:<5} "
+                      f"{pname:10s} "
                       f"filter={'on ' if filtered else 'off'} violating "
                       f"{row['violating_runs']:4d}/{row['runs']} min b "
                       f"{row['min_barrier']:9.4g} relaxed {row['relaxed_steps']}", flush=True)

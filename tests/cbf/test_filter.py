@@ -273,3 +273,27 @@ def test_info_is_detached_and_typed():
         assert not t.requires_grad
     for t in (info.intervened, info.feasible, info.relaxed, info.fallback):
         assert t.dtype == torch.bool
+
+
+def test_margin_keeps_the_condition_with_room_to_spare():
+    x = _states(200)
+    u_nom = torch.zeros(x.shape[0], 2, dtype=DT)
+    plain, info0 = SafetyFilter(_hocbf(False))(x, u_nom)
+    u, info = SafetyFilter(_hocbf(False), margin=100.0)(x, u_nom)
+    assert bool(info.feasible.all())
+    assert bool((info.margin >= 100.0 - 1e-6).all())  # the margin of the applied control
+    # it intervenes wherever plain zero control meets the condition by less than 100
+    lg, c = zip(*(_rows_by_hand(xk.numpy(), 1.0, 1.0) for xk in x), strict=True)
+    tight = torch.tensor([ci > -100.0 for ci in c])
+    assert torch.equal(info.intervened, tight)
+    assert int(info.intervened.sum()) > int(info0.intervened.sum())
+
+
+def test_margin_per_constraint_shifts_each_row():
+    env_b = [SafetyConstraint(P.ROBOT2D.b, relative_degree=2, name="a"),
+             SafetyConstraint(P.ROBOT2D.b, relative_degree=2, name="b")]
+    hocbf = HOCBF(P.ROBOT2D.system, env_b)
+    x = _states(50)
+    _, info = SafetyFilter(hocbf, margin=(0.0, 3.0))(x, torch.zeros(x.shape[0], 2, dtype=DT))
+    assert bool((info.margin[:, 1] >= 3.0 - 1e-6).all())
+    torch.testing.assert_close(info.margin[:, 0], info.margin[:, 1])  # the same b: row 1 binds

@@ -93,6 +93,26 @@ def _penalty_table(penalties: object, J: int, M: int) -> Tensor:
     return pen.contiguous()
 
 
+def _margins(margin: object, J: int) -> Tensor:
+    """The robustness margins as a (J,) float64 CPU tensor, finite and >= 0."""
+    if isinstance(margin, bool):
+        raise TypeError(f"margin must be a float or ({J},) values, received a bool")
+    try:
+        delta = torch.as_tensor(
+            margin.detach().cpu() if isinstance(margin, Tensor) else margin, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TypeError(f"margin must be a float or ({J},) values, received "
+                        f"{type(margin).__name__}") from err
+    if delta.ndim == 0:
+        delta = delta.expand(J)
+    if tuple(delta.shape) != (J,):
+        raise ValueError(f"margin must be a float or ({J},) values (one per constraint), "
+                         f"received shape {tuple(delta.shape)}")
+    if not bool(delta.isfinite().all()) or bool((delta < 0).any()):
+        raise ValueError(f"margin must be finite and >= 0, received {delta.tolist()}")
+    return delta.contiguous()
+
+
 def _cost_matrix(H: object, q: int) -> Tensor | None:
     """H as a (q, q) symmetric positive definite float64 CPU tensor, or None for identity."""
     if H is None:
@@ -183,6 +203,12 @@ class SafetyFilter:
             ``(x (k, n), u_nom (k, q)) -> (k, q)`` given the failing samples only (non-finite
             entries of its output become 0). It is clipped to the control bounds.
         tol: relative size of ``|u - u_nom|`` that counts as an intervention.
+        margin: ``δ >= 0``, a float or ``(J,)`` per constraint: the top-order condition must
+            hold with this much to spare, ``L_f ψ + L_g ψ u + p α(ψ) >= δ``, so that at the
+            boundary ψ grows at rate ``>= δ``. A controller that holds ``u`` for a step ``dt``
+            meets the condition only at the samples; ``δ`` of about ``½ dt max|ψ̈|`` covers
+            the second-order drift between them (docs/safety_filter.md). The certificate
+            still checks ``>= 0``.
 
     Example:
         >>> from abnet.envs import Robot2D
@@ -204,6 +230,7 @@ class SafetyFilter:
         on_infeasible: str = "relax",
         fallback: str | Fallback = "zero",
         tol: float = 1e-6,
+        margin: float | Sequence[float] | Tensor = 0.0,
     ) -> None:
         if not isinstance(hocbf, HOCBF):
             raise TypeError(f"hocbf must be an abnet.cbf.HOCBF, received {type(hocbf).__name__}")
@@ -227,6 +254,7 @@ class SafetyFilter:
         self.on_infeasible = on_infeasible
         self.fallback = fallback
         self.tol = float(tol)
+        self.margin = _margins(margin, J)
         degrees = torch.tensor(hocbf.relative_degrees) - 1
         self._top = self.penalties.gather(1, degrees.view(J, 1)).squeeze(1)  # p_{m_j}: (J,)
         self._lower = self.penalties[:, : M - 1].contiguous() if M > 1 else None
@@ -278,7 +306,9 @@ class SafetyFilter:
                 lower = None if self._lower is None else self._lower.to(device, dtype)
                 H = None if self.H is None else self.H.to(device, dtype)
                 lo, hi = (t.to(device, dtype) for t in self._bounds)
-                self._cache[key] = (self._top.to(device, dtype), lower, H, lo, hi)
+                delta = (None if not bool(self.margin.any())
+                         else self.margin.to(device, dtype))
+                self._cache[key] = (self._top.to(device, dtype), lower, H, lo, hi, delta)
         return self._cache[key]
 
     def _check(self, x: object, u_nom: object) -> tuple[Tensor, Tensor, torch.Size]:
@@ -322,7 +352,7 @@ class SafetyFilter:
                     f"{idx.numel()} failing samples, returned {tuple(got.shape)}"
                 )
             out = out.index_put((idx,), torch.nan_to_num(got, nan=0.0, posinf=0.0, neginf=0.0))
-        _, _, _, lo, hi = self._constants(u_nom.dtype, u_nom.device)
+        _, _, _, lo, hi, _ = self._constants(u_nom.dtype, u_nom.device)
         return torch.maximum(torch.minimum(out, hi), lo)
 
     @staticmethod
@@ -372,7 +402,7 @@ class SafetyFilter:
             abnet.InfeasibleQPError: ``on_infeasible="raise"`` and some QP has no solution.
         """
         x, u_nom, batch = self._check(x, u_nom)
-        top, lower, H, _, _ = self._constants(x.dtype, x.device)
+        top, lower, H, _, _, delta = self._constants(x.dtype, x.device)
         B, q = u_nom.shape
         J = self.hocbf.num_constraints
         finite_in = x.isfinite().all(-1) & u_nom.isfinite().all(-1)
@@ -380,6 +410,8 @@ class SafetyFilter:
         xs = x if all_finite else torch.where(finite_in.unsqueeze(-1), x, torch.zeros_like(x))
         terms = self.hocbf.terms(xs, None if lower is None else lower.expand(B, *lower.shape))
         A, b = self.hocbf.rows(terms, top)
+        if delta is not None:
+            b = torch.cat([b[..., :J] - delta, b[..., J:]], -1)
         F = -(u_nom if H is None else u_nom @ H)  # H is symmetric
         good = (finite_in & A.isfinite().flatten(-2).all(-1) & b.isfinite().all(-1)
                 & F.isfinite().all(-1))
