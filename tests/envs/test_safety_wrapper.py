@@ -160,7 +160,11 @@ BAD = [
     ("not a gymnasium env", lambda: SafetyFilterWrapper(object(), _wall_filter()), TypeError,
      r"env must be a gymnasium.Env, received object"),
     ("not a filter", lambda: SafetyFilterWrapper(Wall(), None), TypeError,
-     r"filt must be an abnet.cbf.SafetyFilter, received NoneType"),
+     r"filt must be an abnet.cbf.SafetyFilter or a function env -> SafetyFilter, received "
+     r"NoneType"),
+    ("a factory that returns no filter",
+     lambda: SafetyFilterWrapper(Wall(), lambda env: "filter").reset(), TypeError,
+     r"filt\(env\) must return an abnet.cbf.SafetyFilter, returned str"),
     ("action space not the filter's controls",
      lambda: SafetyFilterWrapper(gym.make("abnet/Robot2D-v0"), _wall_filter()), ValueError,
      r"the env's action space Box\(.*\) is not a \(1,\) Box of the filter's controls; pass "
@@ -192,3 +196,29 @@ def test_bad_input_at_run_time():
     # a NaN action is the filter's fallback (zero), never a NaN sent to the env
     _, _, _, _, info = env.step(np.array([np.nan]))
     assert info["safety_filter"]["fallback"] and info["safety_filter"]["u"].tolist() == [0.0]
+
+
+def test_driving_builds_the_filter_of_each_episode():
+    from abnet.envs import driving_filter
+
+    built = []
+
+    def make(env):
+        built.append(float(env.unwrapped.env.scenario.obstacle.s0[0]))
+        return driving_filter(env)
+
+    env = SafetyFilterWrapper(gym.make("abnet/Driving-v0"), make)
+    env.reset(seed=1)
+    env.reset(seed=2)
+    assert len(built) == 2 and built[0] != built[1]  # a new parked car, a new filter
+    low, sf = np.inf, []
+    while True:  # full throttle, no steering
+        _, _, terminated, truncated, info = env.step(np.array([3.0, 0.0], dtype=np.float32))
+        low = min(low, float(info["min_barrier"].min()))
+        sf.append(info["safety_filter"])
+        if terminated or truncated:
+            break
+    assert not info["collision"] and not info["off_road"] and low >= 0
+    assert any(s["intervened"] for s in sf) and all(s["feasible"] for s in sf)
+    with pytest.raises(TypeError, match=r"env must be an abnet/Driving-v0 env after reset\(\)"):
+        driving_filter(Wall())

@@ -12,6 +12,7 @@ from ._gym import Robot2DGymEnv as Robot2DGymEnv
 from ._registration import GYM_ENVS as GYM_ENVS
 from ._registration import register_gym_envs as register_gym_envs
 from ._safety import SafetyFilterWrapper as SafetyFilterWrapper
+from ._safety import driving_filter as driving_filter
 from .driving import DrivingConfig as DrivingConfig
 from .driving import DrivingEnv as DrivingEnv
 from .manipulator import Manipulator as Manipulator

@@ -12,7 +12,7 @@ import torch
 
 from ..cbf import SafetyFilter
 
-__all__ = ["SafetyFilterWrapper"]
+__all__ = ["SafetyFilterWrapper", "driving_filter"]
 
 
 def _vector(value: Any, name: str, dim: int) -> np.ndarray:
@@ -44,8 +44,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Args:
         env: the Gymnasium env.
         filt: the :class:`~abnet.cbf.SafetyFilter` of the env's dynamics (e.g.
-            ``SafetyFilter.from_env(env.unwrapped.env)`` for the library's envs). The wrapper
-            keeps its own copy, so one filter can serve many wrapped envs (vector envs).
+            ``SafetyFilter.from_env(env.unwrapped.env)`` for the robot and the manipulator),
+            or a function ``env -> SafetyFilter`` called after every ``reset`` for envs whose
+            constraints change per episode (``abnet/Driving-v0``: the parked car and the
+            road; see :func:`abnet.envs.driving_filter`). The wrapper keeps its own
+            copy, so one filter can serve many wrapped envs (vector envs).
         obs_to_state: ``(obs, info) -> (n,)``, the filter's state from the last observation
             and info. Default: ``info["state"]`` where the env reports one (the library's
             envs do), else the observation itself.
@@ -68,7 +71,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env,
-        filt: SafetyFilter,
+        filt: SafetyFilter | Callable[[gym.Env], SafetyFilter],
         *,
         obs_to_state: Callable[[Any, dict[str, Any]], Any] | None = None,
         action_to_control: Callable[[Any], Any] | None = None,
@@ -76,30 +79,41 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> None:
         if not isinstance(env, gym.Env):
             raise TypeError(f"env must be a gymnasium.Env, received {type(env).__name__}")
-        if not isinstance(filt, SafetyFilter):
-            raise TypeError(f"filt must be an abnet.cbf.SafetyFilter, received "
-                            f"{type(filt).__name__}")
+        if not isinstance(filt, SafetyFilter) and not callable(filt):
+            raise TypeError(f"filt must be an abnet.cbf.SafetyFilter or a function env -> "
+                            f"SafetyFilter, received {type(filt).__name__}")
         for name, fn in (("obs_to_state", obs_to_state), ("action_to_control", action_to_control),
                          ("control_to_action", control_to_action)):
             if fn is not None and not callable(fn):
                 raise TypeError(f"{name} must be callable or None, received {type(fn).__name__}")
-        q = filt.hocbf.system.control_dim
-        if control_to_action is None and not (
-                isinstance(env.action_space, gym.spaces.Box) and env.action_space.shape == (q,)):
-            raise ValueError(
-                f"the env's action space {env.action_space} is not a ({q},) Box of the filter's "
-                "controls; pass control_to_action= (and action_to_control=)"
-            )
         gym.utils.RecordConstructorArgs.__init__(
             self, filt=filt, obs_to_state=obs_to_state, action_to_control=action_to_control,
             control_to_action=control_to_action)
         gym.Wrapper.__init__(self, env)
-        self.filter = copy.copy(filt)  # its own held control ("hold")
-        self.filter.reset()
+        self.control_to_action = control_to_action
+        self._make = None if isinstance(filt, SafetyFilter) else filt
+        self.filter: SafetyFilter | None = None
+        if self._make is None:
+            self._use(filt)
         self.obs_to_state = obs_to_state
         self.action_to_control = action_to_control
-        self.control_to_action = control_to_action
         self._last: tuple[Any, dict[str, Any]] | None = None
+
+    def _use(self, filt: Any) -> None:
+        """Take (a copy of) ``filt`` after checking it against the action space."""
+        if not isinstance(filt, SafetyFilter):
+            raise TypeError(f"filt(env) must return an abnet.cbf.SafetyFilter, returned "
+                            f"{type(filt).__name__}")
+        q = filt.hocbf.system.control_dim
+        space = self.env.action_space
+        if self.control_to_action is None and not (
+                isinstance(space, gym.spaces.Box) and space.shape == (q,)):
+            raise ValueError(
+                f"the env's action space {space} is not a ({q},) Box of the filter's "
+                "controls; pass control_to_action= (and action_to_control=)"
+            )
+        self.filter = copy.copy(filt)  # its own held control ("hold")
+        self.filter.reset()
 
     def _state(self) -> np.ndarray:
         n = self.filter.hocbf.system.state_dim
@@ -119,6 +133,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         """Reset the env and the filter's held control."""
         obs, info = self.env.reset(**kwargs)
+        if self._make is not None:  # constraints of this episode (e.g. a new parked car)
+            self._use(self._make(self.env))
         self.filter.reset()
         self._last = (obs, info)
         return obs, info
@@ -149,3 +165,31 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         }
         self._last = (obs, info)
         return obs, reward, terminated, truncated, info
+
+
+def driving_filter(env: gym.Env, penalties: Any = 1.0, *, lane_margin: float | None = 1.0,
+                   **kwargs: Any) -> SafetyFilter:
+    """The safety filter of the current episode of ``abnet/Driving-v0``: its parked car and road.
+
+    For :class:`SafetyFilterWrapper`, which calls it after every reset:
+    ``SafetyFilterWrapper(gym.make("abnet/Driving-v0"), driving_filter)``. The HOCBF is
+    :func:`abnet.envs.driving.driving_hocbf` of the episode's scenario (the obstacle and,
+    with ``lane_margin``, both road edges) with the vehicle's control bounds; the filter's
+    state is ``info["state"] = (s, d, μ, v, δ)``.
+
+    Args:
+        env: the (wrapped) :class:`~abnet.envs.DrivingGymEnv`, after ``reset``.
+        penalties: the constant gains p_1, p_2 (see :class:`~abnet.cbf.SafetyFilter`).
+        lane_margin: distance kept from each road edge [m], or ``None`` for the obstacle only.
+        **kwargs: passed to :class:`~abnet.cbf.SafetyFilter`.
+    """
+    from .driving import driving_hocbf
+
+    sim = getattr(env.unwrapped, "env", None)
+    scenario = getattr(sim, "scenario", None)
+    if scenario is None:
+        raise TypeError(f"env must be an abnet/Driving-v0 env after reset(), received "
+                        f"{type(env.unwrapped).__name__}")
+    hocbf = driving_hocbf(scenario.road, scenario.obstacle, sim.config.vehicle,
+                          lane_margin=lane_margin)
+    return SafetyFilter(hocbf, penalties, **kwargs)
