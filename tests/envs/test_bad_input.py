@@ -6,13 +6,16 @@ episode with ``info["diverged"]``.
 """
 
 import math
+import re
 
 import numpy as np
 import pytest
 import torch
 
 from abnet.envs import (
+    DrivingConfig,
     DrivingEnv,
+    DrivingGymEnv,
     GymEnv,
     Manipulator,
     ManipulatorGymEnv,
@@ -140,5 +143,155 @@ def test_gym_non_finite_start_state_and_bad_settings_are_refused():
         GymEnv(Robot2D(start=(5.0, math.nan, 0.0, 2.0))).reset(seed=0)
     with pytest.raises(ValueError, match="substeps must be a positive int, received 0"):
         Robot2DGymEnv(substeps=0)
-    with pytest.raises(ValueError, match="goal_tolerance must be positive, received nan"):
+    with pytest.raises(ValueError, match="goal_tolerance must be a positive finite number, "
+                       "received nan"):
         Robot2DGymEnv(goal_tolerance=math.nan)
+
+
+# ------------------------------------------------------------ the Gymnasium envs' edges
+ALL_GYMS = [Robot2DGymEnv, ManipulatorGymEnv, DrivingGymEnv]
+
+
+@pytest.mark.parametrize("make", GYMS)
+@pytest.mark.parametrize("mode", ["rgb_array", "human", 3])
+def test_gym_render_mode_other_than_none_is_refused(make, mode):
+    with pytest.raises(ValueError, match=r"render_mode must be None \(metadata\['render_modes'\] "
+                       rf"= \[\]\), received {mode!r}"):
+        make(render_mode=mode)
+
+
+def test_driving_gym_render_mode_error_lists_the_modes():
+    with pytest.raises(ValueError, match=r"render_mode must be None or 'rgb_array' \(metadata"
+                       r"\['render_modes'\] = \['rgb_array'\]\), received 'human'"):
+        DrivingGymEnv(render_mode="human")
+
+
+@pytest.mark.parametrize("make", ALL_GYMS)
+@pytest.mark.parametrize("options", [[1, 2], "goal", 3.0])
+def test_gym_reset_options_must_be_a_dict(make, options):
+    with pytest.raises(TypeError, match=rf"options must be a dict or None, received "
+                       rf"{type(options).__name__}"):
+        make().reset(seed=0, options=options)
+
+
+@pytest.mark.parametrize(("make", "known"), [(Robot2DGymEnv, "'goal'"),
+                                             (ManipulatorGymEnv, "'goal'"),
+                                             (DrivingGymEnv, "none")])
+def test_gym_reset_unknown_option_keys_are_refused(make, known):
+    with pytest.raises(ValueError, match=rf"unknown options \['start', 3\] \({make.__name__}"
+                       rf"\.reset takes {known}\)"):
+        make().reset(seed=0, options={"start": [0.0] * 4, 3: None})
+
+
+@pytest.mark.parametrize("make", GYMS)
+def test_gym_reset_goal_type_and_shape_errors(make):
+    env = make()
+    dim = env.env.goal_dim
+    for goal in ([1 + 1j] * dim, ["a"] * dim, [None] * dim, [True] * dim):
+        with pytest.raises(TypeError, match=rf"options\['goal'\] must be real numbers \(int or "
+                           rf"float\) of shape \({dim},\), received "):
+            env.reset(seed=0, options={"goal": goal})
+    for goal in ([0.0] * (dim + 1), [[0.0] * dim], []):
+        shape = np.shape(goal)
+        with pytest.raises(ValueError, match=rf"options\['goal'\] must have shape \({dim},\) "
+                           rf"\(goal_dim\), received {re.escape(str(shape))}"):
+            env.reset(seed=0, options={"goal": goal})
+
+
+ROBOT_GOALS = r"\[-210.0\] \.\. \[210.0\] \(the goal range \[-10.0\] \.\. \[10.0\]"
+ARM_GOALS = (r"\[-42.05, -30.59\] \.\. \[48.88, 35.77\] \(the goal range \[1.25, 1.01\] "
+             r"\.\. \[5.58, 4.17\]")
+
+
+@pytest.mark.parametrize(("make", "goal", "bounds"), [
+    (Robot2DGymEnv, [1e300], ROBOT_GOALS),
+    (Robot2DGymEnv, [-210.5], ROBOT_GOALS),
+    (ManipulatorGymEnv, [3.0, -1e300], ARM_GOALS),
+    (ManipulatorGymEnv, [49.0, 2.0], ARM_GOALS),
+])
+def test_gym_reset_goal_far_outside_the_goal_range_is_refused(make, goal, bounds):
+    with pytest.raises(ValueError, match=rf"options\['goal'\] must lie in {bounds} widened on "
+                       rf"each side by 10 times its width\), received {re.escape(str(goal))}"):
+        make().reset(seed=0, options={"goal": goal})
+
+
+@pytest.mark.parametrize("make", ALL_GYMS)
+def test_gym_horizon_bounds(make):
+    for steps in (10**6 + 1, 10**9):
+        with pytest.raises(ValueError, match=rf"max_episode_steps must be at most 1000000, "
+                           rf"received {steps}"):
+            make(max_episode_steps=steps)
+
+
+@pytest.mark.parametrize("make", GYMS)
+def test_gym_substeps_and_goal_tolerance_bounds(make):
+    with pytest.raises(ValueError, match="substeps must be at most 1000, received 1000000000"):
+        make(substeps=10**9)
+    for tol in (math.inf, "0.5", True):
+        with pytest.raises(ValueError, match=rf"goal_tolerance must be a positive finite number, "
+                           rf"received {re.escape(repr(tol))}"):
+            make(goal_tolerance=tol)
+
+
+def test_driving_gym_substeps_bound():
+    with pytest.raises(ValueError, match=r"config\.substeps must be at most 1000, received 10000"):
+        DrivingGymEnv(config=DrivingConfig(substeps=10_000))
+    with pytest.raises(ValueError, match=r"config\.substeps must be a positive int, received 2\.5"):
+        DrivingGymEnv(config=DrivingConfig(substeps=2.5))
+
+
+@pytest.mark.parametrize("make", ALL_GYMS)
+def test_gym_action_type_errors(make):
+    env = make()
+    env.reset(seed=0)
+    bad = [np.array([1 + 1j, 0.0]), torch.tensor([1 + 1j, 0.0]), ["a", "b"], [None, 0.0],
+           np.array([True, False]), [[0.0], [0.0, 1.0]]]
+    for action in bad:
+        with pytest.raises(TypeError, match=r"action must be real numbers \(int or float\) of "
+                           r"shape \(2,\), received "):
+            env.step(action)
+    # nothing was applied: the episode goes on from the start state
+    assert env.step(np.zeros(2))[4]["diverged"] is False
+
+
+@pytest.mark.parametrize("make", ALL_GYMS)
+def test_gym_action_shape_errors(make):
+    env = make()
+    env.reset(seed=0)
+    for shape in [(1, 2), (2, 1), ()]:
+        with pytest.raises(ValueError, match=rf"action must have shape \(2,\), received "
+                           rf"{re.escape(str(shape))}"):
+            env.step(np.zeros(shape))
+
+
+def _ended(make, how):
+    """A fresh env whose episode ended: ``how`` is 'truncated', 'diverged' or 'collision'."""
+    if how == "collision":  # straight ahead into the obstacle
+        env = (GymEnv(Robot2D(start=(30.0, 15.0, 0.0, 10.0))) if make is Robot2DGymEnv else
+               DrivingGymEnv(config=DrivingConfig(max_curvature=0.0, ego_offset=0.0,
+                                                  heading_error=0.0)))
+        env.reset(seed=1)
+        while True:
+            _, _, terminated, truncated, info = env.step(np.zeros(2))
+            if terminated or truncated:
+                assert terminated and info["collision"]
+                return env
+    env = make(max_episode_steps=1)
+    env.reset(seed=0)
+    action = np.zeros(2) if how == "truncated" else np.array([math.nan, 0.0])
+    _, _, terminated, truncated, info = env.step(action)
+    assert (truncated, terminated, info["diverged"]) == (
+        (True, False, False) if how == "truncated" else (False, True, True))
+    return env
+
+
+@pytest.mark.parametrize(("make", "how"), [
+    *((make, how) for make in ALL_GYMS for how in ("truncated", "diverged")),
+    (Robot2DGymEnv, "collision"), (DrivingGymEnv, "collision")])
+def test_gym_step_after_the_episode_ended_raises_until_reset(make, how):
+    env = _ended(make, how)
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match=r"the episode has ended; call reset\(\)"):
+            env.step(np.zeros(2))
+    env.reset(seed=1)
+    assert env.step(np.zeros(2))[4]["diverged"] is False

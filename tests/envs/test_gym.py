@@ -1,3 +1,5 @@
+import copy
+import pickle
 import warnings
 
 import gymnasium
@@ -9,9 +11,12 @@ from gymnasium.utils.env_checker import check_env
 
 from abnet.envs import (
     GYM_ENVS,
+    BatchedEnv,
     DrivingConfig,
+    DrivingEnv,
     DrivingGymEnv,
     GymEnv,
+    Manipulator,
     ManipulatorGymEnv,
     Robot2D,
     Robot2DGymEnv,
@@ -74,6 +79,7 @@ def test_truncation_and_errors():
     env.reset(seed=1)
     assert not env.step(np.zeros(2))[3]
     assert env.step(np.zeros(2))[3]
+    env.reset(seed=1)
     with pytest.raises(ValueError, match=r"action must have shape \(2,\), received \(3,\)"):
         env.step(np.zeros(3))
     with pytest.raises(RuntimeError, match="call reset"):
@@ -215,6 +221,7 @@ def test_driving_divergence_truncation_and_errors():
     env.reset(seed=4)
     assert not env.step(np.zeros(2))[3]
     assert env.step(np.zeros(2))[3]
+    env.reset(seed=4)
     with pytest.raises(ValueError, match=r"action must have shape \(2,\), received \(3,\)"):
         env.step(np.zeros(3))
     with pytest.raises(RuntimeError, match="call reset"):
@@ -226,3 +233,136 @@ def test_driving_divergence_truncation_and_errors():
     with pytest.raises(TypeError, match="config must be a DrivingConfig"):
         DrivingGymEnv(config={"dt": 0.1})
     assert DrivingGymEnv().render() is None
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_make_with_render_mode_none(env_id):
+    # RL libraries pass render_mode=None explicitly
+    env = gymnasium.make(env_id, render_mode=None)
+    assert env.unwrapped.render_mode is None
+    env.reset(seed=0)
+    assert env.render() is None
+    env.step(env.action_space.sample())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # float64 / non-normalised box recommendations
+        check_env(env.unwrapped)  # the render check included
+
+
+def _trajectory(env, actions):
+    out = []
+    for action in actions:
+        obs, reward, terminated, truncated, info = env.step(action)
+        out.append((obs, reward, terminated, truncated, info["state"], info["min_barrier"]))
+        if terminated or truncated:
+            break
+    obs, info = env.reset()  # unseeded: the next draws of the copied generator
+    return [*out, (obs, info["state"])]
+
+
+def _assert_same(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        for u, v in zip(x, y, strict=True):
+            np.testing.assert_array_equal(u, v)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("clone", ["pickle", "deepcopy"])
+def test_a_copied_env_continues_identically(env_id, clone):
+    env = gymnasium.make(env_id)
+    env.reset(seed=7)
+    env.action_space.seed(7)
+    for _ in range(3):
+        env.step(env.action_space.sample())
+    twin = (pickle.loads(pickle.dumps(env)) if clone == "pickle" else copy.deepcopy(env))
+    assert twin.unwrapped is not env.unwrapped
+    assert np.array_equal(twin.action_space.sample(), env.action_space.sample())  # same RNG
+    actions = [env.action_space.sample() for _ in range(4)]
+    _assert_same(_trajectory(twin, actions), _trajectory(env, actions))
+
+
+def test_an_ended_episode_stays_ended_in_a_copy():
+    env = Robot2DGymEnv(max_episode_steps=1)
+    env.reset(seed=0)
+    assert env.step(np.zeros(2))[3]
+    twin = pickle.loads(pickle.dumps(env))
+    with pytest.raises(RuntimeError, match=r"the episode has ended; call reset\(\)"):
+        twin.step(np.zeros(2))
+
+
+@pytest.mark.parametrize("make", [Robot2D, Manipulator, DrivingEnv])
+@pytest.mark.parametrize("clone", ["pickle", "deepcopy"])
+def test_batched_envs_pickle_and_deepcopy(make, clone):
+    env = make()
+    if isinstance(env, DrivingEnv):
+        x, _ = env.reset(3, seed=0)
+        u = torch.tensor([[1.0, 0.1], [0.0, -0.2], [-1.0, 0.0]], dtype=env.dtype)
+    else:
+        x = env.initial_state(3, generator=torch.Generator().manual_seed(0))
+        u = torch.tensor([[1.0, 0.5], [-0.5, 2.0], [0.0, -1.0]], dtype=env.dtype)
+    twin = pickle.loads(pickle.dumps(env)) if clone == "pickle" else copy.deepcopy(env)
+    assert twin is not env
+    x1, info1 = env.step(x, u)
+    x2, info2 = twin.step(x, u)
+    torch.testing.assert_close(x2, x1, rtol=0, atol=0)
+    torch.testing.assert_close(info2.min_barrier, info1.min_barrier, rtol=0, atol=0)
+    if isinstance(env, DrivingEnv):
+        torch.testing.assert_close(twin.render(x1), env.render(x1), rtol=0, atol=0)
+    else:  # the constraints (the HOCBF's b_j) travel with the env
+        b = torch.stack([con(x1) for con in twin.constraints], dim=-1)
+        torch.testing.assert_close(b, env.barrier(x1), rtol=0, atol=0)
+
+
+def test_async_vector_env_of_two():
+    def make():
+        return gymnasium.make("abnet/Robot2D-v0")
+
+    sync = gymnasium.vector.SyncVectorEnv([make, make])
+    vec = gymnasium.vector.AsyncVectorEnv([make, make])
+    try:
+        obs_a, _ = vec.reset(seed=[3, 4])
+        obs_b, _ = sync.reset(seed=[3, 4])
+        np.testing.assert_array_equal(obs_a, obs_b)
+        actions = np.array([[0.5, 1.0], [-0.5, 0.0]])
+        for _ in range(3):
+            obs_a, reward_a, *_ = vec.step(actions)
+            obs_b, reward_b, *_ = sync.step(actions)
+            np.testing.assert_array_equal(obs_a, obs_b)
+            np.testing.assert_array_equal(reward_a, reward_b)
+    finally:
+        vec.close()
+        sync.close()
+
+
+def test_reset_options_and_actions_that_are_accepted():
+    env = Robot2DGymEnv(max_episode_steps=np.int64(5), substeps=np.int64(2))
+    assert (env.max_episode_steps, env.substeps) == (5, 2)
+    for options in (None, {}, {"goal": None}):
+        env.reset(seed=0, options=options)
+    drawn = env.reset(seed=0)[0][-1]
+    assert env.reset(seed=0, options={"goal": None})[0][-1] == drawn
+    assert env.reset(seed=0, options={"goal": 2.5})[0][-1] == 2.5  # a plain number: goal_dim 1
+    assert env.reset(seed=0, options={"goal": np.array([-209.5])})[0][-1] == -209.5  # < 210
+    assert env.reset(seed=0, options={"goal": torch.tensor([3])})[0][-1] == 3.0
+    # a float32 torch tensor, a list of ints and a float64 array are the same action
+    steps = []
+    for action in (torch.tensor([1.0, -2.0]), [1, -2], np.array([1.0, -2.0])):
+        env.reset(seed=0)
+        steps.append(env.step(action)[4]["state"])
+    np.testing.assert_array_equal(steps[0], steps[1])
+    np.testing.assert_array_equal(steps[1], steps[2])
+    arm = ManipulatorGymEnv()
+    obs, _ = arm.reset(seed=0, options={"goal": (-4.0, 1.5)})  # the mirrored layout's goals
+    np.testing.assert_array_equal(obs[-2:], [-4.0, 1.5])
+    DrivingGymEnv().reset(seed=0, options={})
+
+
+def test_the_goal_bounds_of_an_env_without_a_goal_range():
+    class Open(Robot2D):  # a user's env that keeps the base class's unbounded goal range
+        goal_range = BatchedEnv.goal_range
+
+    env = GymEnv(Open())
+    assert env.env.goal_range == ((-np.inf,), (np.inf,))
+    assert env.reset(seed=0, options={"goal": [1e6]})[0][-1] == 1e6
+    with pytest.raises(ValueError, match=r"options\['goal'\] must be finite"):
+        env.reset(seed=0, options={"goal": [np.inf]})

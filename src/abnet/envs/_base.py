@@ -78,9 +78,9 @@ class BatchedEnv(abc.ABC):
 
     Subclasses set ``name``, ``state_dim``, ``control_dim``, ``goal_dim``, ``obs_dim`` and
     implement :meth:`drift`, :meth:`input_matrix`, :meth:`barrier`, :meth:`observation`,
-    :meth:`initial_state`, :meth:`sample_goals` and :meth:`goal_distance`. The constraints
-    returned by :attr:`constraints` evaluate the same functions as :meth:`barrier`, one per
-    obstacle.
+    :meth:`initial_state`, :meth:`sample_goals` and :meth:`goal_distance`, and may bound
+    their goals by :attr:`goal_range`. The constraints returned by :attr:`constraints`
+    evaluate the same functions as :meth:`barrier`, one per obstacle.
 
     Args:
         dt: sampling time of :meth:`step` [s] (the paper uses 0.1).
@@ -160,6 +160,16 @@ class BatchedEnv(abc.ABC):
     def settings(self) -> dict[str, object]:
         """Constructor settings as JSON-serialisable values (stored in dataset metadata)."""
         return {"dt": self.dt}
+
+    @property
+    def goal_range(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``(low, high)``, each ``goal_dim`` floats: the box :meth:`sample_goals` draws from.
+
+        The Gymnasium wrapper refuses goals far outside it (see :class:`~abnet.envs.GymEnv`).
+        The default is unbounded, for envs whose goals have no natural range.
+        """
+        inf = float("inf")
+        return (-inf,) * self.goal_dim, (inf,) * self.goal_dim
 
     @property
     def num_constraints(self) -> int:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -57,6 +58,25 @@ def _box(value: object, name: str) -> tuple[tuple[float, float], tuple[float, fl
     if not (x0 <= x1 and y0 <= y1):
         raise ValueError(f"{name} must have low <= high on both axes, received {value!r}")
     return (x0, x1), (y0, y1)
+
+
+@dataclass(frozen=True)
+class _EndEffectorBarrier:
+    """b(x) = |p(x) - c|² - r² of one obstacle, p(x) the end effector of links l1, l2.
+
+    An object rather than a closure, so that the env pickles (vector envs, RL libraries).
+    """
+
+    l1: float
+    l2: float
+    cx: float
+    cy: float
+    r: float
+
+    def __call__(self, x: Tensor) -> Tensor:
+        px = self.l1 * torch.cos(x[..., 0]) + self.l2 * torch.cos(x[..., 2])
+        py = self.l1 * torch.sin(x[..., 0]) + self.l2 * torch.sin(x[..., 2])
+        return (px - self.cx) ** 2 + (py - self.cy) ** 2 - self.r * self.r
 
 
 class Manipulator(ObstacleGoalEnv):
@@ -230,16 +250,8 @@ class Manipulator(ObstacleGoalEnv):
         d = self.end_effector(x)[..., None, :] - self._centres.to(x)
         return (d * d).sum(-1) - self._radii.to(x) ** 2
 
-    def _single(self, j: int):
-        cx, cy, r = self.obstacles[j]
-        l1, l2 = self.l1, self.l2
-
-        def b(x: Tensor) -> Tensor:
-            px = l1 * torch.cos(x[..., 0]) + l2 * torch.cos(x[..., 2])
-            py = l1 * torch.sin(x[..., 0]) + l2 * torch.sin(x[..., 2])
-            return (px - cx) ** 2 + (py - cy) ** 2 - r * r
-
-        return b
+    def _single(self, j: int) -> _EndEffectorBarrier:
+        return _EndEffectorBarrier(self.l1, self.l2, *self.obstacles[j])
 
     # ---------------------------------------------------------------------- task
     def goal_distance(self, x: Tensor, goal: Tensor) -> Tensor:
@@ -327,6 +339,12 @@ class Manipulator(ObstacleGoalEnv):
             angles = self.inverse_kinematics(p)
         zero = torch.zeros_like(angles[..., 0])
         return torch.stack([angles[..., 0], zero, angles[..., 1], zero], dim=-1)
+
+    @property
+    def goal_range(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """``((x_low, y_low), (x_high, y_high))``: the ``goal_box`` of :meth:`sample_goals`."""
+        (x0, x1), (y0, y1) = self.goal_box
+        return (x0, y0), (x1, y1)
 
     def sample_goals(self, n: int, *, generator: torch.Generator | None = None) -> Tensor:
         """End-effector goals drawn uniformly from ``goal_box``, (n, 2)."""

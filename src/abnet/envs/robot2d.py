@@ -10,6 +10,7 @@ model input is (px, py, θ, v, dst) as in the authors' data.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -34,6 +35,21 @@ def _obstacle_table(obstacles: object) -> tuple[tuple[float, float, float], ...]
     if any(not r[2] > 0 for r in rows):
         raise ValueError(f"obstacle radii must be positive, received {[r[2] for r in rows]}")
     return rows
+
+
+@dataclass(frozen=True)
+class _CircleBarrier:
+    """b(x) = (px - cx)² + (py - cy)² - r² of one obstacle.
+
+    An object rather than a closure, so that the env pickles (vector envs, RL libraries).
+    """
+
+    cx: float
+    cy: float
+    r: float
+
+    def __call__(self, x: Tensor) -> Tensor:
+        return (x[..., 0] - self.cx) ** 2 + (x[..., 1] - self.cy) ** 2 - self.r * self.r
 
 
 class Robot2D(ObstacleGoalEnv):
@@ -145,13 +161,8 @@ class Robot2D(ObstacleGoalEnv):
         d = x[..., None, :2] - c
         return (d * d).sum(-1) - self._radii.to(x) ** 2
 
-    def _single(self, j: int):
-        cx, cy, r = self.obstacles[j]
-
-        def b(x: Tensor) -> Tensor:
-            return (x[..., 0] - cx) ** 2 + (x[..., 1] - cy) ** 2 - r * r
-
-        return b
+    def _single(self, j: int) -> _CircleBarrier:
+        return _CircleBarrier(*self.obstacles[j])
 
     # ---------------------------------------------------------------------- task
     def goal_point(self, goal: Tensor) -> Tensor:
@@ -164,6 +175,11 @@ class Robot2D(ObstacleGoalEnv):
         """Distance from (px, py) to the destination; -> (...)."""
         x = self.check_state(x)
         return torch.linalg.vector_norm(x[..., :2] - self.goal_point(goal).to(x), dim=-1)
+
+    @property
+    def goal_range(self) -> tuple[tuple[float], tuple[float]]:
+        """``((dst_low,), (dst_high,))``: the ``dst_range`` of :meth:`sample_goals`."""
+        return (self.dst_range[0],), (self.dst_range[1],)
 
     def initial_state(self, n: int = 1, *, generator: torch.Generator | None = None) -> Tensor:
         """The paper's start state repeated, (n, 4); ``generator`` is unused (fixed start)."""
