@@ -127,7 +127,7 @@ def test_action_maps_convert_between_agent_and_filter():
         Wall(), _wall_filter(),
         obs_to_state=lambda obs, info: (seen.append(obs.copy()), obs)[1],
         action_to_control=lambda a: 2.0 * np.asarray(a),
-        control_to_action=lambda u: (u / 2.0).astype(np.float32),
+        control_to_action=lambda u, action: (u / 2.0).astype(np.float32),
     )
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([0.25], dtype=np.float32))

@@ -53,7 +53,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             and info. Default: ``info["state"]`` where the env reports one (the library's
             envs do), else the observation itself.
         action_to_control: ``action -> (q,)`` nominal control; default: the action.
-        control_to_action: ``(q,) -> action``; default: the control as an array of the action
+        control_to_action: ``(u (q,), action) -> action``, the env's action of the filtered
+            control, given the agent's action too (e.g. to keep its steering where the
+            filter acts on the acceleration only); default: ``u`` as an array of the action
             space's dtype and shape.
 
     Example:
@@ -75,7 +77,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         *,
         obs_to_state: Callable[[Any, dict[str, Any]], Any] | None = None,
         action_to_control: Callable[[Any], Any] | None = None,
-        control_to_action: Callable[[np.ndarray], Any] | None = None,
+        control_to_action: Callable[[np.ndarray, Any], Any] | None = None,
     ) -> None:
         if not isinstance(env, gym.Env):
             raise TypeError(f"env must be a gymnasium.Env, received {type(env).__name__}")
@@ -124,9 +126,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return _vector(info["state"], 'info["state"]', n)
         return _vector(obs, "the observation (pass obs_to_state=)", n)
 
-    def _action(self, u: np.ndarray) -> Any:
+    def _action(self, u: np.ndarray, action: Any) -> Any:
         if self.control_to_action is not None:
-            return self.control_to_action(u)
+            return self.control_to_action(u, action)
         space = self.env.action_space
         return u.astype(space.dtype).reshape(space.shape)
 
@@ -152,7 +154,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         x = torch.from_numpy(self._state())
         u, fi = self.filter(x, torch.from_numpy(u_nom))
         u = u.detach().numpy().astype(np.float64)
-        obs, reward, terminated, truncated, info = self.env.step(self._action(u))
+        obs, reward, terminated, truncated, info = self.env.step(self._action(u, action))
         cert = fi.certificate
         info = dict(info)
         info["safety_filter"] = {
