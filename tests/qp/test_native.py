@@ -156,9 +156,18 @@ def test_native_gradcheck():
     assert torch.autograd.gradcheck(fn, (H, F, A, b))
 
 
-def test_without_a_compiler_the_tensor_code_runs(monkeypatch, tmp_path):
+def test_without_a_compiler_one_warning_and_the_tensor_code_runs(monkeypatch, tmp_path):
+    # (a missing compiler once turned the C path off without a word)
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    assert _native.library() is None
+    with pytest.warns(RuntimeWarning, match=r"no C compiler \(CC='.*no-such-compiler'.* is not "
+                                            r"found\); the tensor code runs instead \(same "
+                                            r"results, slower\): set CC to a C compiler, or "
+                                            r"ABNET_NATIVE=0 to silence this$") as rec:
+        assert _native.library() is None
+    assert len(rec) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per process
+        assert _native.library() is None
     H, F, A, b = cbf_instances(20, 2, 2, gen(9))
     assert not check_inputs(H, F, A, b, "explicit", "relax").native
     u = solve_qp(H, F, A, b)

@@ -237,3 +237,52 @@ def test_numerically_singular_hessian_is_refused(method):
     with pytest.raises(ValueError, match=r"^H must be positive definite to float64 accuracy.*"
                                          r"leading index \(\)"):
         solve_qp(H, torch.ones(2, dtype=f64), A, b, method=method)
+
+
+@pytest.mark.parametrize("value", ["maybe", "2", "enabled", "nein"])
+@pytest.mark.parametrize("return_info", [False, True])
+def test_abnet_native_must_be_a_yes_or_a_no(monkeypatch, value, return_info):
+    # (an unknown spelling once left the compiled path on: "no" did not turn it off)
+    monkeypatch.setenv("ABNET_NATIVE", value)
+    with pytest.raises(ValueError, match=r"^ABNET_NATIVE must be one of 0, 1, false, true, no, "
+                                         rf"yes, off, on \(any case.*received '{value}'$"):
+        solve_qp(**good(), return_info=return_info)
+
+
+def _qp(q):
+    """A valid QP with ``q`` variables: the unit box and one row ``Σu <= 1``."""
+    A = torch.cat((torch.eye(q, dtype=f64), torch.ones(1, q, dtype=f64)))
+    return {"H": torch.eye(q, dtype=f64), "F": -torch.ones(q, dtype=f64), "A": A,
+            "b": torch.ones(q + 1, dtype=f64)}
+
+
+@pytest.mark.parametrize("native", ["1", "0"])
+@pytest.mark.parametrize("return_info", [False, True])
+@pytest.mark.parametrize("q", [2, 3])
+def test_meta_tensors_are_refused_by_name(monkeypatch, native, return_info, q):
+    # (it ended in torch's "Cannot copy out of meta tensor; no data!")
+    monkeypatch.setenv("ABNET_NATIVE", native)
+    args = {k: t.to("meta") for k, t in _qp(q).items()}
+    with pytest.raises(ValueError, match=r"^H, F, A, b must hold values to solve with, received "
+                                         r"tensors on the meta device \(H: meta, F: meta, A: "
+                                         r"meta, b: meta\)$"):
+        solve_qp(**args, return_info=return_info)
+
+
+@pytest.mark.parametrize("native", ["1", "0"])
+@pytest.mark.parametrize("return_info", [False, True])
+@pytest.mark.parametrize("q", [2, 3])
+@pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+@pytest.mark.parametrize("name,layout", [("A", "sparse_coo"), ("A", "sparse_csr"),
+                                         ("H", "sparse_coo"), ("F", "sparse_coo"),
+                                         ("b", "sparse_coo")])
+def test_sparse_tensors_are_refused_by_name(monkeypatch, native, return_info, q, name, layout):
+    # (it ended in torch's "unsupported memory format option Contiguous" or "Could not run
+    # 'aten::amax' with arguments from the 'SparseCPU' backend")
+    monkeypatch.setenv("ABNET_NATIVE", native)
+    args = _qp(q)
+    args[name] = args[name].to_sparse_csr() if layout == "sparse_csr" else args[name].to_sparse()
+    with pytest.raises(ValueError, match=rf"^{name} must be a dense tensor \(layout "
+                                         rf"torch\.strided\), received layout torch\.{layout}: "
+                                         r"call \.to_dense\(\) on it$"):
+        solve_qp(**args, return_info=return_info)

@@ -3,16 +3,24 @@
 Every argument is checked once here; the numerical code then sees one standard form: tensors
 flattened over the broadcast leading shape to a batch of ``N`` problems, ``H`` symmetrised (or
 ``None`` for the identity) together with its inverse, and a resolved method string.
+
+The derivatives ``solve_qp`` has are decided here too: first derivatives in reverse mode. Inputs
+of a ``torch.func`` transform or with a forward-mode tangent are refused on entry
+(:func:`refuse_transforms`), and every autograd node of the solvers wraps its backward in
+:func:`first_derivatives_only`, so that a second derivative raises wherever it is taken; all
+with the one text :data:`FIRST_DERIVATIVES_ONLY` (the C++ operator's node, ``_op.cpp``, too).
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
+from torch.autograd import forward_ad
 
 from . import _native
 from ._linalg import inverse_2x2, spd_inverse
@@ -42,6 +50,14 @@ SCALE_BELOW = 1e-60
 # objective off by ~1e-9 at cond(H) 1e14, by 1e-2 at 1e16). Samples whose estimate
 # max|H| max|H⁻¹| (within a factor q² of cond(H)) exceeds this are solved by the interior point.
 EXPLICIT_MAX_COND = 1e10
+# What every other kind of derivative gets, on every path (_op.cpp holds the same text).
+FIRST_DERIVATIVES_ONLY = (
+    "solve_qp has first derivatives in reverse mode only (backward, torch.autograd.grad; its "
+    "backward is once_differentiable): second derivatives (hessian, gradgradcheck, the grad of "
+    "a create_graph=True gradient), forward-mode AD (forward_ad, jvp, jacfwd), torch.func "
+    "transforms (vmap, grad, jacrev) and batched gradients (is_grads_batched, "
+    "jacobian(vectorize=True)) are refused; solve_qp batches along leading dimensions itself"
+)
 
 
 @dataclass(frozen=True)
@@ -114,6 +130,11 @@ def _tensor(name: str, value: object, min_dim: int, layout: str) -> torch.Tensor
         raise TypeError(
             f"{name} must have dtype torch.float32 or torch.float64, received {value.dtype}"
         )
+    if value.layout != torch.strided:
+        raise ValueError(
+            f"{name} must be a dense tensor (layout torch.strided), received layout "
+            f"{value.layout}: call .to_dense() on it"
+        )
     if value.dim() < min_dim:
         raise ValueError(
             f"{name} must have shape {layout} (at least {min_dim} dimensions), "
@@ -170,8 +191,11 @@ def check_inputs(
 
     Raises:
         TypeError: non-tensor arguments, non-floating or mixed dtypes.
-        ValueError: bad shapes, leading dimensions that do not broadcast, mixed devices,
-            NaN/Inf entries, ``H`` not symmetric positive definite, unknown option strings.
+        ValueError: bad shapes, leading dimensions that do not broadcast, mixed devices or
+            the meta device, sparse layouts, NaN/Inf entries, ``H`` not symmetric positive
+            definite, unknown option strings.
+        RuntimeError: inputs of a ``torch.func`` transform or with a forward-mode tangent
+            (:func:`refuse_transforms`).
     """
     method = _choice("method", method, METHODS)
     on_infeasible = _choice("on_infeasible", on_infeasible, ON_INFEASIBLE)
@@ -182,6 +206,7 @@ def check_inputs(
     if H is not None:
         H = _tensor("H", H, 2, "(..., q, q)")
         named = {"H": H, **named}
+    refuse_transforms(*named.values())
 
     dtypes = {t.dtype for t in named.values()}
     if len(dtypes) > 1:
@@ -192,6 +217,10 @@ def check_inputs(
     if len(devices) > 1:
         got = ", ".join(f"{k}: {t.device}" for k, t in named.items())
         raise ValueError(f"H, F, A, b must be on one device, received {got}")
+    if F.is_meta:
+        got = ", ".join(f"{k}: meta" for k in named)
+        raise ValueError(f"H, F, A, b must hold values to solve with, received tensors on the "
+                         f"meta device ({got})")
 
     q = F.shape[-1]
     if q < 1:
@@ -566,3 +595,80 @@ def _unravel(flat_index: int, shape: tuple[int, ...]) -> tuple[int, ...]:
         out.append(flat_index % size)
         flat_index //= size
     return tuple(reversed(out))
+
+
+_functorch = torch._C._functorch
+
+
+def _batched(t: torch.Tensor) -> bool:
+    """Whether ``t`` is a batch of a ``vmap`` (``torch.func`` or autograd's batched gradients)."""
+    return _functorch.is_batchedtensor(t) or _functorch.is_legacy_batchedtensor(t)
+
+
+def refuse_transforms(*tensors: torch.Tensor) -> None:
+    """Raise ``RuntimeError(FIRST_DERIVATIVES_ONLY)`` for inputs of ``torch.func`` or forward AD.
+
+    ``torch.func`` transforms hand ``solve_qp`` wrapped tensors (batched for ``vmap``, tracking
+    gradients for ``grad``, ``jacrev``, ``jvp``, ``jacfwd``); forward-mode AD hands it tensors
+    with a tangent. Neither is refused under ``torch.compile`` (which traces these transforms
+    itself).
+    """
+    if torch.compiler.is_compiling():
+        return
+    for t in tensors:
+        if _functorch.is_functorch_wrapped_tensor(t) and (  # (functionalisation passes)
+                _functorch.is_batchedtensor(t) or _functorch.is_gradtrackingtensor(t)):
+            raise RuntimeError(FIRST_DERIVATIVES_ONLY)
+    if forward_ad._current_level >= 0 and any(
+            forward_ad.unpack_dual(t).tangent is not None for t in tensors):
+        raise RuntimeError(FIRST_DERIVATIVES_ONLY)
+
+
+class _Refused(torch.autograd.Function):
+    """Gradients of a ``create_graph=True`` pass whose own derivative ``solve_qp`` does not have.
+
+    ``forward(count, *tensors)`` returns copies of the first ``count`` tensors; the others
+    only give the node its edges. Its backward, i.e. any second derivative through it, raises.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, count: int, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:  # noqa: D102
+        return tuple(t.clone() for t in tensors[:count])
+
+    @staticmethod
+    def backward(ctx: Any, *grads: torch.Tensor) -> Any:  # noqa: D102
+        raise RuntimeError(FIRST_DERIVATIVES_ONLY)
+
+
+def first_derivatives_only(backward: Callable[..., tuple[Any, ...]]) -> Callable[..., Any]:
+    """``once_differentiable`` for the solvers' autograd nodes, refusing their second derivatives.
+
+    The backward runs without gradients. In a ``create_graph=True`` pass its gradients come back
+    as outputs of a node whose backward raises ``RuntimeError(FIRST_DERIVATIVES_ONLY)``, linked
+    to the node's inputs (``ctx.inputs``, which ``forward`` sets; kept as references, not saved
+    tensors, since their values are never read; empty under ``torch.compile``, whose backward
+    graphs are first-order) and to the incoming gradients. torch's
+    ``once_differentiable`` links its error node to fresh leaves only, so a second derivative
+    with respect to the QP's inputs never reached it: ``autograd.grad`` called the input
+    unused, ``hessian`` returned zeros. A batched incoming gradient (``is_grads_batched``,
+    ``jacobian(vectorize=True)``) is refused as well: the compiled backward passes read the
+    gradient's memory, which a batched one does not have, and the paths agree.
+    """
+    @functools.wraps(backward)
+    def wrapper(ctx: Any, *grad_outputs: Any) -> tuple[Any, ...]:
+        if not torch.compiler.is_compiling() and any(
+                isinstance(g, torch.Tensor) and _batched(g) for g in grad_outputs):
+            raise RuntimeError(FIRST_DERIVATIVES_ONLY)
+        with torch.no_grad():
+            grads = backward(ctx, *grad_outputs)
+        if not torch.is_grad_enabled():
+            return grads
+        links = [t for t in (*ctx.inputs, *grad_outputs)
+                 if isinstance(t, torch.Tensor) and t.requires_grad]
+        present = [g for g in grads if isinstance(g, torch.Tensor)]
+        if not links or not present:
+            return grads
+        out = iter(_Refused.apply(len(present), *present, *links))
+        return tuple(next(out) if isinstance(g, torch.Tensor) else g for g in grads)
+
+    return wrapper

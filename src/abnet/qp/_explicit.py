@@ -22,9 +22,9 @@ import math
 from typing import Any
 
 import torch
-from torch.autograd.function import once_differentiable
 
 from . import _native
+from ._check import first_derivatives_only
 from ._linalg import dot, solve_leading
 
 # Relative KKT tolerance for accepting a candidate (primal and dual feasibility).
@@ -387,7 +387,8 @@ class ExplicitQP(torch.autograd.Function):
     Backward differentiates the KKT system of the selected set ``S`` (as OptNet): with
     ``g = ∂L/∂u``, solve ``[[H, A_Sᵀ], [A_S, 0]] [a; w] = [g; 0]``, i.e.
     ``w = M_S⁻¹ A_S H⁻¹ g``, ``a = H⁻¹(g - A_Sᵀ w)``; then ``∂L/∂F = -a``, ``∂L/∂b_S = w``,
-    ``∂L/∂A_S = -λ aᵀ - w uᵀ`` and ``∂L/∂H = -½(a uᵀ + u aᵀ)``. First derivatives only.
+    ``∂L/∂A_S = -λ aᵀ - w uᵀ`` and ``∂L/∂H = -½(a uᵀ + u aᵀ)``. First derivatives only: a
+    second one raises (see :func:`~abnet.qp._check.first_derivatives_only`).
     """
 
     @staticmethod
@@ -403,6 +404,7 @@ class ExplicitQP(torch.autograd.Function):
         native: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         n, m, q = A.shape
+        ctx.inputs = () if torch.compiler.is_compiling() else (H, F, A, b)
         ctx.native = native and not check_primal
         if ctx.native:  # the same computation as below, compiled (see _native.py)
             tolerances = (KKT_TOL[A.dtype], PRIMAL_TOL[A.dtype], HADAMARD_TOL[A.dtype])
@@ -476,7 +478,7 @@ class ExplicitQP(torch.autograd.Function):
         return u.mT.contiguous(), found
 
     @staticmethod
-    @once_differentiable
+    @first_derivatives_only
     def backward(ctx: Any, grad_u: torch.Tensor, _: Any) -> tuple[Any, ...]:  # noqa: D102
         if ctx.native:
             need = ctx.needs_input_grad

@@ -28,10 +28,10 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch.autograd.function import once_differentiable
+from torch.autograd import forward_ad
 
 from . import _native, _op
-from ._check import AUTO_MAX_M, ON_INFEASIBLE
+from ._check import AUTO_MAX_M, ON_INFEASIBLE, first_derivatives_only
 
 # Most rows the C path takes (its work arrays live on the stack).
 MAX_M = 64
@@ -96,7 +96,8 @@ _wrapped = torch._C._functorch.is_functorch_wrapped_tensor
 
 
 def _eligible(t: torch.Tensor) -> bool:
-    return type(t) is torch.Tensor and t.is_cpu and not _wrapped(t) and not t.is_neg()
+    return (type(t) is torch.Tensor and t.is_cpu and t.layout is torch.strided and not _wrapped(t)
+            and not t.is_neg())
 
 
 def _needs_grad(H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
@@ -163,9 +164,12 @@ def solve(
     None where the inputs are not plain CPU float tensors with ``q <= 2``, ``1 <= m <=``
     :data:`MAX_M` and leading dimensions that broadcast to one strided batch, where
     ``method`` is not ``"auto"`` (choosing the explicit method) or ``"explicit"``, where the
-    options are not valid, in traced or compiled code, without the C library, and where the C
-    code declines the values (see the module docstring).
+    options are not valid, in traced or compiled code, inside a forward-mode AD level (the
+    general path refuses tangents), without the C library, and where the C code declines the
+    values (see the module docstring).
     """
+    if forward_ad._current_level >= 0:  # (the C++ operator would drop a tangent unseen)
+        return None
     if _options(F, A, b, method, on_infeasible) and (H is None or type(H) is torch.Tensor) \
             and not (torch.compiler.is_compiling() or torch.jit.is_tracing()) \
             and not (_wrapped(F) or _wrapped(A) or _wrapped(b) or (H is not None and _wrapped(H))):
@@ -218,9 +222,9 @@ def solver_for(
 
     Returns None where :func:`solve` would not take these inputs; else ``run(H, F, A, b)``,
     which gives :func:`solve`'s ``u`` where its inputs have the same types, dtypes, shapes
-    and strides as these (and are CPU tensors that need no gradient, with the C library on),
-    and None otherwise or where the C code declines the values. For callers in eager mode
-    (it does not look for a compiler or a trace).
+    and strides as these (and are CPU tensors that need no gradient, outside a forward-mode AD
+    level, with the C library on), and None otherwise or where the C code declines the values.
+    For callers in eager mode (it does not look for a compiler or a trace).
     """
     call = _call(H, F, A, b, method, on_infeasible)
     if call is None:
@@ -230,7 +234,7 @@ def solver_for(
 
     def run(H: torch.Tensor | None, F: torch.Tensor, A: torch.Tensor, b: torch.Tensor
             ) -> torch.Tensor | None:
-        if _layout(H, F, A, b) != layout or not (
+        if _layout(H, F, A, b) != layout or forward_ad._current_level >= 0 or not (
                 _eligible(F) and _eligible(A) and _eligible(b) and (H is None or _eligible(H))):
             return None
         if _needs_grad(H, F, A, b):
@@ -247,7 +251,8 @@ class FastQP(torch.autograd.Function):
     ``forward(H, F, A, b, call, status) -> u`` appends the C code's status to the list
     ``status`` (the caller discards ``u`` unless it is 0); backward differentiates the KKT
     system of each sample's selected set exactly as ``ExplicitQP.backward`` (gradients of
-    broadcast inputs summed over the batch).
+    broadcast inputs summed over the batch); first derivatives only (see
+    :func:`~abnet.qp._check.first_derivatives_only`).
     """
 
     @staticmethod
@@ -265,6 +270,7 @@ class FastQP(torch.autograd.Function):
             _LIMITS[dtype], u.data_ptr(), saved.data_ptr(),
         ))
         ctx.save_for_backward(A, saved)
+        ctx.inputs = (H, F, A, b)
         # gradient layouts: an input's own strides where it is contiguous
         ctx.call = call
         ctx.shapes = tuple(None if t is None else (t.shape, t.is_contiguous())
@@ -272,7 +278,7 @@ class FastQP(torch.autograd.Function):
         return u
 
     @staticmethod
-    @once_differentiable  # (first derivatives only, as ExplicitQP: a second one is refused)
+    @first_derivatives_only
     def backward(ctx: Any, grad_u: torch.Tensor) -> tuple[Any, ...]:  # noqa: D102
         A, saved = ctx.saved_tensors
         lib, n, m, q, lead, strides = ctx.call

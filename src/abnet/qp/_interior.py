@@ -5,7 +5,8 @@ multipliers ``λ >= 0``. Each Newton step eliminates ``s`` and ``λ`` and factor
 matrix ``Q + Gᵀ diag(λ/s) G`` (one batched Cholesky per iteration, reused by the corrector).
 The final iterate is polished by solving the KKT system of its active set exactly. The backward
 pass differentiates the KKT conditions at the solution (as in OptNet, Amos & Kolter 2017)
-instead of the iterations; it supports first derivatives only. Iterates run in float64 whatever
+instead of the iterations; it supports first derivatives only (a second one raises, see
+:func:`~abnet.qp._check.first_derivatives_only`). Iterates run in float64 whatever
 the input dtype.
 """
 
@@ -14,8 +15,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from torch.autograd.function import once_differentiable
 
+from ._check import first_derivatives_only
 from ._linalg import norm
 
 # Relative tolerance on the KKT residuals at which a sample stops iterating (in practice the
@@ -291,13 +292,14 @@ class _InteriorPointQP(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, Q, p, G, h, augmented=False):  # noqa: D102
+        ctx.inputs = () if torch.compiler.is_compiling() else (Q, p, G, h)
         x, lam, s, iters, solved = interior_point(Q, p, G, h, augmented)
         ctx.save_for_backward(Q, G, x, lam, s)
         ctx.mark_non_differentiable(lam, s, iters, solved)
         return x, lam, s, iters, solved
 
     @staticmethod
-    @once_differentiable
+    @first_derivatives_only
     def backward(ctx, grad_x, *_):  # noqa: D102
         Q, G, x, lam, s = ctx.saved_tensors
         # Differentiate the KKT system of the active rows S (λ > s) as the explicit method

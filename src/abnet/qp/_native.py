@@ -10,19 +10,32 @@ kernels fuse multiply-adds and this code does not, so where rounding alone decid
 active sets with the same ``u`` (a row active with multiplier 0) the two may pick different
 ones, and their gradients are then different elements of the generalised derivative.
 
-The source is compiled on first use with the C compiler ``$CC`` (default ``cc``) into
-``$ABNET_CACHE`` (default ``~/.cache/abnet``), keyed by a hash of the source and flags, so every
-later import loads the cached library. The cache must be private: ``ABNET_CACHE`` an absolute
-path, the folder (created with mode 0700) owned by the user and not writable by group or
-others (the default folder, when the user's own, is narrowed to 0700); otherwise the library
-is neither built nor loaded there (one ``RuntimeWarning`` names the folder) and the tensor code
-runs. The library is compiled into a temporary file (created
-with ``O_EXCL``) and renamed; its size and SHA-256 are recorded beside it
-(``qp_native_<tag>.json``) and checked, with its owner and mode, once per process before it is
-loaded: a truncated, altered or planted file is rebuilt, never loaded. Without a compiler, on
-Windows, or with ``ABNET_NATIVE=0`` the tensor code runs instead (same results); :func:`library`
-tells which. A compiler that fails (or a cache that cannot be written) gives one
-``RuntimeWarning`` with the reason.
+The source is compiled on first use with the C compiler ``$CC`` (default ``cc``; split into
+words as a shell would, so ``CC="ccache gcc"`` or ``CC="gcc -m64"`` work: the words after the
+first come before abnet's flags) into ``$ABNET_CACHE`` (default ``~/.cache/abnet``), keyed by a
+hash of the source and flags, so every later import loads the cached library. The cache must be
+private, and so must the way to it (:func:`_private_folder`): ``ABNET_CACHE`` an absolute path
+to a folder (created with mode 0700) owned by the user and not writable by group or others
+(the default folder, when the user's own, is narrowed to 0700), and on the way to it no
+symbolic link of another user (root's and one's own are followed) and no folder that belongs
+to another user (root's are fine) or that others may write, unless it has the sticky bit (as
+``/tmp``); a folder its group may write counts as the user's own only where that group is the
+user's private group. Otherwise the library is neither built nor loaded there (one
+``RuntimeWarning`` names the part of the path at fault and why) and the tensor code runs. The
+library is compiled into a temporary file (created with ``O_EXCL``) and renamed; its size and
+SHA-256 are recorded beside it (``qp_native_<tag>.json``) and checked, with its owner and mode,
+once per process, on the bytes read from one open descriptor, and those very bytes are loaded
+(:func:`_load_exactly`): a truncated, altered, planted or swapped-in file is rebuilt, never
+loaded. On Windows or with ``ABNET_NATIVE`` off the tensor code runs instead (same results);
+without a C compiler too, with one ``RuntimeWarning`` saying how to fix it (set ``CC``, or
+``ABNET_NATIVE=0`` to silence it); :func:`library` tells which. A compiler that fails (or a
+cache that cannot be written) gives one ``RuntimeWarning`` with the reason. ``ABNET_NATIVE``
+takes ``0``/``1``, ``no``/``yes``, ``false``/``true``, ``off``/``on`` in any case (empty:
+``1``); any other value is a ``ValueError`` naming the variable and the values it takes
+(:func:`enabled`), raised by every call that looks for the C path (``solve_qp`` on CPU tensors)
+as for a misspelt argument, not a warning: a switch misread either way would go unnoticed.
+The checks run when the library is loaded, once per process; a call that finds it loaded reads
+two environment entries only.
 """
 
 from __future__ import annotations
@@ -32,6 +45,7 @@ import functools
 import hashlib
 import json
 import os
+import shlex
 import shutil
 import stat
 import subprocess
@@ -40,8 +54,11 @@ import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import torch
+
+T = TypeVar("T")
 
 SOURCE = Path(__file__).with_name("_native.c")
 # No contraction into fused multiply-adds: the tensor code rounds every product.
@@ -74,27 +91,104 @@ class _Unsafe(Exception):
     """The cache cannot hold a library that this process may load (the reason)."""
 
 
+_MAX_LINKS = 40  # as the kernel's limit on links followed in one lookup
+
+
+def _private_group(gid: int) -> bool:
+    """Whether group ``gid`` is this user's private group: named as the user, no other member.
+
+    (Where each user has a group of their own, a umask of 002 makes ``~/.cache`` group-writable
+    and only the user can write it.)
+    """
+    try:
+        import grp
+        import pwd
+
+        user = pwd.getpwuid(os.geteuid()).pw_name
+        group = grp.getgrgid(gid)
+    except (ImportError, KeyError):
+        return False
+    return gid == os.getegid() and group.gr_name == user and set(group.gr_mem) <= {user}
+
+
+def _on_the_way(path: Path, info: os.stat_result, what: str) -> None:
+    """Check a folder on the way to the cache: none but this user (and root) may rename in it."""
+    if info.st_uid not in (os.geteuid(), 0):
+        raise _Unsafe(f"{what}: {path} on its way belongs to another user (uid {info.st_uid}), "
+                      "who could replace what is inside; use a folder of your own")
+    mode = info.st_mode
+    others = mode & stat.S_IWOTH or (mode & stat.S_IWGRP and not _private_group(info.st_gid))
+    if others and not mode & stat.S_ISVTX:
+        raise _Unsafe(f"{what}: {path} on its way may be written by other users (mode "
+                      f"{stat.S_IMODE(mode):04o}, no sticky bit), who could replace what is "
+                      "inside; chmod go-w or +t it, or use another folder")
+
+
 def _private_folder(folder: Path) -> None:
-    """Create ``folder`` (mode 0700) and check that only this user can write it.
+    """Create ``folder`` (mode 0700) and check that only this user can change it or its way.
+
+    Every part of the path is checked from ``/`` down, without following a link before its
+    owner is checked: a symbolic link is followed (its target's parts checked in turn) only
+    where it belongs to this user or root, as Linux's ``fs.protected_symlinks`` does in
+    sticky folders; a folder on the way must belong to this user or root and, where others may
+    write it, have the sticky bit (:func:`_on_the_way`); a missing folder is created (0700)
+    once its parent has passed, so no one else can have made it. The cache itself must be a
+    folder of this user that group and others may not write.
 
     abnet's own default folder, when this user owns it but others may write it (made so by an
     earlier version under a umask of 002), is narrowed to 0700: every file in it is checked
     before it is loaded, so what others may have put there is rebuilt, never loaded. A folder
     named by ``ABNET_CACHE`` is never changed.
     """
+    named = bool(os.environ.get("ABNET_CACHE"))
+    what = f"ABNET_CACHE={folder}" if named else f"the cache folder {folder}"
     if not folder.is_absolute():
-        name = "ABNET_CACHE=" if os.environ.get("ABNET_CACHE") else "the cache folder "
-        raise _Unsafe(f"{name}{folder} is a relative path (it would depend on the working "
-                      "folder); set an absolute one")
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    info = os.stat(folder)
-    if not stat.S_ISDIR(info.st_mode):
-        raise _Unsafe(f"the cache {folder} is not a folder")
-    if info.st_uid != os.geteuid():
+        raise _Unsafe(f"{what} is a relative path (it would depend on the working folder); "
+                      "set an absolute one")
+    uid = os.geteuid()
+    parts = list(folder.parts)
+    current = Path(parts.pop(0))
+    _on_the_way(current, os.lstat(current), what)
+    links = 0
+    while parts:
+        name = parts.pop(0)
+        if name == "..":  # (current holds no link: its parent is the one the kernel finds)
+            current = current.parent
+            continue
+        path = current / name
+        try:
+            info = os.lstat(path)
+        except FileNotFoundError:
+            try:
+                os.mkdir(path, 0o700)
+            except FileExistsError:  # (made meanwhile by this user: its parent passed)
+                pass
+            info = os.lstat(path)
+        if stat.S_ISLNK(info.st_mode):
+            if info.st_uid not in (uid, 0):
+                raise _Unsafe(f"{what}: {path} is a symbolic link of another user (uid "
+                              f"{info.st_uid}), not followed; use a folder of your own")
+            links += 1
+            if links > _MAX_LINKS:
+                raise _Unsafe(f"{what}: too many symbolic links at {path}")
+            target = Path(os.readlink(path))
+            if target.is_absolute():
+                current = Path(target.anchor)
+                _on_the_way(current, os.lstat(current), what)
+            parts = [*target.parts[1 if target.is_absolute() else 0:], *parts]
+            continue
+        if not stat.S_ISDIR(info.st_mode):
+            raise _Unsafe(f"{what}: {path} is not a folder" if parts or path != folder
+                          else f"{what} is not a folder")
+        if parts:
+            _on_the_way(path, info, what)
+        current = path
+    info = os.lstat(current)
+    if info.st_uid != uid:
         raise _Unsafe(f"the cache {folder} belongs to another user (uid {info.st_uid})")
-    if info.st_mode & 0o022 and not os.environ.get("ABNET_CACHE"):
-        os.chmod(folder, 0o700)
-        info = os.stat(folder)
+    if info.st_mode & 0o022 and not named:
+        os.chmod(current, 0o700)
+        info = os.lstat(current)
     if info.st_mode & 0o022:
         raise _Unsafe(f"the cache {folder} is writable by others (mode "
                       f"{stat.S_IMODE(info.st_mode):o}; chmod go-w it)")
@@ -104,29 +198,93 @@ def _digest(data: bytes) -> dict[str, object]:
     return {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
-def _verified(path: Path, record: Path) -> bool:
-    """Whether ``path`` may be loaded: this user's regular file, not writable by others.
+def _read_verified(path: Path, record: Path) -> tuple[int, bytes] | None:
+    """``path`` opened and read, where it may be loaded: ``(descriptor, bytes)``, else None.
 
-    Its size and SHA-256 must equal those recorded in ``record`` when it was built.
+    It must be this user's regular file (not a link), not writable by others, and the size
+    and SHA-256 of the bytes read from the descriptor must equal those recorded in ``record``
+    when it was built. The descriptor is left open for :func:`_load_exactly`.
     """
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | os.O_CLOEXEC)
     except OSError:
-        return False
+        return None
+    ok = False
     try:
         info = os.fstat(fd)
-        if (not stat.S_ISREG(info.st_mode) or info.st_uid != os.geteuid()
-                or info.st_mode & 0o022):
-            return False
-        with os.fdopen(os.dup(fd), "rb") as handle:
-            data = handle.read()
-    finally:
-        os.close(fd)
-    try:
-        want = json.loads(record.read_text())
+        if (stat.S_ISREG(info.st_mode) and info.st_uid == os.geteuid()
+                and not info.st_mode & 0o022):
+            with os.fdopen(os.dup(fd), "rb") as handle:
+                data = handle.read()
+            ok = json.loads(record.read_text()) == _digest(data)
     except (OSError, ValueError):
-        return False
-    return want == _digest(data)
+        pass
+    finally:
+        if not ok:
+            os.close(fd)
+    return (fd, data) if ok else None
+
+
+def _sealed_copy(data: bytes) -> int | None:
+    """A Linux memory file holding ``data``, sealed (no write, grow or shrink), or None."""
+    create = getattr(os, "memfd_create", None)
+    if create is None:
+        return None
+    import fcntl
+
+    try:
+        fd = create("abnet-qp", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
+    except OSError:
+        return None
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        fcntl.fcntl(fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW
+                    | fcntl.F_SEAL_WRITE | fcntl.F_SEAL_SEAL)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+# descriptors of the libraries loaded by /proc/self/fd/N, open for the life of the process:
+# the dynamic loader knows a library by the name it was opened by, and would hand back the
+# old one for another file opened later under a reused number
+_KEPT: list[int] = []
+
+
+def _load_exactly(path: Path, fd: int, data: bytes, load: Callable[[str], T]) -> T:
+    """``load`` (``ctypes.CDLL``, ``torch.ops.load_library``) the bytes checked, not the path.
+
+    The cache path is not opened again after :func:`_read_verified` (a file renamed into it
+    meanwhile would be loaded instead). On Linux the bytes read and hashed are copied into a
+    sealed memory file (:func:`_sealed_copy`) that ``load`` opens as ``/proc/self/fd/N``:
+    exactly what was hashed is mapped. Where memory files are missing or may not be mapped
+    executable (``vm.memfd_noexec``), ``load`` opens ``fd`` itself as ``/proc/self/fd/N``: the
+    file that was read, which only this user may write (its owner and mode were checked).
+    Elsewhere (no ``/proc``: macOS) the path is loaded; :func:`_private_folder` has made sure
+    that only this user can rename anything into it or into the folders on its way.
+    """
+    try:
+        if not os.path.isdir("/proc/self/fd"):
+            return load(str(path))
+        copy = _sealed_copy(data)
+        if copy is not None:
+            try:
+                loaded = load(f"/proc/self/fd/{copy}")
+            except OSError:  # (then the file's own descriptor, below)
+                os.close(copy)
+            else:
+                _KEPT.append(copy)
+                return loaded
+        loaded = load(f"/proc/self/fd/{fd}")
+        _KEPT.append(fd)
+        fd = -1
+        return loaded
+    finally:
+        if fd >= 0:
+            os.close(fd)
 
 
 def _atomic(folder: Path, name: str, build: Callable[[str], None]) -> None:
@@ -141,19 +299,22 @@ def _atomic(folder: Path, name: str, build: Callable[[str], None]) -> None:
             os.unlink(tmp)
 
 
-def cached_build(stem: str, build: Callable[[str], object]) -> Path:
+def cached_build(stem: str, build: Callable[[str], object],
+                 load: Callable[[str], T]) -> tuple[Path, T]:
     """The verified library ``<cache>/<stem>.so``, built by ``build(path)`` where it is not.
 
     The cache folder is checked (:func:`_private_folder`); a file that fails
-    :func:`_verified` against its record ``<stem>.json`` is rebuilt into a temporary file and
-    renamed, so that other processes never load a half-written one, and the new record lets
-    every later load check the file it maps. Raises ``_Unsafe``, ``OSError`` or
-    ``subprocess.SubprocessError`` (from ``build``).
+    :func:`_read_verified` against its record ``<stem>.json`` is rebuilt into a temporary file
+    and renamed, so that other processes never load a half-written one, and the new record lets
+    every later load check the file it maps. Returns the path and what ``load`` returned for
+    the bytes checked (:func:`_load_exactly`). Raises ``_Unsafe``, ``OSError`` or
+    ``subprocess.SubprocessError`` (from ``build`` or ``load``).
     """
     folder = _cache_dir()
     path, record = folder / f"{stem}.so", folder / f"{stem}.json"
     _private_folder(folder)
-    if not _verified(path, record):
+    opened = _read_verified(path, record)
+    if opened is None:
         built: dict[str, object] = {}
 
         def build_to(tmp: str) -> None:
@@ -163,9 +324,35 @@ def cached_build(stem: str, build: Callable[[str], object]) -> Path:
 
         _atomic(folder, path.name, build_to)
         _atomic(folder, record.name, lambda tmp: Path(tmp).write_text(json.dumps(built)))
-        if not _verified(path, record):
+        opened = _read_verified(path, record)
+        if opened is None:
             raise _Unsafe(f"the library built in {folder} changed before it was loaded")
-    return path
+    return path, _load_exactly(path, *opened, load)
+
+
+class NoCompiler(Exception):
+    """``$CC`` or ``$CXX`` names no compiler that can be run (the reason)."""
+
+
+def compiler_command(variable: str, value: str, default: str) -> list[str]:
+    """``$CC`` or ``$CXX`` as a command: its words, as a shell splits them, the first on PATH.
+
+    ``value`` is the variable's value (empty: ``default``); raises :class:`NoCompiler` naming
+    the variable where it cannot be split or its first word is not found.
+    """
+    try:
+        words = shlex.split(value) or shlex.split(default)
+    except ValueError as err:
+        raise NoCompiler(f"{variable}={value!r} cannot be split into words as a shell "
+                         f"would: {err}") from None
+    found = shutil.which(words[0])
+    if found is None:
+        where = "" if os.sep in words[0] else " on PATH"
+        if os.environ.get(variable, "").strip():
+            raise NoCompiler(f"{variable}={value!r}: {words[0]} is not found{where}")
+        unset = "empty" if variable in os.environ else "not set"
+        raise NoCompiler(f"{words[0]} is not found{where}; {variable} is {unset}")
+    return [found, *words[1:]]
 
 
 def failure(err: OSError | subprocess.SubprocessError) -> str:
@@ -181,23 +368,31 @@ def _tag(compiler: str) -> str:
 
 @functools.cache
 def _load(compiler: str) -> ctypes.CDLL | None:
-    """Compile (once per source, flags and compiler) and load the library; None on failure."""
-    cc = shutil.which(compiler)
-    if cc is None or sys.platform == "win32":
+    """Compile (once per source, flags and compiler) and load the library; None on failure.
+
+    ``compiler`` is the value of ``$CC`` (see :func:`compiler_command`).
+    """
+    if sys.platform == "win32":
         return None
     try:
-        path = cached_build(f"qp_native_{_tag(compiler)}", lambda tmp: subprocess.run(
-            [cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], check=True, capture_output=True,
-            timeout=120))
-        lib = ctypes.CDLL(str(path))
+        cc = compiler_command("CC", compiler, "cc")
+    except NoCompiler as err:
+        warnings.warn(f"abnet.qp: no C compiler ({err}); the tensor code runs instead (same "
+                      "results, slower): set CC to a C compiler, or ABNET_NATIVE=0 to silence "
+                      "this", RuntimeWarning, stacklevel=2)
+        return None
+    try:
+        _, lib = cached_build(f"qp_native_{_tag(compiler)}", lambda tmp: subprocess.run(
+            [*cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], check=True, capture_output=True,
+            timeout=120), ctypes.CDLL)
     except _Unsafe as err:
         warnings.warn(f"abnet.qp: {err}; the C path is off and the tensor code runs instead "
                       "(same results, slower)", RuntimeWarning, stacklevel=2)
         return None
     except (OSError, subprocess.SubprocessError) as err:
-        warnings.warn(f"abnet.qp: the C path could not be built or loaded with {cc} "
-                      f"({failure(err)}); the tensor code runs instead (same results, slower)",
-                      RuntimeWarning, stacklevel=2)
+        warnings.warn(f"abnet.qp: the C path could not be built or loaded with "
+                      f"{shlex.join(cc)} ({failure(err)}); the tensor code runs instead (same "
+                      "results, slower)", RuntimeWarning, stacklevel=2)
         return None
     lib.abnet_qp_forward.argtypes = _ARGS_FORWARD
     lib.abnet_qp_forward.restype = ctypes.c_int
@@ -227,9 +422,32 @@ def env(name: str, default: str) -> str:
     return os.environ.get(name, default)
 
 
+_SWITCH = {"0": False, "no": False, "false": False, "off": False,
+           "1": True, "yes": True, "true": True, "on": True, "": True}
+
+
+@functools.cache
+def enabled(value: str) -> bool:
+    """Whether ``ABNET_NATIVE=value`` leaves the compiled code on (see the module docstring).
+
+    Raises:
+        ValueError: naming the variable and the values it takes, for any other value.
+    """
+    on = _SWITCH.get(value.strip().lower())
+    if on is None:
+        raise ValueError("ABNET_NATIVE must be one of 0, 1, false, true, no, yes, off, on (any "
+                         f"case; empty: 1), received {value!r}")
+    return on
+
+
 def library() -> ctypes.CDLL | None:
-    """The loaded C library, or None where the tensor code runs (see the module docstring)."""
-    if env("ABNET_NATIVE", "1") == "0":
+    """The loaded C library, or None where the tensor code runs (see the module docstring).
+
+    Raises:
+        ValueError: where ``ABNET_NATIVE`` has a value it does not take.
+    """
+    native = env("ABNET_NATIVE", "1")
+    if native != "1" and not enabled(native):  # (the default without a call)
         return None
     return _load(env("CC", "cc"))
 

@@ -12,6 +12,7 @@
 #include <c10/core/GradMode.h>
 #include <torch/csrc/autograd/custom_function.h>
 #include <torch/csrc/autograd/functions/basic_ops.h>
+#include <torch/csrc/autograd/functions/utils.h>
 #include <torch/library.h>
 
 #include <array>
@@ -36,6 +37,15 @@ using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
 constexpr int64_t MAX_M = 64;  // _fast.MAX_M (abnet_qp_fast's stack arrays)
+
+// _check.FIRST_DERIVATIVES_ONLY, the text of every refused derivative on every path
+// (tests/qp/test_derivatives.py compares the two).
+constexpr const char *FIRST_DERIVATIVES_ONLY =
+    "solve_qp has first derivatives in reverse mode only (backward, torch.autograd.grad; its "
+    "backward is once_differentiable): second derivatives (hessian, gradgradcheck, the grad of "
+    "a create_graph=True gradient), forward-mode AD (forward_ad, jvp, jacfwd), torch.func "
+    "transforms (vmap, grad, jacrev) and batched gradients (is_grads_batched, "
+    "jacobian(vectorize=True)) are refused; solve_qp batches along leading dimensions itself";
 
 // The tolerances of abnet_qp_fast per dtype (float64, float32) and AUTO_MAX_M for q = 1, 2, set
 // once by set_limits from the Python constants.
@@ -160,7 +170,8 @@ int solve(const std::optional<at::Tensor> &H, const at::Tensor &F, const at::Ten
 namespace abnet_qp {
 
 // The autograd node: forward solves (keeping H^-1, u, the selected rows and multipliers per
-// sample), backward differentiates each sample's KKT system (first derivatives only).
+// sample), backward differentiates each sample's KKT system (first derivatives only: as
+// _check.first_derivatives_only, a second derivative through it raises).
 struct FastQP : public torch::autograd::Function<FastQP> {
   static at::Tensor forward(AutogradContext *ctx, const std::optional<at::Tensor> &H,
                             const at::Tensor &F, const at::Tensor &A, const at::Tensor &b,
@@ -171,6 +182,13 @@ struct FastQP : public torch::autograd::Function<FastQP> {
     at::Tensor saved = at::empty({L->n * width}, F.options().dtype(at::kDouble));
     *status = solve(H, F, A, b, *L, u, saved.mutable_data_ptr<double>());
     ctx->save_for_backward({A, saved});
+    // the inputs whose values backward does not read: only the edges of a create_graph pass
+    // (references, not saved variables, so no version check)
+    c10::List<at::Tensor> links;
+    if (has_H) links.push_back(*H);
+    links.push_back(F);
+    links.push_back(b);
+    ctx->saved_data["links"] = links;
     // [n, m, q, has_H, strides (4), lead dims, lead..., then per input (H, F, A, b): its
     //  dims (-1: absent) and sizes]
     std::vector<int64_t> meta{L->n, L->m, L->q, has_H};
@@ -201,6 +219,10 @@ struct FastQP : public torch::autograd::Function<FastQP> {
     pos += lead_dims;
     const at::ScalarType dtype = A.scalar_type();
     at::Tensor g = grad_outputs[0];
+    // a batched gradient (is_grads_batched, jacobian(vectorize=True)) has no memory to read
+    TORCH_CHECK(!g.key_set().has(c10::DispatchKey::Batched) &&
+                    !g.key_set().has(c10::DispatchKey::FuncTorchBatched),
+                FIRST_DERIVATIVES_ONLY);
     if (g.scalar_type() != dtype) g = g.to(dtype);
     g = g.contiguous();
     std::array<at::Tensor, 4> grads;
@@ -227,19 +249,17 @@ struct FastQP : public torch::autograd::Function<FastQP> {
     if (dtype != at::kDouble)
       for (auto &t : out)
         if (t.defined()) t = t.to(dtype);
-    if (c10::GradMode::is_enabled() && grad_outputs[0].requires_grad()) {
-      // create_graph: the gradients are marked so that differentiating them again fails
-      // (as Python's once_differentiable marks them)
-      variable_list marked;
+    if (c10::GradMode::is_enabled()) {
+      // create_graph: the gradients come out of a node that raises when differentiated, with
+      // edges to the inputs and the incoming gradient, so that every second derivative
+      // reaches it (as _check.first_derivatives_only)
+      variable_list links{A, grad_outputs[0]};
+      const c10::List<at::Tensor> inputs = ctx->saved_data["links"].toTensorList();
+      for (size_t k = 0; k < inputs.size(); k++) links.push_back(inputs.get(k));
+      auto error = c10::make_intrusive<torch::autograd::Error>(
+          FIRST_DERIVATIVES_ONLY, torch::autograd::collect_next_edges(links));
       for (auto &t : out)
-        if (t.defined()) marked.push_back(t.detach().requires_grad_(true));
-      auto error = torch::autograd::DelayedError(
-          "abnet.qp: solve_qp has first derivatives only (its backward is once_differentiable)",
-          static_cast<int64_t>(marked.size()));
-      variable_list wrapped = error.apply(std::move(marked));
-      size_t next = 0;
-      for (auto &t : out)
-        if (t.defined()) t = wrapped[next++];
+        if (t.defined()) torch::autograd::set_history(t, error);
     }
     out.push_back(at::Tensor());  // (the layout and status arguments)
     out.push_back(at::Tensor());

@@ -23,10 +23,10 @@ same numbers). Linux only; ``ABNET_NATIVE=0`` turns it off with the C library.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import hashlib
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -66,15 +66,16 @@ def _tag(cc: str, cxx: str) -> str:
     return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
 
 
-def _build(cc: str, cxx: str, out: str) -> None:
+def _build(cc: list[str], cxx: list[str], out: str) -> None:
+    """Compile to ``out`` with the commands ``cc`` and ``cxx`` (``_native.compiler_command``)."""
     includes, lib = _torch_paths()
     print("abnet.qp: compiling the C++ operator of solve_qp's small-problem path "
           "(once per torch version, ~15 s)", file=sys.stderr, flush=True)
     with tempfile.TemporaryDirectory(prefix="abnet-op-") as work:
         obj = os.path.join(work, "native.o")
-        subprocess.run([cc, *_C_FLAGS, str(_native.SOURCE), "-o", obj], check=True,
+        subprocess.run([*cc, *_C_FLAGS, str(_native.SOURCE), "-o", obj], check=True,
                        capture_output=True, timeout=120)
-        subprocess.run([cxx, *CXX_FLAGS, _abi(), *(f"-I{p}" for p in includes), str(SOURCE),
+        subprocess.run([*cxx, *CXX_FLAGS, _abi(), *(f"-I{p}" for p in includes), str(SOURCE),
                         obj, "-o", out, f"-L{lib}", "-lc10", "-ltorch_cpu", "-lm"],
                        check=True, capture_output=True, timeout=900)
 
@@ -101,19 +102,49 @@ def _load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
         return _loaded[0] if _loaded is not None else _build_and_load(cc, cxx)
 
 
+def _load_library(name: str) -> None:
+    """``torch.ops.load_library(name)`` without its ``os.path.realpath(name)``.
+
+    That would turn ``/proc/self/fd/N`` (``_native._load_exactly``: the bytes checked) back
+    into the cache path, or into a memory file's name that cannot be opened.
+    """
+    ctypes.CDLL(name)  # (runs the library's static initialisers: the operator's registration)
+    torch.ops.loaded_libraries.add(name)
+
+
 def _build_and_load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]] | None:
-    c, cpp = shutil.which(cc), shutil.which(cxx)
-    if c is None or cpp is None or not sys.platform.startswith("linux"):
+    """:func:`_load`'s work: ``cc``, ``cxx`` are the values of ``$CC``, ``$CXX``.
+
+    Both are split into words as a shell would (``_native.compiler_command``). Without a C
+    compiler or with an unsafe cache this is silent: the C library, which the Python node
+    calls next, warns once about either. A C++ compiler named by ``$CXX`` and not found gives
+    one warning; without ``$CXX`` and ``c++`` the Python node runs silently.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        c = _native.compiler_command("CC", cc, "cc")
+    except _native.NoCompiler:
+        return None
+    try:
+        cpp = _native.compiler_command("CXX", cxx, "c++")
+    except _native.NoCompiler as err:
+        if os.environ.get("CXX", "").strip():
+            warnings.warn(f"abnet.qp: no C++ compiler ({err}); the Python node runs instead "
+                          "(same results, slower): set CXX to a C++ compiler",
+                          RuntimeWarning, stacklevel=2)
         return None
     stem = f"qp_op_{_tag(cc, cxx)}"
     folder = _native._cache_dir()
     failed = folder / f"{stem}.failed"
     try:
         _native._private_folder(folder)  # (a marker counts only in a folder no one else writes)
+    except _native._Unsafe:
+        return None
+    try:
         if failed.is_file():
             return None
-        path = _native.cached_build(stem, functools.partial(_build, c, cpp))
-        torch.ops.load_library(str(path))
+        path, _ = _native.cached_build(stem, functools.partial(_build, c, cpp), _load_library)
     except _native._Unsafe as err:
         warnings.warn(f"abnet.qp: {err}; the C++ operator is off and the Python node runs "
                       "instead (same results, slower)", RuntimeWarning, stacklevel=2)
@@ -124,7 +155,7 @@ def _build_and_load(cc: str, cxx: str) -> Callable[..., tuple[torch.Tensor, int]
             failed.write_text(f"{detail}\n")
         except OSError:
             pass
-        warnings.warn(f"abnet.qp: the C++ operator could not be built or loaded with {cpp} "
+        warnings.warn(f"abnet.qp: the C++ operator could not be built or loaded with {cpp[0]} "
                       f"({detail}); the Python node runs instead (same results, slower); "
                       f"delete {failed} to try again", RuntimeWarning, stacklevel=2)
         return None
@@ -151,7 +182,8 @@ def operator(build: bool = True) -> Callable[..., tuple[torch.Tensor, int]] | No
     With ``build=False`` only an operator this process has already loaded is returned: the
     calls without gradients (where the Python around the C call is small) never build it.
     """
-    if _native.env("ABNET_NATIVE", "1") == "0":
+    native = _native.env("ABNET_NATIVE", "1")
+    if native != "1" and not _native.enabled(native):  # (ValueError for a value it does not take)
         return None
     if not build:
         return None if _loaded is None else _loaded[0]

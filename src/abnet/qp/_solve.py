@@ -78,7 +78,14 @@ def solve_qp(
     ``eqn:bnet_c``), with the HOCBF constraints written as rows of ``A u <= b``.
 
     Leading dimensions of all inputs broadcast. Output dtype and device follow the inputs
-    (float32 or float64, CPU or CUDA). Gradients flow to ``H``, ``F``, ``A`` and ``b``.
+    (float32 or float64, CPU or CUDA). Gradients flow to ``H``, ``F``, ``A`` and ``b``: first
+    derivatives, in reverse mode (``backward``, ``torch.autograd.grad``, also with
+    ``create_graph=True``). Every other kind raises one ``RuntimeError`` on every path: a
+    second derivative (differentiating such a gradient, ``hessian``, ``gradgradcheck``),
+    forward-mode AD (``forward_ad.make_dual``), ``torch.func`` transforms (``vmap``, ``grad``,
+    ``jacrev``, ``jacfwd``, ``jvp``) and batched gradients (``is_grads_batched``,
+    ``jacobian(vectorize=True)``); a batch of problems is one call along the leading
+    dimensions.
 
     Every method computes in float64, whatever the input dtype (the systems are at most
     ``q x q``), and rounds ``u`` to the input dtype at the end, so float32 results are the
@@ -96,7 +103,7 @@ def solve_qp(
     Solver methods:
         ``"explicit"``: exact solution by enumerating every active set of at most ``q`` rows and
         solving its KKT system in closed form for the whole batch; the backward pass is one
-        small batched solve on the selected active set (first derivatives only). Exact for
+        small batched solve on the selected active set. Exact for
         any ``m`` (cost grows with ``sum_{k<=q} C(m, k)``). Samples whose selection is not
         verified (no KKT point, or a binding row outside a set chosen among near-ties) are
         selected again among the verified KKT points.
@@ -136,8 +143,10 @@ def solve_qp(
 
     Raises:
         TypeError: non-tensor inputs, non-floating or mixed dtypes.
-        ValueError: inconsistent shapes, mixed devices, NaN/Inf, ``H`` not symmetric positive
-            definite, unknown ``method``/``on_infeasible``.
+        ValueError: inconsistent shapes, mixed devices or the meta device, sparse layouts,
+            NaN/Inf, ``H`` not symmetric positive definite, unknown ``method``/``on_infeasible``.
+        RuntimeError: inputs of a ``torch.func`` transform or with a forward-mode tangent (and,
+            when one is taken, a second derivative; see above).
         InfeasibleQPError: some QP is infeasible and ``on_infeasible="raise"``.
 
     Example:
