@@ -2,6 +2,9 @@
 
     python examples/build_policy_step.py [--out examples/policy_step]
 
+The binary runs a policy package and a safety-filter package alike (``abnet export
+--checkpoint`` or ``--filter``, ``--format aoti``): the package's metadata says which.
+
 Needs a C++20 compiler (``$CXX``, default ``g++``); takes about a minute (the torch headers).
 The binary finds libtorch through an rpath to the installed torch's ``lib`` folder.
 """

@@ -5,8 +5,10 @@ option at fault). Nothing here trains for more than one epoch on a few samples.
 """
 
 import errno
+import os
 import pathlib
 import pickle
+import shutil
 import subprocess
 import sys
 
@@ -328,6 +330,215 @@ def test_output_that_is_the_input(tmp_path, capsys, tiny_data, monkeypatch):
     _one_line_error(capsys, ["reproduce", "robot2d", "--out", data, "--data", data], "--out",
                     "is the input")
     assert data.read_bytes() == tiny_data.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A robot2d run folder: one epoch on two generated trajectories (tests change copies)."""
+    run = tmp_path_factory.mktemp("trained") / "run"
+    assert main([str(a) for a in _train(run, "--trajectories", "2")]) == 0
+    return run
+
+
+@pytest.fixture
+def run_copy(tiny_run, tmp_path):
+    return pathlib.Path(shutil.copytree(tiny_run, tmp_path / "run"))
+
+
+@pytest.fixture
+def shipped(tmp_path, monkeypatch):
+    """A copy of the shipped pretrained policies that ``pretrained:NAME`` resolves to."""
+    import abnet.train._pretrained as pretrained
+
+    root = pathlib.Path(shutil.copytree(pretrained.PRETRAINED_DIR, tmp_path / "pretrained"))
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", root)
+    return root
+
+
+def _contents(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def _forbid_reproduce(monkeypatch):
+    import abnet.reproduce
+
+    def no(*args, **kwargs):
+        raise AssertionError("reproduce started before the output was checked")
+
+    monkeypatch.setattr(abnet.reproduce, "reproduce", no)
+
+
+def _export(source, out):
+    return ["export", "--checkpoint", source, "--format", "pt2", "--check", "0", "--out", out]
+
+
+def test_eval_json_never_replaces_the_run_folder(tmp_path, capsys, run_copy):
+    # --json over the run's data.npz used to exit 0: the run could no longer be evaluated
+    before = _contents(run_copy)
+    alias = tmp_path / "alias"
+    alias.symlink_to(run_copy)
+    for checkpoint in (run_copy, run_copy / "checkpoint.pt", alias):
+        for name in ("data.npz", "metrics.csv", "loss.png", "train_summary.json"):
+            _one_line_error(capsys, _eval(checkpoint, "--json", alias / name), "--json",
+                            "is the input", name)
+    _one_line_error(capsys, ["eval", "driving", "--checkpoint", run_copy, "--json",
+                             run_copy / "data.npz"], "--json", "is the input")
+    assert _contents(run_copy) == before
+    assert main([str(a) for a in _eval(run_copy, "--json", run_copy / "eval.json")]) == 0
+
+
+def test_eval_json_never_replaces_a_pretrained_policy(tmp_path, capsys, shipped, tiny_data):
+    before = _contents(shipped)
+    cards = tmp_path / "cards"
+    cards.symlink_to(shipped / "robot2d")
+    for out in (shipped / "robot2d" / "abnet-10.json", cards / "abnet-10.safetensors"):
+        _one_line_error(capsys, _eval("pretrained:robot2d/abnet-10", "--test-data", tiny_data,
+                                      "--json", out), "--json", "is the input", "abnet-10.")
+    assert _contents(shipped) == before
+
+
+def test_eval_json_never_replaces_the_other_mat_file(tmp_path, capsys, tiny_data):
+    # eval reads an authors' *_train.mat / *_valid.mat pair together
+    from scipy.io import savemat
+
+    with np.load(tiny_data) as z:
+        matrix = np.hstack([z["inputs"], z["labels"]])
+    every_tenth = np.arange(len(matrix)) % 10 == 0  # the authors' split of one stacked file
+    train, valid = tmp_path / "d_train.mat", tmp_path / "d_valid.mat"
+    savemat(train, {"data": matrix[~every_tenth]})
+    savemat(valid, {"data": matrix[every_tenth]})
+    before = valid.read_bytes()
+    _one_line_error(capsys, _eval("pretrained:robot2d/bnet", "--test-data", train, "--json",
+                                  valid), "--json", "is the input", valid)
+    assert valid.read_bytes() == before
+
+
+def test_export_out_never_replaces_what_it_reads(capsys, run_copy, shipped):
+    before = _contents(run_copy), _contents(shipped)
+    for source, out in ((run_copy, run_copy / "data.npz"),
+                        (run_copy / "checkpoint.pt", run_copy / "metrics.csv"),
+                        ("pretrained:robot2d/abnet-10", shipped / "robot2d" / "abnet-10.json"),
+                        ("pretrained:robot2d/bnet", shipped / "robot2d" / "bnet.safetensors")):
+        _one_line_error(capsys, _export(source, out), "--out", "is the input", out.name)
+    assert (_contents(run_copy), _contents(shipped)) == before
+
+
+def test_pretrained_lists_the_policy_eval_and_export_were_pointed_at(capsys, shipped,
+                                                                     tiny_data):
+    # `abnet eval ... --json <the card>` used to exit 0 and the policy left `abnet pretrained`
+    assert main(["pretrained", "--json"]) == 0
+    listed = capsys.readouterr().out
+    folder = shipped / "robot2d"
+    main([str(a) for a in _eval("pretrained:robot2d/abnet-10", "--test-data", tiny_data,
+                                "--json", folder / "abnet-10.json")])
+    main([str(a) for a in _export("pretrained:robot2d/bnet", folder / "bnet.json")])
+    capsys.readouterr()
+    assert main(["pretrained", "--json"]) == 0
+    assert capsys.readouterr().out == listed
+
+
+def test_nothing_is_written_inside_the_installed_package(tmp_path, capsys, monkeypatch,
+                                                         tiny_data):
+    import abnet
+
+    package = pathlib.Path(abnet.__file__).resolve().parent
+    site = tmp_path / "site"
+    site.symlink_to(package)
+    stem = f"_abnet_test_{os.getpid()}"  # no such name there: anything of it was written here
+    card = package / "pretrained" / "robot2d" / "abnet-10.json"
+    shipped_card = card.read_bytes()
+    _forbid_training(monkeypatch)
+    _forbid_reproduce(monkeypatch)
+    policy = ("pretrained:robot2d/abnet-10", "--test-data", tiny_data)
+    cases = [
+        (_eval(*policy, "--json", card), "--json", card),
+        (_eval(*policy, "--json", package / f"{stem}.json"), "--json", f"{stem}.json"),
+        (_eval(*policy, "--json", site / "pretrained" / f"{stem}.json"), "--json", site),
+        (["eval", "driving", "--checkpoint", tmp_path / "none", "--json",
+          site / f"{stem}.json"], "--json", stem),
+        (_export("pretrained:robot2d/abnet-10", package / f"{stem}.pt2"), "--out", stem),
+        (_train(site / stem, "--data", tiny_data), "--out", stem),
+        (["reproduce", "robot2d", "--out", package / stem], "--out", stem),
+    ]
+    try:
+        for argv, option, shown in cases:
+            _one_line_error(capsys, argv, option, shown, "inside the installed abnet package")
+    finally:
+        if card.read_bytes() != shipped_card:  # (only when the check failed)
+            card.write_bytes(shipped_card)
+        for path in package.rglob(f"*{stem}*"):
+            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+    assert not list(package.rglob(f"*{stem}*"))
+
+
+def test_train_out_never_holds_what_it_reads(tmp_path, capsys, monkeypatch, tiny_data):
+    import abnet.train._driving as driving
+
+    def no(*args, **kwargs):
+        raise AssertionError("training started before the output was checked")
+
+    _forbid_training(monkeypatch)
+    monkeypatch.setattr(driving, "_fit_driving", no)
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    data = folder / "data.npz"  # the name of the data train generates into --out
+    data.write_bytes(tiny_data.read_bytes())
+    alias = tmp_path / "alias"
+    alias.symlink_to(folder)
+    for argv in (_train(folder, "--data", data), _train(alias, "--data", data),
+                 _train(folder, "--data", tiny_data, "--valid", alias / "data.npz")):
+        _one_line_error(capsys, argv, "--out", "holds the input", "data.npz")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "checkpoint.pt").symlink_to(tiny_data)
+    _one_line_error(capsys, _train(out, "--data", tiny_data), "--out", "checkpoint.pt",
+                    tiny_data)
+    episodes = tmp_path / "episodes"
+    episodes.mkdir()
+    _one_line_error(capsys, ["train", "driving", "--model", "bnet", "--data", episodes,
+                             "--out", episodes, "--no-progress"], "--out", "is the input")
+    assert data.read_bytes() == tiny_data.read_bytes()
+    mine = folder / "mine.npz"  # beside the outputs under a name train does not write: read
+    mine.write_bytes(tiny_data.read_bytes())
+    with pytest.raises(AssertionError, match="training started"):
+        main([str(a) for a in _train(folder, "--data", mine)])
+
+
+def test_reproduce_out_never_holds_what_it_reads(tmp_path, capsys, monkeypatch, tiny_data):
+    _forbid_reproduce(monkeypatch)
+    out = tmp_path / "repro"
+    (out / "models").mkdir(parents=True)
+    for data in (out / "mine.npz", out / "models" / "mine.npz"):
+        data.write_bytes(tiny_data.read_bytes())
+        _one_line_error(capsys, ["reproduce", "robot2d", "--out", out, "--data", data],
+                        "--out", "holds the input", data)
+    monkeypatch.chdir(tmp_path)  # the default --out: runs/robot2d
+    cached = pathlib.Path("runs", "robot2d", "data.npz")
+    cached.parent.mkdir(parents=True)
+    cached.write_bytes(tiny_data.read_bytes())
+    _one_line_error(capsys, ["reproduce", "robot2d", "--data", cached], "--out",
+                    "holds the input", cached)
+
+
+@pytest.mark.parametrize(("argv", "fragment"), [
+    (["train", "robot2d", "--model", "bnet-up", "--option", "grid=2", "--option", "grid=3"],
+     "--option grid is given 2 times (grid=2, grid=3)"),
+    (["train", "robot2d", "--model", "bnet-up", "--option", "grid=2", "--option",
+      "learn_H=true", "--option", "grid=2"], "--option grid is given 2 times"),
+    (["train", "driving", "--model", "bnet", "--option", "dropout=0.1", "--option",
+      "dropout=0.2"], "--option dropout is given 2 times (dropout=0.1, dropout=0.2)"),
+], ids=["robot", "robot-same-value", "driving"])
+def test_repeated_option_is_refused(tmp_path, capsys, monkeypatch, argv, fragment):
+    """The last value was kept silently."""
+    import abnet.train._driving as driving
+
+    def no(*args, **kwargs):
+        raise AssertionError("training started before the options were checked")
+
+    _forbid_training(monkeypatch)
+    monkeypatch.setattr(driving, "_fit_driving", no)
+    _one_line_error(capsys, [*argv, "--out", tmp_path / "run", "--no-progress"], fragment)
+    assert not (tmp_path / "run").exists()
 
 
 # ---------------------------------------------------- --option values: their declared type

@@ -36,6 +36,7 @@ __all__ = ["build_parser", "main"]
 _TASKS = ("robot2d", "manipulator", "driving")
 NOISE_DRAWS = ("shared", "per-member")  # abnet.data._noise.NOISE_DRAWS (no torch import here)
 DEFAULT_THREADS = 1  # measured: benchmarks/threads.py, BENCHMARKS.md
+SUMMARY_NAME = "train_summary.json"  # what abnet train writes into --out beside the checkpoint
 
 
 class _Parser(argparse.ArgumentParser):
@@ -162,14 +163,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robots: torch's fused Adam kernel (a faster optimiser step for "
                     "many parameters, e.g. --heads 100; rounded differently)")
     tr.add_argument("--seed", type=_seed, default=None, help="default 0")
-    tr.add_argument("--out", type=Path, required=True, help="checkpoint folder")
+    tr.add_argument("--out", type=Path, required=True,
+                    help="checkpoint folder (--data / --valid may lie in it only under names "
+                    "it does not write: not data.npz, checkpoint.pt, ...)")
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out (same data, --lr, --seed, --batch-size; "
                     "--epochs may grow an unfinished run)")
     tr.add_argument("--overwrite", action="store_true",
                     help="replace a checkpoint already in --out by a fresh run")
     tr.add_argument("--option", type=_option, action="append", default=[], metavar="KEY=VALUE",
-                    help="model option, e.g. dropout=0.2 (e2e-mcd), aux=0.5 (abnet)")
+                    help="model option, e.g. dropout=0.2 (e2e-mcd), aux=0.5 (abnet); each KEY "
+                    "once")
     tr.add_argument("--explore", type=_fraction, default=0.1,
                     help="robots, generated data: exploration noise of the expert runs, as a "
                     "fraction of the control bounds (0: the expert's own trajectories)")
@@ -223,7 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_seed, default=0,
                     help="seed of the noise and MC-dropout masks (driving: and of the "
                     "scenarios); default 0")
-    ev.add_argument("--json", type=Path, default=None, help="write the metrics here")
+    ev.add_argument("--json", type=Path, default=None,
+                    help="write the metrics here (not over a file the command reads, nor "
+                    "inside the installed package)")
 
     rp = sub.add_parser("reproduce", parents=[common],
                         help="train and evaluate the models of Table 1 / 2 / 3 and 4")
@@ -233,7 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "100 closed-loop runs per table) on 2 CPU cores")
     rp.add_argument("--data", type=Path, default=None,
                     help="training data (.mat or .npz); default: generate with the expert")
-    rp.add_argument("--out", type=Path, default=None, help="output folder (default runs/<task>)")
+    rp.add_argument("--out", type=Path, default=None,
+                    help="output folder (default runs/<task>); --data may not lie in it")
     rp.add_argument("--epochs", type=_positive, default=None,
                     help="training epochs of every model (default: the plan's)")
     rp.add_argument("--runs", type=_positive, default=None,
@@ -266,11 +273,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "loss.png are written either way")
 
     ex = sub.add_parser("export", parents=[common],
-                        help="write a trained robot policy as one graph (ONNX, "
-                        "torch.export or AOTInductor) for a control loop")
-    ex.add_argument("--checkpoint", type=Path, required=True,
-                    help="checkpoint file or folder of a robot2d / manipulator model, or "
-                    "pretrained:NAME")
+                        help="write a trained robot policy or a safety filter as one graph "
+                        "(ONNX, torch.export or AOTInductor) for a control loop")
+    source = ex.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path,
+                        help="checkpoint file or folder of a robot2d / manipulator model, or "
+                        "pretrained:NAME")
+    source.add_argument("--filter", metavar="SPEC",
+                        help="a safety filter instead of a policy: robot2d or manipulator "
+                        "(the env's default abnet.cbf.SafetyFilter.from_env, checked at "
+                        "states around its obstacles), or FILE.py:NAME, the SafetyFilter "
+                        "object NAME of a Python file: this imports FILE.py and so runs its "
+                        "code (only name a file you trust); checked at --check "
+                        "standard-normal states (abnet.export.export_filter(states=...) "
+                        "checks at states of your own)")
     ex.add_argument("--format", required=True, choices=("onnx", "pt2", "aoti"),
                     help="onnx (ONNX Runtime; pip install 'abnet[export]'), pt2 "
                     "(torch.export) or aoti (that program compiled to native code by "
@@ -360,13 +376,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if given:
         family = "driving" if args.task != "driving" else "robot (robot2d, manipulator)"
         raise ValueError(f"{', '.join(given)}: for the {family} task(s), not {args.task}")
+    _refuse_repeated_options(args.option)
     _check_tensorboard(args.tensorboard)
-    _refuse_overwrite(args.out, args.data, args.valid, option="--out")
+    _refuse_overwrite(args.out, args.data, args.valid, option="--out", folder=True,
+                      writes=_run_folder_names())
     _device(args)  # a bad --device fails before any work
     _run_settings(args)
     summary = _train_driving(args) if args.task == "driving" else _train_robot(args)
     if int(os.environ.get("RANK", "0")) == 0:
-        atomic_write_text(args.out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
+        atomic_write_text(args.out / SUMMARY_NAME, json.dumps(summary, indent=2) + "\n")
         print(json.dumps(summary))
     _shutdown_distributed()
     if summary["ranks_agree"] is False:
@@ -432,6 +450,15 @@ def _train_driving(args: argparse.Namespace) -> dict[str, Any]:
                     checkpoint=str(res.checkpoint), data=str(res.data),
                     val_episodes=list(res.val_episodes),
                     dropped={str(k): v for k, v in (res.dropped or {}).items()})
+
+
+def _refuse_repeated_options(given: list[tuple[str, Any]]) -> None:
+    """A key given twice to ``--option`` is refused (otherwise one value would silently win)."""
+    for key in dict.fromkeys(k for k, _ in given):
+        values = [v if isinstance(v, str) else json.dumps(v) for k, v in given if k == key]
+        if len(values) > 1:
+            raise ValueError(f"--option {key} is given {len(values)} times ("
+                             + ", ".join(f"{key}={v}" for v in values) + "): give it once")
 
 
 def _model_options(model: str, given: list[tuple[str, Any]]) -> dict[str, Any]:
@@ -583,7 +610,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .reproduce import reproduce
 
     _check_tensorboard(args.tensorboard)
-    _refuse_overwrite(args.out, args.data, option="--out")
+    out = Path("runs") / args.task if args.out is None else args.out  # (reproduce's default)
+    _refuse_overwrite(out, args.data, option="--out", folder=True)
     models = None if args.models is None else [s.strip() for s in args.models.split(",")]
     reproduce(args.task, quick=args.quick, data=args.data, out=args.out, epochs=args.epochs,
               runs=args.runs, seed=args.seed, models=models, trajectories=args.trajectories,
@@ -615,22 +643,80 @@ def _set_threads(threads: int | None) -> None:
     torch.set_num_threads(threads)
 
 
+FILTER_ENVS = ("robot2d", "manipulator")  # `abnet export --filter NAME`: the env's default
+
+
+def _filter_file(spec: str) -> tuple[Path, str]:
+    """``FILE.py:NAME`` of ``--filter`` as ``(file, name)``; a ValueError names the forms."""
+    file, sep, name = spec.rpartition(":")
+    if not sep or not file or not name.isidentifier():
+        raise ValueError(f"--filter {spec!r}: give {' or '.join(FILTER_ENVS)}, or FILE.py:NAME "
+                         "(a Python file and the name of a SafetyFilter object in it)")
+    return Path(file), name
+
+
+def _load_filter(spec: str) -> tuple[Any, Any]:
+    """The ``SafetyFilter`` of ``--filter`` and the env to draw its check states around.
+
+    ``robot2d`` / ``manipulator``: ``SafetyFilter.from_env`` of the env; ``FILE.py:NAME``:
+    the object ``NAME`` of the file, imported (its code runs) as a module of its own.
+    """
+    import importlib.util
+
+    from .cbf import SafetyFilter
+
+    if spec in FILTER_ENVS:
+        from .envs import Manipulator, Robot2D
+
+        env = (Robot2D if spec == "robot2d" else Manipulator)()
+        return SafetyFilter.from_env(env), env
+    file, name = _filter_file(spec)
+    if not file.is_file():
+        raise ValueError(f"--filter {spec}: no file {file}")
+    module_name = f"_abnet_filter_{file.stem}"
+    module_spec = importlib.util.spec_from_file_location(module_name, file)
+    if module_spec is None or module_spec.loader is None:
+        raise ValueError(f"--filter {spec}: {file} cannot be imported as Python (name it .py)")
+    module = importlib.util.module_from_spec(module_spec)
+    sys.modules[module_name] = module  # (dataclasses and pickling look the module up)
+    try:
+        module_spec.loader.exec_module(module)
+    finally:
+        del sys.modules[module_name]
+    if not hasattr(module, name):
+        found = sorted(k for k, v in vars(module).items() if isinstance(v, SafetyFilter))
+        raise ValueError(f"--filter {spec}: {file} defines no {name!r} (its SafetyFilter "
+                         f"objects: {', '.join(found) or 'none'})")
+    filt = getattr(module, name)
+    if not isinstance(filt, SafetyFilter):
+        raise ValueError(f"--filter {spec}: {name} in {file} is a {type(filt).__name__}, not "
+                         "an abnet.cbf.SafetyFilter")
+    return filt, None
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     import torch
 
-    from .export import export_policy
+    from .export import export_filter, export_policy
     from .train._pretrained import load_pretrained, pretrained_name
 
     if args.check < 0:
         raise ValueError(f"--check must be >= 0, got {args.check}")
-    _refuse_overwrite(args.out, args.checkpoint, option="--out")
+    user_file = None
+    if args.filter is not None and args.filter not in FILTER_ENVS:
+        user_file = _filter_file(args.filter)[0]
+    _refuse_overwrite(args.out, args.checkpoint, user_file, option="--out")
     _check_output_file(args.out, "--out")
+    options = {"format": args.format, "dtype": getattr(torch, args.dtype), "check": args.check,
+               "device": _device(args)}
     try:
-        name = pretrained_name(args.checkpoint)
-        source = args.checkpoint if name is None else load_pretrained(name)
-        _, info = export_policy(source, args.out, format=args.format,
-                                dtype=getattr(torch, args.dtype), check=args.check,
-                                device=_device(args))
+        if args.filter is not None:
+            filt, env = _load_filter(args.filter)
+            _, info = export_filter(filt, args.out, env=env, **options)
+        else:
+            name = pretrained_name(args.checkpoint)
+            source = args.checkpoint if name is None else load_pretrained(name)
+            _, info = export_policy(source, args.out, **options)
     except (ImportError, RuntimeError) as err:  # onnx / onnxscript, or no compiler for aoti
         raise ValueError(str(err)) from err
     print(json.dumps({"out": str(info.path), "format": info.format, "model": info.model,
@@ -673,22 +759,110 @@ def _same_file(a: Path, b: Path) -> bool:
         return os.path.realpath(a) == os.path.realpath(b)
 
 
-def _refuse_overwrite(out: Path | None, *inputs: Path | None, option: str = "--json") -> None:
-    """Refuse, before any work, an output file ``out`` that is one of the ``inputs``.
+def _run_folder_names() -> tuple[str, ...]:
+    """What ``abnet train`` writes at the top of its run folder, so what a run folder holds.
 
-    A folder input stands for its checkpoint file. Writing ``out`` would destroy the input.
+    Besides these, the temporary files of its atomic writes (``.NAME.XXXXXXXX.tmp``), which
+    the next run that holds the folder removes.
     """
-    from .checkpoint import CHECKPOINT_NAME
+    from .checkpoint import CHECKPOINT_NAME, LOCK_NAME
+    from .train._api import DATA_NAME
+    from .train._logs import LOSS_PLOT_NAME, METRICS_NAME, TENSORBOARD_DIR
 
+    return (CHECKPOINT_NAME, DATA_NAME, METRICS_NAME, LOSS_PLOT_NAME, SUMMARY_NAME,
+            TENSORBOARD_DIR, LOCK_NAME)
+
+
+def _pretrained_files(name: str) -> list[Path]:
+    """The card and the weights file that ``pretrained:NAME`` reads."""
+    from .train import _pretrained
+
+    task, _, stem = name.partition("/")
+    card = _pretrained.PRETRAINED_DIR / task / f"{stem}.json"
+    try:
+        weights = str(json.loads(card.read_text(encoding="utf-8"))["weights"]["file"])
+    except (OSError, ValueError, KeyError, TypeError):  # not a policy: its load reports it
+        weights = f"{stem}.safetensors"
+    return [card, card.parent / Path(weights).name]
+
+
+def _read_paths(given: Path | str) -> list[Path]:
+    """The files and folders a command reads for its input ``given`` (as given, not resolved).
+
+    ``pretrained:NAME``: its card and weights. A ``.npz`` or ``.py`` file: itself; a ``.mat``
+    file: also the other file of an authors' ``*train*`` / ``*valid*`` pair, read with it.
+    Anything else is a checkpoint file or folder: also the run folder's files
+    (:func:`_run_folder_names`; eval's default test data is its ``data.npz``), in the folder
+    named and, for a linked file, in the folder of the file it links to.
+    """
+    from .train._pretrained import pretrained_name
+
+    name = pretrained_name(given)
+    if name is not None:
+        return _pretrained_files(name)
+    path = Path(given)
+    if path.suffix in (".mat", ".npz", ".py") and not path.is_dir():
+        pair = [path.with_name(path.name.replace(a, b))
+                for a, b in (("train", "valid"), ("valid", "train"))
+                if path.suffix == ".mat" and a in path.name]
+        return [path, *pair]
+    folders = [path] if path.is_dir() else [path.parent, Path(os.path.realpath(path)).parent]
+    return [path, *(folder / n for folder in folders for n in _run_folder_names())]
+
+
+def _refuse_overwrite(out: Path | None, *inputs: Path | str | None, option: str = "--json",
+                      folder: bool = False, writes: Sequence[str] | None = None) -> None:
+    """Refuse, before any work, an output that would replace what the command reads.
+
+    Every output of every command comes here first. ``out`` is an output file or, with
+    ``folder``, an output folder in which the command writes the top-level names ``writes``
+    (``None``: files anywhere in it). A ValueError names ``option`` and the path when
+
+    - ``out`` is inside the installed abnet package (its code and pretrained policies);
+    - ``out`` is an input or a file the inputs make the command read (:func:`_read_paths`:
+      a run folder's files, a pretrained card and its weights, the other ``.mat`` file);
+    - the output folder holds an input under a name it writes (or a link of that name to an
+      input), or anywhere in it when ``writes`` is ``None``.
+
+    Paths are compared with links resolved (``os.path.realpath``, also for an ``out`` that
+    does not exist yet; ``os.path.samefile`` for hard links).
+    """
     if out is None:
         return
+    target = Path(os.path.realpath(out))
+    package = Path(os.path.realpath(Path(__file__).parent))
+    if target == package or package in target.parents:
+        raise ValueError(f"{option} {out} is inside the installed abnet package ({package}); "
+                         "abnet never writes there (its code and pretrained policies): give "
+                         "a path outside it")
     for given in inputs:
-        if given is None or str(given).startswith("pretrained:"):
+        if given is None:
             continue
-        path = given / CHECKPOINT_NAME if given.is_dir() else given
-        if _same_file(out, path):
-            raise ValueError(f"{option} {out} is the input {path}; writing it would destroy "
-                             "the input: give another file name")
+        for path in _read_paths(given):
+            if _same_file(out, path):
+                raise ValueError(f"{option} {out} is the input {path}; writing it would destroy "
+                                 f"the input: give another {'folder' if folder else 'file name'}")
+            if not folder:
+                continue
+            real = Path(os.path.realpath(path))
+            first = real.relative_to(target).parts[0] if target in real.parents else None
+            if first is not None and writes is None:
+                raise ValueError(f"{option} {out} holds the input {path}; this command writes "
+                                 f"and replaces files anywhere in {option} (its cache of data, "
+                                 "models, tables and figures), so no input may lie in it: "
+                                 f"move the input out of it, or give another {option}")
+            temporary = first is not None and first.startswith(".") and first.endswith(".tmp")
+            if first is not None and (first in (writes or ()) or temporary):
+                raise ValueError(f"{option} {out} holds the input {path} under {first}, a name "
+                                 f"this command writes there ({', '.join(writes or ())}, its "
+                                 "temporary .NAME.XXXXXXXX.tmp files); writing it would "
+                                 f"destroy the input: give another {option}, or an input from "
+                                 "outside it (one under any other name there is kept)")
+            for name in writes or ():
+                if _same_file(Path(out) / name, path):
+                    raise ValueError(f"{option} {out}: its {name} leads to the input {path}; "
+                                     "writing it would destroy the input: remove that link, "
+                                     f"or give another {option}")
 
 
 def _check_output_file(path: Path, option: str) -> None:

@@ -344,3 +344,127 @@ def test_a_source_that_is_neither_a_path_nor_a_policy(tmp_path):
     with pytest.raises(TypeError, match="source must be a checkpoint path or an "
                        "abnet.train.TrainedPolicy, got int"):
         export_policy(12, tmp_path / "p.pt2", format="pt2")
+
+
+# ------------------------------------------------------------------ safety-filter files
+
+def _disc_filter(**options):
+    """A single integrator in the plane kept out of the unit disc (one row, no bounds)."""
+    from abnet.cbf import HOCBF, ControlAffineSystem, SafetyConstraint, SafetyFilter
+
+    system = ControlAffineSystem(
+        lambda x: torch.zeros_like(x),
+        lambda x: torch.eye(2, dtype=x.dtype).expand(*x.shape[:-1], 2, 2),
+        state_dim=2, control_dim=2)
+    return SafetyFilter(HOCBF(system, SafetyConstraint(lambda x: (x * x).sum(-1) - 1.0)),
+                        penalties=2.0, **options)
+
+
+@pytest.fixture(scope="module", params=["pt2", "onnx"])
+def filter_file(request, tmp_path_factory):
+    if request.param == "onnx":
+        pytest.importorskip("onnxruntime", reason="ONNX Runtime (abnet[export]) not installed")
+        pytest.importorskip("onnxscript", reason="onnxscript (abnet[export]) not installed")
+    from abnet.export import export_filter
+
+    path, _ = export_filter(_disc_filter(), tmp_path_factory.mktemp("flt") / f"d.{request.param}",
+                            format=request.param, check=50)
+    return path
+
+
+@pytest.fixture(scope="module")
+def disc_pt2(tmp_path_factory):
+    from abnet.export import export_filter
+
+    return export_filter(_disc_filter(), tmp_path_factory.mktemp("disc") / "d.pt2",
+                         format="pt2", check=0)[0]
+
+
+@pytest.mark.parametrize(("x", "u_nom", "error", "fragment"), [
+    (torch.zeros(2, 3, dtype=F64), torch.zeros(2, 2, dtype=F64), ValueError,
+     r"x must be a \(B, 2\) torch.float64 tensor for d\.\w+, got \(2, 3\)"),
+    (torch.zeros(2, 2, dtype=F64), torch.zeros(2, 2), ValueError,
+     r"u_nom must be a \(B, 2\) torch.float64 tensor .* got \(2, 2\) torch.float32"),
+    (torch.zeros(2, 2, dtype=F64), torch.zeros(3, 2, dtype=F64), ValueError,
+     "x and u_nom must have the same batch, got 2 and 3"),
+    ([[0.0, 0.0]], torch.zeros(1, 2, dtype=F64), TypeError, "x must be a torch.Tensor"),
+], ids=["state-size", "float32", "batch", "list"])
+def test_a_loaded_filter_checks_its_inputs(filter_file, x, u_nom, error, fragment):
+    with pytest.raises(error, match=fragment):
+        load_exported(filter_file)(x, u_nom)
+
+
+def test_a_filter_file_maps_bad_rows_to_the_fallback(filter_file):
+    """Non-finite inputs, and a finite state whose HOCBF row overflows (b = 1e600): u = 0 and
+    feasible False, as the eager filter; an empty batch gives empty outputs."""
+    x = torch.tensor([[1e300, 0.0], [NAN, 0.0], [0.0, 2.0], [0.0, 2.0]], dtype=F64)
+    u_nom = torch.tensor([[1.0, 1.0], [1.0, 1.0], [0.0, INF], [0.0, -10.0]], dtype=F64)
+    u, ok = load_exported(filter_file)(x, u_nom)
+    assert u[:3].tolist() == [[0.0, 0.0]] * 3 and ok.tolist() == [False, False, False, True]
+    u_ref, ref = _disc_filter()(x, u_nom)
+    assert torch.equal(ref.feasible, ok) and (u - u_ref).abs().max() <= 1e-12
+    u, ok = load_exported(filter_file)(torch.zeros(0, 2, dtype=F64),
+                                       torch.zeros(0, 2, dtype=F64))
+    assert tuple(u.shape) == (0, 2) and tuple(ok.shape) == (0,) and ok.dtype == torch.bool
+
+
+def test_a_filter_program_without_its_record_loads_by_its_input_names(tmp_path):
+    from abnet.export import SafetyFilterGraph
+
+    program = torch.export.export(SafetyFilterGraph(_disc_filter()),
+                                  (torch.zeros(2, 2, dtype=F64), torch.zeros(2, 2, dtype=F64)))
+    plain = tmp_path / "plain.pt2"
+    torch.export.save(program, str(plain))
+    with pytest.raises(ValueError, match="has no abnet export record"):
+        load_exported(plain)
+    # (a static batch of 2, as traced)
+    u, ok = load_exported(plain, format="pt2")(torch.tensor([[0.0, 2.0]] * 2, dtype=F64),
+                                               torch.tensor([[0.0, -10.0]] * 2, dtype=F64))
+    torch.testing.assert_close(u, torch.tensor([[0.0, -1.5]] * 2, dtype=F64))
+
+
+@pytest.mark.parametrize(("change", "fragment"), [
+    ({"kind": "planner"}, "its abnet record names the kind 'planner', not one of policy, "
+                          "filter"),
+    ({"kind": "policy"}, r"its inputs are not the \(B, n\) state and \(B, g\) goal"),
+    ({"control_dim": 3}, r"its abnet record \(dtype, state_dim, control_dim\) = "
+                         r"\('float64', 2, 3\) disagrees"),
+], ids=["unknown-kind", "says-policy", "control_dim"])
+def test_a_filter_record_that_disagrees_is_refused(disc_pt2, tmp_path, change, fragment):
+    _rewrite_record(disc_pt2, tmp_path / "e.pt2", **change)
+    with pytest.raises(ValueError, match=fragment):
+        load_exported(tmp_path / "e.pt2")
+
+
+def test_filter_export_arguments_are_checked(tmp_path):
+    from abnet.export import SafetyFilterGraph, export_filter
+
+    filt = _disc_filter()
+    out = tmp_path / "d.pt2"
+    with pytest.raises(TypeError, match="filt must be an abnet.cbf.SafetyFilter, got str"):
+        export_filter("robot2d", out, format="pt2")
+    with pytest.raises(ValueError, match="dtype must be torch.float32 or torch.float64"):
+        SafetyFilterGraph(filt, torch.float16)
+    with pytest.raises(ValueError, match=r"states must have shape \(N, 2\) with N >= 1 for "
+                                         r"this filter, got \(5, 3\)"):
+        export_filter(filt, out, format="pt2", states=torch.zeros(5, 3, dtype=F64))
+    with pytest.raises(ValueError, match=r"states must have shape \(N, 2\).* got \(0, 2\)"):
+        export_filter(filt, out, format="pt2", states=torch.zeros(0, 2, dtype=F64))
+    with pytest.raises(TypeError, match=r"controls must be a floating-point torch.Tensor of "
+                                        r"shape \(N, 2\), got list"):
+        export_filter(filt, out, format="pt2", controls=[[0.0, 0.0]])
+    with pytest.raises(ValueError, match="states and controls must have the same number of "
+                                         "rows, got 4 and 3"):
+        export_filter(filt, out, format="pt2", states=torch.zeros(4, 2, dtype=F64),
+                      controls=torch.zeros(3, 2, dtype=F64))
+    with pytest.raises(ValueError, match=r"env has state and control sizes \(4, 2\) but the "
+                                         r"filter \(2, 2\)"):
+        from abnet.envs import Robot2D
+
+        export_filter(filt, out, format="pt2", env=Robot2D())
+    with pytest.raises(ValueError, match="env must be an abnet.envs.Robot2D or Manipulator "
+                                         "to draw check states around, got str; pass states="):
+        export_filter(filt, out, format="pt2", env="robot2d")
+    with pytest.raises(ValueError, match="format must be one of onnx, pt2, aoti"):
+        export_filter(filt, out, format="tflite")
+    assert list(tmp_path.iterdir()) == []  # all refused before any work

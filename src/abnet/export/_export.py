@@ -25,8 +25,10 @@ fallback control ``u = 0`` (every component zero), computed inside the graph wit
 every format does the same; the other samples of the batch are untouched.
 
 Every file carries an abnet record (``abnet.json`` in a ``.pt2`` archive, the ``abnet`` entry
-of an ONNX model's ``metadata_props``) with its format, dtype, input and output sizes and the
-abnet version: :func:`load_exported` takes the format from it.
+of an ONNX model's ``metadata_props``) with its format, dtype, kind (``"policy"``, or
+``"filter"`` for a safety filter written by :func:`abnet.export.export_filter`), input names
+and sizes and the abnet version: :func:`load_exported` takes the format and the inputs from it.
+The writing, the lock, the check against eager PyTorch and the loader here serve both kinds.
 """
 
 from __future__ import annotations
@@ -63,7 +65,11 @@ __all__ = [
 
 EXPORT_FORMATS = ("onnx", "pt2", "aoti")
 INPUT_NAMES = ("state", "goal")
+FILTER_INPUT_NAMES = ("x", "u_nom")
 OUTPUT_NAMES = ("u", "feasible")
+# Each kind of exported file: its input names and the record's keys of their sizes.
+KINDS = {"policy": (INPUT_NAMES, ("state_dim", "goal_dim")),
+         "filter": (FILTER_INPUT_NAMES, ("state_dim", "control_dim"))}
 # Models whose test-time control is one deterministic function of (state, goal).
 _EXPORTABLE = ("e2e", "e2e-dr", "dfb", "bnet", "bnet-up", "abnet", "abnet-sc")
 _NOT_EXPORTABLE = {"e2e-mcd": "its test-time control averages random dropout samples"}
@@ -71,15 +77,18 @@ _NOT_EXPORTABLE = {"e2e-mcd": "its test-time control averages random dropout sam
 
 @dataclass(frozen=True)
 class ExportInfo:
-    """What :func:`export_policy` wrote and how it was checked.
+    """What an export wrote and how it was checked.
+
+    Returned by :func:`export_policy` and :func:`abnet.export.export_filter`.
 
     Attributes:
         path: the written file.
         format: ``"onnx"``, ``"pt2"`` or ``"aoti"``.
-        model: the registry name of the exported model.
+        model: the registry name of the exported model, or ``"safety-filter"``.
         dtype: dtype of the graph's inputs and outputs (``"float64"`` or ``"float32"``).
-        checked: number of states at which the file was compared with :func:`policy_control`
-            (0: not checked, e.g. ONNX without ``onnxruntime``).
+        checked: number of states at which the file was compared with eager PyTorch
+            (:func:`policy_control`, or the :class:`~abnet.cbf.SafetyFilter` itself; 0: not
+            checked, e.g. ONNX without ``onnxruntime``).
         max_error: largest ``|u_file - u_torch|`` over the checked states (NaN if unchecked).
         flag_mismatches: checked states whose feasibility flags differ.
     """
@@ -273,14 +282,30 @@ RECORD_NAME = "abnet.json"  # the record's name in a .pt2 archive's extra/ folde
 _RECORD_KEY = "abnet"
 
 
-def _record(fmt: str, dtype: torch.dtype, env: Any, name: str) -> str:
-    """The abnet record of an exported file (JSON)."""
+def _record(fmt: str, dtype: torch.dtype, kind: str, model: str, sizes: dict[str, int]) -> str:
+    """The abnet record of an exported file (JSON): format, dtype, kind, inputs and sizes."""
     from .._version import __version__
 
-    return json.dumps({"format": fmt, "dtype": str(dtype).removeprefix("torch."),
-                       "model": name, "state_dim": env.state_dim, "goal_dim": env.goal_dim,
-                       "control_dim": env.control_dim, "abnet_version": __version__},
-                      sort_keys=True)
+    return json.dumps({"format": fmt, "dtype": str(dtype).removeprefix("torch."), "kind": kind,
+                       "model": model, "inputs": list(KINDS[kind][0]), **sizes,
+                       "abnet_version": __version__}, sort_keys=True)
+
+
+def _aoti_metadata(dtype: torch.dtype, kind: str, sizes: dict[str, int]) -> dict[str, str]:
+    """The metadata of an AOTInductor package: what :func:`load_exported` and C++ read."""
+    return {"abnet.dtype": str(dtype).removeprefix("torch."), "abnet.kind": kind,
+            **{f"abnet.{key}": str(sizes[key]) for key in KINDS[kind][1]}}
+
+
+def _kind(path: Path, record: dict[str, Any] | None, names: Any) -> str:
+    """The kind of an exported file: its record's, else the one its input names belong to."""
+    if record is not None:
+        kind = record.get("kind", "policy")  # (records from before filters: policies)
+        if kind not in KINDS:
+            raise ValueError(f"{path}: its abnet record names the kind {kind!r}, not one of "
+                             f"{', '.join(KINDS)}; refused")
+        return kind
+    return "filter" if tuple(names) == FILTER_INPUT_NAMES else "policy"
 
 
 def _read_record(path: Path) -> dict[str, Any] | None:
@@ -335,16 +360,19 @@ def _format_from_record(path: Path) -> tuple[str, dict[str, Any]]:
 
 
 def load_exported(path: str | os.PathLike[str], *, format: str | None = None) -> Any:
-    """A callable ``(state, goal) -> (u, feasible)`` running an exported policy file.
+    """A callable running an exported file: ``(state, goal)`` or ``(x, u_nom) -> (u, feasible)``.
 
-    ``pt2`` files run with ``torch.export.load``, ``aoti`` packages with
-    ``torch._inductor.aoti_load_package`` (native code, in this process), ``.onnx`` files with
-    ONNX Runtime (``pip install abnet[export]``). Inputs and outputs are tensors; an ``aoti``
-    package takes them in the dtype it was exported with (checked, with the shapes). A sample
-    whose state or goal is not finite gets ``u = 0`` and ``feasible = False`` (in the graph).
+    A policy file (:func:`export_policy`) takes ``(state, goal)``, a safety-filter file
+    (:func:`abnet.export.export_filter`) ``(x, u_nom)``: the file's abnet record says which
+    (without a record, the program's input names). ``pt2`` files run with
+    ``torch.export.load``, ``aoti`` packages with ``torch._inductor.aoti_load_package``
+    (native code, in this process), ``.onnx`` files with ONNX Runtime (``pip install
+    abnet[export]``). Inputs and outputs are tensors; an ``aoti`` package takes them in the
+    dtype it was exported with (checked, with the shapes). A sample whose inputs are not
+    finite gets the fallback control and ``feasible = False`` (in the graph).
 
     Args:
-        path: the file written by :func:`export_policy`.
+        path: the file written by :func:`export_policy` or :func:`abnet.export.export_filter`.
         format: ``"onnx"``, ``"pt2"`` or ``"aoti"``; default: the format named by the file's
             abnet record (which must agree with the content). Native code (``aoti``) is
             loaded only when the record or this argument says ``aoti``.
@@ -358,7 +386,7 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no exported policy at {path}")
+        raise FileNotFoundError(f"no exported policy or filter at {path}")
     if format is not None and format not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
     fmt, record = (format, None) if format is not None else _format_from_record(path)
@@ -371,43 +399,51 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
         except Exception as err:  # torch's errors for a package without (loadable) code
             raise ValueError(f"{path} is not a loadable AOTInductor package "
                              f"({type(err).__name__}: {_first_line(err)})") from None
+        kind = str(meta.get("abnet.kind", "policy"))  # (packages before filters: policies)
+        names, keys = KINDS.get(kind, KINDS["policy"])
         dtype = getattr(torch, str(meta.get("abnet.dtype", "")), None)
-        sizes = [str(meta.get(f"abnet.{k}_dim", "")) for k in ("state", "goal")]
-        if not isinstance(dtype, torch.dtype) or not all(v.isdigit() for v in sizes):
+        sizes = [str(meta.get(f"abnet.{key}", "")) for key in keys]
+        if (kind not in KINDS or not isinstance(dtype, torch.dtype)
+                or not all(v.isdigit() for v in sizes)):
             raise ValueError(f"{path} is an AOTInductor package without abnet's metadata "
-                             "(abnet.dtype, abnet.state_dim, abnet.goal_dim): not written by "
+                             f"(abnet.dtype, abnet.{keys[0]}, abnet.{keys[1]}): not written by "
                              "abnet export")
         dims = int(sizes[0]), int(sizes[1])
-        if record is not None and (record.get("dtype"), record.get("state_dim"),
-                                   record.get("goal_dim")) != (meta["abnet.dtype"], *dims):
-            raise ValueError(f"{path}: its abnet record ({record.get('dtype')}, state_dim "
-                             f"{record.get('state_dim')}, goal_dim {record.get('goal_dim')}) "
-                             f"disagrees with the compiled code's metadata ({meta['abnet.dtype']}"
-                             f", {dims[0]}, {dims[1]}); refused")
+        if record is not None and ((_kind(path, record, ()), record.get("dtype"),
+                                    record.get(keys[0]), record.get(keys[1]))
+                                   != (kind, meta["abnet.dtype"], *dims)):
+            raise ValueError(f"{path}: its abnet record ({record.get('kind', 'policy')}, "
+                             f"{record.get('dtype')}, {keys[0]} {record.get(keys[0])}, "
+                             f"{keys[1]} {record.get(keys[1])}) disagrees with the compiled "
+                             f"code's metadata ({kind}, {meta['abnet.dtype']}, {dims[0]}, "
+                             f"{dims[1]}); refused")
 
-        def run_aoti(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-            u, feasible = compiled(state, goal)
+        def run_aoti(first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
+            u, feasible = compiled(first, second)
             return u, feasible
 
-        return _checked(run_aoti, path, dtype, dims)
+        return _checked(run_aoti, path, dtype, dims, names)
     if fmt == "pt2":
         try:
             program = torch.export.load(str(path))
         except Exception as err:  # torch's errors for a damaged or foreign archive
             raise ValueError(f"{path} is not a readable torch.export program "
                              f"({type(err).__name__}: {_first_line(err)})") from None
+        user = program.graph_signature.user_inputs
         inputs = {n.name: n.meta.get("val") for n in program.graph.nodes
-                  if n.op == "placeholder" and n.name in program.graph_signature.user_inputs}
+                  if n.op == "placeholder" and n.name in user}
+        kind = _kind(path, record, user)
+        names = KINDS[kind][0]
         dtype, dims = _program_inputs(path, [(name, getattr(inputs.get(name), "dtype", None),
                                               getattr(inputs.get(name), "shape", ()))
-                                             for name in INPUT_NAMES], record)
+                                             for name in names], record, kind)
         module = program.module()
 
-        def run_pt2(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        def run_pt2(first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
             with torch.no_grad():
-                return module(state, goal)
+                return module(first, second)
 
-        return _checked(run_pt2, path, dtype, dims)
+        return _checked(run_pt2, path, dtype, dims, names)
     try:
         import onnxruntime as ort
     except ImportError as err:
@@ -422,16 +458,18 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
                          f"{_first_line(err)})") from None
     onnx_types = {"tensor(double)": torch.float64, "tensor(float)": torch.float32}
     given = {i.name: i for i in session.get_inputs()}
+    kind = _kind(path, record, given)
+    names = KINDS[kind][0]
     dtype, dims = _program_inputs(
         path, [(name, onnx_types.get(getattr(given.get(name), "type", "")),
-                getattr(given.get(name), "shape", ())) for name in INPUT_NAMES], record)
+                getattr(given.get(name), "shape", ())) for name in names], record, kind)
 
-    def run_onnx(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-        u, ok = session.run(list(OUTPUT_NAMES), {"state": state.cpu().numpy(),
-                                                 "goal": goal.cpu().numpy()})
+    def run_onnx(first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
+        u, ok = session.run(list(OUTPUT_NAMES), {names[0]: first.cpu().numpy(),
+                                                 names[1]: second.cpu().numpy()})
         return torch.from_numpy(u), torch.from_numpy(ok)
 
-    return _checked(run_onnx, path, dtype, dims)
+    return _checked(run_onnx, path, dtype, dims, names)
 
 
 def _first_line(err: BaseException) -> str:
@@ -439,50 +477,61 @@ def _first_line(err: BaseException) -> str:
     return text.splitlines()[0][:200] if text else "no message"
 
 
-def _program_inputs(path: Path, inputs: list[tuple[str, Any, Any]],
-                    record: dict[str, Any] | None) -> tuple[torch.dtype, tuple[int, int]]:
-    """The dtype and the ``(state, goal)`` sizes of an exported program's inputs.
+# how the inputs of each kind are named in messages: "(B, n) state and (B, g) goal"
+_SHAPES = {"policy": ("n", "g"), "filter": ("n", "q")}
 
-    ``inputs``: ``(name, dtype, shape)`` of its ``state`` and ``goal`` inputs as the program
-    declares them. A program without these two ``(B, size)`` inputs of one float dtype, or
-    whose abnet record names other sizes or another dtype, is refused (ValueError).
+
+def _program_inputs(path: Path, inputs: list[tuple[str, Any, Any]],
+                    record: dict[str, Any] | None,
+                    kind: str = "policy") -> tuple[torch.dtype, tuple[int, int]]:
+    """The dtype and the sizes of an exported program's two inputs.
+
+    ``inputs``: ``(name, dtype, shape)`` of its inputs of ``kind`` (``state`` and ``goal``,
+    or ``x`` and ``u_nom``) as the program declares them. A program without these two
+    ``(B, size)`` inputs of one float dtype, or whose abnet record names other sizes or
+    another dtype, is refused (ValueError).
     """
+    (first, second), keys = KINDS[kind]
+    letters = _SHAPES[kind]
     dtypes = {dtype for _, dtype, _ in inputs}
     sizes = [shape[1] if len(shape) == 2 else None for _, _, shape in inputs]
     if (len(dtypes) != 1 or None in dtypes or not all(isinstance(n, int) for n in sizes)):
-        raise ValueError(f"{path}: its inputs are not the (B, n) state and (B, g) goal of one "
-                         f"float dtype that abnet export writes ({inputs}); refused")
+        raise ValueError(f"{path}: its inputs are not the (B, {letters[0]}) {first} and "
+                         f"(B, {letters[1]}) {second} of one float dtype that abnet export "
+                         f"writes ({inputs}); refused")
     dtype, dims = dtypes.pop(), (int(sizes[0]), int(sizes[1]))
     if record is not None:
-        said = (record.get("dtype"), record.get("state_dim"), record.get("goal_dim"))
+        said = (record.get("dtype"), record.get(keys[0]), record.get(keys[1]))
         found = (str(dtype).removeprefix("torch."), *dims)
         if said != found:
-            raise ValueError(f"{path}: its abnet record (dtype, state_dim, goal_dim) = {said} "
+            raise ValueError(f"{path}: its abnet record (dtype, {keys[0]}, {keys[1]}) = {said} "
                              f"disagrees with the program's inputs {found}; refused")
     return dtype, dims
 
 
-def _checked(run: Any, path: Path, dtype: torch.dtype, dims: tuple[int, int]) -> Any:
-    """``run(state, goal)`` behind the checks of its inputs' type, dtype and shapes.
+def _checked(run: Any, path: Path, dtype: torch.dtype, dims: tuple[int, int],
+             names: tuple[str, str] = INPUT_NAMES) -> Any:
+    """``run(first, second)`` behind the checks of its inputs' type, dtype and shapes.
 
-    A batch of zero samples returns empty outputs (the program is run on one zero sample
+    ``names``: the inputs' names in messages (``state``, ``goal`` or ``x``, ``u_nom``). A
+    batch of zero samples returns empty outputs (the program is run on one zero sample
     and sliced: exported graphs need not support an empty batch).
     """
-    def run_exported(state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-        for name, value, dim in (("state", state, dims[0]), ("goal", goal, dims[1])):
+    def run_exported(first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
+        for name, value, dim in zip(names, (first, second), dims, strict=True):
             if not isinstance(value, Tensor):
                 raise TypeError(f"{name} must be a torch.Tensor of shape (B, {dim}) and dtype "
                                 f"{dtype}, got {type(value).__name__}")
             if value.dtype != dtype or value.ndim != 2 or value.shape[1] != dim:
                 raise ValueError(f"{name} must be a (B, {dim}) {dtype} tensor for {path.name}, "
                                  f"got {tuple(value.shape)} {value.dtype}")
-        if state.shape[0] != goal.shape[0]:
-            raise ValueError(f"state and goal must have the same batch, got "
-                             f"{state.shape[0]} and {goal.shape[0]}")
-        if state.shape[0] == 0:
-            u, feasible = run(state.new_zeros(1, dims[0]), goal.new_zeros(1, dims[1]))
+        if first.shape[0] != second.shape[0]:
+            raise ValueError(f"{names[0]} and {names[1]} must have the same batch, got "
+                             f"{first.shape[0]} and {second.shape[0]}")
+        if first.shape[0] == 0:
+            u, feasible = run(first.new_zeros(1, dims[0]), second.new_zeros(1, dims[1]))
             return u[:0], feasible[:0]
-        return run(state.contiguous(), goal.contiguous())
+        return run(first.contiguous(), second.contiguous())
 
     return run_exported
 
@@ -544,6 +593,36 @@ def export_policy(
             ``aoti`` with a torch that has no AOTInductor packages.
         RuntimeError: AOTInductor could not compile the program (e.g. no C++ compiler).
     """
+    device = _check_options(format, out, check, device)
+    path = Path(out)
+    _refuse_input_as_output(source, path)
+    trained = _load_source(source)
+    graph = SafePolicyGraph(trained, dtype).to(device)
+    env = graph.env
+    program = _trace(graph, (env.state_dim, env.goal_dim), INPUT_NAMES, dtype, device)
+    sizes = {"state_dim": env.state_dim, "goal_dim": env.goal_dim,
+             "control_dim": env.control_dim}
+
+    def reference() -> tuple[tuple[Tensor, Tensor], Tensor, Tensor]:
+        state, goal = _check_states(trained, check, seed)
+        state, goal = state.to(device, dtype), goal.to(device, dtype)
+        ref_trained = copy.copy(trained)
+        ref_trained.policy = graph.policy
+        u_ref, info = policy_control(ref_trained, state, goal, return_info=True)
+        return (state, goal), u_ref, info.feasible
+
+    checked, max_error, mismatches = _write_checked(
+        program, path, format, dtype, "policy", graph.name, sizes,
+        reference if check > 0 else None, "policy differs from PyTorch")
+    info_out = ExportInfo(path=path, format=format, model=graph.name,
+                          dtype=str(dtype).removeprefix("torch."), checked=checked,
+                          max_error=max_error, flag_mismatches=mismatches)
+    return path, info_out
+
+
+def _check_options(format: str, out: str | os.PathLike[str], check: int,
+                   device: str | torch.device | None) -> torch.device:
+    """The checks of an export's options before any work; returns the resolved device."""
     if format not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
     if format == "aoti":
@@ -555,22 +634,38 @@ def export_policy(
         raise ValueError(f"check must be a nonnegative int, got {check!r}")
     from .._device import resolve_device
 
-    device = resolve_device(device)
-    if format == "onnx" and device.type != "cpu":
+    resolved = resolve_device(device)
+    if format == "onnx" and resolved.type != "cpu":
         raise ValueError(f"the onnx format is written from the CPU (ONNX Runtime's CPU "
-                         f"provider runs it), got device {device}; use device cpu, or the "
+                         f"provider runs it), got device {resolved}; use device cpu, or the "
                          "pt2 / aoti format on CUDA")
-    path = Path(out)
-    _refuse_input_as_output(source, path)
-    trained = _load_source(source)
-    graph = SafePolicyGraph(trained, dtype).to(device)
-    env = graph.env
-    example = (torch.zeros(2, env.state_dim, dtype=dtype, device=device),
-               torch.zeros(2, env.goal_dim, dtype=dtype, device=device))
+    return resolved
+
+
+def _trace(graph: nn.Module, dims: tuple[int, int], names: tuple[str, str],
+           dtype: torch.dtype, device: torch.device) -> Any:
+    """The ``torch.export`` program of ``graph`` with two ``(B, dim)`` inputs, B dynamic."""
+    example = tuple(torch.zeros(2, dim, dtype=dtype, device=device) for dim in dims)
     batch = torch.export.Dim("batch", min=1)
-    shapes = {"state": {0: batch}, "goal": {0: batch}}
-    program = torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
-    record = _record(format, dtype, env, graph.name)
+    shapes = {name: {0: batch} for name in names}
+    return torch.export.export(graph, example, dynamic_shapes=shapes, strict=False)
+
+
+def _write_checked(program: Any, path: Path, format: str, dtype: torch.dtype, kind: str,
+                   model: str, sizes: dict[str, int], reference: Any,
+                   differs: str) -> tuple[int, float, int]:
+    """Write ``program`` to ``path`` through a checked temporary file beside it.
+
+    The file of ``kind`` (``"policy"`` or ``"filter"``) gets the abnet record of ``model``
+    and ``sizes`` (see :func:`_record`). It is written under ``path``'s lock, run at the
+    inputs of ``reference()`` and compared with its ``(inputs, u, feasible)`` (no check
+    where ``reference`` is None, or for ONNX without ONNX Runtime), then renamed over
+    ``path``; any failure, an interruption included, removes the temporary file and leaves
+    ``path`` as it was. ``differs`` words a failed check (``"policy differs from PyTorch"``).
+
+    Returns:
+        ``(checked, max_error, flag_mismatches)`` as in :class:`ExportInfo`.
+    """
     if format == "onnx":
         for module in ("onnx", "onnxscript"):
             try:
@@ -578,6 +673,7 @@ def export_policy(
             except ImportError as err:
                 raise ImportError(f"ONNX export needs the {module} package: pip install "
                                   "'abnet[export]'") from err
+    record = _record(format, dtype, kind, model, sizes)
     check_output_folder(path.parent, f"out {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
     with _output_lock(path):
@@ -588,38 +684,32 @@ def export_policy(
         try:
             try:
                 os.chmod(tmp, 0o666 & ~_umask())
-                _write(program, tmp, format, dtype, env, record)
+                _write(program, tmp, format, record, _aoti_metadata(dtype, kind, sizes),
+                       KINDS[kind][0])
             except OSError as err:
                 raise ValueError(f"could not write {path}: {err.strerror or err}"
                                  f"{' (disk full)' if err.errno == errno.ENOSPC else ''}; "
                                  "the file there, if any, is unchanged") from err
             checked, max_error, mismatches = 0, math.nan, 0
-            if check > 0 and not (format == "onnx" and not _has_onnxruntime()):
-                state, goal = _check_states(trained, check, seed)
-                state, goal = state.to(device, dtype), goal.to(device, dtype)
-                ref_trained = copy.copy(trained)
-                ref_trained.policy = graph.policy
-                u_ref, info = policy_control(ref_trained, state, goal, return_info=True)
-                u_file, ok_file = _run_file(tmp, None, state, goal)  # format from the record
+            if reference is not None and not (format == "onnx" and not _has_onnxruntime()):
+                (first, second), u_ref, ok_ref = reference()
+                u_file, ok_file = _run_file(tmp, None, first, second)  # format from the record
                 max_error = float((u_file.to(torch.float64) - u_ref.to(torch.float64)).abs()
                                   .max())
-                mismatches = int((ok_file != info.feasible).sum())
-                checked = check
+                mismatches = int((ok_file != ok_ref).sum())
+                checked = first.shape[0]
                 limit = 1e-6 if dtype == torch.float64 else 1e-3
                 if not max_error <= limit or mismatches:
-                    raise ValueError(f"the exported {format} policy differs from PyTorch at "
-                                     f"{check} check states: max |du| = {max_error:.3g} (limit "
-                                     f"{limit:g}), {mismatches} feasibility flags differ; "
-                                     f"{path} was not written")
+                    raise ValueError(f"the exported {format} {differs} at {checked} check "
+                                     f"states: max |du| = {max_error:.3g} (limit {limit:g}), "
+                                     f"{mismatches} feasibility flags differ; {path} was not "
+                                     "written")
             os.replace(tmp, path)
         except BaseException:  # any failure, Ctrl-C included: the old file stays
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
             raise
-    info_out = ExportInfo(path=path, format=format, model=graph.name,
-                          dtype=str(dtype).removeprefix("torch."), checked=checked,
-                          max_error=max_error, flag_mismatches=mismatches)
-    return path, info_out
+    return checked, max_error, mismatches
 
 
 def _umask() -> int:
@@ -628,23 +718,25 @@ def _umask() -> int:
     return mask
 
 
-def _write(program: Any, tmp: Path, format: str, dtype: torch.dtype, env: Any,
-           record: str) -> None:
-    """Write ``program`` in ``format`` with its abnet record to ``tmp``."""
+def _write(program: Any, tmp: Path, format: str, record: str, metadata: dict[str, str],
+           names: tuple[str, str]) -> None:
+    """Write ``program`` in ``format`` with its abnet record to ``tmp``.
+
+    ``metadata``: an AOTInductor package's (:func:`_aoti_metadata`); ``names``: the inputs'
+    names in an ONNX model.
+    """
     if format == "pt2":
         torch.export.save(program, str(tmp), extra_files={RECORD_NAME: record})
     elif format == "aoti":
         from torch._inductor import aoti_compile_and_package
 
         try:
-            meta = {"abnet.dtype": str(dtype).removeprefix("torch."),
-                    "abnet.state_dim": str(env.state_dim), "abnet.goal_dim": str(env.goal_dim)}
-            aoti_compile_and_package(
-                program, package_path=str(tmp), inductor_configs={"aot_inductor.metadata": meta})
+            aoti_compile_and_package(program, package_path=str(tmp),
+                                     inductor_configs={"aot_inductor.metadata": metadata})
         except OSError:
             raise
         except Exception as err:  # the compiler's own errors are many and torch-internal
-            raise RuntimeError(f"AOTInductor could not compile the policy: {err} (it needs a "
+            raise RuntimeError(f"AOTInductor could not compile the program: {err} (it needs a "
                                "C++ compiler, g++ or clang++, on PATH)") from err
         with zipfile.ZipFile(tmp, "a") as archive:  # the record beside torch's extra/ files
             roots = {n.split("/", 1)[0] for n in archive.namelist() if "/" in n}
@@ -660,7 +752,7 @@ def _write(program: Any, tmp: Path, format: str, dtype: torch.dtype, env: Any,
             # ONNX Runtime has no float64 Softplus (the learned H's diagonal): plain ops
             program = program.run_decompositions({torch.ops.aten.softplus.default: _softplus})
             onnx_program = torch.onnx.export(
-                program, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
+                program, input_names=list(names), output_names=list(OUTPUT_NAMES),
                 dynamo=True, verbose=False, optimize=True,
             )
         model = onnx_program.model_proto
