@@ -297,3 +297,16 @@ def test_margin_per_constraint_shifts_each_row():
     _, info = SafetyFilter(hocbf, margin=(0.0, 3.0))(x, torch.zeros(x.shape[0], 2, dtype=DT))
     assert bool((info.margin[:, 1] >= 3.0 - 1e-6).all())
     torch.testing.assert_close(info.margin[:, 0], info.margin[:, 1])  # the same b: row 1 binds
+
+
+def test_relaxed_control_is_the_least_violation_optimum_with_two_obstacles():
+    from abnet.envs import Robot2D
+
+    # at the first obstacle's centre its row is 0 u: no control reduces its violation, so
+    # the optimum is the nominal control clipped to the bounds
+    filt = SafetyFilter.from_env(Robot2D(obstacles=((40.0, 15.0, 6.0), (52.0, 8.0, 3.0))))
+    x = torch.tensor([[40.0, 15.0, -2.49836182523404, 0.6144716440333091]], dtype=DT)
+    u_nom = torch.tensor([[0.9577792370908886, 6.277743604455418]], dtype=DT)
+    u, info = filt(x, u_nom)
+    assert info.relaxed.tolist() == [True]
+    assert u[0].tolist() == pytest.approx([0.9577792370908886, 5.0], abs=1e-9)

@@ -32,6 +32,8 @@ from ._hocbf import HOCBF
 __all__ = ["FilterInfo", "SafetyFilter"]
 
 ON_INFEASIBLE = ("relax", "fallback", "raise")
+# the least-violation QP is solved by enumeration up to this many candidate active sets
+_EXPLICIT_SETS = 4096
 FALLBACKS = ("zero", "hold")
 Fallback = Callable[[Tensor, Tensor], Tensor]
 
@@ -383,7 +385,11 @@ class SafetyFilter:
             torch.cat([Ak.new_zeros(k, J, q), slack], -1),  # -s <= 0
         ], -2)
         bs = torch.cat([bk, bk.new_zeros(k, J)], -1)
-        us = solve_qp(Hs, Fs, As, bs)
+        # ρ makes the objective large (1e6 and more), and the interior point's tolerance is
+        # relative to it: enumerate the active sets wherever there are few of them
+        rows, size = As.shape[-2], q + J
+        sets = sum(math.comb(rows, r) for r in range(min(rows, size) + 1))
+        us = solve_qp(Hs, Fs, As, bs, method="explicit" if sets <= _EXPLICIT_SETS else "auto")
         return F.new_zeros(F.shape).index_put((idx,), us[:, :q])
 
     # --------------------------------------------------------------------------------- call
