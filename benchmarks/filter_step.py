@@ -2,8 +2,9 @@
 
     python benchmarks/filter_step.py
 
-Batch 1 (one Gymnasium step; eager HOCBF terms and traced ones, ``trace=True``) and batch
-1,024 (a vectorised rollout); medians of repeated calls after warm-up, on one thread.
+Batch 1 (one Gymnasium step; eager HOCBF terms and traced ones, ``trace=True``, which only
+batch-1 calls use) and batch 1,024 (a vectorised rollout); medians of repeated calls after
+warm-up, on one thread.
 """
 
 from __future__ import annotations
@@ -41,10 +42,11 @@ def main() -> None:
                                                           dtype=x1.dtype)
             u = lo + (hi - lo) * torch.rand(batch, lo.numel(), generator=gen, dtype=x1.dtype)
             row = []
-            for trace in (False, True):
+            for trace in (False, True) if batch == 1 else (False,):
                 filt = SafetyFilter.from_env(env, trace=trace)
                 row.append(median_ms(lambda f=filt, x=x, u=u: f(x, u), 300 if batch == 1 else 50))
-            print(f"{env.name:12s} {batch:6d} {row[0]:8.3f} {row[1]:8.3f}")
+            traced = f"{row[1]:8.3f}" if len(row) > 1 else f"{'-':>8s}"
+            print(f"{env.name:12s} {batch:6d} {row[0]:8.3f} {traced}")
 
 
 if __name__ == "__main__":
