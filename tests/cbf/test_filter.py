@@ -310,3 +310,17 @@ def test_relaxed_control_is_the_least_violation_optimum_with_two_obstacles():
     u, info = filt(x, u_nom)
     assert info.relaxed.tolist() == [True]
     assert u[0].tolist() == pytest.approx([0.9577792370908886, 5.0], abs=1e-9)
+
+
+@pytest.mark.parametrize("size", [1e100, 1e150, 1e155, 1e200])
+def test_a_huge_nominal_control_never_breaks_a_bound(size):
+    from abnet.envs import Robot2D
+
+    # float64 cannot tell the controls of the box apart from 1e100 away, and solve_qp's
+    # verdict is relative to that distance: it called (2, 13.1) feasible with u2 <= 5
+    env = Robot2D()
+    filt = SafetyFilter.from_env(env)
+    u, info = filt(env.initial_state(1), torch.tensor([[size, size]], dtype=DT))
+    lo, hi = env.control_bounds
+    assert bool(((u >= lo) & (u <= hi)).all()), u
+    assert bool((info.margin >= 0).all())

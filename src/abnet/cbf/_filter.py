@@ -428,8 +428,12 @@ class SafetyFilter:
             b = torch.where(keep, b, torch.ones_like(b))
             F = torch.where(keep, F, torch.zeros_like(F))
         u, qp = solve_qp(None if H is None else H.expand(B, q, q), F, A, b, return_info=True)
-        solved = qp.feasible & good
-        relax = good & ~qp.feasible
+        # solve_qp's verdict is relative to |H⁻¹F| as well: at |u_nom| ~ 1e100 float64 cannot
+        # tell the controls of a small box apart, and a row broken by 8 passes. The filter
+        # asks each row to hold on the scale of the control it applies.
+        meets = _meets(A, b, u)
+        solved = qp.feasible & good & meets.all(-1)
+        relax = good & ~solved
         any_relax = bool(relax.any())
         if self.on_infeasible == "raise" and any_relax:
             flat = relax.nonzero().squeeze(-1).tolist()
@@ -437,12 +441,18 @@ class SafetyFilter:
             indices = tuple(tuple(int(i) for i in np.unravel_index(k, shape))[: len(batch)]
                             for k in flat)
             raise InfeasibleQPError(indices, tuple(float(qp.max_violation[k]) for k in flat))
-        if self.on_infeasible == "relax" and any_relax and A.shape[-2] > J:
-            u = torch.where(relax.unsqueeze(-1), self._least_violation(H, F, A, b, relax, J), u)
         use_fb = ~good
+        if self.on_infeasible == "relax" and any_relax and A.shape[-2] > J:
+            # beyond 1e100 the least-violation weight ρ overflows the QP's float64 scaling
+            tame = relax & (F.detach().abs().amax(-1) <= 1e100)
+            if bool(tame.any()):
+                u = torch.where(tame.unsqueeze(-1),
+                                self._least_violation(H, F, A, b, tame, J), u)
+            # a relaxed control must still meet the bounds; where float64 cannot, the fallback
+            use_fb = use_fb | (relax & ~(tame & _meets(A[..., J:, :], b[..., J:], u).all(-1)))
         if self.on_infeasible == "fallback":
             use_fb = use_fb | relax
-        if not all_good or (any_relax and self.on_infeasible == "fallback"):
+        if bool(use_fb.any()):
             u = torch.where(use_fb.unsqueeze(-1), self._fallback(x, u_nom, use_fb, batch), u)
         relaxed = relax & ~use_fb
         with torch.no_grad():
@@ -468,6 +478,15 @@ class SafetyFilter:
             certificate=_reshape_certificate(cert, batch),
         )
         return u.reshape(*batch, q), info
+
+
+def _meets(A: Tensor, b: Tensor, u: Tensor) -> Tensor:
+    """``(B, m)`` bool: ``A u <= b`` row by row, to ``tol (1 + |b_j| + |a_j| |u|)``."""
+    tol = 1e-7 if u.dtype == torch.float64 else 1e-4
+    with torch.no_grad():
+        au = (A * u.detach().unsqueeze(-2)).sum(-1)
+        scale = 1 + b.abs() + (A.abs() * u.detach().abs().unsqueeze(-2)).sum(-1)
+        return au - b <= tol * scale
 
 
 def _reshape_certificate(cert: Certificate, batch: torch.Size) -> Certificate:

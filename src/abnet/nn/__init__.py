@@ -1,12 +1,12 @@
 """Neural layers: stacked MLP / CNN / LSTM backbones, ABNet / BarrierNet, merging, certification."""
 
-from ._abnet import ABNet as ABNet
-from ._abnet import ABNetInfo as ABNetInfo
-from ._abnet import BarrierNet as BarrierNet
 from ..cbf import CERTIFY_TOL as CERTIFY_TOL
 from ..cbf import FAILURES as FAILURES
 from ..cbf import Certificate as Certificate
 from ..cbf import certify as certify
+from ._abnet import ABNet as ABNet
+from ._abnet import ABNetInfo as ABNetInfo
+from ._abnet import BarrierNet as BarrierNet
 from ._merge import merge as merge
 from ._merge import tie_lower as tie_lower
 from ._stacked import StackedMLP as StackedMLP

@@ -15,10 +15,10 @@ import torch
 from torch import Tensor, nn
 
 from ..cbf import _trace
+from ..cbf._certify import Certificate, _certificate
 from ..qp import QPInfo, solve_qp
 from ..qp._check import METHODS as QP_METHODS
 from ..qp._check import ON_INFEASIBLE as QP_ON_INFEASIBLE
-from ..cbf._certify import Certificate, _certificate
 from ._stacked import StackedMLP
 
 __all__ = ["ABNet", "ABNetInfo", "BarrierNet"]
