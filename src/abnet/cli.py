@@ -290,10 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", required=True, choices=("onnx", "pt2", "aoti"),
                     help="onnx (ONNX Runtime; pip install 'abnet[export]'), pt2 "
                     "(torch.export) or aoti (that program compiled to native code by "
-                    "AOTInductor: a C++ compiler, about a minute; --out must end in .pt2)")
+                    "AOTInductor: a C++ compiler, about a minute)")
     ex.add_argument("--out", type=Path, required=True,
-                    help="the file to write (replaced only once written and checked; not "
-                    "the input checkpoint)")
+                    help="the file to write, FILE.onnx for onnx, FILE.pt2 for pt2 and aoti "
+                    "(replaced only once written and checked; not the input checkpoint)")
     ex.add_argument("--dtype", choices=("float64", "float32"), default="float64",
                     help="dtype of the graph's inputs, weights and control (its QPs compute "
                     "in float64 either way; default float64)")
@@ -698,6 +698,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     import torch
 
     from .export import export_filter, export_policy
+    from .export._export import check_suffix
     from .train._pretrained import load_pretrained, pretrained_name
 
     if args.check < 0:
@@ -706,6 +707,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.filter is not None and args.filter not in FILTER_ENVS:
         user_file = _filter_file(args.filter)[0]
     _refuse_overwrite(args.out, args.checkpoint, user_file, option="--out")
+    check_suffix(args.format, args.out, names=("--format", "--out"))
     _check_output_file(args.out, "--out")
     options = {"format": args.format, "dtype": getattr(torch, args.dtype), "check": args.check,
                "device": _device(args)}

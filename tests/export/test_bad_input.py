@@ -1,8 +1,10 @@
-"""Bad input of abnet.export: non-finite states, failed or interrupted writes, the output lock,
-files without (or with a false) abnet record, an output over the input checkpoint."""
+"""Bad input of abnet.export: non-finite states, finite states whose QPs eager control refuses,
+failed or interrupted writes, the output lock, files without (or with a false) abnet record,
+damaged files, an output over the input checkpoint or named for another format."""
 
 import errno
 import fcntl
+import json
 import os
 import zipfile
 
@@ -20,12 +22,13 @@ F64 = torch.float64
 NAN, INF = float("nan"), float("inf")
 
 
-def _policy(model="abnet"):
+def _policy(model="abnet", options=None):
     t = get_task("robot2d")
     env = t.make_env()
     torch.manual_seed(0)
-    heads = 2 if model == "abnet" else None
-    policy = build_policy(model, t.hocbf(env), env.obs_dim, hidden=(8,), heads=heads)
+    heads = 2 if model in ("abnet", "bnet-up") else None
+    policy = build_policy(model, t.hocbf(env), env.obs_dim, hidden=(8,), heads=heads,
+                          options=options)
     stats = NormStats(torch.tensor([40.0, 15, 0, 3, 0], dtype=F64),
                       torch.tensor([15.0, 6, 2, 2, 6], dtype=F64))
     return TrainedPolicy(policy.double().eval(), t, stats, {})
@@ -110,7 +113,7 @@ def test_failed_check_leaves_the_old_file(small, tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="differs from PyTorch.*was not written"):
         export_policy(small, out, format="pt2", check=10, seed=1)
     assert out.read_bytes() == before
-    assert _leftovers(tmp_path, {"p.pt2", ".p.pt2.lock"}) == []  # no temporary file left
+    assert _leftovers(tmp_path, {"p.pt2"}) == []  # no temporary file, no lock file left
 
 
 @pytest.mark.parametrize("fault", [KeyboardInterrupt, OSError(errno.ENOSPC, "No space left "
@@ -135,7 +138,7 @@ def test_interrupted_or_full_disk_write_leaves_the_old_file(small, tmp_path, mon
             export_policy(small, out, format="pt2", check=0)
         assert "\n" not in str(err.value)
     assert out.read_bytes() == before
-    assert _leftovers(tmp_path, {"p.pt2", ".p.pt2.lock"}) == []
+    assert _leftovers(tmp_path, {"p.pt2"}) == []
 
 
 def test_a_second_export_to_the_same_file_is_refused(small, tmp_path):
@@ -149,9 +152,10 @@ def test_a_second_export_to_the_same_file_is_refused(small, tmp_path):
     finally:
         os.close(fd)
     assert out.read_bytes() == b"old"
-    export_policy(small, out, format="pt2", check=0)  # released: written
+    assert _leftovers(tmp_path, {"p.pt2"}) == [".p.pt2.lock"]  # the other export's, kept
+    export_policy(small, out, format="pt2", check=0)  # released (its file left): written
     assert load_exported(out) is not None
-    assert (os.stat(tmp_path / ".p.pt2.lock").st_mode & 0o777) == 0o600
+    assert _leftovers(tmp_path, {"p.pt2"}) == []
 
 
 def test_a_lock_file_that_is_a_symlink_is_refused(small, tmp_path):
@@ -232,7 +236,9 @@ def test_onnx_record_and_a_file_without_it(small, tmp_path):
     assert load_exported(bare, format="onnx")(s, g)[0].shape == (3, 2)
     junk = tmp_path / "junk.onnx"
     junk.write_bytes(b"not a model")
-    with pytest.raises(ValueError, match="has no abnet export record"):
+    with pytest.raises(ValueError, match=r"junk.onnx is damaged, or is not a file abnet export "
+                                         r"writes: it is neither a .pt2 archive nor an ONNX "
+                                         r"model \(wire type 6 at byte 0\); export it again"):
         load_exported(junk)
 
 
@@ -468,3 +474,244 @@ def test_filter_export_arguments_are_checked(tmp_path):
     with pytest.raises(ValueError, match="format must be one of onnx, pt2, aoti"):
         export_filter(filt, out, format="tflite")
     assert list(tmp_path.iterdir()) == []  # all refused before any work
+
+
+# ------------------------------------------- finite inputs that eager control refuses
+
+# finite states and goals whose QP data overflow (b = inf, A = inf) in the eager control,
+# which raises, while the files said feasible = True with u ~ 1e153
+REFUSED = [([40.0, 15.0, 1.0, 1e155], [0.5]), ([40.0, 15.0, 1.0, -1e300], [0.5]),
+           ([1e160] * 4, [1e160]), ([-1e200] * 4, [-1e200])]
+
+
+def test_finite_inputs_that_control_refuses_are_infeasible_with_zero_control(exported,
+                                                                             abnet_policy):
+    s = torch.tensor([state for state, _ in REFUSED] + [[35.0, 12.0, 1.0, 2.0]], dtype=F64)
+    g = torch.tensor([goal for _, goal in REFUSED] + [[2.0]], dtype=F64)
+    k = len(REFUSED)
+    for i in range(k):
+        with pytest.raises(ValueError, match="must be finite, received a tensor"):
+            abnet_policy.control(s[i:i + 1], g[i:i + 1])
+    u, feasible = load_exported(exported[1])(s, g)
+    assert u[:k].tolist() == [[0.0, 0.0]] * k and feasible[:k].tolist() == [False] * k
+    u_ref, info = abnet_policy.control(s[k:], g[k:], return_info=True)  # the row beside them
+    torch.testing.assert_close(u[k:], u_ref, rtol=1e-9, atol=1e-9)
+    assert feasible[k:].tolist() == info.feasible.tolist() == [True]
+
+
+@pytest.mark.parametrize(("model", "options", "state", "goal", "refusal"), [
+    ("dfb", None, [40.0, 15.0, 1.0, 1e155], [0.5], "b must be finite"),
+    ("bnet-up", None, [40.0, 15.0, 1.0, 1e155], [0.5], "b must be finite"),
+    ("abnet", {"learn_H": True}, [-1e20] * 4, [-1e20],
+     "H must be positive definite to float64 accuracy"),
+], ids=["dfb", "bnet-up", "singular-H"])
+def test_each_model_graph_refuses_what_its_control_refuses(model, options, state, goal,
+                                                           refusal):
+    """The QP of each model's graph (dfb's single QP, the KDE fusion of bnet-up, a learned
+    H that solve_qp finds singular) masks what eager control raises for."""
+    trained = _policy(model, options)
+    s = torch.tensor([state, [35.0, 12.0, 1.0, 2.0]], dtype=F64)
+    g = torch.tensor([goal, [2.0]], dtype=F64)
+    with pytest.raises(ValueError, match=refusal):
+        trained.control(s[:1], g[:1])
+    u, feasible = SafePolicyGraph(trained)(s, g)
+    assert u[0].tolist() == [0.0, 0.0] and not bool(feasible[0])
+    u_ref, info = trained.control(s[1:], g[1:], return_info=True)
+    torch.testing.assert_close(u[1:], u_ref, rtol=1e-9, atol=1e-9)
+    assert bool(feasible[1]) == bool(info.feasible[0])
+
+
+def test_a_filter_row_its_solver_refuses_gets_the_fallback(tmp_path):
+    """The row 0.01 u_1 <= 1e308: its b over its row's scale is beyond the float64 range, and
+    the eager filter's solve_qp raises; the graph and its file said feasible with u = u_nom."""
+    from abnet.cbf import HOCBF, ControlAffineSystem, SafetyConstraint, SafetyFilter
+    from abnet.export import SafetyFilterGraph, export_filter
+
+    system = ControlAffineSystem(
+        lambda x: torch.zeros_like(x),
+        lambda x: torch.eye(2, dtype=x.dtype).expand(*x.shape[:-1], 2, 2),
+        state_dim=2, control_dim=2)
+    far = SafetyFilter(HOCBF(system, SafetyConstraint(lambda x: 1.0 - 0.01 * x[..., 0])),
+                       penalties=1e308)
+    x = torch.tensor([[0.0, 0.0], [0.0, 0.0]], dtype=F64)
+    u_nom = torch.tensor([[1.0, 1.0]], dtype=F64).expand(2, 2)
+    with pytest.raises(ValueError, match="b must be within the float64 range of A's rows"):
+        far(x, u_nom)
+    path, _ = export_filter(far, tmp_path / "far.pt2", format="pt2", check=0)
+    for run in (SafetyFilterGraph(far), load_exported(path)):
+        u, feasible = run(x, u_nom)
+        assert u.tolist() == [[0.0, 0.0]] * 2 and feasible.tolist() == [False, False]
+
+
+# ------------------------------------------------------------------------- damaged files
+
+def _damage(path, tmp_path, how):
+    data = bytearray(path.read_bytes())
+    if how == "half":
+        data = data[:len(data) // 2]
+    else:  # a byte flipped at a third, half or two thirds of the file
+        data[len(data) * int(how[-1]) // 6] ^= 0xFF
+    damaged = tmp_path / f"damaged{path.suffix}"
+    damaged.write_bytes(bytes(data))
+    return damaged
+
+
+@pytest.mark.parametrize("how", ["half", "flip-2", "flip-3", "flip-4"])
+def test_a_damaged_file_is_refused_as_damaged(exported, tmp_path, how):
+    """A truncated or corrupted file is named as damaged, with or without format=; the
+    message never offers format= as a way past the check (it used to, for a truncated
+    .pt2: "pass format= explicitly if you trust the file")."""
+    fmt, path = exported
+    damaged = _damage(path, tmp_path, how)
+    for format in (None, fmt):
+        with pytest.raises(ValueError, match="is damaged") as err:
+            load_exported(damaged, format=format)
+        assert str(damaged) in str(err.value) and "format=" not in str(err.value)
+        assert "trust" not in str(err.value)
+
+
+@pytest.mark.parametrize("exported", ["onnx"], indirect=True)  # (.pt2 archives have CRCs)
+def test_an_onnx_file_checks_its_model_against_its_record(exported, tmp_path):
+    """The record's checksum is of the model without the record: the written file agrees,
+    and a model whose weights were changed (a valid protobuf) does not."""
+    path = exported[1]
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    record = json.loads({p.key: p.value for p in model.metadata_props}["abnet"])
+    assert len(record["onnx_sha256"]) == 64
+    tensor = max(model.graph.initializer, key=lambda t: len(t.raw_data))
+    values = numpy_helper.to_array(tensor).copy()
+    values.flat[0] += 1.0
+    tensor.CopyFrom(numpy_helper.from_array(values, tensor.name))
+    edited = tmp_path / "edited.onnx"
+    onnx.save(model, str(edited))
+    with pytest.raises(ValueError, match=r"edited.onnx is damaged \(its ONNX model does not "
+                                         r"match the checksum in its abnet record\)"):
+        load_exported(edited)
+
+
+# ---------------------------------------------------------------- the lock file, the folder
+
+def test_no_lock_file_survives_an_export(small, tmp_path, monkeypatch):
+    import abnet.export._export as export
+
+    out = tmp_path / "p.pt2"
+    modes = []
+    write = export._write
+
+    def watched(*args):
+        modes.append(os.stat(tmp_path / ".p.pt2.lock").st_mode & 0o777)  # held while writing
+        write(*args)
+
+    monkeypatch.setattr(export, "_write", watched)
+    export_policy(small, out, format="pt2", check=5)
+    assert modes == [0o600] and _leftovers(tmp_path, set()) == ["p.pt2"]
+    before = out.read_bytes()
+
+    def failing(*args):
+        write(*args)
+        raise RuntimeError("AOTInductor could not compile the program")
+
+    monkeypatch.setattr(export, "_write", failing)
+    with pytest.raises(RuntimeError, match="could not compile"):
+        export_policy(small, out, format="pt2", check=0)
+    assert out.read_bytes() == before and _leftovers(tmp_path, set()) == ["p.pt2"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(RuntimeError, match="could not compile"):
+        export_policy(small, empty / "q.pt2", format="pt2", check=0)
+    assert list(empty.iterdir()) == []  # the folder as it was
+
+
+def test_a_lock_file_removed_and_made_again_by_others_is_locked_anew(small, tmp_path,
+                                                                      monkeypatch):
+    """The export that held the lock removed it after this one opened it, and a third export
+    made and locked a new one: locking the removed file would lock nothing (both would
+    write), so this export looks at the new file, finds it held and is refused."""
+    import abnet.export._export as export
+
+    out = tmp_path / "p.pt2"
+    lock = tmp_path / ".p.pt2.lock"
+    lock.write_bytes(b"")
+    flock, held = fcntl.flock, []
+
+    def others_first(fd, operation):
+        if not held:  # the first holder ends (removes its lock), a third export begins
+            os.unlink(lock)
+            held.append(os.open(lock, os.O_WRONLY | os.O_CREAT, 0o600))
+            flock(held[0], fcntl.LOCK_EX)
+        return flock(fd, operation)
+
+    monkeypatch.setattr(export.fcntl, "flock", others_first)
+    try:
+        with pytest.raises(ValueError, match="being written by another export"):
+            export_policy(small, out, format="pt2", check=0)
+    finally:
+        for fd in held:
+            os.close(fd)
+    assert not out.exists() and _leftovers(tmp_path, set()) == [".p.pt2.lock"]  # the third's
+
+
+# ------------------------------------------------------- an out named for another format
+
+@pytest.mark.parametrize(("format", "name", "fragment"), [
+    ("onnx", "x.pt2", r"out \S*x.pt2 does not match format onnx: the file name of an ONNX "
+                      r"model must end in .onnx, got .pt2 \(name it x.onnx, or export with "
+                      r"format pt2 or aoti\)"),
+    ("pt2", "x.onnx", r"x.onnx does not match format pt2: the file name of a torch.export "
+                      r"program must end in .pt2, got .onnx \(name it x.pt2, or export with "
+                      r"format onnx\)"),
+    ("aoti", "x.onnx", r"x.onnx does not match format aoti: .* must end in .pt2, got .onnx"),
+    ("pt2", "x", r"out \S*x does not match format pt2: .* got no extension \(name it x.pt2\)"),
+], ids=["onnx-as-pt2", "pt2-as-onnx", "aoti-as-onnx", "no-extension"])
+def test_an_out_named_for_another_format_is_refused_before_any_work(small, tmp_path,
+                                                                     monkeypatch, format, name,
+                                                                     fragment):
+    """``--format onnx --out x.pt2`` wrote an ONNX model named .pt2 (and pt2 one named
+    .onnx): refused, by the functions and the command, before any tracing or loading."""
+    import abnet.export._export as export
+    from abnet.export import export_filter
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("traced before the name was checked")
+
+    monkeypatch.setattr(export, "_trace", no_work)
+    monkeypatch.setattr("abnet.export._filter._trace", no_work)
+    with pytest.raises(ValueError, match=fragment):
+        export_policy(small, tmp_path / name, format=format)
+    with pytest.raises(ValueError, match=fragment):
+        export_filter(_disc_filter(), tmp_path / name, format=format)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_refuses_an_out_named_for_another_format_before_any_work(tmp_path, capsys):
+    marker = tmp_path / "imported"
+    user = tmp_path / "filters.py"  # importing it would run its code
+    user.write_text(f"open({str(marker)!r}, 'w').close()\nFILTER = None\n")
+    for source, format, out in ((["--filter", f"{user}:FILTER"], "onnx", "f.pt2"),
+                                (["--filter", "robot2d"], "pt2", "f.onnx"),
+                                (["--checkpoint", "pretrained:robot2d/bnet"], "aoti", "p.onnx")):
+        code = main(["export", *source, "--format", format, "--out", str(tmp_path / out),
+                     "--check", "0"])
+        err = capsys.readouterr().err
+        assert code == 2 and err.startswith("error: ") and err.count("\n") == 1
+        assert f"--out {tmp_path / out} does not match --format {format}" in err
+    assert not marker.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["filters.py"]
+
+
+# ------------------------------------------------------- inputs that require grad
+
+@pytest.mark.parametrize("exported", ["onnx"], indirect=True)  # (pt2 ran them already)
+def test_the_loaded_file_takes_inputs_that_require_grad(exported):
+    """The ONNX runner raised torch's "Can't call numpy() on Tensor that requires grad": the
+    inputs are read as values (a file gives no gradients)."""
+    run = load_exported(exported[1])
+    s = torch.tensor([[35.0, 12.0, 1.0, 2.0], [42.0, 14.0, 0.5, 1.0]], dtype=F64)
+    g = torch.tensor([[2.0], [-1.0]], dtype=F64)
+    u, feasible = run(s.clone().requires_grad_(), g.clone().requires_grad_())
+    assert not u.requires_grad and not feasible.requires_grad
+    u_plain, feasible_plain = run(s, g)
+    assert torch.equal(u, u_plain) and torch.equal(feasible, feasible_plain)

@@ -229,6 +229,14 @@ def test_cli_export_aoti_package_matches_pytorch_on_10000_states(trained, aoti_p
     assert torch.equal(u_bad[1:3], torch.zeros(2, 2, dtype=F64)) and not ok_bad[1:3].any()
     assert torch.equal(u_bad[[0, 3]], u_fine[[0, 3]]) and torch.equal(ok_bad[[0, 3]],
                                                                       ok_fine[[0, 3]])
+    # finite inputs whose QP data overflow, which eager control refuses: the fallback too
+    huge = torch.tensor([[40.0, 15.0, 1.0, 1e155], [1e160] * 4], dtype=F64)
+    huge_goals = torch.tensor([[0.5], [1e160]], dtype=F64)
+    for i in range(2):
+        with pytest.raises(ValueError, match="must be finite"):
+            trained.control(huge[i:i + 1], huge_goals[i:i + 1])
+    u_huge, ok_huge = run(huge, huge_goals)
+    assert torch.equal(u_huge, torch.zeros(2, 2, dtype=F64)) and not ok_huge.any()
     # compiled code would read other memory: dtypes and sizes are checked before the call
     with pytest.raises(ValueError, match=r"state must be a \(B, 4\) torch.float64 tensor"):
         run(states[:2].float(), goals[:2])

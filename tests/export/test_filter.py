@@ -353,3 +353,14 @@ def test_cpp_example_runs_an_aoti_filter_package(tmp_path, capsys):
                            capture_output=True, text=True)
     assert wrong.returncode == 2
     assert "this filter takes 4 state and 2 nominal control numbers" in wrong.stderr
+
+
+@pytest.mark.parametrize("size", [1e155, 1e200])
+def test_the_graph_refuses_what_it_cannot_solve_within_the_bounds(size):
+    # the graph has no rescaling: a huge nominal control would come back as itself
+    env = Robot2D()
+    filt = SafetyFilter.from_env(env)
+    u, ok = SafetyFilterGraph(filt)(env.initial_state(2),
+                                    torch.tensor([[size, 0.0], [0.5, 0.5]], dtype=F64))
+    assert ok.tolist() == [False, True]
+    assert u[0].tolist() == [0.0, 0.0] and u[1].tolist() == [0.5, 0.5]

@@ -66,8 +66,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> env = SafetyFilterWrapper(env, filt)
         >>> obs, info = env.reset(seed=0)
         >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
-        >>> sorted(info["safety_filter"])[:3]
-        ['barrier', 'certified', 'fallback']
+        >>> report = info["safety_filter"]
+        >>> report["feasible"], report["u"].shape
+        (True, (2,))
     """
 
     def __init__(

@@ -22,7 +22,11 @@ checks the written file against it.
 
 A sample whose state or goal holds a NaN or an infinity gets ``feasible = False`` and the
 fallback control ``u = 0`` (every component zero), computed inside the graph with masks, so
-every format does the same; the other samples of the batch are untouched.
+every format does the same; the other samples of the batch are untouched. So does a sample
+that eager :func:`policy_control` refuses with an error although its inputs are finite: a
+QP whose ``H``, ``F``, ``A`` or ``b`` is not finite (an overflow, e.g. a state of ``1e155``),
+whose ``b`` is beyond the float64 range of its rows, or whose learned ``H`` is not positive
+definite to float64 accuracy.
 
 Every file carries an abnet record (``abnet.json`` in a ``.pt2`` archive, the ``abnet`` entry
 of an ONNX model's ``metadata_props``) with its format, dtype, kind (``"policy"``, or
@@ -37,11 +41,13 @@ import contextlib
 import copy
 import errno
 import fcntl
+import hashlib
 import json
 import math
 import os
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -140,7 +146,10 @@ class SafePolicyGraph(nn.Module):
         A sample whose state or goal is not finite (NaN or ±inf anywhere) gets the fallback
         control ``u = 0`` and ``feasible = False``; it is computed from a zero input in its
         place (masks, no data-dependent branch), so the other samples are unchanged. So does
-        a sample whose control comes out non-finite from finite inputs (an overflow inside).
+        a sample whose control comes out non-finite from finite inputs (an overflow inside),
+        and one with a QP that :func:`abnet.qp.solve_qp` refuses (data not finite, ``b``
+        beyond the range of its rows, ``H`` not positive definite), where eager
+        :func:`policy_control` raises.
 
         Args:
             state: ``(B, n)`` true states.
@@ -152,13 +161,17 @@ class SafePolicyGraph(nn.Module):
         finite = torch.isfinite(state).all(-1) & torch.isfinite(goal).all(-1)  # (B,)
         state = torch.where(finite[:, None], state, torch.zeros_like(state))
         goal = torch.where(finite[:, None], goal, torch.zeros_like(goal))
-        u, feasible = self._control(state, goal)
+        u, feasible, solvable = self._control(state, goal)
         # a finite input can still overflow inside (e.g. a state of 1e300): not a control
-        ok = finite & torch.isfinite(u).all(-1)
+        ok = finite & solvable & torch.isfinite(u).all(-1)
         return torch.where(ok[:, None], u, torch.zeros_like(u)), feasible & ok
 
-    def _control(self, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-        """:meth:`forward` of finite inputs."""
+    def _control(self, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`forward` of finite inputs: ``u``, ``feasible`` and ``solvable (B,)``.
+
+        ``solvable``: every QP of the sample is one :func:`abnet.qp.solve_qp` accepts (see
+        :func:`_solvable`); eager :func:`policy_control` refuses the others with an error.
+        """
         dtype = state.dtype
         obs = self.env.observation(state.to(torch.float64), goal.to(torch.float64))
         z = ((obs - self.input_mean) / self.input_std).to(dtype)
@@ -168,7 +181,7 @@ class SafePolicyGraph(nn.Module):
             # a per-head input: batched products (ONNX MatMul) instead of the shared input's
             # einsum, which ONNX Runtime runs slower; input_subsets masks each head's copy
             z_heads = policy.head_inputs(z.expand(policy.heads, *z.shape), z)[0]
-            u_heads, feasible = self._abnet(policy.net, x, z, z_heads)
+            u_heads, feasible, solvable = self._abnet(policy.net, x, z, z_heads)
             if self.name != "bnet-up":  # eq. (9), as a product and a sum (no ONNX Einsum)
                 u = (policy.net.weights[:, None, None] * u_heads).sum(0)
             elif policy.heads == 1:
@@ -177,24 +190,28 @@ class SafePolicyGraph(nn.Module):
                 from ..models import kde_mode
 
                 u = kde_mode(u_heads, grid=int(policy.options["grid"]))
-            return u, feasible
+            return u, feasible, solvable
         if self.name == "dfb":
             u_net = policy.net(z)[0]
             lower, top = policy._penalties(x)
             A, b = policy.hocbf.rows(policy.hocbf.terms(x, lower), top)
-            return graph_qp(None, -u_net, A.expand(*b.shape, A.shape[-1]), b)
+            A = A.expand(*b.shape, A.shape[-1])
+            return *graph_qp(None, -u_net, A, b), _solvable(None, -u_net, A, b)
         u = policy.act(x, z).u
-        return u, torch.ones_like(u[:, 0], dtype=torch.bool)
+        ones = torch.ones_like(u[:, 0], dtype=torch.bool)
+        return u, ones, ones
 
     @staticmethod
-    def _abnet(net: Any, x: Tensor, z: Tensor, z_heads: Tensor) -> tuple[Tensor, Tensor]:
+    def _abnet(net: Any, x: Tensor, z: Tensor,
+               z_heads: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The heads of :class:`abnet.nn.ABNet` (eqs. 7-8) with :func:`graph_qp`.
 
         ``z`` ``(B, d)`` is what the lower-order branch reads, ``z_heads`` ``(h, B, d)`` each
         head's input (the policy's ``head_inputs``).
 
         Returns:
-            ``u_heads (h, B, q)`` and ``feasible (B,)`` (every head's QP feasible).
+            ``u_heads (h, B, q)``, ``feasible (B,)`` (every head's QP feasible) and
+            ``solvable (B,)`` (every head's QP one that ``solve_qp`` accepts).
         """
         from ..nn._abnet import _tril_from_vector
 
@@ -214,11 +231,11 @@ class SafePolicyGraph(nn.Module):
         A, b = net.hocbf.rows(net.hocbf.terms(x_terms, lower), top)  # b (h, B, m)
         batch = b.shape[1]
         A = A.expand(h, batch, *A.shape[-2:]).reshape(h * batch, *A.shape[-2:])
-        u_flat, ok = graph_qp(
-            None if H is None else H.reshape(h * batch, q, q), F.reshape(h * batch, q), A,
-            b.reshape(h * batch, -1),
-        )
-        return u_flat.reshape(h, batch, q), ok.reshape(h, batch).all(0)
+        qp = (None if H is None else H.reshape(h * batch, q, q), F.reshape(h * batch, q), A,
+              b.reshape(h * batch, -1))
+        u_flat, ok = graph_qp(*qp)
+        solvable = _solvable(*qp).reshape(h, batch).all(0)
+        return u_flat.reshape(h, batch, q), ok.reshape(h, batch).all(0), solvable
 
     @staticmethod
     def _lower(net: Any, z: Tensor) -> Tensor | None:
@@ -233,6 +250,69 @@ class SafePolicyGraph(nn.Module):
         if net.lower != "shared":
             return pen
         return pen[0] if branch.heads == 1 else pen.mean(dim=0)
+
+
+def _solvable(H: Tensor | None, F: Tensor, A: Tensor, b: Tensor) -> Tensor:
+    """``(N,)`` bool: the QPs ``(H, F, A, b)`` that :func:`abnet.qp.solve_qp` accepts.
+
+    ``solve_qp`` refuses a whole batch with a ValueError where one of its QPs has ``H``,
+    ``F``, ``A`` or ``b`` not finite, a ``|b_j|`` beyond the float64 range of its row's
+    scale (its exact rescaling cannot be formed), or an ``H`` that is not positive definite
+    to float64 accuracy (:func:`_positive_definite`); the graphs give those samples the
+    fallback instead (masks, so each sample is judged on its own).
+
+    Args:
+        H: ``(N, q, q)`` or None (identity).
+        F: ``(N, q)``.
+        A: ``(N, m, q)``.
+        b: ``(N, m)``.
+    """
+    f64 = torch.float64
+    A64 = A.to(f64)
+    # solve_qp's rescaling divides b_j by the power of two at or below max|a_j| (1 for a
+    # zero row): the exponent from log2, corrected where log2 rounded up to the next power
+    rows = A64.abs().amax(-1)
+    scale = torch.pow(2.0, torch.floor(torch.log2(rows)).clamp(-1074, 1023))
+    scale = torch.where(scale > rows, scale / 2, scale)
+    values = [F.to(f64), A64.flatten(1), b.to(f64) / torch.where(rows > 0, scale, 1.0)]
+    if H is not None:
+        values.append(H.to(f64).flatten(1))
+    ok = torch.isfinite(torch.cat(values, -1)).all(-1)  # (one test of every value)
+    return ok if H is None else ok & _positive_definite(H.to(f64))
+
+
+def _positive_definite(H: Tensor) -> Tensor:
+    """``(N,)`` bool: ``H (N, q, q)`` is positive definite to float64 accuracy (solve_qp's test).
+
+    ``H`` is float64 and symmetric. Positive definite (``h_00 > 0`` and ``det > 0`` for
+    ``q = 2``, positive pivots otherwise), and not numerically singular: ``solve_qp`` refuses
+    an ``H`` whose ``max|H| max|H⁻¹|`` exceeds ``EXPLICIT_MAX_COND`` and whose estimate of
+    ``cond(D H D)``, ``max|D H D| max|(D H D)⁻¹|`` with ``D = diag(H)^-1/2``, exceeds
+    ``SINGULAR_COND``. Both tests are scale-free, so ``H`` is first divided by ``max|H|``
+    (no product overflows); where the division's rounding could flip the sign of a pivot,
+    ``H`` is singular to rounding and the second test refuses it.
+    """
+    from ..qp._solve import SINGULAR_COND
+
+    H = H / H.abs().amax((-2, -1), keepdim=True)  # (H = 0: NaN, refused as solve_qp does)
+    if H.shape[-1] == 2:
+        h00, h11 = H[:, 0, 0], H[:, 1, 1]
+        det = h00 * h11 - H[:, 0, 1] * H[:, 1, 0]
+        # the estimate is h00 h11 / det for q = 2; above SINGULAR_COND, max|H⁻¹| = 1 / det
+        # exceeds EXPLICIT_MAX_COND too (max|H| = 1)
+        return (h00 > 0) & (det > 0) & (det * SINGULAR_COND >= h00 * h11)
+    from ..qp._check import EXPLICIT_MAX_COND
+    from ..qp._graph import _cholesky, _cholesky_solve
+
+    factor, ratio = _cholesky(H)
+    eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device).expand_as(H)
+    H_inv = _cholesky_solve(factor, eye)
+    d = H.diagonal(dim1=-2, dim2=-1).rsqrt()
+    outer = d[:, :, None] * d[:, None, :]
+    cond = ((H * outer).abs().flatten(1).amax(-1)
+            * (H_inv / outer).abs().flatten(1).amax(-1))
+    ill = H_inv.abs().flatten(1).amax(-1) > EXPLICIT_MAX_COND
+    return (ratio > 0) & ~(ill & ~(cond <= SINGULAR_COND))
 
 
 # ------------------------------------------------------------------------------ export
@@ -308,41 +388,136 @@ def _kind(path: Path, record: dict[str, Any] | None, names: Any) -> str:
     return "filter" if tuple(names) == FILTER_INPUT_NAMES else "policy"
 
 
-def _read_record(path: Path) -> dict[str, Any] | None:
-    """The abnet record of ``path`` (None: the file has none), read without running it."""
-    text: str | None = None
-    if zipfile.is_zipfile(path):
-        with zipfile.ZipFile(path) as archive:
-            names = [n for n in archive.namelist()
-                     if n.count("/") == 2 and n.endswith(f"/extra/{RECORD_NAME}")]
-            if len(names) == 1:
-                text = archive.read(names[0]).decode("utf-8", "replace")
+_ZIP_MAGIC = b"PK\x03\x04"  # how a .pt2 archive (a zip file) begins
+_ONNX_GRAPH, _ONNX_METADATA = 7, 14  # ModelProto's field numbers of graph, metadata_props
+DIGEST_KEY = "onnx_sha256"  # the record's checksum of an ONNX model (the file without it)
+
+
+def _damaged(path: Path, why: str) -> ValueError:
+    return ValueError(f"{path} is damaged ({why}): it is not the file abnet export wrote; "
+                      "export it again")
+
+
+def _read_record(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """The abnet record of ``path`` (None: the file has none), read without running it.
+
+    The file's integrity is checked on the way: a ``.pt2`` archive's members against their
+    CRCs, an ONNX model against the checksum in its record (:data:`DIGEST_KEY`; records of
+    files from before it have none). A damaged file raises a ValueError naming it.
+
+    Returns:
+        ``(record, unreadable)``: ``unreadable`` says why the file is neither a ``.pt2``
+        archive nor an ONNX model (None where it is one).
+    """
+    with open(path, "rb") as handle:
+        zipped = handle.read(len(_ZIP_MAGIC)) == _ZIP_MAGIC
+    rest = None  # (an ONNX model's bytes without its record)
+    if zipped or zipfile.is_zipfile(path):
+        text = _archive_record(path)
     else:
+        data = path.read_bytes()
         try:
-            import onnxruntime as ort
-        except ImportError as err:
-            raise ImportError(f"reading {path} (not a .pt2 archive: ONNX?) needs onnxruntime: "
-                              "pip install 'abnet[export]'") from err
-        try:
-            options = ort.SessionOptions()
-            options.intra_op_num_threads = 1
-            session = ort.InferenceSession(str(path), options,
-                                           providers=["CPUExecutionProvider"])
-        except Exception:  # ONNX Runtime's parse errors: not an ONNX model
-            return None
-        text = session.get_modelmeta().custom_metadata_map.get(_RECORD_KEY)
+            text, rest = _onnx_record(data)
+        except ValueError as err:
+            return None, str(err)
     if text is None:
-        return None
+        return None, None
     try:
         record = json.loads(text)
     except ValueError:
-        return None
-    return record if isinstance(record, dict) else None
+        record = None
+    if not isinstance(record, dict):
+        raise _damaged(path, "its abnet record is not a JSON object")
+    digest = record.get(DIGEST_KEY)
+    if rest is not None and digest is not None and hashlib.sha256(rest).hexdigest() != digest:
+        raise _damaged(path, "its ONNX model does not match the checksum in its abnet record")
+    return record, None
+
+
+def _archive_record(path: Path) -> str | None:
+    """The record's text in a ``.pt2`` archive (None: none), its members checked (CRC)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+            names = [n for n in archive.namelist()
+                     if n.count("/") == 2 and n.endswith(f"/extra/{RECORD_NAME}")]
+            text = archive.read(names[0]).decode() if bad is None and len(names) == 1 else None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, zlib.error) as err:
+        raise _damaged(path, f"its .pt2 archive cannot be read: {_first_line(err)}") from None
+    if bad is not None:
+        raise _damaged(path, f"its .pt2 archive's member {bad} fails its CRC check")
+    return text
+
+
+def _onnx_record(data: bytes) -> tuple[str | None, bytes]:
+    """The record's text in an ONNX model's bytes (None: none) and the bytes without it.
+
+    Reads the protobuf fields of the ``ModelProto`` (not the graph inside); a ValueError
+    says why ``data`` is not an ONNX model (e.g. one cut short).
+    """
+    fields = _protobuf_fields(data)
+    if not any(number == _ONNX_GRAPH and wire == 2 for number, wire, *_ in fields):
+        raise ValueError("no ONNX graph in it")
+    for number, wire, start, payload, end in fields:
+        if number != _ONNX_METADATA or wire != 2:
+            continue
+        entry = {n: data[payload + p:payload + e]  # StringStringEntryProto: key 1, value 2
+                 for n, w, _, p, e in _protobuf_fields(data[payload:end]) if w == 2}
+        if entry.get(1) == _RECORD_KEY.encode():
+            return entry.get(2, b"").decode("utf-8", "replace"), data[:start] + data[end:]
+    return None, data
+
+
+def _protobuf_fields(data: bytes) -> list[tuple[int, int, int, int, int]]:
+    """``(number, wire type, start, payload start, end)`` of each field of a protobuf message.
+
+    A ValueError where ``data`` is not one (a field cut short, an unknown wire type).
+    """
+    fields = []
+    pos = 0
+    while pos < len(data):
+        start = pos
+        tag, pos = _varint(data, pos)
+        number, wire = tag >> 3, tag & 7
+        if number == 0:
+            raise ValueError(f"field number 0 at byte {start}")
+        payload = pos
+        if wire == 0:
+            pos = _varint(data, pos)[1]
+        elif wire in (1, 5):
+            pos += 8 if wire == 1 else 4
+        elif wire == 2:
+            length, payload = _varint(data, pos)
+            pos = payload + length
+        else:
+            raise ValueError(f"wire type {wire} at byte {start}")
+        if pos > len(data):
+            raise ValueError(f"field {number} at byte {start} runs past the end "
+                             f"({len(data)} bytes): cut short")
+        fields.append((number, wire, start, payload, pos))
+    return fields
+
+
+def _varint(data: bytes, pos: int) -> tuple[int, int]:
+    """The protobuf varint at ``data[pos:]`` and the position after it."""
+    value = shift = 0
+    while pos < len(data) and shift < 64:
+        byte = data[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if byte < 0x80:
+            return value, pos
+    raise ValueError(f"a number cut short at byte {pos}")
 
 
 def _format_from_record(path: Path) -> tuple[str, dict[str, Any]]:
     """The format named by the file's abnet record, and the record; checked with the content."""
-    record = _read_record(path)
+    record, unreadable = _read_record(path)
+    if unreadable is not None:
+        raise ValueError(f"{path} is damaged, or is not a file abnet export writes: it is "
+                         f"neither a .pt2 archive nor an ONNX model ({unreadable}); export it "
+                         "again")
     fmt = None if record is None else record.get("format")
     if fmt not in EXPORT_FORMATS:
         raise ValueError(f"{path} has no abnet export record (not written by abnet export, or "
@@ -369,7 +544,15 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
     (native code, in this process), ``.onnx`` files with ONNX Runtime (``pip install
     abnet[export]``). Inputs and outputs are tensors; an ``aoti`` package takes them in the
     dtype it was exported with (checked, with the shapes). A sample whose inputs are not
-    finite gets the fallback control and ``feasible = False`` (in the graph).
+    finite, or whose QP eager PyTorch refuses, gets the fallback control and
+    ``feasible = False`` (in the graph).
+
+    The file is checked before it is loaded: a truncated or corrupted file (a ``.pt2``
+    archive whose members fail their CRCs, an ONNX model that is cut short or does not
+    match the checksum of its record) is refused as damaged, ``format=`` or not.
+
+    The callable is for inference: its outputs carry no gradients (the exported graph has
+    no backward pass; inputs that require grad are detached). Train with the library.
 
     Args:
         path: the file written by :func:`export_policy` or :func:`abnet.export.export_filter`.
@@ -379,9 +562,10 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: an unknown format, a file without an abnet record (or whose record
-            disagrees with the content) and no explicit ``format``, or an AOTInductor package
-            without the metadata ``abnet export`` writes (its dtype and input sizes).
+        ValueError: an unknown format, a damaged file, a file without an abnet record (or
+            whose record disagrees with the content) and no explicit ``format``, or an
+            AOTInductor package without the metadata ``abnet export`` writes (its dtype and
+            input sizes).
         ImportError: ONNX Runtime is not installed (ONNX files).
     """
     path = Path(path)
@@ -389,7 +573,11 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
         raise FileNotFoundError(f"no exported policy or filter at {path}")
     if format is not None and format not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
-    fmt, record = (format, None) if format is not None else _format_from_record(path)
+    if format is not None:
+        _read_record(path)  # (a damaged file raises; others go to the runtime of format)
+        fmt, record = format, None
+    else:
+        fmt, record = _format_from_record(path)
     if fmt == "aoti":
         from torch._inductor import aoti_load_package
 
@@ -397,8 +585,9 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
             compiled = aoti_load_package(str(path))
             meta = dict(compiled.get_metadata())
         except Exception as err:  # torch's errors for a package without (loadable) code
-            raise ValueError(f"{path} is not a loadable AOTInductor package "
-                             f"({type(err).__name__}: {_first_line(err)})") from None
+            raise ValueError(f"{path} is not a loadable AOTInductor package: it is damaged "
+                             f"or holds no compiled code ({type(err).__name__}: "
+                             f"{_first_line(err)})") from None
         kind = str(meta.get("abnet.kind", "policy"))  # (packages before filters: policies)
         names, keys = KINDS.get(kind, KINDS["policy"])
         dtype = getattr(torch, str(meta.get("abnet.dtype", "")), None)
@@ -427,8 +616,9 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
         try:
             program = torch.export.load(str(path))
         except Exception as err:  # torch's errors for a damaged or foreign archive
-            raise ValueError(f"{path} is not a readable torch.export program "
-                             f"({type(err).__name__}: {_first_line(err)})") from None
+            raise ValueError(f"{path} is not a readable torch.export program: it is damaged "
+                             f"or is not one ({type(err).__name__}: {_first_line(err)})"
+                             ) from None
         user = program.graph_signature.user_inputs
         inputs = {n.name: n.meta.get("val") for n in program.graph.nodes
                   if n.op == "placeholder" and n.name in user}
@@ -454,8 +644,8 @@ def load_exported(path: str | os.PathLike[str], *, format: str | None = None) ->
     try:
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     except Exception as err:  # ONNX Runtime's parse errors: not an ONNX model
-        raise ValueError(f"{path} is not a readable ONNX model ({type(err).__name__}: "
-                         f"{_first_line(err)})") from None
+        raise ValueError(f"{path} is not a readable ONNX model: it is damaged or is not one "
+                         f"({type(err).__name__}: {_first_line(err)})") from None
     onnx_types = {"tensor(double)": torch.float64, "tensor(float)": torch.float32}
     given = {i.name: i for i in session.get_inputs()}
     kind = _kind(path, record, given)
@@ -515,7 +705,8 @@ def _checked(run: Any, path: Path, dtype: torch.dtype, dims: tuple[int, int],
 
     ``names``: the inputs' names in messages (``state``, ``goal`` or ``x``, ``u_nom``). A
     batch of zero samples returns empty outputs (the program is run on one zero sample
-    and sliced: exported graphs need not support an empty batch).
+    and sliced: exported graphs need not support an empty batch). Inputs are detached: a
+    file gives no gradients.
     """
     def run_exported(first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
         for name, value, dim in zip(names, (first, second), dims, strict=True):
@@ -531,7 +722,8 @@ def _checked(run: Any, path: Path, dtype: torch.dtype, dims: tuple[int, int],
         if first.shape[0] == 0:
             u, feasible = run(first.new_zeros(1, dims[0]), second.new_zeros(1, dims[1]))
             return u[:0], feasible[:0]
-        return run(first.contiguous(), second.contiguous())
+        # (no backward pass through a file: inputs that require grad are read as values)
+        return run(first.detach().contiguous(), second.detach().contiguous())
 
     return run_exported
 
@@ -553,22 +745,23 @@ def export_policy(
     the sample feasible). After writing, the file is run at ``check`` states drawn around the
     training data (mean ± 3 std of each input) and compared with :func:`policy_control`.
 
-    A sample whose state or goal is not finite gets ``feasible = False`` and the fallback
-    control ``u = 0`` inside the graph. The file carries an abnet record (format, dtype,
-    sizes, abnet version) that :func:`load_exported` reads. It is written to a temporary file
-    beside ``out``, checked, then renamed over ``out``: a failed check, an exception or an
-    interruption during the write leaves the previous ``out`` unchanged. While writing, the
-    lock ``.NAME.lock`` beside ``out`` is held (``flock``; a second export to ``out`` is
-    refused).
+    A sample whose state or goal is not finite, or whose QP eager PyTorch refuses (see
+    :class:`SafePolicyGraph`), gets ``feasible = False`` and the fallback control ``u = 0``
+    inside the graph. The file carries an abnet record (format, dtype, sizes, abnet version;
+    for ONNX a checksum of the model) that :func:`load_exported` reads. It is written to a
+    temporary file beside ``out``, checked, then renamed over ``out``: a failed check, an
+    exception or an interruption during the write leaves the previous ``out`` unchanged and
+    no file of the export beside it. While writing, the lock ``.NAME.lock`` beside ``out``
+    is held (``flock``; a second export to ``out`` is refused); it is removed when the
+    export ends, however it ends.
 
     Args:
         source: a checkpoint file or folder written by :func:`abnet.train.train`, or a
             :class:`abnet.train.TrainedPolicy`.
-        out: the file to write.
+        out: the file to write: ``.onnx`` for ``onnx``, ``.pt2`` for ``pt2`` and ``aoti``.
         format: ``"onnx"`` (needs the ``onnx`` and ``onnxscript`` packages), ``"pt2"`` (the
             ``torch.export`` program) or ``"aoti"`` (that program compiled by AOTInductor
-            into native code: needs torch >= 2.6 and a C++ compiler, takes about a minute;
-            ``out`` must end in ``.pt2``).
+            into native code: needs torch >= 2.6 and a C++ compiler, takes about a minute).
         dtype: ``torch.float64`` or ``torch.float32``: dtype of the graph's inputs, weights
             and ``u`` (its QPs compute in float64 either way).
         check: number of states for the check (0: none).
@@ -584,18 +777,19 @@ def export_policy(
 
     Raises:
         FileNotFoundError: no checkpoint at ``source``.
-        ValueError: an unknown format, a driving checkpoint, a model that cannot be
-            exported, an exported file whose controls differ from PyTorch's by more
-            than ``1e-6`` (float64) or whose flags differ, ``out`` being the input checkpoint,
-            ``out`` locked by another export (or its lock file a symbolic link), or the file
-            could not be written (e.g. a full disk).
+        ValueError: an unknown format, an ``out`` whose extension is not the format's, a
+            driving checkpoint, a model that cannot be exported, an exported file whose
+            controls differ from PyTorch's by more than ``1e-6`` (float64) or whose flags
+            differ, ``out`` being the input checkpoint, ``out`` locked by another export (or
+            its lock file a symbolic link), or the file could not be written (e.g. a full
+            disk).
         ImportError: ONNX export without the ``onnx`` / ``onnxscript`` packages, or
             ``aoti`` with a torch that has no AOTInductor packages.
         RuntimeError: AOTInductor could not compile the program (e.g. no C++ compiler).
     """
-    device = _check_options(format, out, check, device)
     path = Path(out)
     _refuse_input_as_output(source, path)
+    device = _check_options(format, out, check, device)
     trained = _load_source(source)
     graph = SafePolicyGraph(trained, dtype).to(device)
     env = graph.env
@@ -625,11 +819,9 @@ def _check_options(format: str, out: str | os.PathLike[str], check: int,
     """The checks of an export's options before any work; returns the resolved device."""
     if format not in EXPORT_FORMATS:
         raise ValueError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
-    if format == "aoti":
-        if torch.__version__ < (2, 6):
-            raise ImportError(f"the aoti format needs torch >= 2.6 (this is {torch.__version__})")
-        if Path(out).suffix != ".pt2":
-            raise ValueError(f"an aoti package's file name must end in .pt2, got {str(out)!r}")
+    check_suffix(format, out)
+    if format == "aoti" and torch.__version__ < (2, 6):
+        raise ImportError(f"the aoti format needs torch >= 2.6 (this is {torch.__version__})")
     if isinstance(check, bool) or not isinstance(check, int) or check < 0:
         raise ValueError(f"check must be a nonnegative int, got {check!r}")
     from .._device import resolve_device
@@ -640,6 +832,28 @@ def _check_options(format: str, out: str | os.PathLike[str], check: int,
                          f"provider runs it), got device {resolved}; use device cpu, or the "
                          "pt2 / aoti format on CUDA")
     return resolved
+
+
+# each format's file name extension, and what its files are called in messages
+SUFFIXES = {"onnx": (".onnx", "an ONNX model"), "pt2": (".pt2", "a torch.export program"),
+            "aoti": (".pt2", "an AOTInductor package")}
+
+
+def check_suffix(format: str, out: str | os.PathLike[str], *,
+                 names: tuple[str, str] = ("format", "out")) -> None:
+    """Refuse an ``out`` whose extension is not the one of ``format`` (``.onnx``, ``.pt2``).
+
+    ``names``: how the message names the two (``("--format", "--out")`` for the command).
+    """
+    ext, what = SUFFIXES[format]
+    suffix = Path(out).suffix
+    if suffix == ext:
+        return
+    fits = [name for name, (other, _) in SUFFIXES.items() if other == suffix]
+    hint = f", or export with {names[0]} {' or '.join(fits)}" if fits else ""
+    raise ValueError(f"{names[1]} {out} does not match {names[0]} {format}: the file name of "
+                     f"{what} must end in {ext}, got {suffix or 'no extension'} (name it "
+                     f"{Path(out).with_suffix(ext).name}{hint})")
 
 
 def _trace(graph: nn.Module, dims: tuple[int, int], names: tuple[str, str],
@@ -756,6 +970,9 @@ def _write(program: Any, tmp: Path, format: str, record: str, metadata: dict[str
                 dynamo=True, verbose=False, optimize=True,
             )
         model = onnx_program.model_proto
+        # the checksum of the model without the record, which load_exported verifies
+        digest = hashlib.sha256(model.SerializeToString()).hexdigest()
+        record = json.dumps({**json.loads(record), DIGEST_KEY: digest}, sort_keys=True)
         entry = model.metadata_props.add()
         entry.key, entry.value = _RECORD_KEY, record
         onnx.save(model, str(tmp))
@@ -767,23 +984,42 @@ def _write(program: Any, tmp: Path, format: str, record: str, metadata: dict[str
 def _output_lock(path: Path) -> Any:
     """Hold the lock of an output file (``.NAME.lock`` beside it, ``flock``) while writing it.
 
-    The lock file is opened without following a symbolic link, created with mode ``0o600``;
-    a second export to the same file while the first holds the lock is refused.
+    The lock file is opened without following a symbolic link, created with mode ``0o600``
+    and removed, still held, when the writing ends (however it ends); a second export to the
+    same file while the first holds the lock is refused. A lock taken on a lock file that
+    its holder removed meanwhile locks nothing: the file at the name is opened again.
     """
     lock = path.with_name(f".{path.name}.lock")
-    try:
-        fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
-    except OSError as err:
-        why = "it is a symbolic link" if err.errno == errno.ELOOP else err.strerror
-        raise ValueError(f"cannot open the lock file {lock} of out {path}: {why}") from err
-    try:
+    for _ in range(100):
+        try:
+            fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        except OSError as err:
+            why = "it is a symbolic link" if err.errno == errno.ELOOP else err.strerror
+            raise ValueError(f"cannot open the lock file {lock} of out {path}: {why}") from err
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as err:
-            raise ValueError(f"out {path} is being written by another export (lock {lock} "
-                             "held); wait for it to finish or choose another file") from err
+            held = os.fstat(fd)
+            try:
+                current = os.stat(lock, follow_symlinks=False)
+            except FileNotFoundError:
+                current = None
+        except BaseException as err:
+            os.close(fd)
+            if isinstance(err, BlockingIOError):
+                raise ValueError(f"out {path} is being written by another export (lock {lock} "
+                                 "held); wait for it to finish or choose another file") from err
+            raise
+        if current is not None and os.path.samestat(held, current):
+            break
+        os.close(fd)  # (the holder removed it after we opened it: take the new one)
+    else:  # pragma: no cover - a hundred exports ending one after another while we open
+        raise ValueError(f"out {path} is being written by other exports (lock {lock} made "
+                         "again and again); wait for them to finish or choose another file")
+    try:
         yield lock
     finally:
+        with contextlib.suppress(FileNotFoundError):  # (unless someone removed it already)
+            os.unlink(lock)
         os.close(fd)
 
 

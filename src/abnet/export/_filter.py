@@ -34,7 +34,14 @@ from ..envs import Manipulator, Robot2D
 from ..qp._explicit import HADAMARD_TOL
 from ..qp._graph import _enumerate, _one_row
 from ..qp._interior import RELAX_WEIGHT
-from ._export import FILTER_INPUT_NAMES, ExportInfo, _check_options, _trace, _write_checked
+from ._export import (
+    FILTER_INPUT_NAMES,
+    ExportInfo,
+    _check_options,
+    _solvable,
+    _trace,
+    _write_checked,
+)
 
 __all__ = ["SafetyFilterGraph", "export_filter"]
 
@@ -116,11 +123,12 @@ class SafetyFilterGraph(nn.Module):
         """The filtered control and its feasibility flag.
 
         A sample whose state or nominal control is not finite, or whose QP rows are not
-        (an overflow), gets the fallback control (zero clipped to the bounds) and
-        ``feasible = False``; it is computed from zeros in its place (masks, no branch), so
-        the other samples are unchanged. Where the QP is infeasible: the least-violation
-        control (``on_infeasible="relax"``) or the fallback control (``"fallback"``), with
-        ``feasible = False``.
+        (an overflow) or are rows the eager filter's QP solver refuses (a ``b_j`` beyond the
+        float64 range of its row's scale), gets the fallback control (zero clipped to the
+        bounds) and ``feasible = False``; it is computed from zeros in its place (masks, no
+        branch), so the other samples are unchanged. Where the QP is infeasible: the
+        least-violation control (``on_infeasible="relax"``) or the fallback control
+        (``"fallback"``), with ``feasible = False``.
 
         Args:
             x: ``(B, n)`` states.
@@ -141,14 +149,25 @@ class SafetyFilterGraph(nn.Module):
             J = self.num_constraints
             b = torch.cat([b[:, :J] - self.margin_delta, b[:, J:]], -1)
         F = -(u_nom if self.cost_H is None else u_nom @ self.cost_H)  # H is symmetric
-        good = (finite & torch.isfinite(A).flatten(1).all(-1) & torch.isfinite(b).all(-1)
-                & torch.isfinite(F).all(-1))
+        # (rows that are not finite, or a b_j beyond the range of its row's scale, which
+        # the eager filter's solve_qp refuses with an error)
+        good = finite & _solvable(None, F, A, b)
         A = torch.where(good[:, None, None], A, torch.zeros_like(A))
         b = torch.where(good[:, None], b, torch.ones_like(b))
         F = torch.where(good[:, None], F, torch.zeros_like(F))
         u, found = self._qp(F, A, b)
-        ok = good & found & torch.isfinite(u).all(-1)
-        use_fallback = ~ok if not self.relax else ~(good & torch.isfinite(u).all(-1))
+        # the graph has no rescaling: a control that breaks a row it was meant to meet (the
+        # bounds always; every row where the QP was found feasible) at extreme magnitudes is
+        # refused rather than applied (the eager filter rescales and solves those)
+        tol = 1e-7 if u.dtype == torch.float64 else 1e-4
+        slack = (A @ u.unsqueeze(-1)).squeeze(-1) - b
+        scale = 1 + b.abs() + (A.abs() * u.abs().unsqueeze(-2)).sum(-1)
+        meets = slack <= tol * scale
+        J = self.num_constraints
+        bounds_met = meets[:, J:].all(-1)
+        usable = good & torch.isfinite(u).all(-1) & bounds_met
+        ok = usable & found & meets[:, :J].all(-1)
+        use_fallback = ~ok if not self.relax else ~usable
         u = torch.where(use_fallback[:, None], self.u_fallback.expand_as(u), u)
         return u, ok
 
@@ -344,7 +363,7 @@ def export_filter(
 
     Args:
         filt: the filter; ``on_infeasible="relax"`` or ``"fallback"`` and ``fallback="zero"``.
-        out: the file to write (``.pt2`` for ``aoti``).
+        out: the file to write: ``.onnx`` for ``onnx``, ``.pt2`` for ``pt2`` and ``aoti``.
         format: ``"onnx"``, ``"pt2"`` or ``"aoti"`` (see :func:`export_policy`).
         dtype: ``torch.float64`` or ``torch.float32``: dtype of the inputs, the constants and
             ``u`` (the QP computes in float64 either way).
@@ -364,7 +383,7 @@ def export_filter(
         ValueError: a filter that cannot be exported (``on_infeasible="raise"``,
             ``fallback="hold"`` or a callable fallback), check inputs of the wrong shape, a
             file that differs from the eager filter, and the errors of
-            :func:`export_policy`'s writing (format, lock, disk).
+            :func:`export_policy`'s writing (format, extension, lock, disk).
         ImportError, RuntimeError: as :func:`export_policy`.
     """
     _refuse_unexportable(filt)
