@@ -40,6 +40,7 @@ nav:
       - notes/2026-12-22-one-sensor-methods.md
       - notes/2026-12-22-one-noise-process-per-table.md
       - notes/2026-12-22-speed-floors.md
+      - notes/2026-12-25-safety-filter-gaps.md
   - Design: DESIGN.md
   - API reference:
       - abnet: api/abnet.md
