@@ -422,3 +422,26 @@ def test_driving_model_and_closed_loop_follow_their_inputs(kind, members):
     assert torch.equal(got, want)
     ref = closed_loop_driving(model, runs=2, steps=3, seed=5, noise=0.3)
     torch.testing.assert_close(run.controls, ref.controls, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("native", ["1", "0"])
+def test_the_safety_filter_follows_its_inputs(monkeypatch, native):
+    from abnet.cbf import SafetyFilter
+    from abnet.envs import Robot2D
+
+    monkeypatch.setenv("ABNET_NATIVE", native)
+    env = Robot2D()
+    x = torch.tensor([[20.0, 15.0, 0.0, 2.0],  # feasible
+                      [33.5, 15.0, 0.0, 8.0],  # fast at the obstacle: relaxed
+                      [math.nan, 0.0, 0.0, 0.0]], dtype=torch.float64)  # the fallback
+    u_nom = torch.tensor([[0.0, 5.0]], dtype=torch.float64).expand(3, 2)
+    for kwargs in ({}, {"fallback": "hold", "margin": 0.5, "H": (1.0, 2.0)},
+                   {"on_infeasible": "fallback"}):
+        filt = SafetyFilter.from_env(env, **kwargs)
+        want, _ = filt(x, u_nom)
+        filt._cache.clear()
+        with elsewhere(filt.hocbf):
+            u, info = filt(x, u_nom)
+        _on_cpu(u, info.margin, info.psi, info.feasible, info.certificate.holds)
+        torch.testing.assert_close(u, want, rtol=0, atol=0)
+        assert info.fallback[2] and not info.feasible[1:].any()
