@@ -26,6 +26,7 @@ from torch import Tensor
 
 from .._errors import InfeasibleQPError
 from ..qp import solve_qp
+from ..qp._check import _unravel
 from ._certify import Certificate, _certificate
 from ._hocbf import HOCBF
 
@@ -69,20 +70,28 @@ class FilterInfo:
     certificate: Certificate
 
 
+def _float64(value: object, if_bool: str, what: str) -> Tensor:
+    """``value`` as a float64 CPU tensor; a bool or a non-number is a TypeError.
+
+    Args:
+        value: a number, a sequence of numbers or a tensor.
+        if_bool: the whole message for a bool.
+        what: the message for anything else, to which ``", received <type>"`` is added.
+    """
+    if isinstance(value, bool):
+        raise TypeError(if_bool)
+    try:
+        return torch.as_tensor(value.detach().cpu() if isinstance(value, Tensor) else value,
+                               dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TypeError(f"{what}, received {type(value).__name__}") from err
+
+
 def _penalty_table(penalties: object, J: int, M: int) -> Tensor:
     """The constant penalties as a (J, M) float64 CPU tensor: p_1..p_M per constraint."""
-    if isinstance(penalties, bool):
-        raise TypeError(f"penalties must be a float, ({M},) or ({J}, {M}) values, received a bool")
-    try:
-        pen = torch.as_tensor(
-            penalties.detach().cpu() if isinstance(penalties, Tensor) else penalties,
-            dtype=torch.float64,
-        )
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise TypeError(
-            f"penalties must be a float, ({M},) or ({J}, {M}) values (orders 1..{M}), received "
-            f"{type(penalties).__name__}"
-        ) from err
+    pen = _float64(penalties,
+                   f"penalties must be a float, ({M},) or ({J}, {M}) values, received a bool",
+                   f"penalties must be a float, ({M},) or ({J}, {M}) values (orders 1..{M})")
     if pen.ndim == 0 or (pen.ndim == 1 and pen.shape[0] == M):
         pen = pen.expand(J, M)
     if tuple(pen.shape) != (J, M):
@@ -97,14 +106,8 @@ def _penalty_table(penalties: object, J: int, M: int) -> Tensor:
 
 def _margins(margin: object, J: int) -> Tensor:
     """The robustness margins as a (J,) float64 CPU tensor, finite and >= 0."""
-    if isinstance(margin, bool):
-        raise TypeError(f"margin must be a float or ({J},) values, received a bool")
-    try:
-        delta = torch.as_tensor(
-            margin.detach().cpu() if isinstance(margin, Tensor) else margin, dtype=torch.float64)
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise TypeError(f"margin must be a float or ({J},) values, received "
-                        f"{type(margin).__name__}") from err
+    delta = _float64(margin, f"margin must be a float or ({J},) values, received a bool",
+                     f"margin must be a float or ({J},) values")
     if delta.ndim == 0:
         delta = delta.expand(J)
     if tuple(delta.shape) != (J,):
@@ -119,15 +122,8 @@ def _cost_matrix(H: object, q: int) -> Tensor | None:
     """H as a (q, q) symmetric positive definite float64 CPU tensor, or None for identity."""
     if H is None:
         return None
-    if isinstance(H, bool):
-        raise TypeError("H must be None, a positive float, (q,) weights or a (q, q) matrix")
-    try:
-        h = torch.as_tensor(H.detach().cpu() if isinstance(H, Tensor) else H, dtype=torch.float64)
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise TypeError(
-            f"H must be None, a positive float, ({q},) weights or a ({q}, {q}) matrix, received "
-            f"{type(H).__name__}"
-        ) from err
+    h = _float64(H, "H must be None, a positive float, (q,) weights or a (q, q) matrix",
+                 f"H must be None, a positive float, ({q},) weights or a ({q}, {q}) matrix")
     if h.ndim == 0:
         h = h.expand(q)
     if h.ndim == 1 and h.shape[0] == q:
@@ -335,7 +331,7 @@ class SafetyFilter:
         u_nom = u_nom.to(dtype).expand(*batch, q).reshape(-1, q)
         return x, u_nom, batch
 
-    def _fallback(self, x: Tensor, u_nom: Tensor, bad: Tensor, batch: torch.Size) -> Tensor:
+    def _fallback(self, x: Tensor, u_nom: Tensor, bad: Tensor) -> Tensor:
         """(B, q) fallback controls; rows outside ``bad`` are not read."""
         fb = self.fallback
         out = torch.zeros_like(u_nom)
@@ -431,16 +427,15 @@ class SafetyFilter:
         # solve_qp's verdict is relative to |H⁻¹F| as well: at |u_nom| ~ 1e100 float64 cannot
         # tell the controls of a small box apart, and a row broken by 8 passes. The filter
         # asks each row to hold on the scale of the control it applies.
-        meets = _meets(A, b, u)
+        with torch.no_grad():
+            meets = _meets(A, b, u)
         solved = qp.feasible & good & meets.all(-1)
         relax = good & ~solved
         any_relax = bool(relax.any())
         if self.on_infeasible == "raise" and any_relax:
             flat = relax.nonzero().squeeze(-1).tolist()
-            shape = tuple(batch) or (1,)
-            indices = tuple(tuple(int(i) for i in np.unravel_index(k, shape))[: len(batch)]
-                            for k in flat)
-            raise InfeasibleQPError(indices, tuple(float(qp.max_violation[k]) for k in flat))
+            raise InfeasibleQPError(tuple(_unravel(k, tuple(batch)) for k in flat),
+                                    tuple(float(qp.max_violation[k]) for k in flat))
         use_fb = ~good
         if self.on_infeasible == "relax" and any_relax and A.shape[-2] > J:
             # beyond 1e100 the least-violation weight ρ overflows the QP's float64 scaling
@@ -449,11 +444,13 @@ class SafetyFilter:
                 u = torch.where(tame.unsqueeze(-1),
                                 self._least_violation(H, F, A, b, tame, J), u)
             # a relaxed control must still meet the bounds; where float64 cannot, the fallback
-            use_fb = use_fb | (relax & ~(tame & _meets(A[..., J:, :], b[..., J:], u).all(-1)))
+            with torch.no_grad():
+                bounded = _meets(A[..., J:, :], b[..., J:], u).all(-1)
+            use_fb = use_fb | (relax & ~(tame & bounded))
         if self.on_infeasible == "fallback":
             use_fb = use_fb | relax
         if bool(use_fb.any()):
-            u = torch.where(use_fb.unsqueeze(-1), self._fallback(x, u_nom, use_fb, batch), u)
+            u = torch.where(use_fb.unsqueeze(-1), self._fallback(x, u_nom, use_fb), u)
         relaxed = relax & ~use_fb
         with torch.no_grad():
             diff = (u - u_nom).abs().amax(-1)
@@ -481,12 +478,14 @@ class SafetyFilter:
 
 
 def _meets(A: Tensor, b: Tensor, u: Tensor) -> Tensor:
-    """``(B, m)`` bool: ``A u <= b`` row by row, to ``tol (1 + |b_j| + |a_j| |u|)``."""
+    """``(B, m)`` bool: ``A u <= b`` row by row, to ``tol (1 + |b_j| + |a_j| |u|)``.
+
+    ``tol`` is 1e-7 in float64, 1e-4 otherwise. Traceable (the exported filter graph uses it).
+    """
     tol = 1e-7 if u.dtype == torch.float64 else 1e-4
-    with torch.no_grad():
-        au = (A * u.detach().unsqueeze(-2)).sum(-1)
-        scale = 1 + b.abs() + (A.abs() * u.detach().abs().unsqueeze(-2)).sum(-1)
-        return au - b <= tol * scale
+    au = (A * u.unsqueeze(-2)).sum(-1)
+    scale = 1 + b.abs() + (A.abs() * u.abs().unsqueeze(-2)).sum(-1)
+    return au - b <= tol * scale
 
 
 def _reshape_certificate(cert: Certificate, batch: torch.Size) -> Certificate:

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from ..cbf import SafetyFilter
+from ..cbf._filter import _meets
 from ..envs import Manipulator, Robot2D
 from ..qp._explicit import HADAMARD_TOL
 from ..qp._graph import _enumerate, _one_row
@@ -159,10 +160,7 @@ class SafetyFilterGraph(nn.Module):
         # the graph has no rescaling: a control that breaks a row it was meant to meet (the
         # bounds always; every row where the QP was found feasible) at extreme magnitudes is
         # refused rather than applied (the eager filter rescales and solves those)
-        tol = 1e-7 if u.dtype == torch.float64 else 1e-4
-        slack = (A @ u.unsqueeze(-1)).squeeze(-1) - b
-        scale = 1 + b.abs() + (A.abs() * u.abs().unsqueeze(-2)).sum(-1)
-        meets = slack <= tol * scale
+        meets = _meets(A, b, u)
         J = self.num_constraints
         bounds_met = meets[:, J:].all(-1)
         usable = good & torch.isfinite(u).all(-1) & bounds_met
